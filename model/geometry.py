@@ -1,0 +1,300 @@
+"""Two-view geometry: the one implementation shared by training, evaluation and the service.
+
+Conventions (OANet lineage, design §2/§5):
+- correspondences ``x`` are (..., N, 4) = (x1, y1, x2, y2) in normalized camera coordinates (K⁻¹·pixel);
+- the pose maps camera 1 to camera 2: X2 = R·X1 + t, and E = [t]ₓR so that x2ᵀ E x1 = 0;
+- batched functions take torch tensors; robust estimation (OpenCV, poselib) takes numpy arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+# --------------------------------------------------------------------------- intrinsics / coordinates
+
+
+def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def pseudo_intrinsics(width: float, height: float) -> np.ndarray:
+    """Intrinsics guessed from the image size when K is unknown (f = max(w, h) − 1, principal point at the
+    centre), as peers' demos do."""
+    f = max(width, height) - 1.0
+    return intrinsics_matrix(f, f, (width - 1.0) / 2.0, (height - 1.0) / 2.0)
+
+
+def validate_intrinsics(K: np.ndarray) -> np.ndarray:
+    """Returns K as a float64 3×3 array or raises ValueError naming what is wrong."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"intrinsics must be 3x3, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise ValueError("intrinsics contain NaN or Inf")
+    if abs(np.linalg.det(K)) < 1e-12 or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError("intrinsics are singular (focal lengths must be positive)")
+    return K
+
+
+def normalize_points(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) → normalized camera coordinates with a full K (skew included)."""
+    pts = np.asarray(pts, dtype=np.float64)
+    Kinv = np.linalg.inv(np.asarray(K, dtype=np.float64))
+    return pts @ Kinv[:2, :2].T + Kinv[:2, 2]
+
+
+def denormalize_points(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Normalized camera coordinates (N, 2) → pixels."""
+    K = np.asarray(K, dtype=np.float64)
+    return np.asarray(pts, dtype=np.float64) @ K[:2, :2].T + K[:2, 2]
+
+
+def normalize_correspondences(pix: np.ndarray, K1: np.ndarray, K2: np.ndarray) -> np.ndarray:
+    """(N, 4) pixel correspondences → (N, 4) normalized correspondences."""
+    pix = np.asarray(pix, dtype=np.float64)
+    return np.concatenate([normalize_points(pix[:, :2], K1), normalize_points(pix[:, 2:], K2)], axis=1)
+
+
+def mean_focal(K1: np.ndarray, K2: np.ndarray) -> float:
+    return float(np.mean([K1[0, 0], K1[1, 1], K2[0, 0], K2[1, 1]]))
+
+
+# --------------------------------------------------------------------------- essential matrices
+
+
+def skew(t: torch.Tensor) -> torch.Tensor:
+    """(..., 3) → (..., 3, 3) cross-product matrix."""
+    z = torch.zeros_like(t[..., 0])
+    tx, ty, tz = t[..., 0], t[..., 1], t[..., 2]
+    return torch.stack(
+        [torch.stack([z, -tz, ty], -1), torch.stack([tz, z, -tx], -1), torch.stack([-ty, tx, z], -1)], -2
+    )
+
+
+def essential_from_pose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """E = [t]ₓ R for (..., 3, 3) rotations and (..., 3) or (..., 3, 1) translations."""
+    if t.shape[-1] == 1:
+        t = t[..., 0]
+    return skew(t) @ R
+
+
+def normalize_essential(E: torch.Tensor) -> torch.Tensor:
+    """Unit Frobenius norm (the scale of E is arbitrary)."""
+    return E / E.flatten(-2).norm(dim=-1).clamp_min(1e-12)[..., None, None]
+
+
+def _eight_point_rows(x: torch.Tensor) -> torch.Tensor:
+    """(..., N, 4) → (..., N, 9) rows [x2x1, x2y1, x2, y2x1, y2y1, y2, x1, y1, 1] of x2ᵀ E x1 = 0."""
+    x1, y1, x2, y2 = x.unbind(-1)
+    one = torch.ones_like(x1)
+    return torch.stack([x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, one], dim=-1)
+
+
+def weighted_eight_point(
+    x: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor | None = None, rank2: bool = False
+) -> torch.Tensor:
+    """Batched weighted eight-point: E (B, 3, 3), unit Frobenius norm, from x (B, N, 4) and weights (B, N).
+
+    E is the eigenvector of the smallest eigenvalue of Xᵀ diag(w) X, solved in float64 (the normal matrix
+    spans many orders of magnitude). Padded points (mask False) get weight 0. Differentiable; ``rank2``
+    projects onto rank-2 matrices with equal singular values (not differentiated in training).
+    """
+    out_dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
+    w = weights.to(torch.float64)
+    if mask is not None:
+        w = w * mask.to(torch.float64)
+    # Weights are scale-free for the eigenvector; normalizing keeps XᵀWX well scaled.
+    w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+    X = _eight_point_rows(x.to(torch.float64))
+    XwX = X.transpose(-1, -2) @ (w[..., None] * X)
+    # A tiny ridge makes degenerate inputs (all points identical, zero weights) well defined.
+    XwX = XwX + 1e-12 * torch.eye(9, dtype=torch.float64, device=x.device)
+    _, v = torch.linalg.eigh(XwX)
+    E = v[..., 0].reshape(*x.shape[:-2], 3, 3)
+    if rank2:
+        U, _, Vh = torch.linalg.svd(E)
+        S = torch.diag(torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64, device=x.device))
+        E = U @ S @ Vh
+    return normalize_essential(E).to(out_dtype)
+
+
+# --------------------------------------------------------------------------- distances
+
+
+def _epipolar_terms(x: torch.Tensor, E: torch.Tensor):
+    """x2ᵀEx1, E·x1 and Eᵀ·x2 for x (B, N, 4) and E (B, 3, 3)."""
+    ones = torch.ones_like(x[..., :1])
+    p1 = torch.cat([x[..., :2], ones], -1)  # (B, N, 3)
+    p2 = torch.cat([x[..., 2:], ones], -1)
+    Ex1 = p1 @ E.transpose(-1, -2)  # rows: E·x1
+    Etx2 = p2 @ E  # rows: Eᵀ·x2
+    x2Ex1 = (p2 * Ex1).sum(-1)
+    return x2Ex1, Ex1, Etx2
+
+
+def symmetric_epipolar_distance(x: torch.Tensor, E: torch.Tensor, eps: float = 1e-15) -> torch.Tensor:
+    """Squared symmetric epipolar distance (B, N): (x2ᵀEx1)² (1/‖(Ex1)₁₂‖² + 1/‖(Eᵀx2)₁₂‖²).
+
+    This is the quantity stored as ``ys`` in OANet dumps; labels are ``< 1e-4``.
+    """
+    x2Ex1, Ex1, Etx2 = _epipolar_terms(x, E)
+    d1 = Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2
+    d2 = Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2
+    return x2Ex1**2 * (1.0 / (d1 + eps) + 1.0 / (d2 + eps))
+
+
+def sampson_epipolar_distance(x: torch.Tensor, E: torch.Tensor, eps: float = 1e-15) -> torch.Tensor:
+    """Squared Sampson distance (B, N): (x2ᵀEx1)² / (‖(Ex1)₁₂‖² + ‖(Eᵀx2)₁₂‖²)."""
+    x2Ex1, Ex1, Etx2 = _epipolar_terms(x, E)
+    den = Ex1[..., 0] ** 2 + Ex1[..., 1] ** 2 + Etx2[..., 0] ** 2 + Etx2[..., 1] ** 2
+    return x2Ex1**2 / (den + eps)
+
+
+def symmetric_epipolar_distance_np(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Numpy convenience for labelling: squared symmetric distance (N,) of x (N, 4) under pose (R, t)."""
+    E = essential_from_pose(torch.from_numpy(np.asarray(R, np.float64)), torch.from_numpy(
+        np.asarray(t, np.float64).reshape(3)))
+    return symmetric_epipolar_distance(torch.from_numpy(np.asarray(x, np.float64))[None], E[None])[0].numpy()
+
+
+# --------------------------------------------------------------------------- robust pose estimation
+
+POSE_METHODS = ("ransac", "magsac", "poselib")
+
+
+@dataclass
+class PoseEstimate:
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,), unit norm
+    inliers: np.ndarray  # (N,) bool
+    E: np.ndarray | None = None
+
+
+def estimate_relative_pose(
+    x: np.ndarray,
+    threshold: float,
+    method: str = "magsac",
+    confidence: float = 0.99999,
+    max_iters: int = 10000,
+    seed: int = 0,
+) -> PoseEstimate | None:
+    """Relative pose from normalized correspondences x (N, 4) with a robust estimator.
+
+    ``threshold`` is in normalized units (pixels / mean focal). Returns None when no pose can be found.
+    OpenCV may return several stacked E candidates: recoverPose runs on each and the one with most inliers
+    wins (peers' protocol).
+    """
+    x = np.ascontiguousarray(np.asarray(x, dtype=np.float64))
+    if method not in POSE_METHODS:
+        raise ValueError(f"unknown pose method {method!r}; expected one of {POSE_METHODS}")
+    if len(x) < 5 or not np.all(np.isfinite(x)):
+        return None
+    p1, p2 = x[:, :2], x[:, 2:]
+    if method == "poselib":
+        return _poselib_pose(p1, p2, threshold, confidence, max_iters)
+    cv2.setRNGSeed(seed)
+    flag = cv2.RANSAC if method == "ransac" else cv2.USAC_MAGSAC
+    try:
+        E, mask = cv2.findEssentialMat(
+            p1, p2, np.eye(3), method=flag, prob=confidence, threshold=threshold, maxIters=max_iters
+        )
+    except cv2.error:
+        return None
+    if E is None or mask is None:
+        return None
+    best: PoseEstimate | None = None
+    best_n = -1
+    for Ek in np.split(E, len(E) // 3):
+        n, R, t, m = cv2.recoverPose(Ek, p1, p2, np.eye(3), 1e9, mask=mask.copy())
+        if n > best_n:
+            best_n = n
+            best = PoseEstimate(R=R, t=t.reshape(3), inliers=mask.reshape(-1).astype(bool), E=Ek)
+    return best
+
+
+def _poselib_pose(p1: np.ndarray, p2: np.ndarray, threshold: float, confidence: float, max_iters: int):
+    import poselib
+
+    cam = {"model": "PINHOLE", "width": 2, "height": 2, "params": [1.0, 1.0, 0.0, 0.0]}
+    opts = {"max_epipolar_error": threshold, "success_prob": confidence, "max_iterations": max_iters}
+    pose, info = poselib.estimate_relative_pose(p1, p2, cam, cam, opts, {})
+    inl = np.asarray(info.get("inliers", []), dtype=bool)
+    if inl.size != len(p1) or inl.sum() < 5:
+        return None
+    R = np.asarray(pose.R, dtype=np.float64)
+    t = np.asarray(pose.t, dtype=np.float64).reshape(3)
+    t = t / max(np.linalg.norm(t), 1e-12)
+    return PoseEstimate(R=R, t=t, inliers=inl, E=None)
+
+
+# --------------------------------------------------------------------------- pose errors and metrics
+
+
+def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:
+    cos = (np.trace(np.asarray(R_est).T @ np.asarray(R_gt)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def translation_error_deg(t_est: np.ndarray, t_gt: np.ndarray) -> float:
+    """Sign-free angle between translation directions: min(a, 180 − a)."""
+    t_est = np.asarray(t_est, dtype=np.float64).reshape(3)
+    t_gt = np.asarray(t_gt, dtype=np.float64).reshape(3)
+    n = np.linalg.norm(t_est) * np.linalg.norm(t_gt)
+    if n < 1e-12:
+        return 180.0  # undefined direction (e.g. pure rotation GT) counts as failure
+    a = float(np.degrees(np.arccos(np.clip(np.dot(t_est, t_gt) / n, -1.0, 1.0))))
+    return min(a, 180.0 - a)
+
+
+def pose_error_deg(R_est, t_est, R_gt, t_gt) -> float:
+    """max(angle(R), angle(t)); a failed estimate (None) counts 180°."""
+    if R_est is None or t_est is None:
+        return 180.0
+    return max(rotation_error_deg(R_est, R_gt), translation_error_deg(t_est, t_gt))
+
+
+def pose_auc(errors, thresholds=(5.0, 10.0, 20.0)) -> list[float]:
+    """Exact area under the recall-vs-error curve up to each threshold, normalized to [0, 1]
+    (SuperGlue's definition: trapezoids through the sorted errors, starting at (0, 0))."""
+    errors = np.sort(np.asarray(errors, dtype=np.float64))
+    n = len(errors)
+    if n == 0:
+        return [0.0 for _ in thresholds]
+    recall = np.arange(1, n + 1, dtype=np.float64) / n
+    errors = np.concatenate([[0.0], errors])
+    recall = np.concatenate([[0.0], recall])
+    aucs = []
+    for thr in thresholds:
+        last = int(np.searchsorted(errors, thr))
+        r = np.concatenate([recall[:last], [recall[last - 1]]])
+        e = np.concatenate([errors[:last], [thr]])
+        aucs.append(float(np.trapezoid(r, x=e) / thr))
+    return aucs
+
+
+def pose_map(errors, thresholds=(5.0, 10.0, 20.0), bin_deg: float = 5.0) -> list[float]:
+    """OANet's mAP: mean over 5° bins up to each threshold of the fraction of pairs with error below the
+    bin's upper edge."""
+    errors = np.asarray(errors, dtype=np.float64)
+    if len(errors) == 0:
+        return [0.0 for _ in thresholds]
+    out = []
+    for thr in thresholds:
+        edges = np.arange(bin_deg, thr + 1e-9, bin_deg)
+        out.append(float(np.mean([(errors < e).mean() for e in edges])))
+    return out
+
+
+def angle_axis_to_rotation(axis_angle: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for a (3,) rotation vector."""
+    theta = float(np.linalg.norm(axis_angle))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = np.asarray(axis_angle, dtype=np.float64) / theta
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(theta) * Kx + (1 - math.cos(theta)) * Kx @ Kx

@@ -1,13 +1,44 @@
 """Selective scan (Mamba's S6 recurrence) with mamba-ssm ``selective_scan_fn`` semantics.
 
-``selective_scan`` is the entry point the network uses; ``selective_scan_ref`` is the readable pure-PyTorch
-reference it is tested against. Shapes: u, delta, z (b, d, l); A (d, n); B, C (b, n, l); D, delta_bias (d,).
+``selective_scan`` is the entry point with the mamba-ssm layout: u, delta, z (b, d, l); A (d, n);
+B, C (b, n, l); D, delta_bias (d,). ``selective_scan_channels_last`` is the fast path the network uses:
+u, delta, z (b, l, d); B, C (b, l, n); optional per-sequence ``lengths``. Both run the C++ CPU kernel in
+``model/csrc`` (JIT-built once, cached) through a ``torch.autograd.Function`` and fall back, with a loud
+warning, to ``selective_scan_ref``, the readable pure-PyTorch reference they are tested against.
+
+Environment: ``CORRMAMBA_SCAN=reference`` forces the reference; ``CORRMAMBA_SCAN_ISA=avx2|avx512`` picks the
+kernel's vector ISA (default: the best the CPU has); ``CORRMAMBA_EXT_DIR`` is the build cache.
 """
 
 from __future__ import annotations
 
+import argparse
+import glob
+import hashlib
+import logging
+import os
+import sys
+import threading
+import warnings
+from types import ModuleType
+
 import torch
 import torch.nn.functional as F
+
+log = logging.getLogger(__name__)
+
+_CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc")
+# -fopenmp must reach the linker too, or at::parallel_for silently runs on one thread.
+_CFLAGS = ["-O3", "-fopenmp", "-std=c++17"]
+_LDFLAGS = ["-fopenmp"]
+# Checkpoint interval == time tile: the backward recomputes K steps into an L2-resident scratch.
+CHUNK = 64
+_ISAS = {"avx512": 2, "avx2": 1}
+
+_lock = threading.Lock()
+_ext: ModuleType | None = None
+_load_error: str | None = None
+_tried = False
 
 
 def selective_scan_ref(
@@ -21,11 +52,14 @@ def selective_scan_ref(
     delta_bias: torch.Tensor | None = None,
     delta_softplus: bool = False,
 ) -> torch.Tensor:
-    """h_t = exp(Δ_t A) h_{t−1} + Δ_t B_t u_t;  y_t = C_t·h_t + D u_t;  out = y · silu(z)."""
+    """h_t = exp(Δ_t A) h_{t−1} + Δ_t B_t u_t;  y_t = C_t·h_t + D u_t;  out = y · silu(z).
+
+    Computes in fp32, or in float64 when u is float64 (the tests' high-precision reference)."""
     dtype_in = u.dtype
-    u, delta, A, B, C = u.float(), delta.float(), A.float(), B.float(), C.float()
+    wd = torch.float64 if dtype_in == torch.float64 else torch.float32
+    u, delta, A, B, C = u.to(wd), delta.to(wd), A.to(wd), B.to(wd), C.to(wd)
     if delta_bias is not None:
-        delta = delta + delta_bias.float()[None, :, None]
+        delta = delta + delta_bias.to(wd)[None, :, None]
     if delta_softplus:
         delta = F.softplus(delta)
     b, d, l = u.shape
@@ -39,10 +73,178 @@ def selective_scan_ref(
         ys.append(torch.einsum("bdn,bn->bd", h, C[:, :, i]))
     y = torch.stack(ys, dim=2)
     if D is not None:
-        y = y + u * D.float()[None, :, None]
+        y = y + u * D.to(wd)[None, :, None]
     if z is not None:
-        y = y * F.silu(z.float())
+        y = y * F.silu(z.to(wd))
     return y.to(dtype_in)
+
+
+def _ext_dir() -> str:
+    return os.environ.get("CORRMAMBA_EXT_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "corrmamba", "torch_extensions"
+    )
+
+
+def _sources() -> list[str]:
+    return sorted(glob.glob(os.path.join(_CSRC, "*.cpp")))
+
+
+def _build_name() -> str:
+    """Name keyed by sources, headers, flags and torch version: any change builds a fresh extension."""
+    h = hashlib.sha256()
+    for path in sorted(glob.glob(os.path.join(_CSRC, "*.cpp")) + glob.glob(os.path.join(_CSRC, "*.h"))):
+        h.update(os.path.basename(path).encode())
+        with open(path, "rb") as f:
+            h.update(f.read())
+    h.update(" ".join(_CFLAGS + ["|"] + _LDFLAGS).encode())
+    h.update(torch.__version__.encode())
+    return f"corrmamba_scan_{h.hexdigest()[:12]}"
+
+
+def load_kernel() -> ModuleType | None:
+    """Build (first time, ~20 s) or load the cached C++ kernel; thread-safe and idempotent.
+
+    Returns the extension module, or None (with a warning, once) when it cannot be built or the CPU has
+    no AVX2/AVX-512; callers then use the reference."""
+    global _ext, _load_error, _tried
+    with _lock:
+        if _tried:
+            return _ext
+        _tried = True
+        try:
+            from torch.utils.cpp_extension import load
+
+            name = _build_name()
+            build_dir = os.path.join(_ext_dir(), name)
+            os.makedirs(build_dir, exist_ok=True)
+            ext = load(
+                name=name,
+                sources=_sources(),
+                extra_cflags=_CFLAGS,
+                extra_ldflags=_LDFLAGS,
+                extra_include_paths=[_CSRC],
+                build_directory=build_dir,
+                verbose=False,
+            )
+            if ext.best_isa() == 0:
+                raise RuntimeError("CPU supports neither AVX-512 nor AVX2+FMA")
+            _ext = ext
+        except Exception as exc:  # no compiler, headers, ISA...: keep serving, slowly, and say so loudly
+            _load_error = f"{type(exc).__name__}: {exc}".strip().splitlines()[0][:500]
+            msg = (
+                "corrmamba: the CPU selective-scan kernel is unavailable "
+                f"({_load_error}); falling back to the pure-PyTorch reference (~100x slower)"
+            )
+            log.warning(msg)
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        return _ext
+
+
+def _forced_reference() -> bool:
+    return os.environ.get("CORRMAMBA_SCAN", "").strip().lower() == "reference"
+
+
+def scan_implementation() -> str:
+    """"cpu_kernel" when calls run the C++ kernel, else "reference" (forced by env or build failure)."""
+    if _forced_reference():
+        return "reference"
+    return "cpu_kernel" if load_kernel() is not None else "reference"
+
+
+def kernel_isa() -> str | None:
+    """Vector ISA the kernel uses ("avx512" / "avx2"), or None when the reference runs."""
+    ext = None if _forced_reference() else load_kernel()
+    if ext is None:
+        return None
+    best = int(ext.best_isa())
+    want = os.environ.get("CORRMAMBA_SCAN_ISA", "").strip().lower()
+    if want in _ISAS and _ISAS[want] <= best:
+        return want
+    return "avx512" if best == 2 else "avx2"
+
+
+class _ScanChannelsLast(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths, save, isa):
+        ext = _ext
+        out, ck = ext.fwd(u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths, save, isa, CHUNK)
+        if save:
+            ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, lengths, ck)
+        ctx.delta_softplus = delta_softplus
+        ctx.isa = isa
+        ctx.mark_non_differentiable(ck)
+        return out
+
+    @staticmethod
+    def backward(ctx, dout):
+        u, delta, A, B, C, D, z, delta_bias, lengths, ck = ctx.saved_tensors
+        du, ddelta, dA, dB, dC, dD, dz, dbias = _ext.bwd(
+            u, delta, A, B, C, D, z, delta_bias, ctx.delta_softplus, lengths, ck,
+            dout.contiguous(), ctx.isa, CHUNK,
+        )  # fmt: skip
+        return (
+            du, ddelta, dA, dB, dC,
+            dD if D is not None else None,
+            dz if z is not None else None,
+            dbias if delta_bias is not None else None,
+            None, None, None, None,
+        )  # fmt: skip
+
+
+def _reference_channels_last(u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths):
+    """Reference semantics of the channel-last entry, lengths included (Δ = 0 is the identity step)."""
+    wd = torch.float64 if u.dtype == torch.float64 else torch.float32
+    dt = delta.to(wd)
+    if delta_bias is not None:
+        dt = dt + delta_bias.to(wd)
+    if delta_softplus:
+        dt = F.softplus(dt)
+    mask = None
+    if lengths is not None:
+        steps = torch.arange(u.shape[1], device=u.device)
+        mask = (steps[None, :] < lengths.to(u.device)[:, None]).to(wd)[:, :, None]
+        dt = dt * mask
+    y = selective_scan_ref(
+        u.to(wd).transpose(1, 2), dt.transpose(1, 2), A, B.to(wd).transpose(1, 2), C.to(wd).transpose(1, 2),
+        D, None if z is None else z.to(wd).transpose(1, 2),
+    ).transpose(1, 2)  # fmt: skip
+    if mask is not None:
+        y = y * mask
+    return y.to(u.dtype)
+
+
+def selective_scan_channels_last(
+    u: torch.Tensor,
+    delta: torch.Tensor,
+    A: torch.Tensor,
+    B: torch.Tensor,
+    C: torch.Tensor,
+    D: torch.Tensor | None = None,
+    z: torch.Tensor | None = None,
+    delta_bias: torch.Tensor | None = None,
+    delta_softplus: bool = False,
+    lengths: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Selective scan in channel-last layout: u, delta, z (b, l, d); B, C (b, l, n); A (d, n); D,
+    delta_bias (d,); lengths (b,) int64 or None. Returns y (b, l, d) in u's dtype; autograd-capable.
+
+    With ``lengths``, steps t >= lengths[b] are skipped: y is 0 there, the state is not updated and they get
+    no gradient, so padded batches cost nothing. Contiguous fp32 inputs are used without any copy; other
+    dtypes (bf16) are computed in fp32 and the output is cast back."""
+    if lengths is not None:
+        lengths = lengths.to(device="cpu", dtype=torch.int64).contiguous()
+    if _forced_reference() or u.device.type != "cpu" or load_kernel() is None:
+        return _reference_channels_last(u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths)
+    isa = _ISAS[kernel_isa() or "avx2"]
+    dtype_in = u.dtype
+
+    def f32(t: torch.Tensor | None) -> torch.Tensor | None:
+        return None if t is None else t.to(torch.float32).contiguous()
+
+    args = [f32(t) for t in (u, delta, A, B, C, D, z, delta_bias)]
+    save = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in args)
+    y = _ScanChannelsLast.apply(*args, bool(delta_softplus), lengths, save, isa)
+    return y if dtype_in == torch.float32 else y.to(dtype_in)
 
 
 def selective_scan(
@@ -56,5 +258,34 @@ def selective_scan(
     delta_bias: torch.Tensor | None = None,
     delta_softplus: bool = False,
 ) -> torch.Tensor:
-    """Entry point used by the network. For now the reference; the CPU kernel replaces it."""
-    return selective_scan_ref(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    """mamba-ssm ``selective_scan_fn`` layout (design §5): u, delta, z (b, d, l); B, C (b, n, l).
+
+    Transposes to channel-last and runs ``selective_scan_channels_last`` (the kernel, or the reference)."""
+    if _forced_reference() or load_kernel() is None:
+        return selective_scan_ref(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
+    y = selective_scan_channels_last(
+        u.transpose(1, 2), delta.transpose(1, 2), A, B.transpose(1, 2), C.transpose(1, 2), D,
+        None if z is None else z.transpose(1, 2), delta_bias, delta_softplus,
+    )  # fmt: skip
+    return y.transpose(1, 2)
+
+
+def _main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m model.scan", description="build/check the scan kernel")
+    parser.add_argument("--build", action="store_true", help="build (or load the cached) C++ kernel")
+    args = parser.parse_args(argv)
+    if args.build:
+        logging.basicConfig(level=logging.WARNING)
+        load_kernel()
+    impl = scan_implementation()
+    detail = f" ({kernel_isa()}, cache {_ext_dir()})" if impl == "cpu_kernel" else ""
+    if impl == "reference" and _load_error:
+        detail = f" (kernel unavailable: {_load_error})"
+    elif impl == "reference":
+        detail = " (forced by CORRMAMBA_SCAN=reference)" if _forced_reference() else ""
+    print(f"selective scan implementation: {impl}{detail}")
+    return 0  # falling back is not an install failure; the warning above says it
+
+
+if __name__ == "__main__":
+    sys.exit(_main())

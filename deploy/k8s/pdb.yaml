@@ -1,0 +1,12 @@
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: corrmamba
+  labels:
+    app.kubernetes.io/name: corrmamba
+spec:
+  # With the HPA's minimum of 2 replicas a node drain can take at most one pod at a time.
+  maxUnavailable: 1
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: corrmamba

@@ -1,0 +1,181 @@
+// Torch binding of the CPU selective scan: checks, allocation, ISA dispatch, at::parallel_for over
+// (batch, channel-block groups), and the final reductions of per-item gradient partials.
+#include <ATen/Parallel.h>
+#include <torch/extension.h>
+
+#include <vector>
+
+#include "scan_params.h"
+
+namespace corrmamba_avx512 {
+void run_item(const corrmamba::ScanParams& p, int64_t item, float* ws, bool bwd);
+}
+namespace corrmamba_avx2 {
+void run_item(const corrmamba::ScanParams& p, int64_t item, float* ws, bool bwd);
+}
+
+namespace {
+
+using corrmamba::ScanParams;
+using OptT = c10::optional<at::Tensor>;
+
+bool cpu_has_avx512() { return __builtin_cpu_supports("avx512f"); }
+bool cpu_has_avx2() { return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
+
+// isa: 2 = AVX-512, 1 = AVX2 (validated here so a bad request cannot run illegal instructions).
+int64_t vector_width(int64_t isa) {
+  TORCH_CHECK(isa == 1 || isa == 2, "scan kernel: unknown isa ", isa);
+  TORCH_CHECK(isa != 2 || cpu_has_avx512(), "scan kernel: CPU lacks AVX-512");
+  TORCH_CHECK(cpu_has_avx2(), "scan kernel: CPU lacks AVX2/FMA");
+  return isa == 2 ? 16 : 8;
+}
+
+void check(const at::Tensor& t, const char* name, std::vector<int64_t> shape) {
+  TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
+  TORCH_CHECK(t.scalar_type() == at::kFloat, name, " must be float32");
+  TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
+  TORCH_CHECK(t.sizes().vec() == shape, name, " has shape ", t.sizes(), ", expected ", at::IntArrayRef(shape));
+}
+
+const float* opt_ptr(const OptT& t, const char* name, std::vector<int64_t> shape) {
+  if (!t.has_value() || !t->defined()) return nullptr;
+  check(*t, name, shape);
+  return t->data_ptr<float>();
+}
+
+// Fills the shared part of the params; returns the tensors that must stay alive during the call.
+std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
+                              const at::Tensor& B, const at::Tensor& C, const OptT& D, const OptT& z,
+                              const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K) {
+  TORCH_CHECK(u.dim() == 3 && A.dim() == 2 && B.dim() == 3, "scan kernel: bad ranks");
+  p.b = u.size(0);
+  p.l = u.size(1);
+  p.d = u.size(2);
+  p.n = A.size(1);
+  TORCH_CHECK(p.n >= 1 && p.n <= corrmamba::kMaxState, "scan kernel: d_state must be in [1, ",
+              corrmamba::kMaxState, "]");
+  TORCH_CHECK(K >= 1, "scan kernel: chunk must be >= 1");
+  check(u, "u", {p.b, p.l, p.d});
+  check(delta, "delta", {p.b, p.l, p.d});
+  check(A, "A", {p.d, p.n});
+  check(B, "B", {p.b, p.l, p.n});
+  check(C, "C", {p.b, p.l, p.n});
+  p.u = u.data_ptr<float>();
+  p.delta = delta.data_ptr<float>();
+  p.B = B.data_ptr<float>();
+  p.C = C.data_ptr<float>();
+  p.D = opt_ptr(D, "D", {p.d});
+  p.z = opt_ptr(z, "z", {p.b, p.l, p.d});
+  p.bias = opt_ptr(bias, "delta_bias", {p.d});
+  p.softplus = softplus;
+  if (lengths.has_value() && lengths->defined()) {
+    TORCH_CHECK(lengths->scalar_type() == at::kLong && lengths->is_contiguous() && lengths->dim() == 1 &&
+                    lengths->size(0) == p.b,
+                "lengths must be a contiguous int64 tensor of shape (b,)");
+    p.lengths = lengths->data_ptr<int64_t>();
+  }
+  const int64_t w = vector_width(isa);
+  p.K = K;
+  p.nchunks = (p.l + K - 1) / K;
+  p.nblocks = (p.d + w - 1) / w;
+  // Enough items for the threads (several per thread evens out uneven lengths), but as few groups as
+  // possible: each group adds one dB/dC partial and splits the time tile.
+  const int64_t threads = at::get_num_threads();
+  int64_t want = (4 * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
+  want = std::max<int64_t>(1, std::min<int64_t>(want, p.nblocks));
+  p.blocks_per_group = (p.nblocks + want - 1) / want;
+  p.ngroups = (p.nblocks + p.blocks_per_group - 1) / p.blocks_per_group;
+  at::Tensor At = A.t().contiguous();
+  at::Tensor A2 = At * 1.4426950408889634;
+  p.At = At.data_ptr<float>();
+  p.A2 = A2.data_ptr<float>();
+  return {At, A2};
+}
+
+void run(const ScanParams& p, int64_t isa, bool bwd) {
+  const int64_t w = isa == 2 ? 16 : 8;
+  const int64_t ws_floats = bwd ? corrmamba::bwd_scratch_floats(p, w) : corrmamba::fwd_scratch_floats(p, w);
+  const int64_t items = p.b * p.ngroups;
+  at::parallel_for(0, items, 1, [&](int64_t begin, int64_t end) {
+    std::vector<float> ws(static_cast<size_t>(ws_floats));  // per thread, reused across its items
+    for (int64_t it = begin; it < end; ++it) {
+      if (isa == 2)
+        corrmamba_avx512::run_item(p, it, ws.data(), bwd);
+      else
+        corrmamba_avx2::run_item(p, it, ws.data(), bwd);
+    }
+  });
+}
+
+at::Tensor new_out(const at::Tensor& like, const ScanParams& p, at::IntArrayRef shape) {
+  // Skipped (padded) steps are never written, so they must start at zero.
+  return p.lengths ? at::zeros(shape, like.options()) : at::empty(shape, like.options());
+}
+
+// Returns (out, checkpoints); checkpoints is empty unless save_checkpoints.
+std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
+                                 const at::Tensor& B, const at::Tensor& C, const OptT& D, const OptT& z,
+                                 const OptT& bias, bool softplus, const OptT& lengths, bool save_checkpoints,
+                                 int64_t isa, int64_t K) {
+  ScanParams p;
+  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K);
+  at::Tensor out = new_out(u, p, {p.b, p.l, p.d});
+  at::Tensor ck;
+  p.out = out.data_ptr<float>();
+  if (save_checkpoints) {
+    ck = at::empty({p.b, p.nchunks, p.n, p.d}, u.options());
+    p.ck = ck.data_ptr<float>();
+  } else {
+    ck = at::empty({0}, u.options());
+  }
+  run(p, isa, false);
+  return {out, ck};
+}
+
+// Returns (du, ddelta, dA, dB, dC, dD, dz, dbias); dz/dD/dbias are empty when their input was absent.
+std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
+                                 const at::Tensor& B, const at::Tensor& C, const OptT& D, const OptT& z,
+                                 const OptT& bias, bool softplus, const OptT& lengths, const at::Tensor& ck,
+                                 const at::Tensor& dout, int64_t isa, int64_t K) {
+  ScanParams p;
+  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K);
+  check(ck, "checkpoints", {p.b, p.nchunks, p.n, p.d});
+  check(dout, "dout", {p.b, p.l, p.d});
+  p.ck = const_cast<float*>(ck.data_ptr<float>());
+  p.dout = dout.data_ptr<float>();
+  auto opts = u.options();
+  at::Tensor du = new_out(u, p, {p.b, p.l, p.d});
+  at::Tensor ddelta = new_out(u, p, {p.b, p.l, p.d});
+  at::Tensor dz = p.z ? new_out(u, p, {p.b, p.l, p.d}) : at::empty({0}, opts);
+  at::Tensor dA_part = at::empty({p.b, p.n, p.d}, opts);
+  at::Tensor dD_part = at::empty({p.b, p.d}, opts);
+  at::Tensor dbias_part = at::empty({p.b, p.d}, opts);
+  at::Tensor dB_part = new_out(u, p, {p.b, p.ngroups, p.l, p.n});
+  at::Tensor dC_part = new_out(u, p, {p.b, p.ngroups, p.l, p.n});
+  p.du = du.data_ptr<float>();
+  p.ddelta = ddelta.data_ptr<float>();
+  p.dz = p.z ? dz.data_ptr<float>() : nullptr;
+  p.dA_part = dA_part.data_ptr<float>();
+  p.dD_part = dD_part.data_ptr<float>();
+  p.dbias_part = dbias_part.data_ptr<float>();
+  p.dB_part = dB_part.data_ptr<float>();
+  p.dC_part = dC_part.data_ptr<float>();
+  run(p, isa, true);
+  at::Tensor dA = dA_part.sum(0).t().contiguous();
+  at::Tensor dB = p.ngroups == 1 ? dB_part.squeeze(1) : dB_part.sum(1);
+  at::Tensor dC = p.ngroups == 1 ? dC_part.squeeze(1) : dC_part.sum(1);
+  at::Tensor dD = p.D ? dD_part.sum(0) : at::empty({0}, opts);
+  at::Tensor dbias = p.bias ? dbias_part.sum(0) : at::empty({0}, opts);
+  return {du, ddelta, dA, dB, dC, dD, dz, dbias};
+}
+
+// Best ISA this CPU can run: 2 = AVX-512, 1 = AVX2, 0 = none (the caller falls back to the reference).
+int64_t best_isa() { return cpu_has_avx512() ? 2 : (cpu_has_avx2() ? 1 : 0); }
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("fwd", &scan_fwd, "selective scan forward (channel-last, fp32)");
+  m.def("bwd", &scan_bwd, "selective scan backward (channel-last, fp32)");
+  m.def("best_isa", &best_isa, "2 = AVX-512, 1 = AVX2, 0 = no supported vector ISA");
+}

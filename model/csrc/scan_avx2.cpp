@@ -1,0 +1,66 @@
+// AVX2 + FMA instantiation of the selective-scan kernels (8 channels per vector).
+#include <immintrin.h>
+
+#include "scan_params.h"
+
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+
+namespace corrmamba_avx2 {
+
+struct V {
+  using R = __m256;
+  using M = __m256i;
+  static constexpr int64_t W = 8;
+  static inline M mask(int64_t cnt) {
+    return _mm256_cmpgt_epi32(_mm256_set1_epi32((int)cnt), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  }
+  static inline R zero() { return _mm256_setzero_ps(); }
+  static inline R set1(float x) { return _mm256_set1_ps(x); }
+  static inline R load(const float* p) { return _mm256_loadu_ps(p); }
+  static inline void store(float* p, R v) { _mm256_storeu_ps(p, v); }
+  static inline R loadm(const float* p, M m) { return _mm256_maskload_ps(p, m); }
+  static inline void storem(float* p, R v, M m) { _mm256_maskstore_ps(p, m, v); }
+  static inline R add(R a, R b) { return _mm256_add_ps(a, b); }
+  static inline R sub(R a, R b) { return _mm256_sub_ps(a, b); }
+  static inline R mul(R a, R b) { return _mm256_mul_ps(a, b); }
+  static inline R div(R a, R b) { return _mm256_div_ps(a, b); }
+  static inline R fmadd(R a, R b, R c) { return _mm256_fmadd_ps(a, b, c); }
+  static inline R max(R a, R b) { return _mm256_max_ps(a, b); }
+  static inline R abs(R a) { return _mm256_andnot_ps(_mm256_set1_ps(-0.f), a); }
+  static inline R select_ge0(R x, R a, R b) {
+    return _mm256_blendv_ps(b, a, _mm256_cmp_ps(x, _mm256_setzero_ps(), _CMP_GE_OQ));
+  }
+  static inline float hsum(R v) {
+    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    s = _mm_add_ss(s, _mm_movehdup_ps(s));
+    return _mm_cvtss_f32(s);
+  }
+  // 2^x as in the AVX-512 path; without scalef, x is clamped to the normal range and 2^k is built in the
+  // exponent bits (results below 2^-126 flush to about 1e-38, harmless for a decay factor).
+  static inline R exp2(R x) {
+    x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-126.f)), _mm256_set1_ps(127.f));
+    const R k = _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const R f = _mm256_sub_ps(x, k);
+    R p = _mm256_set1_ps(1.5403530393381608e-4f);
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.3333558146428443e-3f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(9.618129107628477e-3f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(5.550410866482158e-2f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(0.2402265069591007f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(0.6931471805599453f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.f));
+    const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127)), 23);
+    return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
+  }
+};
+
+#include "scan_kernel.h"
+
+void run_item(const corrmamba::ScanParams& p, int64_t item, float* ws, bool bwd) {
+  ScanKernel<V>::dispatch(p, item, ws, bwd);
+}
+
+}  // namespace corrmamba_avx2
+
+#pragma GCC pop_options

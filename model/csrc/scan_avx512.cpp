@@ -1,0 +1,58 @@
+// AVX-512 instantiation of the selective-scan kernels (16 channels per vector).
+#include <immintrin.h>
+
+#include "scan_params.h"
+
+// Everything below is compiled for AVX-512; the binding calls it only when the CPU reports avx512f.
+#pragma GCC push_options
+#pragma GCC target("avx512f,fma,avx2")
+
+namespace corrmamba_avx512 {
+
+struct V {
+  using R = __m512;
+  using M = __mmask16;
+  static constexpr int64_t W = 16;
+  static inline M mask(int64_t cnt) { return (M)((1u << cnt) - 1u); }
+  static inline R zero() { return _mm512_setzero_ps(); }
+  static inline R set1(float x) { return _mm512_set1_ps(x); }
+  static inline R load(const float* p) { return _mm512_loadu_ps(p); }
+  static inline void store(float* p, R v) { _mm512_storeu_ps(p, v); }
+  static inline R loadm(const float* p, M m) { return _mm512_maskz_loadu_ps(m, p); }
+  static inline void storem(float* p, R v, M m) { _mm512_mask_storeu_ps(p, m, v); }
+  static inline R add(R a, R b) { return _mm512_add_ps(a, b); }
+  static inline R sub(R a, R b) { return _mm512_sub_ps(a, b); }
+  static inline R mul(R a, R b) { return _mm512_mul_ps(a, b); }
+  static inline R div(R a, R b) { return _mm512_div_ps(a, b); }
+  static inline R fmadd(R a, R b, R c) { return _mm512_fmadd_ps(a, b, c); }
+  static inline R max(R a, R b) { return _mm512_max_ps(a, b); }
+  static inline R abs(R a) { return _mm512_abs_ps(a); }
+  static inline R select_ge0(R x, R a, R b) {
+    return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_GE_OQ), b, a);
+  }
+  static inline float hsum(R v) { return _mm512_reduce_add_ps(v); }
+  // 2^x: x = k + f, k = round(x), f in [-1/2, 1/2]; 2^f by its degree-6 Taylor series in f*ln2 (rel. error
+  // ~1e-7); scalef applies 2^k and saturates to 0 / inf, so no clamping is needed.
+  static inline R exp2(R x) {
+    const R k = _mm512_roundscale_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const R f = _mm512_sub_ps(x, k);
+    R p = _mm512_set1_ps(1.5403530393381608e-4f);
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.3333558146428443e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(9.618129107628477e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.550410866482158e-2f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.2402265069591007f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.6931471805599453f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.f));
+    return _mm512_scalef_ps(p, k);
+  }
+};
+
+#include "scan_kernel.h"
+
+void run_item(const corrmamba::ScanParams& p, int64_t item, float* ws, bool bwd) {
+  ScanKernel<V>::dispatch(p, item, ws, bwd);
+}
+
+}  // namespace corrmamba_avx512
+
+#pragma GCC pop_options

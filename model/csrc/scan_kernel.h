@@ -1,0 +1,288 @@
+// Selective-scan kernels, generic over a vector ISA `V` (see scan_avx512.cpp / scan_avx2.cpp).
+// Included by those files AFTER their `#pragma GCC target`, so this header includes nothing itself.
+//
+// Layout: channel-last. A work item is (batch b, group of channel blocks); a block is V::W channels whose
+// N states live in N vector registers; B_t[n], C_t[n] are broadcast, so y_t needs no horizontal sum.
+// Time is tiled in chunks of K steps run across all blocks of the item (rows stream through cache); the
+// chunk boundaries are also the state checkpoints the backward recomputes from.
+//
+// Recurrence: abar = exp(dt*A), h_t = abar*h_{t-1} + dt*B_t*u_t, y_t = C_t.h_t + D*u_t, out = y*silu(z),
+// dt = softplus(delta + bias) when requested.
+
+constexpr float kLog2e = 1.4426950408889634f;
+
+template <class V>
+struct ScanKernel {
+  using R = typename V::R;
+  using M = typename V::M;
+  static constexpr int64_t W = V::W;
+
+  // softplus(x) = max(x, 0) + log1p(e), e = exp(-|x|) in (0, 1]. log1p(e) = 2*atanh(s), s = e/(2+e) <= 1/3:
+  // accurate for tiny e (no 1+e cancellation), odd series to s^13 gives ~1e-8 relative error.
+  // Also returns sigmoid(x) = d softplus / dx.
+  static inline R softplus(R x, R& sig) {
+    const R e = V::exp2(V::mul(V::abs(x), V::set1(-kLog2e)));
+    const R s = V::div(e, V::add(V::set1(2.f), e));
+    const R s2 = V::mul(s, s);
+    R p = V::set1(1.f / 13.f);
+    p = V::fmadd(p, s2, V::set1(1.f / 11.f));
+    p = V::fmadd(p, s2, V::set1(1.f / 9.f));
+    p = V::fmadd(p, s2, V::set1(1.f / 7.f));
+    p = V::fmadd(p, s2, V::set1(1.f / 5.f));
+    p = V::fmadd(p, s2, V::set1(1.f / 3.f));
+    p = V::fmadd(p, s2, V::set1(1.f));
+    const R inv = V::div(V::set1(1.f), V::add(V::set1(1.f), e));
+    sig = V::select_ge0(x, inv, V::mul(e, inv));
+    return V::add(V::max(x, V::zero()), V::mul(V::add(s, s), p));
+  }
+
+  static inline R sigmoid(R x) {
+    const R e = V::exp2(V::mul(V::abs(x), V::set1(-kLog2e)));
+    const R inv = V::div(V::set1(1.f), V::add(V::set1(1.f), e));
+    return V::select_ge0(x, inv, V::mul(e, inv));
+  }
+
+  static inline void item_range(const corrmamba::ScanParams& p, int64_t item, int64_t& bi, int64_t& blk0,
+                                int64_t& blk1) {
+    bi = item / p.ngroups;
+    const int64_t g = item % p.ngroups;
+    blk0 = g * p.blocks_per_group;
+    blk1 = blk0 + p.blocks_per_group;
+    if (blk1 > p.nblocks) blk1 = p.nblocks;
+  }
+
+  // NT > 0: d_state known at compile time (states stay in registers); NT == 0: runtime p.n <= kMaxState.
+  template <int NT>
+  static void forward(const corrmamba::ScanParams& p, int64_t item, float* ws) {
+    constexpr int64_t NA = NT > 0 ? NT : corrmamba::kMaxState;
+    const int64_t N = NT > 0 ? NT : p.n;
+    const int64_t d = p.d, l = p.l;
+    int64_t bi, blk0, blk1;
+    item_range(p, item, bi, blk0, blk1);
+    const int64_t Lb = corrmamba::scan_len(p, bi);
+    const float* ub = p.u + bi * l * d;
+    const float* db = p.delta + bi * l * d;
+    const float* zb = p.z ? p.z + bi * l * d : nullptr;
+    const float* Bb = p.B + bi * l * N;
+    const float* Cb = p.C + bi * l * N;
+    float* ob = p.out + bi * l * d;
+    float* hbuf = ws;  // (blocks of this item, N, W) running state between time tiles
+    for (int64_t i = 0; i < (blk1 - blk0) * N * W; ++i) hbuf[i] = 0.f;
+
+    for (int64_t c = 0; c * p.K < Lb; ++c) {
+      const int64_t t0 = c * p.K;
+      const int64_t t1 = t0 + p.K < Lb ? t0 + p.K : Lb;
+      for (int64_t blk = blk0; blk < blk1; ++blk) {
+        const int64_t d0 = blk * W;
+        const M m = V::mask(d - d0 < W ? d - d0 : W);
+        float* hb = hbuf + (blk - blk0) * N * W;
+        R h[NA], a2[NA];
+        for (int64_t n = 0; n < N; ++n) {
+          h[n] = V::load(hb + n * W);
+          a2[n] = V::loadm(p.A2 + n * d + d0, m);
+        }
+        if (p.ck) {
+          float* ckb = p.ck + (bi * p.nchunks + c) * N * d + d0;
+          for (int64_t n = 0; n < N; ++n) V::storem(ckb + n * d, h[n], m);
+        }
+        const R Dv = p.D ? V::loadm(p.D + d0, m) : V::zero();
+        const R biasv = p.bias ? V::loadm(p.bias + d0, m) : V::zero();
+        for (int64_t t = t0; t < t1; ++t) {
+          const int64_t off = t * d + d0;
+          R dt = V::add(V::loadm(db + off, m), biasv);
+          if (p.softplus) {
+            R sig;
+            dt = softplus(dt, sig);
+          }
+          const R uv = V::loadm(ub + off, m);
+          const R du = V::mul(dt, uv);
+          const float* Bt = Bb + t * N;
+          const float* Ct = Cb + t * N;
+          R y = V::mul(Dv, uv);
+          for (int64_t n = 0; n < N; ++n) {
+            const R a = V::exp2(V::mul(dt, a2[n]));
+            h[n] = V::fmadd(a, h[n], V::mul(du, V::set1(Bt[n])));
+            y = V::fmadd(h[n], V::set1(Ct[n]), y);
+          }
+          if (zb) {
+            const R zv = V::loadm(zb + off, m);
+            y = V::mul(y, V::mul(zv, sigmoid(zv)));
+          }
+          V::storem(ob + off, y, m);
+        }
+        for (int64_t n = 0; n < N; ++n) V::store(hb + n * W, h[n]);
+      }
+    }
+  }
+
+  // Backward of one work item: chunks in reverse; each chunk's states and abar are recomputed from its
+  // checkpoint into scratch, then a reverse adjoint sweep accumulates every gradient. dB/dC are summed over
+  // the item's channels as vector partials in scratch and reduced to scalars once per (t, n, chunk); dA, dD,
+  // dbias are per-item partials, so no two threads ever write the same address.
+  template <int NT>
+  static void backward(const corrmamba::ScanParams& p, int64_t item, float* ws) {
+    constexpr int64_t NA = NT > 0 ? NT : corrmamba::kMaxState;
+    const int64_t N = NT > 0 ? NT : p.n;
+    const int64_t d = p.d, l = p.l, K = p.K;
+    int64_t bi, blk0, blk1;
+    item_range(p, item, bi, blk0, blk1);
+    const int64_t g_idx = item % p.ngroups;
+    const int64_t Lb = corrmamba::scan_len(p, bi);
+    const int64_t nblk = blk1 - blk0;
+    const float* ub = p.u + bi * l * d;
+    const float* db = p.delta + bi * l * d;
+    const float* zb = p.z ? p.z + bi * l * d : nullptr;
+    const float* gb = p.dout + bi * l * d;
+    const float* Bb = p.B + bi * l * N;
+    const float* Cb = p.C + bi * l * N;
+    float* dub = p.du + bi * l * d;
+    float* ddb = p.ddelta + bi * l * d;
+    float* dzb = p.dz ? p.dz + bi * l * d : nullptr;
+    float* dBp = p.dB_part + (bi * p.ngroups + g_idx) * l * N;
+    float* dCp = p.dC_part + (bi * p.ngroups + g_idx) * l * N;
+
+    float* hs = ws;                        // (K+1, N, W): hs[i] = h_{t0+i-1}
+    float* ab = hs + (K + 1) * N * W;      // (K, N, W)
+    float* dBv = ab + K * N * W;           // (K, N, W)
+    float* dCv = dBv + K * N * W;          // (K, N, W)
+    float* dts = dCv + K * N * W;          // (K, W)
+    float* sgs = dts + K * W;              // (K, W)
+    float* ys = sgs + K * W;               // (K, W)
+    float* carry = ys + K * W;             // (nblk, N, W): abar_{t+1} * lambda_{t+1}
+    float* dAacc = carry + nblk * N * W;   // (nblk, N, W)
+    float* dDacc = dAacc + nblk * N * W;   // (nblk, W)
+    float* dbacc = dDacc + nblk * W;       // (nblk, W)
+    for (int64_t i = 0; i < nblk * (2 * N + 2) * W; ++i) carry[i] = 0.f;
+
+    const int64_t nch = (Lb + K - 1) / K;
+    for (int64_t c = nch - 1; c >= 0; --c) {
+      const int64_t t0 = c * K;
+      const int64_t len = (t0 + K < Lb ? t0 + K : Lb) - t0;
+      for (int64_t i = 0; i < 2 * K * N * W; ++i) dBv[i] = 0.f;  // dBv and dCv are adjacent
+      for (int64_t blk = blk0; blk < blk1; ++blk) {
+        const int64_t d0 = blk * W;
+        const int64_t j = blk - blk0;
+        const M m = V::mask(d - d0 < W ? d - d0 : W);
+        const R Dv = p.D ? V::loadm(p.D + d0, m) : V::zero();
+        const R biasv = p.bias ? V::loadm(p.bias + d0, m) : V::zero();
+        {  // Recompute the chunk forward from its checkpoint.
+          R h[NA], a2[NA];
+          const float* ckb = p.ck + (bi * p.nchunks + c) * N * d + d0;
+          for (int64_t n = 0; n < N; ++n) {
+            h[n] = V::loadm(ckb + n * d, m);
+            a2[n] = V::loadm(p.A2 + n * d + d0, m);
+            V::store(hs + n * W, h[n]);
+          }
+          for (int64_t i = 0; i < len; ++i) {
+            const int64_t t = t0 + i, off = t * d + d0;
+            R dt = V::add(V::loadm(db + off, m), biasv);
+            R sig = V::set1(1.f);
+            if (p.softplus) dt = softplus(dt, sig);
+            V::store(dts + i * W, dt);
+            V::store(sgs + i * W, sig);
+            const R uv = V::loadm(ub + off, m);
+            const R du = V::mul(dt, uv);
+            const float* Bt = Bb + t * N;
+            const float* Ct = Cb + t * N;
+            float* abi = ab + i * N * W;
+            float* hsi = hs + (i + 1) * N * W;
+            R y = V::mul(Dv, uv);
+            for (int64_t n = 0; n < N; ++n) {
+              const R a = V::exp2(V::mul(dt, a2[n]));
+              V::store(abi + n * W, a);
+              h[n] = V::fmadd(a, h[n], V::mul(du, V::set1(Bt[n])));
+              V::store(hsi + n * W, h[n]);
+              if (zb) y = V::fmadd(h[n], V::set1(Ct[n]), y);
+            }
+            if (zb) V::store(ys + i * W, y);
+          }
+        }
+        // Reverse adjoint sweep: lambda_t = g_t*C_t + abar_{t+1}*lambda_{t+1}.
+        R car[NA], dA[NA];
+        for (int64_t n = 0; n < N; ++n) {
+          car[n] = V::load(carry + (j * N + n) * W);
+          dA[n] = V::load(dAacc + (j * N + n) * W);
+        }
+        R dD = V::load(dDacc + j * W);
+        R dbias = V::load(dbacc + j * W);
+        for (int64_t i = len - 1; i >= 0; --i) {
+          const int64_t t = t0 + i, off = t * d + d0;
+          const R uv = V::loadm(ub + off, m);
+          const R dt = V::load(dts + i * W);
+          R g = V::loadm(gb + off, m);
+          if (zb) {
+            const R zv = V::loadm(zb + off, m);
+            const R sz = sigmoid(zv);
+            const R y = V::load(ys + i * W);
+            // d silu(z)/dz = s(z) * (1 + z*(1 - s(z)))
+            const R dsilu = V::mul(sz, V::fmadd(zv, V::sub(V::set1(1.f), sz), V::set1(1.f)));
+            V::storem(dzb + off, V::mul(V::mul(g, y), dsilu), m);
+            g = V::mul(g, V::mul(zv, sz));
+          }
+          dD = V::fmadd(g, uv, dD);
+          const R du = V::mul(dt, uv);
+          const float* Bt = Bb + t * N;
+          const float* Ct = Cb + t * N;
+          const float* abi = ab + i * N * W;
+          const float* hprev = hs + i * N * W;
+          const float* hcur = hprev + N * W;
+          float* dBi = dBv + i * N * W;
+          float* dCi = dCv + i * N * W;
+          R sB = V::zero(), sA = V::zero();
+          for (int64_t n = 0; n < N; ++n) {
+            const R lam = V::fmadd(g, V::set1(Ct[n]), car[n]);
+            const R a = V::load(abi + n * W);
+            const R r = V::mul(lam, V::mul(a, V::load(hprev + n * W)));  // lambda * abar * h_{t-1}
+            sA = V::fmadd(r, V::loadm(p.At + n * d + d0, m), sA);
+            dA[n] = V::fmadd(r, dt, dA[n]);
+            sB = V::fmadd(lam, V::set1(Bt[n]), sB);
+            V::store(dBi + n * W, V::fmadd(lam, du, V::load(dBi + n * W)));
+            V::store(dCi + n * W, V::fmadd(g, V::load(hcur + n * W), V::load(dCi + n * W)));
+            car[n] = V::mul(a, lam);
+          }
+          V::storem(dub + off, V::fmadd(Dv, g, V::mul(dt, sB)), m);
+          const R ddt = V::mul(V::fmadd(uv, sB, sA), V::load(sgs + i * W));
+          dbias = V::add(dbias, ddt);
+          V::storem(ddb + off, ddt, m);
+        }
+        for (int64_t n = 0; n < N; ++n) {
+          V::store(carry + (j * N + n) * W, car[n]);
+          V::store(dAacc + (j * N + n) * W, dA[n]);
+        }
+        V::store(dDacc + j * W, dD);
+        V::store(dbacc + j * W, dbias);
+      }
+      for (int64_t i = 0; i < len; ++i) {
+        for (int64_t n = 0; n < N; ++n) {
+          dBp[(t0 + i) * N + n] = V::hsum(V::load(dBv + (i * N + n) * W));
+          dCp[(t0 + i) * N + n] = V::hsum(V::load(dCv + (i * N + n) * W));
+        }
+      }
+    }
+    for (int64_t blk = blk0; blk < blk1; ++blk) {
+      const int64_t d0 = blk * W, j = blk - blk0;
+      const M m = V::mask(d - d0 < W ? d - d0 : W);
+      for (int64_t n = 0; n < N; ++n)
+        V::storem(p.dA_part + (bi * N + n) * d + d0, V::load(dAacc + (j * N + n) * W), m);
+      V::storem(p.dD_part + bi * d + d0, V::load(dDacc + j * W), m);
+      V::storem(p.dbias_part + bi * d + d0, V::load(dbacc + j * W), m);
+    }
+  }
+
+  template <int NT>
+  static void run(const corrmamba::ScanParams& p, int64_t item, float* ws, bool bwd) {
+    if (bwd)
+      backward<NT>(p, item, ws);
+    else
+      forward<NT>(p, item, ws);
+  }
+
+  static void dispatch(const corrmamba::ScanParams& p, int64_t item, float* ws, bool bwd) {
+    switch (p.n) {
+      case 16: run<16>(p, item, ws, bwd); break;
+      case 8: run<8>(p, item, ws, bwd); break;
+      case 4: run<4>(p, item, ws, bwd); break;
+      default: run<0>(p, item, ws, bwd); break;
+    }
+  }
+};

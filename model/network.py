@@ -1,0 +1,452 @@
+"""CorrMamba: Mamba-based two-view correspondence filter (ICCV 2025), as read in design §2.
+
+Layout: every tensor is (B, N, C) channel-last and every point-wise layer is ``F.linear`` (conv1d with
+kernel 1 is ~6× slower on this CPU). ``mask`` (B, N) marks valid correspondences of a padded batch; every
+reduction (sort, kNN, norms, pooling, softmaxes) honours it so that a set padded into a batch gives the
+same outputs as the set alone.
+
+One layer (L = 4):
+  CSLB   learned scorer → order I (Gumbel soft values + straight-through R while training)
+  LGPL   kNN graph on spatial adjacency, grouped edges [f ‖ f − f_j], group-wise graph conv, IN→BN→ReLU
+  CAMF   Mamba block (causal depthwise conv + selective scan) + context norm + channel attention
+  reorder back with I⁻¹ → order-aware block (DiffPool → OAFilter → DiffUnpool) → inlier predictor
+  weighted eight-point Ê_l; its epipolar residual and weights feed the next layer.
+
+Deviations from the paper (its supplementary is not public): the scorer, the residual connections around
+the CSLB/LGPL/CAMF path and the order-aware block, the two PointCN blocks before the predictor and the
+log-scaled residual fed forward are our choices, documented here and in the model card.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from model.geometry import symmetric_epipolar_distance, weighted_eight_point
+from model.scan import selective_scan_channels_last
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclass
+class CorrMambaConfig:
+    width: int = 128
+    layers: int = 4
+    side_channels: int = 3  # [ratio, mutual, available]; 0 = coordinates only
+    knn: int = 9  # neighbours in the LGPL graph (self included)
+    groups: int = 3  # neighbour groups (k / g each)
+    clusters: int = 500  # order-aware block (OANet's value; also brings the size near the paper's 3.646 M)
+    d_state: int = 16
+    expand: int = 2
+    d_conv: int = 4
+    tau: float = 1.0  # Gumbel-softmax temperature
+    pointcn_blocks: int = 2  # PointCN blocks before the order-aware block and before the predictor
+    attention_reduction: int = 4
+
+    @property
+    def dt_rank(self) -> int:
+        return math.ceil(self.width / 16)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> CorrMambaConfig:
+        return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+# --------------------------------------------------------------------------- masked normalization
+
+
+def _masked_moments(x: torch.Tensor, m: torch.Tensor | None, dims: tuple[int, ...]):
+    """Mean and variance over ``dims`` from E[x] and E[x²] (one pass; torch.var is the hot spot here)."""
+    if m is None:
+        mean = x.mean(dims, keepdim=True)
+        var = (x * x).mean(dims, keepdim=True) - mean * mean
+    else:
+        cnt = m.sum(dims, keepdim=True).clamp_min(1.0)
+        xm = x * m
+        mean = xm.sum(dims, keepdim=True) / cnt
+        var = (xm * x).sum(dims, keepdim=True) / cnt - mean * mean
+    return mean, var.clamp_min(0.0)
+
+
+def context_norm(x: torch.Tensor, m: torch.Tensor | None, eps: float = 1e-3) -> torch.Tensor:
+    """Context normalization (PointCN): per set and channel over the N points, no affine."""
+    x = x.float()
+    mean, var = _masked_moments(x, m, (1,))
+    return (x - mean) * torch.rsqrt(var + eps)
+
+
+class MaskedBatchNorm(nn.BatchNorm1d):
+    """BatchNorm over all valid points of the batch for (B, N, C) inputs; eval mode is a per-channel affine."""
+
+    def forward(self, x: torch.Tensor, m: torch.Tensor | None = None) -> torch.Tensor:
+        x = x.float()
+        if self.training:
+            mean, var = _masked_moments(x, m, (0, 1))
+            with torch.no_grad():
+                mom = self.momentum
+                n = float(m.sum()) if m is not None else float(x.shape[0] * x.shape[1])
+                unbiased = var * (n / max(n - 1.0, 1.0))
+                self.running_mean.mul_(1 - mom).add_(mom * mean.flatten())
+                self.running_var.mul_(1 - mom).add_(mom * unbiased.flatten())
+                self.num_batches_tracked += 1
+            scale = self.weight * torch.rsqrt(var + self.eps)
+            return (x - mean) * scale + self.bias
+        scale = self.weight * torch.rsqrt(self.running_var + self.eps)
+        return x * scale + (self.bias - self.running_mean * scale)
+
+
+class NormAct(nn.Module):
+    """ReLU(BN(CN(x))): the context-norm unit of the OANet family."""
+
+    def __init__(self, c: int, context: bool = True):
+        super().__init__()
+        self.context = context
+        self.bn = MaskedBatchNorm(c, eps=1e-5)
+
+    def forward(self, x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+        if self.context:
+            x = context_norm(x, m)
+        return F.relu(self.bn(x, m))
+
+
+class PointCN(nn.Module):
+    """Residual PointCN block: 2 × (CN → BN → ReLU → Linear) + identity."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.n1, self.n2 = NormAct(c), NormAct(c)
+        self.l1, self.l2 = nn.Linear(c, c), nn.Linear(c, c)
+
+    def forward(self, x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+        return x + self.l2(self.n2(self.l1(self.n1(x, m)), m))
+
+
+def masked_mean(x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+    """(B, N, C) → (B, 1, C) mean over valid points."""
+    if m is None:
+        return x.mean(1, keepdim=True)
+    return (x * m).sum(1, keepdim=True) / m.sum(1, keepdim=True).clamp_min(1.0)
+
+
+# --------------------------------------------------------------------------- CSLB
+
+
+class CSLB(nn.Module):
+    """Causal Sequence Learning Block: learned scores → sequence order.
+
+    Training: y = softmax((g + log s)/τ) over the valid points with Gumbel noise g; Y = y[I];
+    R = 1 − detach(Y) + Y (value 1, gradient of Y), F' = F[I]·R. Inference: no noise, R ≡ 1.
+    """
+
+    def __init__(self, c: int, tau: float):
+        super().__init__()
+        self.tau = tau
+        self.l1 = nn.Linear(c, c)
+        self.norm = NormAct(c)
+        self.l2 = nn.Linear(c, 1)
+
+    def scores(self, f: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+        return torch.sigmoid(self.l2(self.norm(self.l1(f), m)).float())[..., 0]  # (B, N) in (0, 1)
+
+    def forward(self, f: torch.Tensor, m: torch.Tensor | None):
+        s = self.scores(f, m)
+        key = s if m is None else torch.where(m[..., 0] > 0, s, torch.full_like(s, -1.0))
+        # Stable sort: equal scores (identical inputs) keep input order, so eval is deterministic.
+        order = torch.sort(key, dim=1, descending=True, stable=True).indices  # (B, N)
+        f_sorted = torch.gather(f, 1, order[..., None].expand(-1, -1, f.shape[-1]))
+        if self.training:
+            logit = torch.log(s.clamp_min(1e-12))
+            u = torch.rand_like(logit).clamp(1e-10, 1.0 - 1e-7)
+            z = (logit - torch.log(-torch.log(u))) / self.tau
+            if m is not None:
+                z = z.masked_fill(m[..., 0] <= 0, float("-inf"))
+            y = torch.softmax(z, dim=1)
+            Y = torch.gather(y, 1, order)
+            R = 1.0 - Y.detach() + Y
+            f_sorted = f_sorted * R[..., None].to(f_sorted.dtype)
+        return f_sorted, order, s
+
+
+# --------------------------------------------------------------------------- LGPL
+
+
+def spatial_knn(x: torch.Tensor, mask: torch.Tensor | None, k: int) -> torch.Tensor:
+    """Indices (B, N, k) of the k nearest correspondences in (x1, y1, x2, y2) space, self included.
+
+    Padded points are never neighbours; a set with fewer than k valid points repeats itself to fill
+    (so a small set gives the same graph alone and padded).
+    """
+    B, N, _ = x.shape
+    xf = x.float()
+    d = torch.cdist(xf, xf)  # (B, N, N)
+    if mask is not None:
+        d = d.masked_fill(~mask[:, None, :], float("inf"))
+    kk = min(k, N)
+    dist, idx = torch.topk(d, kk, dim=-1, largest=False, sorted=True)
+    self_idx = torch.arange(N, device=x.device)[None, :, None].expand(B, N, 1)
+    idx = torch.where(torch.isinf(dist), self_idx.expand_as(idx), idx)
+    if kk < k:
+        idx = torch.cat([idx, self_idx.expand(B, N, k - kk)], dim=-1)
+    return idx
+
+
+class LGPL(nn.Module):
+    """Local Graph Pattern Learning with group-wise graph convolution.
+
+    The k neighbours of each anchor are sorted by feature distance to the anchor and split into g groups
+    of k/g. The 1×(k/g) convolution over edges e_ij = [f_i ‖ f_i − f_ij] is computed in factored form:
+    W_a f_i + W_b (f_i − f_j) = (W_a + W_b) f_i − W_b f_j, so the 2C-wide edge tensor is never built.
+    Then ReLU, the 1×g convolution, and IN → BN → ReLU.
+    """
+
+    def __init__(self, c: int, k: int, groups: int):
+        super().__init__()
+        assert k % groups == 0, "knn must be a multiple of groups"
+        self.k, self.g, self.p = k, groups, k // groups
+        # conv1: per position p in a group, weights on [f_i, f_i - f_j] (2C → C).
+        self.w_anchor = nn.Parameter(torch.empty(self.p, c, c))
+        self.w_diff = nn.Parameter(torch.empty(self.p, c, c))
+        self.b1 = nn.Parameter(torch.zeros(c))
+        self.conv2 = nn.Linear(groups * c, c)  # 1×g convolution
+        self.norm = NormAct(c)
+        bound = 1.0 / math.sqrt(2 * c * self.p)
+        nn.init.uniform_(self.w_anchor, -bound, bound)
+        nn.init.uniform_(self.w_diff, -bound, bound)
+
+    def forward(self, f: torch.Tensor, nbr: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+        B, N, C = f.shape
+        with torch.no_grad():  # grouping by feature similarity is a discrete choice: no gradient
+            fn = torch.gather(f, 1, nbr.reshape(B, N * self.k, 1).expand(-1, -1, C)).view(B, N, self.k, C)
+            dist = (fn.float() - f[:, :, None].float()).pow(2).sum(-1)  # (B, N, k)
+            rank = torch.sort(dist, dim=-1, stable=True).indices
+            grouped = torch.gather(nbr, 2, rank).view(B, N, self.g, self.p)
+        anchor_w = (self.w_anchor + self.w_diff).sum(0)  # Σ_p (W_a,p + W_b,p)
+        out = F.linear(f, anchor_w, self.b1)[:, :, None, :].expand(B, N, self.g, C)
+        for p in range(self.p):
+            q = F.linear(f, self.w_diff[p])  # W_b,p f_j for every j
+            idx = grouped[..., p].reshape(B, N * self.g, 1).expand(-1, -1, C)
+            out = out - torch.gather(q, 1, idx).view(B, N, self.g, C)
+        h = F.relu(out).reshape(B, N, self.g * C)
+        return self.norm(self.conv2(h), m)
+
+
+# --------------------------------------------------------------------------- CAMF
+
+
+class MambaBlock(nn.Module):
+    """F_M = F + M1(SSM(CNN(M2(F))) ⊙ SiLU(M3(F))) with a causal depthwise conv and the selective scan."""
+
+    def __init__(self, c: int, cfg: CorrMambaConfig):
+        super().__init__()
+        di, n, r = cfg.expand * c, cfg.d_state, cfg.dt_rank
+        self.di, self.n, self.r = di, n, r
+        self.in_proj = nn.Linear(c, 2 * di)  # M2 and M3 in one GEMM
+        self.conv_w = nn.Parameter(torch.empty(cfg.d_conv, di))
+        self.conv_b = nn.Parameter(torch.zeros(di))
+        self.x_proj = nn.Linear(di, r + 2 * n, bias=False)
+        self.dt_proj = nn.Linear(r, di, bias=False)
+        self.dt_bias = nn.Parameter(torch.empty(di))
+        self.A_log = nn.Parameter(torch.log(torch.arange(1, n + 1, dtype=torch.float32)).repeat(di, 1))
+        self.D = nn.Parameter(torch.ones(di))
+        self.out_proj = nn.Linear(di, c)  # M1
+        nn.init.uniform_(self.conv_w, -1.0 / math.sqrt(cfg.d_conv), 1.0 / math.sqrt(cfg.d_conv))
+        nn.init.uniform_(self.dt_proj.weight, -(r**-0.5), r**-0.5)
+        # Mamba's Δ initialisation: softplus(bias) log-uniform in [1e-3, 1e-1].
+        dt = torch.exp(torch.rand(di) * (math.log(0.1) - math.log(1e-3)) + math.log(1e-3))
+        with torch.no_grad():
+            self.dt_bias.copy_(dt + torch.log(-torch.expm1(-dt)))
+
+    def causal_conv(self, x: torch.Tensor) -> torch.Tensor:
+        """Depthwise causal conv along the sequence, channel-last: y_t = b + Σ_j w_j x_{t−K+1+j}."""
+        K = self.conv_w.shape[0]
+        xp = F.pad(x, (0, 0, K - 1, 0))
+        L = x.shape[1]
+        y = self.conv_b + xp[:, K - 1 : K - 1 + L] * self.conv_w[K - 1]
+        for j in range(K - 1):
+            y = y + xp[:, j : j + L] * self.conv_w[j]
+        return y
+
+    def forward(self, f: torch.Tensor, lengths: torch.Tensor | None) -> torch.Tensor:
+        xz = self.in_proj(f)
+        x, z = xz[..., : self.di], xz[..., self.di :]
+        x = F.silu(self.causal_conv(x))
+        dbc = self.x_proj(x)
+        dt = self.dt_proj(dbc[..., : self.r])
+        Bm = dbc[..., self.r : self.r + self.n]
+        Cm = dbc[..., self.r + self.n :]
+        A = -torch.exp(self.A_log.float())
+        y = selective_scan_channels_last(
+            x.contiguous(), dt.contiguous(), A, Bm.contiguous(), Cm.contiguous(), self.D.float(),
+            z=z.contiguous(), delta_bias=self.dt_bias.float(), delta_softplus=True, lengths=lengths,
+        )
+        return f + self.out_proj(y)
+
+
+class CAMF(nn.Module):
+    """Channel-Aware Mamba Filter: Mamba block, then F_CA = ReLU(BN(CN(F_M))) ⊙ σ(M(ReLU(M(AvgPool))))."""
+
+    def __init__(self, c: int, cfg: CorrMambaConfig):
+        super().__init__()
+        self.mamba = MambaBlock(c, cfg)
+        self.norm = NormAct(c)
+        self.att1 = nn.Linear(c, c // cfg.attention_reduction)
+        self.att2 = nn.Linear(c // cfg.attention_reduction, c)
+
+    def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None) -> torch.Tensor:
+        fcn = self.norm(self.mamba(f, lengths), m)
+        w = torch.sigmoid(self.att2(F.relu(self.att1(masked_mean(fcn, m)))).float())
+        return fcn * w
+
+
+# --------------------------------------------------------------------------- order-aware block
+
+
+def masked_softmax(logits: torch.Tensor, m: torch.Tensor | None, dim: int) -> torch.Tensor:
+    logits = logits.float()
+    if m is not None:
+        logits = logits.masked_fill(m <= 0, float("-inf"))
+    return torch.softmax(logits, dim=dim)
+
+
+class OAFilter(nn.Module):
+    """OANet's order-aware filter on the k clusters: point-wise, cluster-wise ("spatial") and point-wise."""
+
+    def __init__(self, c: int, k: int):
+        super().__init__()
+        self.n1 = NormAct(c)
+        self.l1 = nn.Linear(c, c)
+        self.bn2 = MaskedBatchNorm(k)
+        self.l2 = nn.Linear(k, k)
+        self.n3 = NormAct(c)
+        self.l3 = nn.Linear(c, c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, k, C)
+        h = self.l1(self.n1(x, None))
+        ht = h.float().transpose(1, 2)  # clusters as channels: (B, C, k)
+        ht = ht + self.l2(F.relu(self.bn2(ht, None)))
+        h = ht.transpose(1, 2)
+        return x + self.l3(self.n3(h, None))
+
+
+class OrderAwareBlock(nn.Module):
+    """DiffPool (softmax over points) → OAFilter → DiffUnpool (softmax over clusters) → fuse with input."""
+
+    def __init__(self, c: int, k: int):
+        super().__init__()
+        self.pool_norm = NormAct(c)
+        self.pool = nn.Linear(c, k)
+        self.filter = OAFilter(c, k)
+        self.unpool_norm = NormAct(c)
+        self.unpool = nn.Linear(c, k)
+        self.fuse = nn.Linear(2 * c, c)
+
+    def forward(self, f: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+        S = masked_softmax(self.pool(self.pool_norm(f, m)), m, dim=1)  # (B, N, k), over points
+        pooled = S.transpose(1, 2) @ f.float()  # (B, k, C)
+        pooled = self.filter(pooled)
+        S2 = torch.softmax(self.unpool(self.unpool_norm(f, m)).float(), dim=2)  # (B, N, k), over clusters
+        up = S2 @ pooled.float()  # (B, N, C)
+        return f + self.fuse(torch.cat([f.float(), up], dim=-1).to(f.dtype))
+
+
+# --------------------------------------------------------------------------- the network
+
+
+class CorrMambaLayer(nn.Module):
+    def __init__(self, cfg: CorrMambaConfig, in_channels: int):
+        super().__init__()
+        c = cfg.width
+        self.embed = nn.Linear(in_channels, c)
+        self.cslb = CSLB(c, cfg.tau)
+        self.lgpl = LGPL(c, cfg.knn, cfg.groups)
+        self.camf = CAMF(c, cfg)
+        self.pre = nn.ModuleList([PointCN(c) for _ in range(cfg.pointcn_blocks)])
+        self.oa = OrderAwareBlock(c, cfg.clusters)
+        self.post = nn.ModuleList([PointCN(c) for _ in range(cfg.pointcn_blocks)])
+        self.predictor = nn.Linear(c, 1)
+
+    def forward(self, f_prev, inputs, nbr_orig, m, lengths):
+        f = self.embed(inputs) if f_prev is None else f_prev + self.embed(inputs)
+        B, N, C = f.shape
+        f_sorted, order, scores = self.cslb(f, m)
+        inv = torch.argsort(order, dim=1)
+        # Neighbour indices in sequence positions: nbr_sorted[p] = inv[nbr_orig[order[p]]].
+        nbr = torch.gather(nbr_orig, 1, order[..., None].expand(-1, -1, nbr_orig.shape[-1]))
+        nbr = torch.gather(inv, 1, nbr.reshape(B, -1)).view_as(nbr)
+        m_sorted = None if m is None else torch.gather(m, 1, order[..., None])
+        h = self.lgpl(f_sorted, nbr, m_sorted)
+        h = f_sorted + self.camf(h, m_sorted, lengths)
+        f = torch.gather(h, 1, inv[..., None].expand(-1, -1, C))  # back to input order
+        for blk in self.pre:
+            f = blk(f, m)
+        f = self.oa(f, m)
+        for blk in self.post:
+            f = blk(f, m)
+        logits = self.predictor(f).float()[..., 0]
+        return f, logits, order, scores
+
+
+class CorrMamba(nn.Module):
+    """Inputs: x (B, N, 4) normalized coordinates, side (B, N, 3) or None, mask (B, N) bool or None.
+
+    Returns a dict with per-layer ``logits`` (list of (B, N)) and ``essentials`` (list of (B, 3, 3)), and the
+    first layer's CSLB ``order`` (B, N) and ``scores``. Outputs are in input order; padded entries are
+    meaningless (logits there are set to −1e4).
+    """
+
+    def __init__(self, config: CorrMambaConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or CorrMambaConfig()
+        base = 4 + cfg.side_channels
+        self.layers = nn.ModuleList(
+            [CorrMambaLayer(cfg, base if i == 0 else base + 2) for i in range(cfg.layers)]
+        )
+
+    def forward(self, x: torch.Tensor, side: torch.Tensor | None = None, mask: torch.Tensor | None = None):
+        B, N, _ = x.shape
+        cfg = self.config
+        if cfg.side_channels:
+            if side is None:  # not available: zero values, available flag 0
+                side = x.new_zeros(B, N, cfg.side_channels)
+            inputs0 = torch.cat([x, side.to(x.dtype)], dim=-1)
+        else:
+            inputs0 = x
+        if mask is not None:
+            mask = mask.bool()
+            inputs0 = inputs0 * mask[..., None]
+            lengths = mask.sum(1).to(torch.int64)
+            m = mask[..., None].float()
+        else:
+            lengths, m = None, None
+        nbr = spatial_knn(x, mask, cfg.knn)  # coordinates never change: one graph for all layers
+        logits_all, essentials, f, inputs = [], [], None, inputs0
+        first_order = first_scores = None
+        for layer in self.layers:
+            f, logits, order, scores = layer(f, inputs, nbr, m, lengths)
+            if first_order is None:
+                first_order, first_scores = order, scores
+            w = F.relu(torch.tanh(logits))
+            E = weighted_eight_point(x.float(), w, mask)
+            residual = symmetric_epipolar_distance(x.float(), E)
+            if mask is not None:
+                logits = logits.masked_fill(~mask, -1e4)
+            logits_all.append(logits)
+            essentials.append(E)
+            # Residual fed forward, log-scaled (raw values span 1e-8 … 1e2); detached as in OANet.
+            r = torch.log1p(residual.detach() * 1e4).clamp(max=20.0) / 5.0
+            extra = torch.stack([r, w.detach()], dim=-1)
+            if mask is not None:
+                extra = extra * m
+            inputs = torch.cat([inputs0, extra.to(inputs0.dtype)], dim=-1)
+        return {"logits": logits_all, "essentials": essentials, "order": first_order, "scores": first_scores}
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,152 @@
+"""Inference API shared by the service, `corrmamba eval` and `corrmamba match`.
+
+A ``Predictor`` owns one network in eval mode and runs a list of correspondence sets as one padded batch.
+It is not thread-safe: the service calls it from its single model worker thread.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+log = logging.getLogger("corrmamba")
+
+
+@dataclass
+class MatchInput:
+    """One client's set, already in normalized camera coordinates."""
+
+    x: np.ndarray  # (N, 4) float
+    ratios: np.ndarray | None = None  # (N,) Lowe ratio d1/d2 in (0, 1]
+    mutual: np.ndarray | None = None  # (N,) bool
+
+    def __len__(self) -> int:
+        return len(self.x)
+
+
+@dataclass
+class MatchOutput:
+    logits: np.ndarray  # (N,) float32, last layer, input order
+    probabilities: np.ndarray  # (N,) float32 = sigmoid(logit)
+    inliers: np.ndarray  # (N,) bool, logit > threshold
+    essential: np.ndarray  # (3, 3) float64, weighted 8-point of the last layer
+
+
+@dataclass
+class ModelInfo:
+    name: str
+    version: str
+    params: int
+    scan_impl: str  # "cpu_kernel" or "reference"
+    dtype: str  # "fp32" | "bf16"
+    trained: bool
+    weights: str  # path of the checkpoint, or "untrained (random init)"
+    threshold: float
+
+
+def side_channels(n: int, ratios: np.ndarray | None, mutual: np.ndarray | None) -> np.ndarray:
+    """(N, 3) = [ratio, mutual, available]. Side information counts as available when ratios are given
+    (a missing mutual flag is then 0); without ratios all three are 0, as in training drop-out."""
+    side = np.zeros((n, 3), dtype=np.float32)
+    if ratios is not None:
+        side[:, 0] = np.asarray(ratios, dtype=np.float32)
+        if mutual is not None:
+            side[:, 1] = np.asarray(mutual, dtype=np.float32)
+        side[:, 2] = 1.0
+    return side
+
+
+def pad_batch(sets: list[MatchInput]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Pads sets into x (B, Nmax, 4), side (B, Nmax, 3) and mask (B, Nmax)."""
+    nmax = max(len(s) for s in sets)
+    B = len(sets)
+    x = np.zeros((B, nmax, 4), dtype=np.float32)
+    side = np.zeros((B, nmax, 3), dtype=np.float32)
+    mask = np.zeros((B, nmax), dtype=bool)
+    for i, s in enumerate(sets):
+        n = len(s)
+        x[i, :n] = s.x
+        side[i, :n] = side_channels(n, s.ratios, s.mutual)
+        mask[i, :n] = True
+    return torch.from_numpy(x), torch.from_numpy(side), torch.from_numpy(mask)
+
+
+class Predictor:
+    """One CorrMamba network in eval mode, fp32 or bf16 (AMX) autocast."""
+
+    def __init__(self, model, info: ModelInfo, threshold: float = 0.0):
+        self.model = model.eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.info = info
+        self.threshold = float(threshold)
+        self.dtype = info.dtype
+        self._autocast = dict(device_type="cpu", dtype=torch.bfloat16, enabled=info.dtype == "bf16")
+
+    @classmethod
+    def load(cls, weights: str | Path | None = None, dtype: str = "fp32",
+             threshold: float | None = None) -> Predictor:
+        """``weights`` None = the shipped checkpoint; when none is shipped, an untrained (random, seed 0)
+        network with ``info.trained`` False — said loudly, never silently."""
+        from model import checkpoint as ck
+        from model.network import CorrMamba, count_parameters
+        from model.scan import load_kernel, scan_implementation
+
+        if dtype not in ("fp32", "bf16"):
+            raise ValueError(f"dtype must be fp32 or bf16, got {dtype!r}")
+        load_kernel()
+        path = Path(weights) if weights is not None else ck.DEFAULT_WEIGHTS
+        card: dict = {}
+        if path.exists():
+            model, ckpt = ck.load_model(path)
+            version, trained, where = ckpt["version"], bool(ckpt.get("trained", True)), str(path)
+            card_path = path.with_suffix(".json")
+            if card_path.exists():
+                card = json.loads(card_path.read_text())
+        elif weights is not None:
+            raise FileNotFoundError(f"weights file not found: {path}")
+        else:
+            torch.manual_seed(0)
+            model = CorrMamba()
+            version, trained, where = "untrained-0", False, "untrained (random init)"
+            log.warning("no shipped weights at %s: running an UNTRAINED CorrMamba (random init)", path)
+        if threshold is None:
+            threshold = float(card.get("threshold", 0.0))
+        info = ModelInfo(name="CorrMamba", version=version, params=count_parameters(model),
+                         scan_impl=scan_implementation(), dtype=dtype, trained=trained, weights=where,
+                         threshold=threshold)
+        return cls(model, info, threshold)
+
+    def _forward(self, sets: list[MatchInput]) -> tuple[dict, torch.Tensor]:
+        x, side, mask = pad_batch(sets)
+        with torch.inference_mode(), torch.autocast(**self._autocast):
+            return self.model(x, side, mask), mask
+
+    def predict(self, sets: list[MatchInput]) -> list[MatchOutput]:
+        """Runs all sets as one padded batch; each output equals the set run alone."""
+        if not sets:
+            return []
+        out, _ = self._forward(sets)
+        logits = out["logits"][-1].float().numpy()
+        E = out["essentials"][-1].to(torch.float64).numpy()
+        results = []
+        for i, s in enumerate(sets):
+            lg = logits[i, : len(s)].copy()
+            results.append(MatchOutput(logits=lg, probabilities=(1.0 / (1.0 + np.exp(-lg))).astype(np.float32),
+                                       inliers=lg > self.threshold, essential=E[i].copy()))
+        return results
+
+    def order(self, s: MatchInput) -> np.ndarray:
+        """The first layer's learned CSLB sequence: input indices in sequence order."""
+        out, _ = self._forward([s])
+        return out["order"][0].numpy().copy()
+
+    def warmup(self, sizes: tuple[int, ...] = (64, 512, 2000)) -> None:
+        rng = np.random.default_rng(0)
+        for n in sizes:
+            self.predict([MatchInput(rng.uniform(-0.5, 0.5, (n, 4)).astype(np.float32))])

@@ -1,0 +1,236 @@
+"""`corrmamba train`: the paper's loss and schedule, scaled to a CPU budget, with checkpoints and resume.
+
+Checkpoints go to ``--out`` (outside the repo): ``last.pt`` (full: model, optimizer, step, RNG, every
+``--ckpt-minutes``) and ``best.pt`` (best validation AUC@10). ``--resume`` continues from ``last.pt`` if it
+is there, else from the shipped weights (``--init``). Logs: ``log.csv`` in ``--out``; tqdm on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset, DataLoader
+
+from model import checkpoint as ck
+from model.geometry import estimate_relative_pose, pose_auc, pose_error_deg
+from model.loss import corrmamba_loss
+from model.network import CorrMamba, CorrMambaConfig, count_parameters
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="training HDF5 file(s), comma-separated")
+    p.add_argument("--val", required=True, help="validation HDF5 file")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, logs)")
+    p.add_argument("--steps", type=int, default=20000, help="total optimizer steps")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt, else from --init")
+    p.add_argument("--init", default=str(ck.DEFAULT_WEIGHTS), help="weights to start from on --resume "
+                   "when OUT/last.pt is absent (default: shipped weights)")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--max-n", type=int, default=1000, help="random subsample of larger sets")
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--decay-after", type=int, default=None,
+                   help="steps at constant lr before ×0.999996-per-step decay (default: 16%% of --steps, "
+                        "the paper's 80k of 500k)")
+    p.add_argument("--decay", type=float, default=None,
+                   help="per-step decay factor (default: the paper's total decay rescaled to --steps)")
+    p.add_argument("--geo-after", type=int, default=None,
+                   help="steps before the geometric loss is switched on (default: 4%% of --steps, "
+                        "the paper's 20k of 500k)")
+    p.add_argument("--beta", type=float, default=0.5)
+    p.add_argument("--side-dropout", type=float, default=0.5, help="probability of withholding side info")
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast (AMX)")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--ckpt-minutes", type=float, default=4.0)
+    p.add_argument("--val-every", type=int, default=500)
+    p.add_argument("--val-pairs", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+
+
+def _datasets(paths: str, max_n: int, seed: int):
+    from model.data.dataset import CorrespondenceDataset
+
+    files = [s for s in paths.split(",") if s]
+    return ConcatDataset([CorrespondenceDataset(f, max_n=max_n, side_channels=True, seed=seed) for f in files])
+
+
+def _lengths(ds: ConcatDataset) -> list[int]:
+    out: list[int] = []
+    for d in ds.datasets:
+        out.extend(d.lengths())
+    return out
+
+
+def lr_at(step: int, base: float, decay_after: int, decay: float) -> float:
+    return base if step < decay_after else base * decay ** (step - decay_after)
+
+
+def drop_side(side: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tensor:
+    """Withhold side information from random sets (values and available flag zeroed), so one model serves
+    clients with and without ratio/mutual."""
+    keep = (torch.rand(side.shape[0], generator=gen) >= p).to(side.dtype)
+    return side * keep[:, None, None]
+
+
+@torch.no_grad()
+def validate(model: CorrMamba, loader, max_pairs: int, bf16: bool) -> dict:
+    """Pose AUC after MAGSAC on logit > 0 (the shipped pipeline), plus precision/recall."""
+    model.eval()
+    errors, tp, fp, fn = [], 0, 0, 0
+    for batch in loader:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = model(batch["x"], batch["side"], batch["mask"])
+        logits = out["logits"][-1].float()
+        for i in range(len(logits)):
+            n = int(batch["mask"][i].sum())
+            x = batch["x"][i, :n].double().numpy()
+            keep = (logits[i, :n] > 0).numpy()
+            lab = batch["labels"][i, :n].numpy() > 0.5
+            tp += int((keep & lab).sum())
+            fp += int((keep & ~lab).sum())
+            fn += int((~keep & lab).sum())
+            sel = x[keep] if keep.sum() >= 8 else x
+            est = estimate_relative_pose(sel, threshold=1e-3, method="magsac")
+            R_gt, t_gt = batch["R"][i].numpy(), batch["t"][i].numpy()
+            errors.append(pose_error_deg(est.R, est.t, R_gt, t_gt) if est else 180.0)
+            if len(errors) >= max_pairs:
+                break
+        if len(errors) >= max_pairs:
+            break
+    model.train()
+    auc = pose_auc(errors)
+    return {"val_auc5": 100 * auc[0], "val_auc10": 100 * auc[1], "val_auc20": 100 * auc[2],
+            "val_precision": tp / max(tp + fp, 1), "val_recall": tp / max(tp + fn, 1), "val_pairs": len(errors)}
+
+
+def main(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from model.data.dataset import BucketBatchSampler, collate_padded
+
+    torch.set_num_threads(args.threads or int(os.environ.get("CORRMAMBA_THREADS", 0)) or os.cpu_count() or 2)
+    torch.manual_seed(args.seed)
+    np.random.seed(args.seed)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    decay_after = args.decay_after if args.decay_after is not None else int(0.16 * args.steps)
+    # The paper decays by 0.999996 per step over 420k steps (×0.186); keep that total decay.
+    decay = args.decay if args.decay is not None else math.exp(
+        math.log(0.999996) * 420_000 / max(args.steps - decay_after, 1))
+    geo_after = args.geo_after if args.geo_after is not None else int(0.04 * args.steps)
+
+    train_ds = _datasets(args.data, args.max_n, args.seed)
+    val_ds = _datasets(args.val, args.max_n, args.seed)
+    sampler = BucketBatchSampler(_lengths(train_ds), args.batch, shuffle=True, seed=args.seed)
+    loader = DataLoader(train_ds, batch_sampler=sampler, collate_fn=collate_padded, num_workers=0)
+    val_loader = DataLoader(val_ds, batch_sampler=BucketBatchSampler(_lengths(val_ds), 8, shuffle=False),
+                            collate_fn=collate_padded)
+
+    model = CorrMamba(CorrMambaConfig())
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    step, best, wall_before = 0, -1.0, 0.0
+    gen = torch.Generator().manual_seed(args.seed)
+    last = out_dir / "last.pt"
+    if args.resume and last.exists():
+        ckpt = ck.read_checkpoint(last)
+        model.load_state_dict(ckpt["state_dict"])
+        opt.load_state_dict(ckpt["optimizer"])
+        step, best, wall_before = int(ckpt["step"]), float(ckpt.get("best", -1.0)), float(ckpt.get("wall_s", 0))
+        torch.set_rng_state(ckpt["rng"])
+        gen.set_state(ckpt["gen_rng"])
+        print(f"resumed from {last} at step {step}", file=sys.stderr)
+    elif args.resume and Path(args.init).exists():
+        model, ckpt = ck.load_model(args.init)
+        opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+        step = int(ckpt.get("step", 0))
+        wall_before = float(ckpt.get("wall_s", 0.0))
+        print(f"no {last}: continuing from weights {args.init} (step {step})", file=sys.stderr)
+    model.train()
+    print(f"CorrMamba {count_parameters(model)} parameters; steps {step}->{args.steps}", file=sys.stderr)
+
+    command = "corrmamba train " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
+    meta = {"command": command, "data": args.data, "val": args.val, "batch": args.batch, "max_n": args.max_n,
+            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+                       f"torch {torch.__version__}, threads {torch.get_num_threads()}",
+            "bf16": args.bf16, "seed": args.seed}
+
+    def save(path: Path, metrics: dict) -> None:
+        ck.save_checkpoint(path, model, version=f"0.1.0+step{step}", trained=True, step=step, best=best,
+                           optimizer=opt.state_dict(), rng=torch.get_rng_state(), gen_rng=gen.get_state(),
+                           wall_s=wall_before + time.time() - t0, meta=meta, metrics=metrics)
+
+    log_path = out_dir / "log.csv"
+    new_log = not log_path.exists()
+    logf = open(log_path, "a", newline="")
+    writer = csv.writer(logf)
+    if new_log:
+        writer.writerow(["step", "loss", "cls", "geo", "lr", "steps_per_s", "wall_s", "val_auc5", "val_auc10",
+                         "val_auc20", "val_precision", "val_recall"])
+    t0 = time.time()
+    last_save, tick, tick_step = t0, t0, step
+    metrics: dict = {}
+    bar = tqdm(total=args.steps, initial=step, file=sys.stderr, dynamic_ncols=True, mininterval=5)
+    while step < args.steps:
+        sampler.set_epoch(step)
+        for batch in loader:
+            if step >= args.steps:
+                break
+            lr = lr_at(step, args.lr, decay_after, decay)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            side = drop_side(batch["side"], args.side_dropout, gen)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+                out = model(batch["x"], side, batch["mask"])
+            beta = args.beta if step >= geo_after else 0.0
+            loss, parts = corrmamba_loss(out, batch["labels"], batch["E"], batch["mask"], beta)
+            opt.zero_grad(set_to_none=True)
+            if torch.isfinite(loss):
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+                opt.step()
+            step += 1
+            bar.update(1)
+            now = time.time()
+            if step % 25 == 0:
+                sps = (step - tick_step) / max(now - tick, 1e-9)
+                tick, tick_step = now, step
+                bar.set_postfix(loss=f"{parts['loss']:.3f}", cls=f"{parts['cls']:.3f}", sps=f"{sps:.2f}")
+                writer.writerow([step, parts["loss"], parts["cls"], parts["geo"], lr, sps,
+                                 wall_before + now - t0] + [""] * 5)
+                logf.flush()
+            if step % args.val_every == 0 or step == args.steps:
+                metrics = validate(model, val_loader, args.val_pairs, args.bf16)
+                writer.writerow([step, "", "", "", lr, "", wall_before + time.time() - t0]
+                                + [metrics[k] for k in ("val_auc5", "val_auc10", "val_auc20", "val_precision",
+                                                        "val_recall")])
+                logf.flush()
+                print(f"step {step}: " + json.dumps(metrics), file=sys.stderr)
+                if metrics["val_auc10"] > best:
+                    best = metrics["val_auc10"]
+                    save(out_dir / "best.pt", metrics)
+                save(last, metrics)
+                last_save = time.time()
+            elif now - last_save > 60 * args.ckpt_minutes:
+                save(last, metrics)
+                last_save = time.time()
+    bar.close()
+    save(last, metrics)
+    logf.close()
+    summary = {"steps": step, "best_val_auc10": best, "wall_s": wall_before + time.time() - t0,
+               "out": str(out_dir), **metrics}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(json.dumps(summary), file=sys.stderr)
+    return 0

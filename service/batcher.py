@@ -1,0 +1,243 @@
+"""Cross-client dynamic batcher: one bounded queue, one model thread, size-bucketed batches.
+
+The scheduler is an asyncio task on the server's event loop; it only decides *what* runs. The model call
+itself runs on a single dedicated thread (the Predictor is not thread-safe), so the loop keeps serving
+HTTP while a batch computes and the next batch forms from what arrived meanwhile.
+
+Batch rule (design §6: batching pays only while the working set stays in cache): take the oldest request;
+a set above ``solo_correspondences`` runs alone; otherwise add queued requests of the same size bucket
+(power-of-two N ranges, so padding stays below half the slots) in arrival order while
+count <= ``max_batch_requests`` and count x largest N <= ``max_batch_correspondences``; wait at most
+``max_delay_ms`` after the oldest request's arrival for the batch to fill.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor
+from dataclasses import dataclass, field
+
+from service.metrics import ServiceMetrics
+from service.settings import Settings
+
+log = logging.getLogger("corrmamba.batcher")
+
+
+class QueueFull(Exception):
+    pass
+
+
+class ShuttingDown(Exception):
+    pass
+
+
+class DeadlineExceeded(Exception):
+    pass
+
+
+def size_bucket(n: int) -> int:
+    """Power-of-two bucket index: N in (2^(b-1), 2^b] share bucket b."""
+    return max(0, math.ceil(math.log2(max(n, 1))))
+
+
+@dataclass(eq=False)
+class _Job:
+    item: object
+    n: int
+    future: asyncio.Future
+    enqueued: float
+    deadline: float
+    bucket: int
+    state: str = "queued"  # queued -> running -> done, or queued -> expired
+    started: float = field(default=0.0)
+
+
+class DynamicBatcher:
+    def __init__(
+        self,
+        predict: Callable[[list], Sequence],
+        settings: Settings,
+        metrics: ServiceMetrics,
+        executor: Executor,
+    ) -> None:
+        self._predict = predict
+        self.s = settings
+        self.m = metrics
+        self._executor = executor
+        self._queue: list[_Job] = []
+        self._queued_corr = 0
+        self._arrival = asyncio.Event()
+        self._idle = asyncio.Event()
+        self._idle.set()
+        self._closing = False
+        self._running = 0
+        self._task: asyncio.Task | None = None
+        self.batches = 0
+
+    # ------------------------------------------------------------------ public API (event loop only)
+
+    def start(self) -> None:
+        self._task = asyncio.get_running_loop().create_task(self._run(), name="corrmamba-batcher")
+
+    @property
+    def depth(self) -> tuple[int, int]:
+        return len(self._queue), self._queued_corr
+
+    async def submit(self, item, n: int, deadline_s: float):
+        """Queues one set and waits for its output; raises QueueFull / ShuttingDown at once, or
+        DeadlineExceeded when the deadline passes before its batch starts."""
+        if self._closing:
+            raise ShuttingDown("server is shutting down")
+        if len(self._queue) >= self.s.queue_max_requests or (
+            self._queue and self._queued_corr + n > self.s.queue_max_correspondences
+        ):
+            raise QueueFull(f"queue full ({len(self._queue)} requests, {self._queued_corr} correspondences)")
+        loop = asyncio.get_running_loop()
+        now = time.monotonic()
+        job = _Job(item, n, loop.create_future(), now, now + deadline_s, size_bucket(n))
+        self._queue.append(job)
+        self._queued_corr += n
+        self._update_depth()
+        self._idle.clear()
+        self._arrival.set()
+        try:
+            # shield: a timeout must not cancel a result the model thread is about to deliver.
+            return await asyncio.wait_for(asyncio.shield(job.future), timeout=max(0.0, job.deadline - now))
+        except TimeoutError:
+            if job.state == "queued":
+                self._remove(job)
+                job.state = "expired"
+                raise DeadlineExceeded(f"deadline of {deadline_s * 1000:.0f} ms passed while queued") from None
+            return await job.future  # its batch already started: the answer is moments away
+        finally:
+            if job.state == "queued":  # the handler was cancelled (client gone, forced shutdown)
+                self._remove(job)
+                job.state = "expired"
+
+    async def close(self, timeout: float) -> None:
+        """Stops admitting; answers everything admitted (waits up to ``timeout``), then stops."""
+        self._closing = True
+        self._arrival.set()
+        try:
+            await asyncio.wait_for(self._idle.wait(), timeout)
+        except TimeoutError:
+            log.warning("drain timeout: failing %d queued requests", len(self._queue))
+        for job in list(self._queue):
+            self._remove(job)
+            if not job.future.done():
+                job.future.set_exception(ShuttingDown("server is shutting down"))
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+
+    # ------------------------------------------------------------------ scheduling
+
+    def _remove(self, job: _Job) -> None:
+        try:
+            self._queue.remove(job)
+        except ValueError:
+            return
+        self._queued_corr -= job.n
+        self._update_depth()
+
+    def _update_depth(self) -> None:
+        self.m.queue_depth_requests.set(len(self._queue))
+        self.m.queue_depth_correspondences.set(self._queued_corr)
+        self._check_idle()
+
+    def _check_idle(self) -> None:
+        if not self._queue and self._running == 0:
+            self._idle.set()
+
+    def _candidates(self) -> tuple[list[_Job], bool]:
+        """The batch the oldest request would run in now, and whether it is full (no point waiting)."""
+        head = self._queue[0]
+        if head.n > self.s.solo_correspondences or self.s.max_batch_requests == 1:
+            return [head], True
+        batch, max_n = [head], head.n
+        for job in self._queue[1:]:
+            if job.bucket != head.bucket:
+                continue
+            new_max = max(max_n, job.n)
+            if new_max * (len(batch) + 1) > self.s.max_batch_correspondences:
+                return batch, True
+            batch.append(job)
+            max_n = new_max
+            if len(batch) >= self.s.max_batch_requests:
+                return batch, True
+        return batch, False
+
+    async def _run(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            if not self._queue:
+                self._arrival.clear()
+                self._check_idle()
+                await self._arrival.wait()
+                continue
+            batch, full = self._candidates()
+            if not full and self.s.max_delay_ms > 0 and not self._closing:
+                # Wait for arrivals until the oldest request has waited max_delay, re-checking on each.
+                wait = self._queue[0].enqueued + self.s.max_delay_ms / 1000.0 - time.monotonic()
+                if wait > 0:
+                    self._arrival.clear()
+                    try:
+                        await asyncio.wait_for(self._arrival.wait(), wait)
+                    except TimeoutError:
+                        pass
+                    else:
+                        continue
+                    if not self._queue:
+                        continue
+                    batch, _ = self._candidates()
+            now = time.monotonic()
+            live = []
+            self._running += 1  # before the removals, so the queue never looks idle in between
+            for job in batch:
+                self._remove(job)
+                if now >= job.deadline:
+                    job.state = "expired"
+                    job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
+                else:
+                    job.state, job.started = "running", now
+                    self.m.queue_wait.observe(now - job.enqueued)
+                    live.append(job)
+            try:
+                if live:
+                    await self._compute(loop, live)
+            finally:
+                self._running -= 1
+                self._check_idle()
+
+    async def _compute(self, loop: asyncio.AbstractEventLoop, jobs: list[_Job]) -> None:
+        items = [j.item for j in jobs]
+        total = sum(j.n for j in jobs)
+        slots = len(jobs) * max(j.n for j in jobs)
+        t0 = time.perf_counter()
+        try:
+            outputs = await loop.run_in_executor(self._executor, self._predict, items)
+            if len(outputs) != len(jobs):
+                raise RuntimeError(f"predictor returned {len(outputs)} outputs for {len(jobs)} sets")
+        except Exception as exc:  # a model failure fails this batch only; the service keeps running
+            log.exception("batch of %d failed", len(jobs))
+            for j in jobs:
+                j.state = "done"
+                if not j.future.done():
+                    j.future.set_exception(exc)
+            return
+        self.m.batch_compute.observe(time.perf_counter() - t0)
+        self.m.batch_size.observe(len(jobs))
+        self.m.batch_correspondences.observe(total)
+        self.m.batch_padding.observe((slots - total) / slots)
+        self.batches += 1
+        for j, out in zip(jobs, outputs, strict=True):
+            j.state = "done"
+            if not j.future.done():
+                j.future.set_result(out)

@@ -1,0 +1,221 @@
+"""HTTP request/response models (design §4) and the validation shared by the JSON and binary bodies.
+
+Pydantic checks structure (types, row lengths, K shape) and names the failing field; ``to_match_set``
+checks values (finite, ranges, lengths against N) on numpy arrays, so the binary body gets the same rules.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from model import geometry
+
+MIN_CORRESPONDENCES = 8  # the eight-point solve needs eight
+MAX_PIXEL = 1e6  # |pixel coordinate| bound: keeps fp32 features finite
+MAX_NORMALIZED = 1e3  # |K⁻¹·pixel| bound (tan of a 179.9° field of view)
+MAX_IMAGE_SIDE = 1e5
+
+Row4 = Annotated[list[float], Field(min_length=4, max_length=4)]
+Row3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Matrix3 = Annotated[list[Row3], Field(min_length=3, max_length=3, description="3x3, row-major")]
+Size2 = Annotated[list[float], Field(min_length=2, max_length=2, description="[width, height] in pixels")]
+
+_K_EXAMPLE = [[800.0, 0.0, 320.0], [0.0, 800.0, 240.0], [0.0, 0.0, 1.0]]
+_CORR_EXAMPLE = [
+    [100.0, 120.0, 110.5, 118.0], [400.0, 80.0, 405.2, 85.1], [250.0, 300.0, 262.0, 298.3],
+    [50.0, 400.0, 61.9, 401.2], [600.0, 50.0, 598.0, 60.0], [320.0, 240.0, 331.0, 240.5],
+    [500.0, 420.0, 511.7, 415.0], [150.0, 220.0, 160.3, 219.0], [30.0, 30.0, 300.0, 400.0],
+]
+
+
+class RequestError(Exception):
+    """A client error: HTTP ``status`` with a message that starts with the failing field."""
+
+    def __init__(self, field: str, message: str, status: int = 422) -> None:
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.status = status
+        self.reason = "too_large" if status == 413 else "invalid"
+
+
+class RansacOptions(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid")
+    method: Literal["magsac", "ransac", "poselib"] | None = Field(
+        None, description="robust estimator; default: the server's pose_method setting")
+    threshold_px: float = Field(1.0, gt=0, le=1000, description="inlier threshold in pixels (÷ mean focal)")
+    threshold_normalized: float | None = Field(
+        None, gt=0, le=1, description="threshold in normalized units; default 1e-3 for normalized input")
+    confidence: float = Field(0.99999, gt=0, lt=1)
+
+
+class FilterRequest(BaseModel):
+    model_config = ConfigDict(
+        strict=True, extra="forbid",
+        json_schema_extra={"examples": [
+            {"correspondences": _CORR_EXAMPLE, "K1": _K_EXAMPLE, "K2": _K_EXAMPLE},
+            {"correspondences": _CORR_EXAMPLE, "image_size1": [640, 480], "image_size2": [640, 480],
+             "ratios": [0.5, 0.6, 0.7, 0.4, 0.8, 0.55, 0.65, 0.6, 0.95], "mutual": [True] * 8 + [False]},
+        ]},
+    )
+    correspondences: Annotated[list[Row4], Field(
+        min_length=MIN_CORRESPONDENCES,
+        description="N x [x1, y1, x2, y2]: pixels with K1/K2 or image sizes, else normalized coordinates")]
+    K1: Matrix3 | None = Field(None, description="intrinsics of image 1 (pixels -> normalized)")
+    K2: Matrix3 | None = Field(None, description="intrinsics of image 2")
+    image_size1: Size2 | None = Field(None, description="instead of K: pseudo-intrinsics f = max(w, h) - 1")
+    image_size2: Size2 | None = None
+    ratios: list[Annotated[float, Field(ge=0, le=1)]] | None = Field(
+        None, description="per-correspondence Lowe ratio d1/d2 (optional side information)")
+    mutual: list[bool] | None = Field(None, description="per-correspondence mutual-nearest-neighbour flag")
+
+
+class PoseRequest(FilterRequest):
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"correspondences": _CORR_EXAMPLE, "K1": _K_EXAMPLE, "K2": _K_EXAMPLE,
+         "ransac": {"method": "magsac", "threshold_px": 1.0, "confidence": 0.99999}}]})
+    ransac: RansacOptions | None = None
+
+
+class FilterResponse(BaseModel):
+    probabilities: list[float] = Field(description="sigmoid(logit) per correspondence, input order")
+    inliers: list[bool] = Field(description="logit > the model's threshold")
+    num_inliers: int
+    essential_matrix: list[list[float]] = Field(description="3x3 weighted eight-point E (normalized coords)")
+    model_version: str
+
+
+class Pose(BaseModel):
+    R: list[list[float]] = Field(description="3x3 rotation, camera 1 -> camera 2")
+    t: list[float] = Field(description="unit translation (3,)")
+    inliers: list[bool] = Field(description="RANSAC inliers over all N correspondences")
+    num_inliers: int
+    method: str
+    input: Literal["filtered", "all"] = Field(description="which correspondences the estimator saw")
+
+
+class PoseResponse(FilterResponse):
+    pose: Pose | None
+    pose_error: str | None = None
+
+
+class ErrorResponse(BaseModel):
+    detail: str = Field(description="'<field>: <what is wrong>'")
+    field: str | None = None
+
+
+class ModelResponse(BaseModel):
+    name: str
+    version: str
+    params: int
+    scan_impl: str
+    dtype: str
+    trained: bool
+    weights: str
+    threshold: float
+    batching: dict[str, float | int]
+    limits: dict[str, float | int]
+
+
+# --------------------------------------------------------------------------- value validation
+
+
+@dataclass
+class MatchSet:
+    """A validated request in normalized coordinates, plus what /pose needs."""
+
+    x: np.ndarray  # (N, 4) float32
+    ratios: np.ndarray | None
+    mutual: np.ndarray | None
+    focal: float | None  # mean focal in pixels (None for normalized input)
+
+
+def _intrinsics(name: str, K) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    try:
+        K = geometry.validate_intrinsics(K)
+    except ValueError as exc:
+        raise RequestError(name, str(exc)) from None
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]):
+        raise RequestError(name, "last row must be [0, 0, 1]")
+    return K
+
+
+def _image_size(name: str, size) -> np.ndarray:
+    s = np.asarray(size, dtype=np.float64)
+    if s.shape != (2,) or not np.all(np.isfinite(s)) or np.any(s < 2) or np.any(s > MAX_IMAGE_SIDE):
+        raise RequestError(name, f"must be [width, height] with 2 <= side <= {MAX_IMAGE_SIDE:g}")
+    return s
+
+
+def _first_bad(mask: np.ndarray) -> int:
+    return int(np.flatnonzero(mask.reshape(len(mask), -1).any(axis=1))[0])
+
+
+def to_match_set(
+    x, *, K1=None, K2=None, image_size1=None, image_size2=None, ratios=None, mutual=None,
+    max_correspondences: int,
+) -> MatchSet:
+    """Validates values and converts pixels to normalized coordinates. Raises ``RequestError``."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 4:
+        raise RequestError("correspondences", f"must be N x 4, got shape {x.shape}")
+    n = len(x)
+    if n < MIN_CORRESPONDENCES:
+        raise RequestError("correspondences", f"need at least {MIN_CORRESPONDENCES}, got {n}")
+    if n > max_correspondences:
+        raise RequestError("correspondences", f"{n} exceeds the limit of {max_correspondences}", 413)
+    bad = ~np.isfinite(x)
+    if bad.any():
+        raise RequestError(f"correspondences[{_first_bad(bad)}]", "NaN or Inf")
+    if (K1 is None) != (K2 is None):
+        raise RequestError("K2" if K2 is None else "K1", "K1 and K2 go together")
+    if (image_size1 is None) != (image_size2 is None):
+        raise RequestError("image_size2" if image_size2 is None else "image_size1",
+                           "image_size1 and image_size2 go together")
+    if K1 is not None and image_size1 is not None:
+        raise RequestError("image_size1", "give either K1/K2 or image sizes, not both")
+    focal = None
+    if K1 is not None or image_size1 is not None:
+        if K1 is not None:
+            k1, k2 = _intrinsics("K1", K1), _intrinsics("K2", K2)
+        else:
+            k1 = geometry.pseudo_intrinsics(*_image_size("image_size1", image_size1))
+            k2 = geometry.pseudo_intrinsics(*_image_size("image_size2", image_size2))
+        big = np.abs(x) > MAX_PIXEL
+        if big.any():
+            raise RequestError(f"correspondences[{_first_bad(big)}]", f"|pixel| above {MAX_PIXEL:g}")
+        x = geometry.normalize_correspondences(x, k1, k2)
+        focal = geometry.mean_focal(k1, k2)
+    big = np.abs(x) > MAX_NORMALIZED
+    if big.any():
+        raise RequestError(f"correspondences[{_first_bad(big)}]",
+                           f"normalized coordinate above {MAX_NORMALIZED:g} (check the intrinsics)")
+    r = m = None
+    if ratios is not None:
+        r = np.asarray(ratios, dtype=np.float64).reshape(-1)
+        if len(r) != n:
+            raise RequestError("ratios", f"length {len(r)} != number of correspondences {n}")
+        bad = ~(np.isfinite(r) & (r >= 0) & (r <= 1))
+        if bad.any():
+            raise RequestError(f"ratios[{_first_bad(bad)}]", "must be a finite number in [0, 1]")
+        r = r.astype(np.float32)
+    if mutual is not None:
+        m = np.asarray(mutual).reshape(-1)
+        if len(m) != n:
+            raise RequestError("mutual", f"length {len(m)} != number of correspondences {n}")
+        m = m.astype(bool)
+    return MatchSet(x=x.astype(np.float32), ratios=r, mutual=m, focal=focal)
+
+
+def pydantic_error(exc) -> RequestError:
+    """First pydantic error as 'field.path: message' (the body root is not named)."""
+    err = exc.errors(include_url=False)[0]
+    loc = err.get("loc", ())
+    field = ""
+    for part in loc:
+        field += f"[{part}]" if isinstance(part, int) else (f".{part}" if field else str(part))
+    return RequestError(field or "body", err.get("msg", "invalid"))

@@ -1,0 +1,221 @@
+"""`corrmamba eval`: metrics, pairs files, the OANet-dump path on synthetic data, the real-pairs path."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from model import geometry
+from model.cli import main as cli_main
+from model.evaluate import METHODS, _PairResult, load_h5, summarize
+from model.pairs import parse_pair_line, read_pairs
+
+REALPAIRS = Path(__file__).resolve().parents[2] / "shared" / "data" / "realpairs"
+if not REALPAIRS.exists():
+    REALPAIRS = Path("/work/shared/data/realpairs")
+METRIC_KEYS = {"auc", "map", "precision", "recall", "median_ms"}
+
+
+def _run_json(argv: list[str], capsys) -> dict:
+    assert cli_main(argv) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    return json.loads(lines[-1])
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def test_pose_auc_of_hand_made_errors():
+    # Curve through (0,0) (1,.25) (3,.5) (6,.75) (12,1), recall held flat to each threshold:
+    # @5: 0.125 + 0.75 + 2*0.5 = 1.875 -> 0.375; @10: 0.875 + 1.875 + 4*0.75 = 5.75 -> 0.575;
+    # @20: 2.75 + 5.25 + 8*1 = 16 -> 0.8.
+    errors = [6.0, 1.0, 12.0, 3.0]
+    assert geometry.pose_auc(errors) == pytest.approx([0.375, 0.575, 0.8], abs=1e-12)
+    rows = [_PairResult(e, 1.0, None, None, None, None, 4) for e in errors]
+    s = summarize(rows)
+    assert s["auc"] == pytest.approx([37.5, 57.5, 80.0])
+    # mAP: mean over 5° bins of the fraction below the bin edge: @5 1/2, @10 (1/2+3/4)/2, @20 (...+1+1)/4.
+    assert s["map"] == pytest.approx([50.0, 62.5, 81.25])
+    assert s["precision"] is None and s["recall"] is None
+
+
+def test_failed_pairs_count_180_degrees():
+    s = summarize([_PairResult(180.0, 1.0, 0.0, 0.0, None, None, 0),
+                   _PairResult(0.0, 3.0, 1.0, 0.5, None, None, 9)])
+    assert s["auc"] == pytest.approx([50.0, 50.0, 50.0])
+    assert s["precision"] == pytest.approx(50.0) and s["recall"] == pytest.approx(25.0)
+    assert s["median_ms"] == pytest.approx(2.0)
+
+
+def test_pose_error_of_known_rotations():
+    R_gt = np.eye(3)
+    t_gt = np.array([1.0, 0.0, 0.0])
+    R3 = geometry.angle_axis_to_rotation(np.array([0.0, 0.0, math.radians(3.0)]))
+    assert geometry.pose_error_deg(R3, t_gt, R_gt, t_gt) == pytest.approx(3.0, abs=1e-9)
+    # Translation sign is free; the worse of the two angles wins.
+    assert geometry.pose_error_deg(R_gt, -t_gt, R_gt, t_gt) == pytest.approx(0.0, abs=1e-6)
+    assert geometry.pose_error_deg(R3, np.array([0.0, 1.0, 0.0]), R_gt, t_gt) == pytest.approx(90.0)
+    t30 = np.array([math.cos(math.radians(30)), math.sin(math.radians(30)), 0.0])
+    assert geometry.pose_error_deg(R3, 5 * t30, R_gt, t_gt) == pytest.approx(30.0)
+    assert geometry.pose_error_deg(None, None, R_gt, t_gt) == 180.0
+
+
+# --------------------------------------------------------------------------- pairs file
+
+
+def _pair_line(a: str, b: str, K1, K2, R, t, rots=(0, 0)) -> str:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    nums = np.concatenate([np.ravel(K1), np.ravel(K2), np.ravel(T)])
+    return f"{a} {b} {rots[0]} {rots[1]} " + " ".join(f"{v:.10g}" for v in nums)
+
+
+def test_pairs_file_parsing(tmp_path):
+    K1 = geometry.intrinsics_matrix(500, 510, 320, 240)
+    K2 = geometry.intrinsics_matrix(700, 700, 300, 200)
+    R = geometry.angle_axis_to_rotation(np.array([0.1, -0.2, 0.05]))
+    t = np.array([0.3, -0.1, 1.2])
+    f = tmp_path / "pairs.txt"
+    f.write_text("# comment\n\n" + _pair_line("a/1.png", "b/2.png", K1, K2, R, t) + "\n"
+                 + _pair_line("3.png", "4.png", K2, K1, R.T, -t) + "\n")
+    pairs = read_pairs(f)
+    assert [(p.name1, p.name2) for p in pairs] == [("a/1.png", "b/2.png"), ("3.png", "4.png")]
+    np.testing.assert_allclose(pairs[0].K1, K1)
+    np.testing.assert_allclose(pairs[0].K2, K2)
+    np.testing.assert_allclose(pairs[0].R, R, atol=1e-9)
+    np.testing.assert_allclose(pairs[0].t, t)
+    assert len(read_pairs(f, max_pairs=1)) == 1
+    with pytest.raises(ValueError, match="expected 38 fields"):
+        parse_pair_line("a.png b.png 0 0 1 2 3", 7)
+    with pytest.raises(ValueError, match="non-numeric"):
+        parse_pair_line(_pair_line("a", "b", K1, K2, R, t).replace("500", "x5", 1))
+    (tmp_path / "rot.txt").write_text(_pair_line("a", "b", K1, K2, R, t, rots=(1, 0)) + "\n")
+    with pytest.raises(ValueError, match="rotations"):
+        read_pairs(tmp_path / "rot.txt")
+
+
+def test_real_pairs_file_parses():
+    f = REALPAIRS / "slambook_ch5" / "pairs.txt"
+    if not f.exists():
+        pytest.skip("shared realpairs data absent")
+    pairs = read_pairs(f)
+    assert len(pairs) == 10
+    for p in pairs:
+        np.testing.assert_allclose(p.R @ p.R.T, np.eye(3), atol=1e-6)
+        assert p.K1[0, 0] == pytest.approx(518.0)
+
+
+# --------------------------------------------------------------------------- OANet dump
+
+
+def make_synthetic_dump(path: Path, n_pairs: int = 4, n: int = 240, inlier_frac: float = 0.6, seed: int = 0,
+                        side: bool = True) -> None:
+    """Random two-view sets written in the OANet HDF5 layout: 3D points seen by two cameras (f = 500 px,
+    0.3 px noise), the remaining correspondences uniform outliers; ys = squared symmetric epipolar
+    distance."""
+    rng = np.random.default_rng(seed)
+    focal = 500.0
+    with h5py.File(path, "w") as f:
+        groups = {g: f.create_group(g) for g in ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "f1s", "f2s")}
+        for i in range(n_pairs):
+            R = geometry.angle_axis_to_rotation(rng.normal(0, 0.15, 3))
+            t = rng.normal(0, 1, 3)
+            t = t / np.linalg.norm(t)
+            X = np.column_stack([rng.uniform(-1.5, 1.5, (n, 2)), rng.uniform(4, 8, n)])
+            X2 = X @ R.T + t
+            x1 = X[:, :2] / X[:, 2:]
+            x2 = X2[:, :2] / X2[:, 2:]
+            n_in = int(inlier_frac * n)
+            x1 = x1 + rng.normal(0, 0.3 / focal, x1.shape)
+            x2 = x2 + rng.normal(0, 0.3 / focal, x2.shape)
+            x2[n_in:] = rng.uniform(-0.5, 0.5, (n - n_in, 2))
+            x = np.concatenate([x1, x2], 1)
+            ys = geometry.symmetric_epipolar_distance_np(x, R, t)
+            ratios = np.where(np.arange(n) < n_in, rng.uniform(0.2, 0.7, n), rng.uniform(0.75, 1.0, n))
+            mutual = (np.arange(n) < n_in) | (rng.random(n) < 0.2)
+            k = str(i)
+            groups["xs"][k] = x[None].astype(np.float64)
+            groups["ys"][k] = ys[:, None]
+            groups["Rs"][k] = R
+            groups["ts"][k] = t[:, None]
+            if side:
+                groups["ratios"][k] = ratios[:, None].astype(np.float32)
+                groups["mutuals"][k] = mutual[:, None]
+            groups["f1s"][k] = np.array([focal])
+            groups["f2s"][k] = np.array([focal])
+
+
+def test_load_h5_reads_labels_side_info_and_threshold(tmp_path):
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=3, n=100)
+    pairs = load_h5(path)
+    assert len(pairs) == 3 and pairs[0].x.shape == (100, 4)
+    assert pairs[0].threshold == pytest.approx(1.0 / 500.0)
+    assert pairs[0].labels[:60].mean() > 0.95 and pairs[0].labels[60:].mean() < 0.2
+    assert pairs[0].ratios.shape == (100,) and pairs[0].mutual.dtype == bool
+    assert load_h5(path, norm_threshold=1e-3)[0].threshold == 1e-3
+    assert len(load_h5(path, max_pairs=2)) == 2
+
+
+def test_eval_h5_classical_methods_recover_clean_poses(tmp_path, capsys):
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path)
+    plot = tmp_path / "auc.png"
+    doc = _run_json(["eval", "--h5", str(path), "--methods", "ransac,magsac,ratio_mutual_magsac", "--json",
+                     "--quiet", "--table", "--plot", str(plot)], capsys)
+    assert doc["pairs"] == 4
+    assert set(doc["methods"]) == {"ransac", "magsac", "ratio_mutual_magsac"}
+    for name, m in doc["methods"].items():
+        assert METRIC_KEYS <= set(m), name
+        assert len(m["auc"]) == 3 and len(m["map"]) == 3
+    # Clean synthetic geometry: RANSAC on all matches gets every pose within a degree or two.
+    assert doc["methods"]["ransac"]["auc"][0] > 60.0
+    assert doc["methods"]["ransac"]["map"][0] == 100.0
+    assert doc["methods"]["ransac"]["precision"] > 90.0 and doc["methods"]["ransac"]["recall"] > 90.0
+    assert doc["methods"]["ratio_mutual_magsac"]["selection_precision"] > 90.0
+    assert plot.stat().st_size > 1000
+
+
+def test_eval_h5_without_side_info_skips_ratio_methods(tmp_path, capsys):
+    path = tmp_path / "noside.h5"
+    make_synthetic_dump(path, n_pairs=2, side=False)
+    doc = _run_json(["eval", "--h5", str(path), "--methods", "magsac,ratio_mutual_magsac", "--json",
+                     "--quiet"], capsys)
+    assert set(doc["methods"]) == {"magsac"}
+    assert "ratio_mutual_magsac" in doc["skipped"]
+
+
+def test_unknown_method_fails_with_reason(tmp_path, capsys):
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=1, n=50)
+    assert cli_main(["eval", "--h5", str(path), "--methods", "nonsense", "--json"]) != 0
+    assert "unknown methods" in capsys.readouterr().err
+
+
+def test_method_registry_covers_the_contract():
+    assert {"corrmamba", "ransac", "magsac", "ratio_mutual_magsac", "corrmamba_coords_only",
+            "ratio_mutual_corrmamba", "poselib", "corrmamba_poselib"} == set(METHODS)
+
+
+# --------------------------------------------------------------------------- real image pairs
+
+
+def test_eval_real_pairs_with_cache(tmp_path, capsys):
+    folder = REALPAIRS / "slambook_ch5"
+    if not (folder / "pairs.txt").exists():
+        pytest.skip("shared realpairs data absent")
+    argv = ["eval", "--pairs", str(folder / "pairs.txt"), "--images", str(folder), "--max-pairs", "2",
+            "--methods", "ratio_mutual_magsac", "--cache", str(tmp_path / "cache"), "--json", "--quiet"]
+    doc = _run_json(argv, capsys)
+    assert doc["pairs"] == 2
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 2
+    m = doc["methods"]["ratio_mutual_magsac"]
+    # Indoor pairs with moderate motion: the classical pipeline gets them within 10° (README reference).
+    assert m["map"][1] == 100.0
+    assert m["precision"] is not None and m["precision"] > 30.0
+    assert _run_json(argv, capsys)["methods"] == doc["methods"]  # the cached rerun is identical

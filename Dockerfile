@@ -39,13 +39,16 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY model ./model
 COPY service ./service
+RUN useradd --uid "${APP_UID}" --user-group --no-create-home --home-dir /tmp --shell /usr/sbin/nologin corrmamba
 # Editable, as the Makefile does: the kernel is built from /app/model/csrc and loaded from the same path at
 # run time. torch is already satisfied (2.13.0+cpu matches ==2.13.0), so pip takes the rest from PyPI.
+# The app user owns the kernel cache: torch's loader takes a lock file in it even when nothing is rebuilt
+# (on a read-only filesystem it fails and the service falls back to the ~100x slower reference scan; the
+# Kubernetes Deployment therefore copies this folder into an emptyDir, see deploy/k8s/deployment.yaml).
 RUN pip install -e . \
     && python -m model.scan --build \
-    && chmod -R a+rX "${CORRMAMBA_EXT_DIR}"
+    && chown -R "${APP_UID}:${APP_UID}" "${CORRMAMBA_EXT_DIR}"
 
-RUN useradd --uid "${APP_UID}" --user-group --no-create-home --home-dir /tmp --shell /usr/sbin/nologin corrmamba
 USER ${APP_UID}:${APP_UID}
 
 EXPOSE 8000

@@ -111,6 +111,14 @@ class NormAct(nn.Module):
         self.bn = MaskedBatchNorm(c, eps=1e-5)
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+        if self.context and not self.training:
+            # Inference: CN and the eval-mode BN fold into one per-set affine, a single pass over x.
+            x = x.float()
+            mean, var = _masked_moments(x, m, (1,))
+            bn_scale = self.bn.weight * torch.rsqrt(self.bn.running_var + self.bn.eps)
+            a = torch.rsqrt(var + 1e-3) * bn_scale
+            b = (self.bn.bias - self.bn.running_mean * bn_scale) - mean * a
+            return torch.relu(torch.addcmul(b, x, a))
         if self.context:
             x = context_norm(x, m)
         return F.relu(self.bn(x, m))

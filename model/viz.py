@@ -23,20 +23,28 @@ def _bgr(image: np.ndarray) -> np.ndarray:
     return image.copy()
 
 
-def side_by_side(image1: np.ndarray, image2: np.ndarray, gap: int = 10) -> tuple[np.ndarray, int]:
-    """Both images on one white canvas (top-aligned); returns the canvas and image 2's x offset."""
+def side_by_side(
+    image1: np.ndarray, image2: np.ndarray, gap: int = 10, vertical: bool | None = None
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Both images on one white canvas; returns the canvas and image 2's (x, y) offset. ``vertical`` None
+    stacks wide images (width > 2 × height, e.g. KITTI) top/bottom so the lines stay readable."""
     a, b = _bgr(image1), _bgr(image2)
-    h = max(a.shape[0], b.shape[0])
-    canvas = np.full((h, a.shape[1] + gap + b.shape[1], 3), 255, np.uint8)
+    if vertical is None:
+        vertical = a.shape[1] > 2 * a.shape[0]
+    if vertical:
+        canvas = np.full((a.shape[0] + gap + b.shape[0], max(a.shape[1], b.shape[1]), 3), 255, np.uint8)
+        off = (0, a.shape[0] + gap)
+    else:
+        canvas = np.full((max(a.shape[0], b.shape[0]), a.shape[1] + gap + b.shape[1], 3), 255, np.uint8)
+        off = (a.shape[1] + gap, 0)
     canvas[: a.shape[0], : a.shape[1]] = a
-    off = a.shape[1] + gap
-    canvas[: b.shape[0], off:] = b
+    canvas[off[1] : off[1] + b.shape[0], off[0] : off[0] + b.shape[1]] = b
     return canvas, off
 
 
-def _pt(x: float, y: float, dx: int = 0) -> tuple[int, int]:
+def _pt(x: float, y: float, off: tuple[int, int] = (0, 0)) -> tuple[int, int]:
     # 4 fractional bits: cv2's sub-pixel drawing keeps short lines where keypoints put them.
-    return int(round((x + dx) * 16)), int(round(y * 16))
+    return int(round((x + off[0]) * 16)), int(round((y + off[1]) * 16))
 
 
 def draw_matches(
@@ -46,11 +54,12 @@ def draw_matches(
     inliers: np.ndarray,
     max_outliers: int | None = 500,
     seed: int = 0,
+    vertical: bool | None = None,
 ) -> np.ndarray:
-    """Side-by-side picture: inlier lines green, outlier lines red (thin, translucent, drawn first so the
-    inliers stay visible). With thousands of NN outliers the picture turns solid red, so at most
-    ``max_outliers`` random ones are drawn (None = all)."""
-    canvas, off = side_by_side(image1, image2)
+    """Both images side by side (or stacked, see side_by_side): inlier lines green, outlier lines red
+    (thin, translucent, drawn first so the inliers stay visible). With thousands of NN outliers the
+    picture turns solid red, so at most ``max_outliers`` random ones are drawn (None = all)."""
+    canvas, off = side_by_side(image1, image2, vertical=vertical)
     pix = np.asarray(pix, dtype=np.float64).reshape(-1, 4)
     inliers = np.asarray(inliers, dtype=bool).reshape(-1)
     if len(inliers) != len(pix):
@@ -68,10 +77,16 @@ def draw_matches(
         cv2.line(canvas, _pt(x1, y1), _pt(x2, y2, off), GREEN, 1, cv2.LINE_AA, shift=4)
         cv2.circle(canvas, _pt(x1, y1), 2 * 16, GREEN, -1, cv2.LINE_AA, shift=4)
         cv2.circle(canvas, _pt(x2, y2, off), 2 * 16, GREEN, -1, cv2.LINE_AA, shift=4)
-    text = f"inliers {int(inliers.sum())} / {len(pix)}"
-    cv2.putText(canvas, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(canvas, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    _label(canvas, f"inliers {int(inliers.sum())} / {len(pix)}")
     return canvas
+
+
+def _label(canvas: np.ndarray, text: str) -> None:
+    """White text on a dark box in the top-left corner (readable on any photo)."""
+    font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.5
+    (w, h), base = cv2.getTextSize(text, font, scale, 1)
+    cv2.rectangle(canvas, (0, 0), (w + 12, h + base + 10), (0, 0, 0), -1)
+    cv2.putText(canvas, text, (6, h + 5), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
 
 
 def rank_colors(n: int) -> np.ndarray:
@@ -83,12 +98,17 @@ def rank_colors(n: int) -> np.ndarray:
 
 
 def draw_order(
-    image1: np.ndarray, image2: np.ndarray, pix: np.ndarray, order: np.ndarray, n_path: int = 200
+    image1: np.ndarray,
+    image2: np.ndarray,
+    pix: np.ndarray,
+    order: np.ndarray,
+    n_path: int = 200,
+    vertical: bool | None = None,
 ) -> np.ndarray:
     """The sequencing figure: every correspondence's keypoints coloured by its rank in the learned CSLB
     order (``order[r]`` = input index at sequence position r), and a polyline through the first
     ``n_path`` positions in each image, so one sees which matches the scan visits first."""
-    canvas, off = side_by_side(image1, image2)
+    canvas, off = side_by_side(image1, image2, vertical=vertical)
     pix = np.asarray(pix, dtype=np.float64).reshape(-1, 4)
     order = np.asarray(order, dtype=np.int64).reshape(-1)
     if len(order) != len(pix) or (len(order) and not np.array_equal(np.sort(order), np.arange(len(pix)))):
@@ -106,9 +126,7 @@ def draw_order(
         c = tuple(int(v) for v in colors[r])
         cv2.line(canvas, _pt(a[0], a[1]), _pt(b[0], b[1]), c, 1, cv2.LINE_AA, shift=4)
         cv2.line(canvas, _pt(a[2], a[3], off), _pt(b[2], b[3], off), c, 1, cv2.LINE_AA, shift=4)
-    text = f"CSLB order: blue = first, red = last; path through first {len(head)}"
-    cv2.putText(canvas, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
-    cv2.putText(canvas, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+    _label(canvas, f"CSLB order: blue = first, red = last; path through first {len(head)}")
     return canvas
 
 

@@ -111,7 +111,8 @@ class DynamicBatcher:
             if job.state == "queued":
                 self._remove(job)
                 job.state = "expired"
-                raise DeadlineExceeded(f"deadline of {deadline_s * 1000:.0f} ms passed while queued") from None
+                msg = f"deadline of {deadline_s * 1000:.0f} ms passed while queued"
+                raise DeadlineExceeded(msg) from None
             return await job.future  # its batch already started: the answer is moments away
         finally:
             if job.state == "queued":  # the handler was cancelled (client gone, forced shutdown)

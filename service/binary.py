@@ -72,7 +72,8 @@ def decode_request(body: bytes, max_correspondences: int) -> tuple[np.ndarray, n
     if n > max_correspondences:
         # Checked before the size so a huge N in a short body still reads as "too many".
         raise OverflowError(n)
-    expected = _HEADER.size + m + 16 * n + (4 * n if flags & HAS_RATIOS else 0) + (n if flags & HAS_MUTUAL else 0)
+    expected = _HEADER.size + m + 16 * n + (4 * n if flags & HAS_RATIOS else 0)
+    expected += n if flags & HAS_MUTUAL else 0
     if len(body) != expected:
         raise BinaryFormatError(f"length: header says {expected} bytes, body has {len(body)}")
     off = _HEADER.size
@@ -110,7 +111,8 @@ def encode_response(doc: dict) -> bytes:
         doc["pose"] = pose
         flags |= HAS_POSE_INLIERS
     meta = json.dumps(_jsonable(doc)).encode()
-    return _HEADER.pack(RESPONSE_MAGIC, len(probs), flags, len(meta)) + meta + probs.tobytes() + inl.tobytes() + tail
+    head = _HEADER.pack(RESPONSE_MAGIC, len(probs), flags, len(meta))
+    return b"".join([head, meta, probs.tobytes(), inl.tobytes(), tail])
 
 
 def decode_response(body: bytes) -> dict:

@@ -30,7 +30,8 @@ class ServiceMetrics:
             "corrmamba_queue_wait_seconds", "time from admission to the start of the request's batch",
             buckets=DURATION_BUCKETS, registry=r)
         self.batch_compute = Histogram(
-            "corrmamba_batch_compute_seconds", "model time of one batch", buckets=DURATION_BUCKETS, registry=r)
+            "corrmamba_batch_compute_seconds", "model time of one batch", buckets=DURATION_BUCKETS,
+            registry=r)
         self.batch_size = Histogram(
             "corrmamba_batch_size_requests", "requests per model batch", buckets=COUNT_BUCKETS, registry=r)
         self.batch_correspondences = Histogram(

@@ -118,6 +118,7 @@ class ModelResponse(BaseModel):
     threshold: float
     batching: dict[str, float | int]
     limits: dict[str, float | int]
+    pose_method: str
 
 
 # --------------------------------------------------------------------------- value validation

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
-from dataclasses import MISSING, dataclass, field, fields, replace
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 ENV_PREFIX = "CORRMAMBA_"
@@ -28,7 +28,8 @@ class Settings:
     dtype: str = _opt("fp32", "model compute dtype: fp32 or bf16")
     threshold: float | None = _opt(None, "inlier logit threshold; empty = the checkpoint's")
     threads: int = _opt(0, "torch intra-op threads; 0 = the CPU limit (cgroup quota / affinity)")
-    max_batch_requests: int = _opt(16, "most requests in one model batch (1 disables batching)", "--max-batch")
+    max_batch_requests: int = _opt(
+        16, "most requests in one model batch (1 disables batching)", "--max-batch")
     max_batch_correspondences: int = _opt(
         4096, "padded budget of one batch: requests x largest N (keeps the working set in cache)"
     )
@@ -108,7 +109,8 @@ def settings_table() -> str:
     """Markdown table of all settings (docs/service.md)."""
     rows = ["| flag | environment variable | default | meaning |", "|---|---|---|---|"]
     for f in fields(Settings):
-        rows.append(f"| `{flag_name(f)}` | `{ENV_PREFIX}{f.name.upper()}` | `{f.default}` | {f.metadata['help']} |")
+        env = ENV_PREFIX + f.name.upper()
+        rows.append(f"| `{flag_name(f)}` | `{env}` | `{f.default}` | {f.metadata['help']} |")
     return "\n".join(rows)
 
 
@@ -132,6 +134,3 @@ def cpu_limit() -> int:
         n = min(n, max(1, math.ceil(quota)))
     return max(1, n)
 
-
-def with_overrides(settings: Settings, **kw) -> Settings:
-    return replace(settings, **kw)

@@ -205,8 +205,9 @@ def test_method_registry_covers_the_contract():
 # --------------------------------------------------------------------------- real image pairs
 
 
-def test_eval_real_pairs_with_cache(tmp_path, capsys):
-    folder = REALPAIRS / "slambook_ch5"
+@pytest.mark.parametrize("folder,min_precision", [("slambook_ch5", 5.0), ("kitti_seq1", 90.0)])
+def test_eval_real_pairs_with_cache(tmp_path, capsys, folder, min_precision):
+    folder = REALPAIRS / folder
     if not (folder / "pairs.txt").exists():
         pytest.skip("shared realpairs data absent")
     argv = ["eval", "--pairs", str(folder / "pairs.txt"), "--images", str(folder), "--max-pairs", "2",
@@ -215,7 +216,35 @@ def test_eval_real_pairs_with_cache(tmp_path, capsys):
     assert doc["pairs"] == 2
     assert len(list((tmp_path / "cache").glob("*.npz"))) == 2
     m = doc["methods"]["ratio_mutual_magsac"]
-    # Indoor pairs with moderate motion: the classical pipeline gets them within 10° (README reference).
+    # The classical pipeline gets these pairs within 10° (README reference numbers).
     assert m["map"][1] == 100.0
-    assert m["precision"] is not None and m["precision"] > 30.0
-    assert _run_json(argv, capsys)["methods"] == doc["methods"]  # the cached rerun is identical
+    # slambook's RGB-D GT poses are ~2° off what the images support, so its GT-pose labels (< 1e-4, ~5 px)
+    # reject many true matches; KITTI's GT is precise.
+    assert m["precision"] > min_precision
+    cached = {f: f.stat().st_mtime_ns for f in (tmp_path / "cache").glob("*.npz")}
+    again = _run_json(argv, capsys)["methods"]["ratio_mutual_magsac"]
+    assert {f: f.stat().st_mtime_ns for f in (tmp_path / "cache").glob("*.npz")} == cached  # read, not redone
+    assert {k: v for k, v in again.items() if k != "median_ms"} == {
+        k: v for k, v in m.items() if k != "median_ms"}
+
+
+def test_eval_h5_corrmamba_methods_plumbing(tmp_path, capsys):
+    """With a logit threshold below every logit the filter keeps everything, and with one above every
+    logit the < 8 fallback hands over all matches: both must then equal the estimator on all matches
+    (same data, same seed), whatever the weights."""
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=2, n=160)
+    methods = "corrmamba,corrmamba_coords_only,ransac,ratio_mutual_corrmamba,ratio_mutual_magsac"
+    for thr in ("-1e9", "1e9"):
+        doc = _run_json(["eval", "--h5", str(path), "--methods", methods, f"--threshold={thr}", "--json",
+                         "--quiet"], capsys)
+        m = doc["methods"]
+        assert set(m) == set(methods.split(","))
+        assert doc["logit_threshold"] == float(thr)
+        assert doc["model"]["params"] > 0 and "trained" in doc["model"]
+        for name in ("corrmamba", "corrmamba_coords_only"):
+            assert m[name]["auc"] == m["ransac"]["auc"] and m[name]["precision"] == m["ransac"]["precision"]
+            assert m[name]["mean_selected"] == 160.0
+        # The filter on top of the prefilter keeps / falls back to the prefiltered set.
+        assert m["ratio_mutual_corrmamba"]["mean_selected"] == m["ratio_mutual_magsac"]["mean_selected"]
+        assert m["corrmamba"]["median_ms"] > 0.0

@@ -41,6 +41,29 @@ spec:
           labelSelector:
             matchLabels:
               app.kubernetes.io/name: corrmamba
+      initContainers:
+        # torch's extension loader writes a lock file next to the prebuilt kernel, which a read-only root
+        # filesystem forbids (the service would fall back to the slow reference scan). Copy the kernel the
+        # image built into a writable emptyDir, keeping timestamps so ninja sees it up to date: no rebuild.
+        - name: kernel-cache
+          image: corrmamba:0.1.0
+          imagePullPolicy: IfNotPresent
+          command: ["cp", "-R", "--preserve=mode,timestamps", "/opt/corrmamba/ext/.", "/kernel-cache/"]
+          resources:
+            requests:
+              cpu: 100m
+              memory: 64Mi
+            limits:
+              cpu: "1"
+              memory: 128Mi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: kernel-cache
+              mountPath: /kernel-cache
       containers:
         - name: corrmamba
           image: corrmamba:0.1.0
@@ -119,7 +142,14 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            # Shadows the image's copy with the writable one the init container filled (same path as the
+            # image's CORRMAMBA_EXT_DIR).
+            - name: kernel-cache
+              mountPath: /opt/corrmamba/ext
       volumes:
         - name: tmp
+          emptyDir:
+            sizeLimit: 256Mi
+        - name: kernel-cache
           emptyDir:
             sizeLimit: 256Mi

@@ -24,7 +24,11 @@ struct V {
   static inline R add(R a, R b) { return _mm256_add_ps(a, b); }
   static inline R sub(R a, R b) { return _mm256_sub_ps(a, b); }
   static inline R mul(R a, R b) { return _mm256_mul_ps(a, b); }
-  static inline R div(R a, R b) { return _mm256_div_ps(a, b); }
+  // 1/x from the 12-bit estimate and one Newton step (~1e-7 relative; vdivps would stall the pipe).
+  static inline R rcp(R x) {
+    const R r = _mm256_rcp_ps(x);
+    return _mm256_mul_ps(r, _mm256_fnmadd_ps(x, r, _mm256_set1_ps(2.f)));
+  }
   static inline R fmadd(R a, R b, R c) { return _mm256_fmadd_ps(a, b, c); }
   static inline R max(R a, R b) { return _mm256_max_ps(a, b); }
   static inline R abs(R a) { return _mm256_andnot_ps(_mm256_set1_ps(-0.f), a); }
@@ -36,6 +40,9 @@ struct V {
     s = _mm_add_ps(s, _mm_movehl_ps(s, s));
     s = _mm_add_ss(s, _mm_movehdup_ps(s));
     return _mm_cvtss_f32(s);
+  }
+  static inline void reduce_rows(const float* src, int64_t rows, float* dst) {
+    for (int64_t k = 0; k < rows; ++k) dst[k] = hsum(_mm256_loadu_ps(src + k * 8));
   }
   // 2^x as in the AVX-512 path; without scalef, x is clamped to the normal range and 2^k is built in the
   // exponent bits (results below 2^-126 flush to about 1e-38, harmless for a decay factor).

@@ -23,7 +23,11 @@ struct V {
   static inline R add(R a, R b) { return _mm512_add_ps(a, b); }
   static inline R sub(R a, R b) { return _mm512_sub_ps(a, b); }
   static inline R mul(R a, R b) { return _mm512_mul_ps(a, b); }
-  static inline R div(R a, R b) { return _mm512_div_ps(a, b); }
+  // 1/x from the 14-bit estimate and one Newton step (~1e-8 relative; vdivps would stall the pipe).
+  static inline R rcp(R x) {
+    const R r = _mm512_rcp14_ps(x);
+    return _mm512_mul_ps(r, _mm512_fnmadd_ps(x, r, _mm512_set1_ps(2.f)));
+  }
   static inline R fmadd(R a, R b, R c) { return _mm512_fmadd_ps(a, b, c); }
   static inline R max(R a, R b) { return _mm512_max_ps(a, b); }
   static inline R abs(R a) { return _mm512_abs_ps(a); }
@@ -31,6 +35,24 @@ struct V {
     return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_GE_OQ), b, a);
   }
   static inline float hsum(R v) { return _mm512_reduce_add_ps(v); }
+  // dst[k] = sum of the 16 lanes of row k of src (rows contiguous). Sixteen rows at a time by a transpose
+  // tree: each level pairs vectors and adds adjacent lanes, so after four levels lane r holds row r's sum
+  // (15 x (2 permutes + 1 add) instead of 16 full horizontal reductions).
+  static inline void reduce_rows(const float* src, int64_t rows, float* dst) {
+    const __m512i ev = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+    const __m512i od = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    int64_t k = 0;
+    for (; k + 16 <= rows; k += 16) {
+      R v[16];
+      for (int i = 0; i < 16; ++i) v[i] = _mm512_loadu_ps(src + (k + i) * 16);
+      for (int w = 16; w > 1; w /= 2)
+        for (int i = 0; i < w / 2; ++i)
+          v[i] = _mm512_add_ps(_mm512_permutex2var_ps(v[2 * i], ev, v[2 * i + 1]),
+                               _mm512_permutex2var_ps(v[2 * i], od, v[2 * i + 1]));
+      _mm512_storeu_ps(dst + k, v[0]);
+    }
+    for (; k < rows; ++k) dst[k] = _mm512_reduce_add_ps(_mm512_loadu_ps(src + k * 16));
+  }
   // 2^x: x = k + f, k = round(x), f in [-1/2, 1/2]; 2^f by its degree-6 Taylor series in f*ln2 (rel. error
   // ~1e-7); scalef applies 2^k and saturates to 0 / inf, so no clamping is needed.
   static inline R exp2(R x) {

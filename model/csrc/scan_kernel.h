@@ -22,7 +22,7 @@ struct ScanKernel {
   // Also returns sigmoid(x) = d softplus / dx.
   static inline R softplus(R x, R& sig) {
     const R e = V::exp2(V::mul(V::abs(x), V::set1(-kLog2e)));
-    const R s = V::div(e, V::add(V::set1(2.f), e));
+    const R s = V::mul(e, V::rcp(V::add(V::set1(2.f), e)));
     const R s2 = V::mul(s, s);
     R p = V::set1(1.f / 13.f);
     p = V::fmadd(p, s2, V::set1(1.f / 11.f));
@@ -31,14 +31,14 @@ struct ScanKernel {
     p = V::fmadd(p, s2, V::set1(1.f / 5.f));
     p = V::fmadd(p, s2, V::set1(1.f / 3.f));
     p = V::fmadd(p, s2, V::set1(1.f));
-    const R inv = V::div(V::set1(1.f), V::add(V::set1(1.f), e));
+    const R inv = V::rcp(V::add(V::set1(1.f), e));
     sig = V::select_ge0(x, inv, V::mul(e, inv));
     return V::add(V::max(x, V::zero()), V::mul(V::add(s, s), p));
   }
 
   static inline R sigmoid(R x) {
     const R e = V::exp2(V::mul(V::abs(x), V::set1(-kLog2e)));
-    const R inv = V::div(V::set1(1.f), V::add(V::set1(1.f), e));
+    const R inv = V::rcp(V::add(V::set1(1.f), e));
     return V::select_ge0(x, inv, V::mul(e, inv));
   }
 
@@ -51,12 +51,28 @@ struct ScanKernel {
     if (blk1 > p.nblocks) blk1 = p.nblocks;
   }
 
+  // Per-step quantities that do not depend on the state, for steps [t0, t0+len) of one block, computed in
+  // a separate pass: their long latency (exp, reciprocal, series) would otherwise sit at the head of every
+  // step's dependency chain and stall the state update.
+  static inline void prep_delta(const corrmamba::ScanParams& p, const float* db, const float* ub, int64_t t0,
+                                int64_t len, int64_t d0, M m, R biasv, float* dts, float* dus, float* sgs) {
+    for (int64_t i = 0; i < len; ++i) {
+      const int64_t off = (t0 + i) * p.d + d0;
+      R dt = V::add(V::loadm(db + off, m), biasv);
+      R sig = V::set1(1.f);
+      if (p.softplus) dt = softplus(dt, sig);
+      V::store(dts + i * W, dt);
+      V::store(dus + i * W, V::mul(dt, V::loadm(ub + off, m)));
+      if (sgs) V::store(sgs + i * W, sig);
+    }
+  }
+
   // NT > 0: d_state known at compile time (states stay in registers); NT == 0: runtime p.n <= kMaxState.
   template <int NT>
   static void forward(const corrmamba::ScanParams& p, int64_t item, float* ws) {
     constexpr int64_t NA = NT > 0 ? NT : corrmamba::kMaxState;
     const int64_t N = NT > 0 ? NT : p.n;
-    const int64_t d = p.d, l = p.l;
+    const int64_t d = p.d, l = p.l, K = p.K;
     int64_t bi, blk0, blk1;
     item_range(p, item, bi, blk0, blk1);
     const int64_t Lb = corrmamba::scan_len(p, bi);
@@ -66,12 +82,15 @@ struct ScanKernel {
     const float* Bb = p.B + bi * l * N;
     const float* Cb = p.C + bi * l * N;
     float* ob = p.out + bi * l * d;
-    float* hbuf = ws;  // (blocks of this item, N, W) running state between time tiles
+    float* dts = ws;         // (K, W) delta after bias/softplus
+    float* dus = dts + K * W;  // (K, W) delta * u
+    float* gts = dus + K * W;  // (K, W) silu(z)
+    float* hbuf = gts + K * W;  // (blocks of this item, N, W) running state between time tiles
     for (int64_t i = 0; i < (blk1 - blk0) * N * W; ++i) hbuf[i] = 0.f;
 
-    for (int64_t c = 0; c * p.K < Lb; ++c) {
-      const int64_t t0 = c * p.K;
-      const int64_t t1 = t0 + p.K < Lb ? t0 + p.K : Lb;
+    for (int64_t c = 0; c * K < Lb; ++c) {
+      const int64_t t0 = c * K;
+      const int64_t len = (t0 + K < Lb ? t0 + K : Lb) - t0;
       for (int64_t blk = blk0; blk < blk1; ++blk) {
         const int64_t d0 = blk * W;
         const M m = V::mask(d - d0 < W ? d - d0 : W);
@@ -87,27 +106,32 @@ struct ScanKernel {
         }
         const R Dv = p.D ? V::loadm(p.D + d0, m) : V::zero();
         const R biasv = p.bias ? V::loadm(p.bias + d0, m) : V::zero();
-        for (int64_t t = t0; t < t1; ++t) {
-          const int64_t off = t * d + d0;
-          R dt = V::add(V::loadm(db + off, m), biasv);
-          if (p.softplus) {
-            R sig;
-            dt = softplus(dt, sig);
+        prep_delta(p, db, ub, t0, len, d0, m, biasv, dts, dus, nullptr);
+        if (zb) {
+          for (int64_t i = 0; i < len; ++i) {
+            const R zv = V::loadm(zb + (t0 + i) * d + d0, m);
+            V::store(gts + i * W, V::mul(zv, sigmoid(zv)));
           }
-          const R uv = V::loadm(ub + off, m);
-          const R du = V::mul(dt, uv);
+        }
+        for (int64_t i = 0; i < len; ++i) {
+          const int64_t t = t0 + i, off = t * d + d0;
+          const R dt = V::load(dts + i * W);
+          const R du = V::load(dus + i * W);
           const float* Bt = Bb + t * N;
           const float* Ct = Cb + t * N;
-          R y = V::mul(Dv, uv);
+          // Two partial sums halve the dependent FMA chain of y.
+          R y = V::mul(Dv, V::loadm(ub + off, m)), y1 = V::zero();
+#pragma GCC unroll 16
           for (int64_t n = 0; n < N; ++n) {
             const R a = V::exp2(V::mul(dt, a2[n]));
             h[n] = V::fmadd(a, h[n], V::mul(du, V::set1(Bt[n])));
-            y = V::fmadd(h[n], V::set1(Ct[n]), y);
+            if (n & 1)
+              y1 = V::fmadd(h[n], V::set1(Ct[n]), y1);
+            else
+              y = V::fmadd(h[n], V::set1(Ct[n]), y);
           }
-          if (zb) {
-            const R zv = V::loadm(zb + off, m);
-            y = V::mul(y, V::mul(zv, sigmoid(zv)));
-          }
+          y = V::add(y, y1);
+          if (zb) y = V::mul(y, V::load(gts + i * W));
           V::storem(ob + off, y, m);
         }
         for (int64_t n = 0; n < N; ++n) V::store(hb + n * W, h[n]);
@@ -145,10 +169,12 @@ struct ScanKernel {
     float* ab = hs + (K + 1) * N * W;      // (K, N, W)
     float* dBv = ab + K * N * W;           // (K, N, W)
     float* dCv = dBv + K * N * W;          // (K, N, W)
-    float* dts = dCv + K * N * W;          // (K, W)
-    float* sgs = dts + K * W;              // (K, W)
-    float* ys = sgs + K * W;               // (K, W)
-    float* carry = ys + K * W;             // (nblk, N, W): abar_{t+1} * lambda_{t+1}
+    float* dts = dCv + K * N * W;          // (K, W) delta after bias/softplus
+    float* dus = dts + K * W;              // (K, W) delta * u
+    float* sgs = dus + K * W;              // (K, W) softplus'
+    float* ys = sgs + K * W;               // (K, W) pre-gate y
+    float* gs = ys + K * W;                // (K, W) dL/dy (after the gate)
+    float* carry = gs + K * W;             // (nblk, N, W): abar_{t+1} * lambda_{t+1}
     float* dAacc = carry + nblk * N * W;   // (nblk, N, W)
     float* dDacc = dAacc + nblk * N * W;   // (nblk, W)
     float* dbacc = dDacc + nblk * W;       // (nblk, W)
@@ -158,13 +184,15 @@ struct ScanKernel {
     for (int64_t c = nch - 1; c >= 0; --c) {
       const int64_t t0 = c * K;
       const int64_t len = (t0 + K < Lb ? t0 + K : Lb) - t0;
-      for (int64_t i = 0; i < 2 * K * N * W; ++i) dBv[i] = 0.f;  // dBv and dCv are adjacent
+      for (int64_t i = 0; i < len * N * W; ++i) dBv[i] = 0.f;
+      for (int64_t i = 0; i < len * N * W; ++i) dCv[i] = 0.f;
       for (int64_t blk = blk0; blk < blk1; ++blk) {
         const int64_t d0 = blk * W;
         const int64_t j = blk - blk0;
         const M m = V::mask(d - d0 < W ? d - d0 : W);
         const R Dv = p.D ? V::loadm(p.D + d0, m) : V::zero();
         const R biasv = p.bias ? V::loadm(p.bias + d0, m) : V::zero();
+        prep_delta(p, db, ub, t0, len, d0, m, biasv, dts, dus, sgs);
         {  // Recompute the chunk forward from its checkpoint.
           R h[NA], a2[NA];
           const float* ckb = p.ck + (bi * p.nchunks + c) * N * d + d0;
@@ -174,28 +202,44 @@ struct ScanKernel {
             V::store(hs + n * W, h[n]);
           }
           for (int64_t i = 0; i < len; ++i) {
-            const int64_t t = t0 + i, off = t * d + d0;
-            R dt = V::add(V::loadm(db + off, m), biasv);
-            R sig = V::set1(1.f);
-            if (p.softplus) dt = softplus(dt, sig);
-            V::store(dts + i * W, dt);
-            V::store(sgs + i * W, sig);
-            const R uv = V::loadm(ub + off, m);
-            const R du = V::mul(dt, uv);
+            const int64_t t = t0 + i;
+            const R dt = V::load(dts + i * W);
+            const R du = V::load(dus + i * W);
             const float* Bt = Bb + t * N;
             const float* Ct = Cb + t * N;
             float* abi = ab + i * N * W;
             float* hsi = hs + (i + 1) * N * W;
-            R y = V::mul(Dv, uv);
+            R y = V::zero(), y1 = V::zero();
+#pragma GCC unroll 16
             for (int64_t n = 0; n < N; ++n) {
               const R a = V::exp2(V::mul(dt, a2[n]));
               V::store(abi + n * W, a);
               h[n] = V::fmadd(a, h[n], V::mul(du, V::set1(Bt[n])));
               V::store(hsi + n * W, h[n]);
-              if (zb) y = V::fmadd(h[n], V::set1(Ct[n]), y);
+              if (zb) {
+                if (n & 1)
+                  y1 = V::fmadd(h[n], V::set1(Ct[n]), y1);
+                else
+                  y = V::fmadd(h[n], V::set1(Ct[n]), y);
+              }
             }
-            if (zb) V::store(ys + i * W, y);
+            if (zb) V::store(ys + i * W, V::add(y, y1));
           }
+        }
+        // Gate: g = dout * silu(z); dz = dout * y * silu'(z), y = C.h + D*u before the gate.
+        for (int64_t i = 0; i < len; ++i) {
+          const int64_t off = (t0 + i) * d + d0;
+          R g = V::loadm(gb + off, m);
+          if (zb) {
+            const R zv = V::loadm(zb + off, m);
+            const R sz = sigmoid(zv);
+            const R y = V::fmadd(Dv, V::loadm(ub + off, m), V::load(ys + i * W));
+            // silu'(z) = s(z) * (1 + z*(1 - s(z)))
+            const R dsilu = V::mul(sz, V::fmadd(zv, V::sub(V::set1(1.f), sz), V::set1(1.f)));
+            V::storem(dzb + off, V::mul(V::mul(g, y), dsilu), m);
+            g = V::mul(g, V::mul(zv, sz));
+          }
+          V::store(gs + i * W, g);
         }
         // Reverse adjoint sweep: lambda_t = g_t*C_t + abar_{t+1}*lambda_{t+1}.
         R car[NA], dA[NA];
@@ -209,18 +253,9 @@ struct ScanKernel {
           const int64_t t = t0 + i, off = t * d + d0;
           const R uv = V::loadm(ub + off, m);
           const R dt = V::load(dts + i * W);
-          R g = V::loadm(gb + off, m);
-          if (zb) {
-            const R zv = V::loadm(zb + off, m);
-            const R sz = sigmoid(zv);
-            const R y = V::load(ys + i * W);
-            // d silu(z)/dz = s(z) * (1 + z*(1 - s(z)))
-            const R dsilu = V::mul(sz, V::fmadd(zv, V::sub(V::set1(1.f), sz), V::set1(1.f)));
-            V::storem(dzb + off, V::mul(V::mul(g, y), dsilu), m);
-            g = V::mul(g, V::mul(zv, sz));
-          }
+          const R du = V::load(dus + i * W);
+          const R g = V::load(gs + i * W);
           dD = V::fmadd(g, uv, dD);
-          const R du = V::mul(dt, uv);
           const float* Bt = Bb + t * N;
           const float* Ct = Cb + t * N;
           const float* abi = ab + i * N * W;
@@ -229,6 +264,7 @@ struct ScanKernel {
           float* dBi = dBv + i * N * W;
           float* dCi = dCv + i * N * W;
           R sB = V::zero(), sA = V::zero();
+#pragma GCC unroll 16
           for (int64_t n = 0; n < N; ++n) {
             const R lam = V::fmadd(g, V::set1(Ct[n]), car[n]);
             const R a = V::load(abi + n * W);
@@ -252,12 +288,9 @@ struct ScanKernel {
         V::store(dDacc + j * W, dD);
         V::store(dbacc + j * W, dbias);
       }
-      for (int64_t i = 0; i < len; ++i) {
-        for (int64_t n = 0; n < N; ++n) {
-          dBp[(t0 + i) * N + n] = V::hsum(V::load(dBv + (i * N + n) * W));
-          dCp[(t0 + i) * N + n] = V::hsum(V::load(dCv + (i * N + n) * W));
-        }
-      }
+      // dBv/dCv rows are (t, n)-ordered, exactly the layout of dB/dC: reduce each W-lane row to a scalar.
+      V::reduce_rows(dBv, len * N, dBp + t0 * N);
+      V::reduce_rows(dCv, len * N, dCp + t0 * N);
     }
     for (int64_t blk = blk0; blk < blk1; ++blk) {
       const int64_t d0 = blk * W, j = blk - blk0;

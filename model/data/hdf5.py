@@ -96,7 +96,8 @@ def generate_file(
     ns: list[int] = []
     extras: dict[str, list[float]] = {}
     ctx = mp.get_context("spawn")
-    with h5py.File(tmp, "w", track_order=True) as f, ctx.Pool(max(1, workers), initializer=_init_worker) as pool:
+    pool = ctx.Pool(max(1, workers), initializer=_init_worker)
+    with h5py.File(tmp, "w", track_order=True) as f, pool:
         bar = tqdm(total=pairs, desc=desc, unit="pair", file=sys.stderr, dynamic_ncols=True)
         it: Iterator[list[PairRecord]] = pool.imap(_Call(job, seed), range(jobs), chunksize=1)
         for recs in it:

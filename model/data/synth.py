@@ -14,24 +14,28 @@ import argparse
 
 import numpy as np
 
-from model.data.cameras import Camera, relative_pose, sample_intrinsics, sample_motion
+from model.data.cameras import Camera, sample_intrinsics, sample_motion
 from model.data.hdf5 import PairRecord, add_common_arguments, generate_file, pair_rng, print_summary
 from model.geometry import normalize_correspondences, symmetric_epipolar_distance_np
 
 OUTLIER_KINDS = ("uniform", "real", "structured", "near")
 OUTLIER_WEIGHTS = np.array([0.35, 0.42, 0.20, 0.03])
 
-# Side-channel model: ratio ~ Beta(mean m, concentration k) per kind of match, with the mean shifted per
-# pair (scene difficulty); P(mutual | ratio) = sigmoid(s·(c − ratio)). Parameters fitted by moments to the
-# rendered SIFT + NN sets (`data render`, split train) with true3d / not-true3d as the two kinds.
+# Side-channel model: ratio ~ Beta(mean m, concentration k) per kind of match (descriptor-correct or not),
+# the mean shifted per pair (scene difficulty); P(mutual | ratio) = sigmoid(s·(c − ratio)) per kind.
+# Fitted by moments to 46 rendered train pairs (`data render --seed 1`, true3d vs not): ratio mean/var
+# 0.599/0.052 and 0.935/0.0054, mutual 0.92 and 0.24 overall; the real KITTI/slambook SIFT sets give
+# ratio quartiles 0.38/0.61/0.86 (epipolar inliers), 0.92/0.96/0.98 (outliers), mutual 0.82 / 0.24.
 SIDE_MODEL = {
-    "true_mean": 0.62,
-    "true_conc": 6.0,
-    "false_mean": 0.90,
-    "false_conc": 18.0,
-    "pair_shift_sd": 0.06,
-    "mutual_c": 0.86,
-    "mutual_s": 14.0,
+    "true_mean": 0.60,
+    "true_conc": 3.6,
+    "false_mean": 0.935,
+    "false_conc": 10.3,
+    "pair_shift_sd": 0.05,
+    "true_mutual_c": 0.97,
+    "true_mutual_s": 15.0,
+    "false_mutual_c": 0.78,
+    "false_mutual_s": 8.5,
 }
 
 
@@ -42,7 +46,9 @@ def sample_side(rng: np.random.Generator, true_match: np.ndarray, model: dict = 
     mean = np.clip(mean, 0.05, 0.985)
     conc = np.where(true_match, model["true_conc"], model["false_conc"])
     ratio = rng.beta(mean * conc, (1.0 - mean) * conc).clip(1e-3, 1.0)
-    p_mut = 1.0 / (1.0 + np.exp(-model["mutual_s"] * (model["mutual_c"] - ratio)))
+    c = np.where(true_match, model["true_mutual_c"], model["false_mutual_c"])
+    s = np.where(true_match, model["true_mutual_s"], model["false_mutual_s"])
+    p_mut = 1.0 / (1.0 + np.exp(-s * (c - ratio)))
     return ratio.astype(np.float32), rng.random(len(ratio)) < p_mut
 
 
@@ -107,12 +113,13 @@ def _try_pair(rng: np.random.Generator, n_range, outlier_range) -> PairRecord | 
     K2, w2, h2 = (K1, w1, h1) if rng.random() < 0.6 else sample_intrinsics(rng)
     indoor = rng.random() < 0.5
     base = rng.uniform(1.5, 6.0) if indoor else float(np.exp(rng.uniform(np.log(8.0), np.log(80.0))))
-    R, t, motion = sample_motion(rng, base)
-    cam1 = Camera(K1, w1, h1, np.eye(3), np.zeros(3))
+    R, t, _ = sample_motion(rng, base)
     cam2 = Camera(K2, w2, h2, R, t)
     n = sample_n(rng, *n_range)
-    n_in = int(round(n * (1.0 - sample_outlier_ratio(rng, *outlier_range))))
-    n_out = n - n_in
+    lo, hi = outlier_range
+    n_out = round(n * sample_outlier_ratio(rng, lo, hi))
+    n_out = int(np.clip(n_out, np.ceil(n * lo - 1e-9), np.floor(n * hi + 1e-9)))  # ratio stays in range
+    n_in = n - n_out
 
     # Candidate keypoints of view 1 with 3D points; visible = projects into view 2 in front of it.
     p1, cid = clustered_points(rng, 3 * n + 200, w1, h1)
@@ -123,7 +130,9 @@ def _try_pair(rng: np.random.Generator, n_range, outlier_range) -> PairRecord | 
     vis_idx = np.flatnonzero(vis)
     if len(vis_idx) < max(n_in, 8) or len(p1) < n:
         return None
-    sigma = rng.uniform(0.5, 2.0)
+    # Detector localisation noise: log-uniform 0.5–2 px (median 1 px). With a short focal length 2 px is
+    # already near the 1e-4 label threshold, so some designed inliers are labelled outliers (as in real data).
+    sigma = float(np.exp(rng.uniform(np.log(0.5), np.log(2.0))))
     inl = rng.choice(vis_idx, size=n_in, replace=False)
     rest = np.setdiff1d(np.arange(len(p1)), inl)
     # Outliers start at keypoints of view 1, preferably those without a counterpart in view 2.

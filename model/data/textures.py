@@ -19,7 +19,7 @@ TEST_TEXTURES = ("coffee", "rocket", "gravel", "stereo_motorcycle")
 SPLITS = {"train": TRAIN_TEXTURES, "val": TRAIN_TEXTURES, "test": TEST_TEXTURES}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_texture(name: str) -> np.ndarray:
     """Grayscale uint8 photograph by skimage.data name."""
     import skimage.data

@@ -1,0 +1,46 @@
+"""`corrmamba serve`: the HTTP service under uvicorn (design §3/§4).
+
+SIGTERM: uvicorn stops accepting connections and waits (up to ``--drain-timeout-s``) for open requests;
+then the app's shutdown drains the batcher, so every admitted request is answered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from service.settings import add_setting_flags, settings_from_args
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_setting_flags(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.app import create_app
+
+    settings = settings_from_args(args)
+    logging.basicConfig(stream=sys.stderr, level=settings.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    server: uvicorn.Server | None = None
+
+    def fatal() -> None:  # model load failed: exit instead of serving a service that can never be ready
+        if server is not None:
+            server.should_exit = True
+
+    app = create_app(settings, on_fatal=fatal)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, log_level=settings.log_level, lifespan="on",
+        timeout_graceful_shutdown=max(1, int(round(settings.drain_timeout_s))), access_log=False,
+        backlog=4096,
+    )
+    server = uvicorn.Server(config)
+    server.run()
+    error = app.state.service["error"]
+    if error:
+        print(f"corrmamba serve: model load failed: {error}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,126 @@
+"""`corrmamba match` and the drawing helpers, on a synthetic pair (a photo and a homography-warped copy)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+from skimage import data
+
+from model.cli import main as cli_main
+from model.match import parse_intrinsics
+from model.viz import GREEN, RED, draw_matches, draw_order, rank_colors
+
+POSE_KEYS = {"probabilities", "inliers", "num_inliers", "essential_matrix", "model_version", "pose"}
+
+
+@pytest.fixture(scope="module")
+def image_pair(tmp_path_factory):
+    """Astronaut photo (bundled with scikit-image) and a perspective-warped copy of it."""
+    d = tmp_path_factory.mktemp("pair")
+    img1 = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+    img1 = cv2.resize(img1, (384, 384), interpolation=cv2.INTER_AREA)
+    H = np.array([[0.95, 0.05, 12.0], [-0.04, 0.97, 8.0], [1e-4, -5e-5, 1.0]])
+    img2 = cv2.warpPerspective(img1, H, (384, 384), borderMode=cv2.BORDER_REFLECT)
+    cv2.imwrite(str(d / "a.png"), img1)
+    cv2.imwrite(str(d / "b.png"), img2)
+    return d / "a.png", d / "b.png", H
+
+
+def _has_color(img: np.ndarray, bgr: tuple[int, int, int], tol: int = 40) -> bool:
+    return bool(np.any(np.all(np.abs(img.astype(int) - np.array(bgr)) < tol, axis=-1)))
+
+
+def test_match_writes_pictures_and_pose_json(image_pair, tmp_path, capsys):
+    a, b, _ = image_pair
+    out, order = tmp_path / "viz.png", tmp_path / "order.png"
+    rc = cli_main(["match", str(a), str(b), "--out", str(out), "--order-out", str(order), "--json",
+                   "--max-keypoints", "500"])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert POSE_KEYS <= set(doc)
+    n = doc["num_matches"]
+    assert n > 50
+    assert len(doc["probabilities"]) == n == len(doc["inliers"]) == len(doc["correspondences"])
+    assert doc["num_inliers"] == sum(doc["inliers"])
+    assert np.array(doc["essential_matrix"]).shape == (3, 3)
+    assert all(0.0 <= p <= 1.0 for p in doc["probabilities"])
+    if doc["pose"] is None:
+        assert isinstance(doc["pose_error"], str) and doc["pose_error"]
+    else:
+        assert set(doc["pose"]) == {"R", "t", "inliers", "num_inliers"}
+        R = np.array(doc["pose"]["R"])
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+        assert len(doc["pose"]["inliers"]) == n
+        # The estimator only sees what the filter kept.
+        assert all(f for f, p in zip(doc["inliers"], doc["pose"]["inliers"], strict=True) if p)
+    # Pseudo-intrinsics from the image size: f = max(w, h) - 1, centre of the image.
+    np.testing.assert_allclose(doc["K1"], [[383, 0, 191.5], [0, 383, 191.5], [0, 0, 1]])
+    viz = cv2.imread(str(out))
+    assert viz.shape == (384, 384 + 10 + 384, 3)
+    if doc["num_inliers"]:
+        assert _has_color(viz, GREEN)
+    if doc["num_inliers"] < n:
+        assert _has_color(viz, (60, 60, 230), tol=60)  # translucent red lines
+    assert cv2.imread(str(order)).shape == viz.shape
+
+
+def test_match_with_intrinsics_and_poselib(image_pair, tmp_path, capsys):
+    a, b, _ = image_pair
+    rc = cli_main(["match", str(a), str(b), "--K1", "400,400,192,192", "--method", "poselib",
+                   "--threshold=-1e9", "--max-keypoints", "300", "--coords-only", "--json"])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    # A threshold below every logit keeps every match, so the estimator runs on all of them.
+    assert doc["num_inliers"] == doc["num_matches"]
+    assert doc["pose"] is not None and doc["pose"]["num_inliers"] >= 5
+    np.testing.assert_allclose(doc["K2"], doc["K1"])
+    assert doc["K1"][0][0] == 400.0
+
+
+def test_match_bad_input_fails_with_reason(image_pair, tmp_path, capsys):
+    a, _, _ = image_pair
+    assert cli_main(["match", str(a), str(tmp_path / "missing.png"), "--json"]) != 0
+    assert "cannot read image" in capsys.readouterr().err
+    assert cli_main(["match", str(a), str(a), "--K1", "1,2,3"]) != 0
+    assert "fx,fy,cx,cy" in capsys.readouterr().err
+
+
+def test_parse_intrinsics():
+    K = parse_intrinsics("500,510,320,240")
+    np.testing.assert_allclose(K, [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
+    assert parse_intrinsics("1 0 2 0 1 3 0 0 1")[1, 2] == 3.0
+    with pytest.raises(ValueError, match="singular"):
+        parse_intrinsics("0,0,1,1")
+
+
+def test_draw_matches_colours_inliers_and_outliers():
+    img = np.full((60, 80), 128, np.uint8)
+    pix = np.array([[10, 10, 70, 50], [10, 50, 70, 55]], dtype=float)
+    canvas = draw_matches(img, img, pix, np.array([True, False]))
+    assert canvas.shape == (60, 170, 3)
+    # Midpoint of the inlier line (image 2 starts at x = 90): green; of the outlier line: reddish.
+    mid_in = canvas[30, (10 + 160) // 2].astype(int)
+    assert mid_in[1] > 150 and mid_in[2] < 100
+    only_out = draw_matches(img, img, pix[1:], np.array([False]))
+    assert _has_color(only_out, RED, tol=80) and not _has_color(only_out, GREEN, tol=40)
+    with pytest.raises(ValueError):
+        draw_matches(img, img, pix, np.array([True]))
+    wide = np.zeros((20, 100), np.uint8)  # wider than twice its height: stacked top/bottom
+    assert draw_matches(wide, wide, pix, np.array([True, False])).shape == (50, 100, 3)
+    assert draw_matches(wide, wide, pix, np.array([True, False]), vertical=False).shape == (20, 210, 3)
+
+
+def test_draw_order_and_rank_colors():
+    img = np.zeros((40, 40, 3), np.uint8)
+    pix = np.array([[5, 5, 5, 5], [20, 20, 20, 20], [35, 35, 35, 35]], dtype=float)
+    canvas = draw_order(img, img, pix, np.array([2, 0, 1]), n_path=3)
+    c = rank_colors(3)
+    # The point visited first (input 2) carries the first rank's colour.
+    assert np.abs(canvas[35, 35].astype(int) - c[0].astype(int)).max() < 30
+    # Off the path's anti-aliased lines, inside the circle of input 0 (rank 1).
+    assert np.abs(canvas[5, 3].astype(int) - c[1].astype(int)).max() < 30
+    with pytest.raises(ValueError, match="permutation"):
+        draw_order(img, img, pix, np.array([0, 0, 1]))

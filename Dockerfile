@@ -9,8 +9,8 @@
 ARG PYTHON_IMAGE=python:3.11-slim
 FROM ${PYTHON_IMAGE}
 
-# Where the torch wheel comes from. Default: the PyTorch CPU index. Override for a mirror or a wheelhouse
-# (e.g. --build-arg TORCH_INDEX_URL=file:///wheels with the folder added via a build context).
+# Where the torch wheel comes from: a PEP 503 index serving the CPU build. Default: the PyTorch CPU index;
+# override for a mirror when that is unreachable.
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ARG TORCH_VERSION=2.13.0
 # Must match the runtime user of deploy/k8s/deployment.yaml (runAsUser), which can only check numeric ids.
@@ -21,12 +21,12 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     CORRMAMBA_EXT_DIR=/opt/corrmamba/ext \
-    TORCH_EXTENSIONS_DIR=/opt/corrmamba/ext \
     CORRMAMBA_HOST=0.0.0.0 \
     CORRMAMBA_PORT=8000
 
 # g++ stays in the image: torch's JIT extension loader re-checks (and would rebuild) the cached kernel if its
-# sources or flags ever differ from the build below; without a compiler that would crash instead.
+# sources or flags ever differed from the build below; without a compiler the service would fall
+# back (with a warning) to the slow reference scan.
 # hadolint ignore=DL3008
 RUN apt-get update \
     && apt-get install -y --no-install-recommends g++ \

@@ -205,32 +205,55 @@ def _pr(kept: np.ndarray, labels: np.ndarray | None) -> tuple[float | None, floa
     return tp / max(int(kept.sum()), 1), tp / max(int(labels.sum()), 1)
 
 
-class _Selector:
-    """Computes each selection of one pair once (methods share them) with its wall time."""
+def parse_method(name: str) -> tuple[str, float | None]:
+    """``corrmamba`` → ("corrmamba", None); ``corrmamba@0.5`` → ("corrmamba", 0.5): a filter method at its
+    own logit threshold, so one run (one forward per pair) can sweep thresholds."""
+    base, _, thr = name.partition("@")
+    if base not in METHODS:
+        raise ValueError(f"unknown methods [{name!r}]; choose from {','.join(METHODS)} (filter methods "
+                         "also as NAME@THRESHOLD)")
+    if not thr:
+        return base, None
+    if METHODS[base][0] not in _NEEDS_MODEL:
+        raise ValueError(f"method {name!r}: only the filter methods take a @threshold")
+    try:
+        return base, float(thr)
+    except ValueError:
+        raise ValueError(f"method {name!r}: threshold {thr!r} is not a number") from None
 
-    def __init__(self, pair: EvalPair, filt: Callable | None):
+
+class _Selector:
+    """Computes each selection of one pair once (methods share them) with its wall time; the network runs
+    once per input set, its logits are reused for every threshold."""
+
+    def __init__(self, pair: EvalPair, filt: Callable | None, threshold: float):
         self.pair = pair
         self.filt = filt
-        self.cache: dict[str, tuple[np.ndarray, float]] = {}
+        self.threshold = threshold
+        self.cache: dict[tuple[str, float], tuple[np.ndarray, float]] = {}
+        self.logits: dict[str, tuple[np.ndarray, float]] = {}
 
-    def __call__(self, kind: str) -> tuple[np.ndarray, float]:
-        if kind not in self.cache:
-            self.cache[kind] = self._select(kind)
-        return self.cache[kind]
+    def __call__(self, kind: str, threshold: float | None = None) -> tuple[np.ndarray, float]:
+        key = (kind, self.threshold if threshold is None else threshold)
+        if key not in self.cache:
+            self.cache[key] = self._select(*key)
+        return self.cache[key]
 
-    def _filter(self, idx: np.ndarray, side: bool) -> tuple[np.ndarray, float]:
+    def _filter(self, kind: str, idx: np.ndarray, side: bool, thr: float) -> tuple[np.ndarray, float]:
         p = self.pair
         if len(idx) < MIN_KEPT:  # nothing to filter; the network is not run on near-empty sets
             return idx, 0.0
-        r = p.ratios[idx] if side and p.ratios is not None else None
-        m = p.mutual[idx] if side and p.mutual is not None else None
-        t0 = time.perf_counter()
-        keep = self.filt(p.x[idx], r, m)
-        ms = 1e3 * (time.perf_counter() - t0)
-        sel = idx[keep]
+        if kind not in self.logits:
+            r = p.ratios[idx] if side and p.ratios is not None else None
+            m = p.mutual[idx] if side and p.mutual is not None else None
+            t0 = time.perf_counter()
+            logits = np.asarray(self.filt(p.x[idx], r, m))
+            self.logits[kind] = logits, 1e3 * (time.perf_counter() - t0)
+        logits, ms = self.logits[kind]
+        sel = idx[logits > thr]
         return (sel if len(sel) >= MIN_KEPT else idx), ms
 
-    def _select(self, kind: str) -> tuple[np.ndarray, float]:
+    def _select(self, kind: str, thr: float) -> tuple[np.ndarray, float]:
         p = self.pair
         every = np.arange(len(p.x))
         if kind == "all":
@@ -241,12 +264,12 @@ class _Selector:
             ms = 1e3 * (time.perf_counter() - t0)
             return (sel if len(sel) >= MIN_KEPT else every), ms
         if kind == "filter":
-            return self._filter(every, side=True)
+            return self._filter(kind, every, True, thr)
         if kind == "filter_coords":
-            return self._filter(every, side=False)
+            return self._filter(kind, every, False, thr)
         if kind == "ratio_mutual_filter":
             parent, ms0 = self("ratio_mutual")
-            sel, ms = self._filter(parent, side=True)
+            sel, ms = self._filter(kind, parent, True, thr)
             return sel, ms0 + ms
         raise ValueError(f"unknown selection {kind!r}")
 
@@ -255,18 +278,22 @@ def evaluate_pairs(
     pairs: Sequence[EvalPair],
     methods: Sequence[str],
     filt: Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray] | None = None,
+    threshold: float = 0.0,
     progress: bool = True,
 ) -> tuple[dict[str, dict], dict[str, list[float]]]:
-    """Runs every method on every pair. ``filt(x, ratios, mutual) -> keep (N,) bool`` is the learned filter
-    (needed by the corrmamba methods). Returns (summary per method, pose errors per method)."""
+    """Runs every method (names as ``parse_method`` reads them) on every pair. ``filt(x, ratios, mutual)
+    -> logits (N,)`` is the learned filter, needed by the corrmamba methods, which keep logit >
+    ``threshold`` (or the method's own @threshold). Returns (summary per method, pose errors per method)."""
     from tqdm import tqdm
 
+    parsed = {name: parse_method(name) for name in methods}
     results: dict[str, list[_PairResult]] = {m: [] for m in methods}
     for pair in tqdm(pairs, desc="evaluating", file=sys.stderr, disable=not progress):
-        select = _Selector(pair, filt)
+        select = _Selector(pair, filt, threshold)
         for name in methods:
-            kind, estimator = METHODS[name]
-            idx, sel_ms = select(kind)
+            base, thr = parsed[name]
+            kind, estimator = METHODS[base]
+            idx, sel_ms = select(kind, thr)
             t0 = time.perf_counter()
             est = geometry.estimate_relative_pose(pair.x[idx], pair.threshold, estimator)
             ms = sel_ms + 1e3 * (time.perf_counter() - t0)
@@ -281,7 +308,7 @@ def evaluate_pairs(
             p, r = _pr(final, pair.labels)
             sp, sr = _pr(selected, pair.labels)
             results[name].append(_PairResult(err, ms, p, r, sp, sr, len(idx)))
-    summary = {m: summarize(results[m], kind=METHODS[m][0]) for m in methods}
+    summary = {m: summarize(results[m], kind=METHODS[parsed[m][0]][0]) for m in methods}
     errors = {m: [r.error for r in results[m]] for m in methods}
     return summary, errors
 
@@ -310,8 +337,9 @@ def summarize(rows: Sequence[_PairResult], kind: str = "all") -> dict:
 
 
 def format_table(summary: dict[str, dict], pairs: int) -> str:
+    w = max([24, *(len(n) + 2 for n in summary)])
     head = (
-        f"{'method':<24}{'AUC@5':>8}{'@10':>8}{'@20':>8}{'mAP@5':>8}{'@10':>8}{'@20':>8}"
+        f"{'method':<{w}}{'AUC@5':>8}{'@10':>8}{'@20':>8}{'mAP@5':>8}{'@10':>8}{'@20':>8}"
         f"{'prec':>8}{'rec':>8}{'ms':>9}"
     )
     lines = [f"pose accuracy on {pairs} pairs (percent; ms = median per pair)", head, "-" * len(head)]
@@ -321,7 +349,7 @@ def format_table(summary: dict[str, dict], pairs: int) -> str:
 
     for name, s in summary.items():
         lines.append(
-            f"{name:<24}" + "".join(f(v) for v in s["auc"]) + "".join(f(v) for v in s["map"])
+            f"{name:<{w}}" + "".join(f(v) for v in s["auc"]) + "".join(f(v) for v in s["map"])
             + f(s["precision"]) + f(s["recall"]) + f(s["median_ms"], 9)
         )
     return "\n".join(lines)
@@ -341,7 +369,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
     parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
     parser.add_argument("--methods", default=",".join(METHODS),
-                        help=f"comma list of methods (default all: {','.join(METHODS)})")
+                        help=f"comma list of methods (default all: {','.join(METHODS)}); a filter method "
+                        "as NAME@T uses logit threshold T, e.g. corrmamba@-1,corrmamba@1 sweeps in one run")
     parser.add_argument("--threshold", type=float, default=None,
                         help="logit threshold for CorrMamba inliers (default: the model card's, else 0)")
     parser.add_argument("--px-threshold", type=float, default=1.0,
@@ -357,7 +386,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _model_filter(args: argparse.Namespace):
-    """Loads the predictor and returns (filter callable, logit threshold, model description)."""
+    """Loads the predictor and returns (logits callable, logit threshold, model description)."""
     import torch
 
     from model.predictor import MatchInput, Predictor
@@ -368,8 +397,7 @@ def _model_filter(args: argparse.Namespace):
 
     def filt(x: np.ndarray, ratios: np.ndarray | None, mutual: np.ndarray | None) -> np.ndarray:
         # One set per call (batch 1): the per-pair latency is what median_ms reports.
-        out = pred.predict([MatchInput(x=x, ratios=ratios, mutual=mutual)])[0]
-        return np.asarray(out.logits) > thr
+        return pred.predict([MatchInput(x=x, ratios=ratios, mutual=mutual)])[0].logits
 
     info = pred.info
     model = {"name": info.name, "version": info.version, "trained": info.trained, "weights": info.weights,
@@ -379,10 +407,10 @@ def _model_filter(args: argparse.Namespace):
 
 def main(args: argparse.Namespace) -> int:
     t_start = time.perf_counter()
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown or not methods:
-        raise ValueError(f"unknown methods {unknown}; choose from {','.join(METHODS)}")
+    methods = list(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
+    if not methods:
+        raise ValueError(f"no methods given; choose from {','.join(METHODS)}")
+    kinds = {m: METHODS[parse_method(m)[0]][0] for m in methods}  # validates every name first
     progress = not args.quiet
     if args.h5 is not None:
         pairs = load_h5(args.h5, args.max_pairs, args.px_threshold, args.norm_threshold)
@@ -396,19 +424,20 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError("no pairs to evaluate")
     skipped = {}
     if any(p.ratios is None or p.mutual is None for p in pairs):
-        for m in [m for m in methods if METHODS[m][0] in _NEEDS_SIDE]:
+        for m in [m for m in methods if kinds[m] in _NEEDS_SIDE]:
             skipped[m] = "ratios/mutuals missing in the data"
             methods.remove(m)
     filt, thr, model = None, None, None
-    if any(METHODS[m][0] in _NEEDS_MODEL for m in methods):
+    if any(kinds[m] in _NEEDS_MODEL for m in methods):
         filt, thr, model = _model_filter(args)
         warm = max(pairs, key=lambda p: len(p.x))
         filt(warm.x, warm.ratios, warm.mutual)  # warm-up: the first call builds caches / the kernel
-    summary, errors = evaluate_pairs(pairs, methods, filt, progress)
+    summary, errors = evaluate_pairs(pairs, methods, filt, 0.0 if thr is None else thr, progress)
     if args.plot is not None:
         from model.viz import plot_error_curves
 
-        plot_error_curves(errors, args.plot, args.plot_max, title=f"{len(pairs)} pairs")
+        name = args.h5.name if args.h5 is not None else f"{args.pairs.parent.name}/{args.pairs.name}"
+        plot_error_curves(errors, args.plot, args.plot_max, title=f"{name}: {len(pairs)} pairs")
     if args.table or not args.json:
         print(format_table(summary, len(pairs)), file=sys.stderr if args.json else sys.stdout, flush=True)
     if args.json:

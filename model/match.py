@@ -36,6 +36,25 @@ def parse_intrinsics(text: str) -> np.ndarray:
     return geometry.validate_intrinsics(K)
 
 
+def find_gt(pairs_file: str | Path, image1: Path, image2: Path):
+    """The GT line of a pairs-with-GT file (design §5) for this image pair, matched by path relative to
+    the file's folder or by file name. A line listed the other way round is inverted. Returns a GTPair
+    oriented image1 → image2, or raises ValueError."""
+    from model.pairs import GTPair, read_pairs
+
+    root = Path(pairs_file).parent
+
+    def same(name: str, img: Path) -> bool:
+        return (root / name).resolve() == img.resolve() or Path(name).name == img.name
+
+    for p in read_pairs(pairs_file):
+        if same(p.name1, image1) and same(p.name2, image2):
+            return p
+        if same(p.name1, image2) and same(p.name2, image1):
+            return GTPair(p.name2, p.name1, p.K2, p.K1, p.R.T, -p.R.T @ p.t)
+    raise ValueError(f"{image1.name} / {image2.name} not listed in {pairs_file}")
+
+
 def read_image(path: str | Path) -> np.ndarray:
     import cv2
 
@@ -60,6 +79,7 @@ class MatchResult:
     pose: geometry.PoseEstimate | None
     pose_error: str | None
     timing_ms: dict[str, float]
+    correct: np.ndarray | None = None  # (N,) GT-pose labels, when a GT pose is known
 
 
 def match_pair(
@@ -136,13 +156,36 @@ def response(res: MatchResult, model_version: str) -> dict:
     return doc
 
 
+def gt_report(res: MatchResult, R_gt: np.ndarray, t_gt: np.ndarray) -> dict:
+    """Pose error of the estimate and precision/recall of the filter's kept set against GT-pose labels
+    (squared symmetric epipolar distance < 1e-4, normalized coordinates); sets ``res.correct``."""
+    d = geometry.symmetric_epipolar_distance_np(res.x, R_gt, t_gt) if len(res.x) else np.zeros(0)
+    res.correct = d < 1e-4
+    tp = int(np.sum(res.correct & res.inliers))
+    est = res.pose
+    return {
+        "rotation_error_deg": 180.0 if est is None else geometry.rotation_error_deg(est.R, R_gt),
+        "translation_error_deg": 180.0 if est is None else geometry.translation_error_deg(est.t, t_gt),
+        "pose_error_deg": geometry.pose_error_deg(None if est is None else est.R,
+                                                  None if est is None else est.t, R_gt, t_gt),
+        "precision": 100.0 * tp / max(int(res.inliers.sum()), 1),
+        "recall": 100.0 * tp / max(int(res.correct.sum()), 1),
+        "num_correct": int(res.correct.sum()),
+    }
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("image1", type=Path)
     parser.add_argument("image2", type=Path)
     parser.add_argument("--K1", default=None, help="fx,fy,cx,cy of image 1 (default: pseudo-intrinsics)")
     parser.add_argument("--K2", default=None, help="fx,fy,cx,cy of image 2 (default: --K1 if given, "
                         "else pseudo-intrinsics)")
-    parser.add_argument("--out", type=Path, default=None, help="PNG: inlier lines green, outliers red")
+    parser.add_argument("--gt", type=Path, default=None,
+                        help="pairs-with-GT file listing this pair: its K (unless --K1) and GT pose; the "
+                        "picture then shows the kept matches, green correct / red false, with the pose "
+                        "error (the paper's figure)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="PNG: kept matches green, rejected red (with --gt: kept, by correctness)")
     parser.add_argument("--order-out", type=Path, default=None, help="PNG of the learned CSLB ordering")
     parser.add_argument("--order-path", type=int, default=200, help="polyline through the first N in order")
     parser.add_argument("--layout", default="auto", choices=("auto", "horizontal", "vertical"),
@@ -165,17 +208,26 @@ def main(args: argparse.Namespace) -> int:
     from model.viz import draw_matches, draw_order, write_image
 
     torch.set_num_threads(2)
-    K1 = parse_intrinsics(args.K1) if args.K1 else None
-    K2 = parse_intrinsics(args.K2) if args.K2 else K1
+    gt = find_gt(args.gt, args.image1, args.image2) if args.gt is not None else None
+    K1 = parse_intrinsics(args.K1) if args.K1 else (gt.K1 if gt is not None else None)
+    K2 = parse_intrinsics(args.K2) if args.K2 else (K1 if args.K1 or gt is None else gt.K2)
     img1, img2 = read_image(args.image1), read_image(args.image2)
     pred = Predictor.load(weights=args.weights, dtype=args.dtype, threshold=args.threshold)
     res = match_pair(img1, img2, pred, K1, K2, args.method, args.px_threshold, args.max_keypoints,
                      side_info=not args.coords_only)
+    report = gt_report(res, gt.R, gt.t) if gt is not None else None
     vertical = {"auto": None, "horizontal": False, "vertical": True}[args.layout]
     if args.out is not None:
         max_out = None if args.max_outliers < 0 else args.max_outliers
-        write_image(args.out, draw_matches(img1, img2, res.pix, res.inliers, max_out,
-                                                vertical=vertical))
+        if report is None:
+            picture = draw_matches(img1, img2, res.pix, res.inliers, max_out, vertical=vertical)
+        else:
+            kept = res.inliers
+            text = (f"dR {report['rotation_error_deg']:.2f} deg, dt {report['translation_error_deg']:.2f} "
+                    f"deg; kept {int(kept.sum())}/{len(kept)}, precision {report['precision']:.1f}%")
+            picture = draw_matches(img1, img2, res.pix[kept], res.correct[kept], None, vertical=vertical,
+                                   text=text)
+        write_image(args.out, picture)
     if args.order_out is not None:
         if len(res.pix) == 0:
             raise ValueError("no matches: nothing to order")
@@ -192,5 +244,7 @@ def main(args: argparse.Namespace) -> int:
         doc = response(res, pred.info.version)
         doc["out"] = None if args.out is None else str(args.out)
         doc["order_out"] = None if args.order_out is None else str(args.order_out)
+        if report is not None:
+            doc["gt"] = report
         print(json.dumps(doc))
     return 0

@@ -63,19 +63,30 @@ class CorrMambaConfig:
 
 
 def _masked_moments(x: torch.Tensor, m: torch.Tensor | None, dims: tuple[int, ...]):
-    """Mean and variance over ``dims`` from E[x] and E[x²] (one pass; torch.var is the hot spot here)."""
+    """fp32 mean and variance over ``dims`` from E[x] and E[x²] (one pass; torch.var is the hot spot here).
+
+    Masked per-set moments over N are GEMVs (mᵀx, mᵀx²): one read of x, no masked temporaries."""
+    x = x.float()
     if m is None:
         mean = x.mean(dims, keepdim=True)
         var = (x * x).mean(dims, keepdim=True) - mean * mean
-    else:
-        cnt = m.sum(dims, keepdim=True).clamp_min(1.0)
-        xm = x * m
-        mean = xm.sum(dims, keepdim=True) / cnt
-        var = (xm * x).sum(dims, keepdim=True) / cnt - mean * mean
-    return mean, var.clamp_min(0.0)
+        return mean, var.clamp_min(0.0)
+    with torch.autocast("cpu", enabled=False):
+        mt = m.float().transpose(1, 2)  # (B, 1, N)
+        cnt = mt.sum(-1, keepdim=True).clamp_min(1.0)  # (B, 1, 1)
+        s1, s2 = torch.bmm(mt, x), torch.bmm(mt, x * x)  # (B, 1, C)
+        if dims == (1,):
+            mean, ex2 = s1 / cnt, s2 / cnt
+        else:  # over batch and points
+            tot = cnt.sum()
+            mean, ex2 = s1.sum(0, keepdim=True) / tot, s2.sum(0, keepdim=True) / tot
+    return mean, (ex2 - mean * mean).clamp_min(0.0)
 
 
-def context_norm(x: torch.Tensor, m: torch.Tensor | None, eps: float = 1e-3) -> torch.Tensor:
+CN_EPS = 1e-3
+
+
+def context_norm(x: torch.Tensor, m: torch.Tensor | None, eps: float = CN_EPS) -> torch.Tensor:
     """Context normalization (PointCN): per set and channel over the N points, no affine."""
     x = x.float()
     mean, var = _masked_moments(x, m, (1,))
@@ -85,25 +96,37 @@ def context_norm(x: torch.Tensor, m: torch.Tensor | None, eps: float = 1e-3) -> 
 class MaskedBatchNorm(nn.BatchNorm1d):
     """BatchNorm over all valid points of the batch for (B, N, C) inputs; eval mode is a per-channel affine."""
 
+    def update_running(self, mean: torch.Tensor, var: torch.Tensor, n: float) -> None:
+        with torch.no_grad():
+            mom = self.momentum
+            self.running_mean.mul_(1 - mom).add_(mom * mean.flatten())
+            self.running_var.mul_(1 - mom).add_(mom * (var * (n / max(n - 1.0, 1.0))).flatten())
+            self.num_batches_tracked += 1
+
+    def eval_affine(self) -> tuple[torch.Tensor, torch.Tensor]:
+        scale = self.weight * torch.rsqrt(self.running_var + self.eps)
+        return scale, self.bias - self.running_mean * scale
+
     def forward(self, x: torch.Tensor, m: torch.Tensor | None = None) -> torch.Tensor:
         x = x.float()
         if self.training:
             mean, var = _masked_moments(x, m, (0, 1))
-            with torch.no_grad():
-                mom = self.momentum
-                n = float(m.sum()) if m is not None else float(x.shape[0] * x.shape[1])
-                unbiased = var * (n / max(n - 1.0, 1.0))
-                self.running_mean.mul_(1 - mom).add_(mom * mean.flatten())
-                self.running_var.mul_(1 - mom).add_(mom * unbiased.flatten())
-                self.num_batches_tracked += 1
+            n = float(m.sum()) if m is not None else float(x.shape[0] * x.shape[1])
+            self.update_running(mean, var, n)
             scale = self.weight * torch.rsqrt(var + self.eps)
             return (x - mean) * scale + self.bias
-        scale = self.weight * torch.rsqrt(self.running_var + self.eps)
-        return x * scale + (self.bias - self.running_mean * scale)
+        scale, shift = self.eval_affine()
+        return x * scale + shift
 
 
 class NormAct(nn.Module):
-    """ReLU(BN(CN(x))): the context-norm unit of the OANet family."""
+    """ReLU(BN(CN(x))): the context-norm unit of the OANet family.
+
+    With context norm, BN's statistics follow from CN's without another pass: every set has zero mean
+    after CN, so the batch mean is 0 and the batch variance is the count-weighted mean of v/(v + ε) over
+    sets (v the per-set variance). CN and BN then fold into one per-set affine + ReLU (exact, not an
+    approximation), in training and inference alike.
+    """
 
     def __init__(self, c: int, context: bool = True):
         super().__init__()
@@ -111,17 +134,21 @@ class NormAct(nn.Module):
         self.bn = MaskedBatchNorm(c, eps=1e-5)
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
-        if self.context and not self.training:
-            # Inference: CN and the eval-mode BN fold into one per-set affine, a single pass over x.
-            x = x.float()
-            mean, var = _masked_moments(x, m, (1,))
-            bn_scale = self.bn.weight * torch.rsqrt(self.bn.running_var + self.bn.eps)
-            a = torch.rsqrt(var + 1e-3) * bn_scale
-            b = (self.bn.bias - self.bn.running_mean * bn_scale) - mean * a
-            return torch.relu(torch.addcmul(b, x, a))
-        if self.context:
-            x = context_norm(x, m)
-        return F.relu(self.bn(x, m))
+        if not self.context:
+            return F.relu(self.bn(x, m))
+        x = x.float()
+        mean, var = _masked_moments(x, m, (1,))  # (B, 1, C)
+        inv = torch.rsqrt(var + CN_EPS)
+        if self.training:
+            cnt = (m.sum(1, keepdim=True) if m is not None else x.new_full((x.shape[0], 1, 1), x.shape[1]))
+            cnt = cnt.float()
+            var_bn = (var * inv * inv * cnt).sum(0, keepdim=True) / cnt.sum()  # (1, 1, C)
+            self.bn.update_running(torch.zeros_like(var_bn), var_bn, float(cnt.sum()))
+            bn_scale, bn_shift = self.bn.weight * torch.rsqrt(var_bn + self.bn.eps), self.bn.bias
+        else:
+            bn_scale, bn_shift = self.bn.eval_affine()
+        a = inv * bn_scale
+        return torch.relu(torch.addcmul(bn_shift - mean * a, x, a))
 
 
 class PointCN(nn.Module):

@@ -32,7 +32,7 @@ _CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc")
 _CFLAGS = ["-O3", "-fopenmp", "-std=c++17"]
 _LDFLAGS = ["-fopenmp"]
 # Checkpoint interval == time tile: the backward recomputes K steps into an L2-resident scratch.
-CHUNK = 64
+CHUNK = int(os.environ.get("CORRMAMBA_SCAN_CHUNK", "64"))
 _ISAS = {"avx512": 2, "avx2": 1}
 
 _lock = threading.Lock()
@@ -145,7 +145,7 @@ def _forced_reference() -> bool:
 
 
 def scan_implementation() -> str:
-    """"cpu_kernel" when calls run the C++ kernel, else "reference" (forced by env or build failure)."""
+    """Returns "cpu_kernel" when calls run the C++ kernel, else "reference" (forced, or the build failed)."""
     if _forced_reference():
         return "reference"
     return "cpu_kernel" if load_kernel() is not None else "reference"

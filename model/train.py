@@ -65,11 +65,9 @@ def _datasets(paths: str, max_n: int, seed: int):
     return ConcatDataset([CorrespondenceDataset(f, max_n=max_n, side_channels=True, seed=seed) for f in files])
 
 
-def _lengths(ds: ConcatDataset) -> list[int]:
-    out: list[int] = []
-    for d in ds.datasets:
-        out.extend(d.lengths())
-    return out
+def _lengths(ds: ConcatDataset, max_n: int) -> list[int]:
+    """Set sizes after subsampling, for length bucketing."""
+    return [min(n, max_n) for d in ds.datasets for n in d.lengths]
 
 
 def lr_at(step: int, base: float, decay_after: int, decay: float) -> float:
@@ -132,9 +130,9 @@ def main(args: argparse.Namespace) -> int:
 
     train_ds = _datasets(args.data, args.max_n, args.seed)
     val_ds = _datasets(args.val, args.max_n, args.seed)
-    sampler = BucketBatchSampler(_lengths(train_ds), args.batch, shuffle=True, seed=args.seed)
+    sampler = BucketBatchSampler(_lengths(train_ds, args.max_n), args.batch, shuffle=True, seed=args.seed)
     loader = DataLoader(train_ds, batch_sampler=sampler, collate_fn=collate_padded, num_workers=0)
-    val_loader = DataLoader(val_ds, batch_sampler=BucketBatchSampler(_lengths(val_ds), 8, shuffle=False),
+    val_loader = DataLoader(val_ds, batch_sampler=BucketBatchSampler(_lengths(val_ds, args.max_n), 8, shuffle=False),
                             collate_fn=collate_padded)
 
     model = CorrMamba(CorrMambaConfig())

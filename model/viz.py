@@ -55,10 +55,12 @@ def draw_matches(
     max_outliers: int | None = 500,
     seed: int = 0,
     vertical: bool | None = None,
+    text: str | None = None,
 ) -> np.ndarray:
     """Both images side by side (or stacked, see side_by_side): inlier lines green, outlier lines red
     (thin, translucent, drawn first so the inliers stay visible). With thousands of NN outliers the
-    picture turns solid red, so at most ``max_outliers`` random ones are drawn (None = all)."""
+    picture turns solid red, so at most ``max_outliers`` random ones are drawn (None = all). ``text``
+    replaces the default "inliers k / N" caption (e.g. with the pose error, as in the paper)."""
     canvas, off = side_by_side(image1, image2, vertical=vertical)
     pix = np.asarray(pix, dtype=np.float64).reshape(-1, 4)
     inliers = np.asarray(inliers, dtype=bool).reshape(-1)
@@ -77,7 +79,7 @@ def draw_matches(
         cv2.line(canvas, _pt(x1, y1), _pt(x2, y2, off), GREEN, 1, cv2.LINE_AA, shift=4)
         cv2.circle(canvas, _pt(x1, y1), 2 * 16, GREEN, -1, cv2.LINE_AA, shift=4)
         cv2.circle(canvas, _pt(x2, y2, off), 2 * 16, GREEN, -1, cv2.LINE_AA, shift=4)
-    _label(canvas, f"inliers {int(inliers.sum())} / {len(pix)}")
+    _label(canvas, text if text is not None else f"inliers {int(inliers.sum())} / {len(pix)}")
     return canvas
 
 
@@ -90,10 +92,11 @@ def _label(canvas: np.ndarray, text: str) -> None:
 
 
 def rank_colors(n: int) -> np.ndarray:
-    """(n, 3) BGR colours from the turbo colormap, first rank blue → last rank red."""
+    """(n, 3) BGR colours from the turbo colormap, first rank (highest CSLB score) red → last rank blue,
+    the paper's convention in its sequencing figure."""
     if n == 0:
         return np.zeros((0, 3), np.uint8)
-    ramp = np.linspace(0, 255, n).astype(np.uint8).reshape(-1, 1)
+    ramp = np.linspace(255, 0, n).astype(np.uint8).reshape(-1, 1)
     return cv2.applyColorMap(ramp, cv2.COLORMAP_TURBO).reshape(n, 3)
 
 
@@ -126,7 +129,7 @@ def draw_order(
         c = tuple(int(v) for v in colors[r])
         cv2.line(canvas, _pt(a[0], a[1]), _pt(b[0], b[1]), c, 1, cv2.LINE_AA, shift=4)
         cv2.line(canvas, _pt(a[2], a[3], off), _pt(b[2], b[3], off), c, 1, cv2.LINE_AA, shift=4)
-    _label(canvas, f"CSLB order: blue = first, red = last; path through first {len(head)}")
+    _label(canvas, f"CSLB order: red = first (high score), blue = last; path through first {len(head)}")
     return canvas
 
 

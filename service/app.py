@@ -327,7 +327,7 @@ def create_app(settings: Settings | None = None, predictor=None,
         text = json.dumps(doc, allow_nan=False, separators=(",", ":"))
         return Response(text, media_type="application/json")
 
-    deadline_header = Header(None, alias="X-Deadline-Ms", gt=0, le=3_600_000,
+    deadline_header = Header(None, alias="X-Deadline-Ms", ge=1, le=3_600_000,
                              description="queueing deadline in ms (default: the server's deadline_ms)")
 
     @app.post("/filter", response_model=FilterResponse, responses=_ERRORS,

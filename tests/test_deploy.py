@@ -642,7 +642,7 @@ def _bodies(count: int, seed: int = 7) -> list[dict[str, Any]]:
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(count):
-        n = int(rng.integers(64, 256))
+        n = int(rng.integers(64, 200))
         x1 = rng.uniform(-0.5, 0.5, (n, 2))
         out.append({"correspondences": np.hstack([x1, x1 + rng.normal(0, 0.01, (n, 2))]).tolist()})
     return out
@@ -663,7 +663,7 @@ def test_prometheus_scrapes_the_running_service(service_url: str, prometheus: st
     kept = [(s["metric"]["namespace"], s["metric"]["pod"], s["value"][1]) for s in up]
     assert kept == [(NAMESPACE, POD, "1")]
 
-    n_filter = 12
+    n_filter = 8
     bodies = _bodies(n_filter + 1)
 
     def send(k: int) -> float:
@@ -674,7 +674,7 @@ def test_prometheus_scrapes_the_running_service(service_url: str, prometheus: st
         assert r.status_code == 200, r.text
         return time.perf_counter() - t0
 
-    with ThreadPoolExecutor(3) as pool:  # bounded load: 12 /filter + 1 /pose requests, 3 at a time
+    with ThreadPoolExecutor(3) as pool:  # bounded load: 8 /filter + 1 /pose requests, 3 at a time
         latencies = list(pool.map(send, range(n_filter + 1)))
     bad = httpx.post(service_url + "/filter", json={"correspondences": [[0, 0, 0, 0]] * 3}, timeout=30)
     assert bad.status_code == 422

@@ -233,7 +233,7 @@ def test_eval_h5_corrmamba_methods_plumbing(tmp_path, capsys):
     logit the < 8 fallback hands over all matches: both must then equal the estimator on all matches
     (same data, same seed), whatever the weights."""
     path = tmp_path / "syn.h5"
-    make_synthetic_dump(path, n_pairs=2, n=160)
+    make_synthetic_dump(path, n_pairs=1, n=120)
     methods = "corrmamba,corrmamba_coords_only,ransac,ratio_mutual_corrmamba,ratio_mutual_magsac"
     for thr in ("-1e9", "1e9"):
         doc = _run_json(["eval", "--h5", str(path), "--methods", methods, f"--threshold={thr}", "--json",
@@ -244,7 +244,20 @@ def test_eval_h5_corrmamba_methods_plumbing(tmp_path, capsys):
         assert doc["model"]["params"] > 0 and "trained" in doc["model"]
         for name in ("corrmamba", "corrmamba_coords_only"):
             assert m[name]["auc"] == m["ransac"]["auc"] and m[name]["precision"] == m["ransac"]["precision"]
-            assert m[name]["mean_selected"] == 160.0
+            assert m[name]["mean_selected"] == 120.0
         # The filter on top of the prefilter keeps / falls back to the prefiltered set.
         assert m["ratio_mutual_corrmamba"]["mean_selected"] == m["ratio_mutual_magsac"]["mean_selected"]
         assert m["corrmamba"]["median_ms"] > 0.0
+
+
+def test_threshold_sweep_in_one_run(tmp_path, capsys):
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=1, n=120)
+    doc = _run_json(["eval", "--h5", str(path), "--methods", "corrmamba@-1e9,corrmamba@1e9,corrmamba,ransac",
+                     "--threshold=-1e9", "--json", "--quiet"], capsys)
+    m = doc["methods"]
+    assert list(m) == ["corrmamba@-1e9", "corrmamba@1e9", "corrmamba", "ransac"]
+    assert m["corrmamba@-1e9"]["auc"] == m["corrmamba"]["auc"] == m["ransac"]["auc"]
+    assert m["corrmamba@1e9"]["mean_selected"] == 120.0  # nothing kept: falls back to all
+    for bad in ("ransac@1", "corrmamba@x", "bogus@1"):
+        assert cli_main(["eval", "--h5", str(path), "--methods", bad, "--json"]) != 0

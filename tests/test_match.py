@@ -114,13 +114,16 @@ def test_draw_matches_colours_inliers_and_outliers():
 
 
 def test_draw_order_and_rank_colors():
-    img = np.zeros((40, 40, 3), np.uint8)
-    pix = np.array([[5, 5, 5, 5], [20, 20, 20, 20], [35, 35, 35, 35]], dtype=float)
-    canvas = draw_order(img, img, pix, np.array([2, 0, 1]), n_path=3)
-    c = rank_colors(3)
-    # The point visited first (input 2) carries the first rank's colour.
-    assert np.abs(canvas[35, 35].astype(int) - c[0].astype(int)).max() < 30
-    # Off the path's anti-aliased lines, inside the circle of input 0 (rank 1).
-    assert np.abs(canvas[5, 3].astype(int) - c[1].astype(int)).max() < 30
+    img = np.zeros((80, 80, 3), np.uint8)
+    pix = np.array([[10, 40, 10, 40], [40, 60, 40, 60], [70, 70, 70, 70]], dtype=float)
+    order = np.array([2, 0, 1])
+    c = rank_colors(3).astype(int)
+    dots = draw_order(img, img, pix, order, n_path=1).astype(int)  # no path lines: clean dots
+    # Each keypoint carries its rank's colour: input 2 is visited first, input 1 last.
+    assert np.abs(dots[70, 70] - c[0]).max() < 30
+    assert np.abs(dots[40, 10] - c[1]).max() < 30
+    assert np.abs(dots[60, 40] - c[2]).max() < 30
+    path = draw_order(img, img, pix, order, n_path=3).astype(int)
+    assert np.abs(path[55, 40] - c[0]).max() < 60  # midpoint of the first segment (70,70) -> (10,40)
     with pytest.raises(ValueError, match="permutation"):
         draw_order(img, img, pix, np.array([0, 0, 1]))

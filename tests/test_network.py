@@ -177,3 +177,27 @@ def test_config_roundtrip():
     cfg = CorrMambaConfig(width=64, layers=2)
     assert CorrMambaConfig.from_dict(cfg.to_dict()) == cfg
     assert cfg.dt_rank == math.ceil(64 / 16)
+
+
+@pytest.mark.parametrize("training", [True, False])
+def test_fused_normact_equals_context_norm_then_batchnorm(training):
+    from model.network import MaskedBatchNorm, NormAct, context_norm
+
+    torch.manual_seed(0)
+    na = NormAct(16)
+    with torch.no_grad():
+        na.bn.weight.uniform_(0.5, 2)
+        na.bn.bias.uniform_(-1, 1)
+        na.bn.running_var.uniform_(0.5, 2)
+    ref = MaskedBatchNorm(16, eps=1e-5)
+    ref.load_state_dict(na.bn.state_dict())
+    na.train(training)
+    ref.train(training)
+    x = torch.randn(3, 50, 16) * 3 + 1
+    m = torch.ones(3, 50, 1)
+    m[1, 30:] = 0
+    m[2, 10:] = 0
+    y = na(x, m)
+    yr = torch.relu(ref(context_norm(x, m), m))
+    assert ((y - yr) * m).abs().max() < 1e-5
+    assert torch.allclose(na.bn.running_var, ref.running_var, atol=1e-6)

@@ -100,12 +100,13 @@ spec:
               value: /tmp/matplotlib
           resources:
             # requests == limits: Guaranteed QoS, so the static CPU manager can pin whole cores for torch.
+            # Memory: peak RSS 0.85 GiB measured with a request at the N limit (8192); 2x headroom.
             requests:
               cpu: "2"
-              memory: 3Gi
+              memory: 2Gi
             limits:
               cpu: "2"
-              memory: 3Gi
+              memory: 2Gi
           startupProbe:
             # Model load + kernel load + warm-up; up to 150 s before liveness takes over.
             httpGet:

@@ -3,6 +3,7 @@
 #include <ATen/Parallel.h>
 #include <torch/extension.h>
 
+#include <cstdlib>
 #include <vector>
 
 #include "scan_params.h"
@@ -81,7 +82,9 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
   // Enough items for the threads (several per thread evens out uneven lengths), but as few groups as
   // possible: each group adds one dB/dC partial and splits the time tile.
   const int64_t threads = at::get_num_threads();
-  int64_t want = (4 * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
+  const char* gpt_env = std::getenv("CORRMAMBA_SCAN_GPT");
+  const int64_t gpt = gpt_env ? std::atoi(gpt_env) : 4;
+  int64_t want = (gpt * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
   want = std::max<int64_t>(1, std::min<int64_t>(want, p.nblocks));
   p.blocks_per_group = (p.nblocks + want - 1) / want;
   p.ngroups = (p.nblocks + p.blocks_per_group - 1) / p.blocks_per_group;
@@ -150,8 +153,9 @@ std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, c
   at::Tensor dA_part = at::empty({p.b, p.n, p.d}, opts);
   at::Tensor dD_part = at::empty({p.b, p.d}, opts);
   at::Tensor dbias_part = at::empty({p.b, p.d}, opts);
-  at::Tensor dB_part = new_out(u, p, {p.b, p.ngroups, p.l, p.n});
-  at::Tensor dC_part = new_out(u, p, {p.b, p.ngroups, p.l, p.n});
+  // Accumulated into by every block of a group (AVX-512, 16 states) and never written past lengths[b].
+  at::Tensor dB_part = at::zeros({p.b, p.ngroups, p.l, p.n}, opts);
+  at::Tensor dC_part = at::zeros({p.b, p.ngroups, p.l, p.n}, opts);
   p.du = du.data_ptr<float>();
   p.ddelta = ddelta.data_ptr<float>();
   p.dz = p.z ? dz.data_ptr<float>() : nullptr;

@@ -35,21 +35,27 @@ struct V {
     return _mm512_mask_blend_ps(_mm512_cmp_ps_mask(x, _mm512_setzero_ps(), _CMP_GE_OQ), b, a);
   }
   static inline float hsum(R v) { return _mm512_reduce_add_ps(v); }
-  // dst[k] = sum of the 16 lanes of row k of src (rows contiguous). Sixteen rows at a time by a transpose
-  // tree: each level pairs vectors and adds adjacent lanes, so after four levels lane r holds row r's sum
-  // (15 x (2 permutes + 1 add) instead of 16 full horizontal reductions).
-  static inline void reduce_rows(const float* src, int64_t rows, float* dst) {
+  // Lane r of the result = sum of the 16 lanes of v[r]. Transpose tree: each level pairs vectors and adds
+  // adjacent lanes (2 permutes + 1 add), so after four levels lane r holds v[r]'s sum: 15 pair steps
+  // instead of 16 full horizontal reductions.
+  static inline R reduce16(R* v) {
     const __m512i ev = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
     const __m512i od = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+#pragma GCC unroll 16
+    for (int w = 16; w > 1; w /= 2)
+#pragma GCC unroll 8
+      for (int i = 0; i < w / 2; ++i)
+        v[i] = _mm512_add_ps(_mm512_permutex2var_ps(v[2 * i], ev, v[2 * i + 1]),
+                             _mm512_permutex2var_ps(v[2 * i], od, v[2 * i + 1]));
+    return v[0];
+  }
+  // dst[k] = sum of the 16 lanes of row k of src (rows contiguous), sixteen rows at a time.
+  static inline void reduce_rows(const float* src, int64_t rows, float* dst) {
     int64_t k = 0;
     for (; k + 16 <= rows; k += 16) {
       R v[16];
       for (int i = 0; i < 16; ++i) v[i] = _mm512_loadu_ps(src + (k + i) * 16);
-      for (int w = 16; w > 1; w /= 2)
-        for (int i = 0; i < w / 2; ++i)
-          v[i] = _mm512_add_ps(_mm512_permutex2var_ps(v[2 * i], ev, v[2 * i + 1]),
-                               _mm512_permutex2var_ps(v[2 * i], od, v[2 * i + 1]));
-      _mm512_storeu_ps(dst + k, v[0]);
+      _mm512_storeu_ps(dst + k, reduce16(v));
     }
     for (; k < rows; ++k) dst[k] = _mm512_reduce_add_ps(_mm512_loadu_ps(src + k * 16));
   }

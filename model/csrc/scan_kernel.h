@@ -140,12 +140,15 @@ struct ScanKernel {
   }
 
   // Backward of one work item: chunks in reverse; each chunk's states and abar are recomputed from its
-  // checkpoint into scratch, then a reverse adjoint sweep accumulates every gradient. dB/dC are summed over
-  // the item's channels as vector partials in scratch and reduced to scalars once per (t, n, chunk); dA, dD,
-  // dbias are per-item partials, so no two threads ever write the same address.
+  // checkpoint into an L1/L2-resident scratch, then a reverse adjoint sweep accumulates every gradient.
+  // dB/dC are sums over channels: with 16 states and 16 lanes (AVX-512) each step's 16 partial vectors are
+  // folded in registers by a transpose tree into one (t, 0..15) row, added to the item's partial; otherwise
+  // they are accumulated as vectors in scratch and reduced once per chunk. dA, dD, dbias, dB, dC are
+  // per-item partials (summed by the binding), so no two threads ever write the same address.
   template <int NT>
   static void backward(const corrmamba::ScanParams& p, int64_t item, float* ws) {
     constexpr int64_t NA = NT > 0 ? NT : corrmamba::kMaxState;
+    constexpr bool kTree = NT == 16 && W == 16;
     const int64_t N = NT > 0 ? NT : p.n;
     const int64_t d = p.d, l = p.l, K = p.K;
     int64_t bi, blk0, blk1;
@@ -162,18 +165,18 @@ struct ScanKernel {
     float* dub = p.du + bi * l * d;
     float* ddb = p.ddelta + bi * l * d;
     float* dzb = p.dz ? p.dz + bi * l * d : nullptr;
-    float* dBp = p.dB_part + (bi * p.ngroups + g_idx) * l * N;
+    float* dBp = p.dB_part + (bi * p.ngroups + g_idx) * l * N;  // zero-initialised by the binding
     float* dCp = p.dC_part + (bi * p.ngroups + g_idx) * l * N;
 
     float* hs = ws;                        // (K+1, N, W): hs[i] = h_{t0+i-1}
     float* ab = hs + (K + 1) * N * W;      // (K, N, W)
-    float* dBv = ab + K * N * W;           // (K, N, W)
+    float* dBv = ab + K * N * W;           // (K, N, W) vector partials (no-tree path)
     float* dCv = dBv + K * N * W;          // (K, N, W)
     float* dts = dCv + K * N * W;          // (K, W) delta after bias/softplus
     float* dus = dts + K * W;              // (K, W) delta * u
     float* sgs = dus + K * W;              // (K, W) softplus'
-    float* ys = sgs + K * W;               // (K, W) pre-gate y
-    float* gs = ys + K * W;                // (K, W) dL/dy (after the gate)
+    float* qs = sgs + K * W;               // (K, W) dout * silu'(z)
+    float* gs = qs + K * W;                // (K, W) dL/dy = dout * silu(z)
     float* carry = gs + K * W;             // (nblk, N, W): abar_{t+1} * lambda_{t+1}
     float* dAacc = carry + nblk * N * W;   // (nblk, N, W)
     float* dDacc = dAacc + nblk * N * W;   // (nblk, W)
@@ -184,8 +187,8 @@ struct ScanKernel {
     for (int64_t c = nch - 1; c >= 0; --c) {
       const int64_t t0 = c * K;
       const int64_t len = (t0 + K < Lb ? t0 + K : Lb) - t0;
-      for (int64_t i = 0; i < len * N * W; ++i) dBv[i] = 0.f;
-      for (int64_t i = 0; i < len * N * W; ++i) dCv[i] = 0.f;
+      if (!kTree)
+        for (int64_t i = 0; i < 2 * K * N * W; ++i) dBv[i] = 0.f;  // dBv, dCv are adjacent
       for (int64_t blk = blk0; blk < blk1; ++blk) {
         const int64_t d0 = blk * W;
         const int64_t j = blk - blk0;
@@ -193,7 +196,20 @@ struct ScanKernel {
         const R Dv = p.D ? V::loadm(p.D + d0, m) : V::zero();
         const R biasv = p.bias ? V::loadm(p.bias + d0, m) : V::zero();
         prep_delta(p, db, ub, t0, len, d0, m, biasv, dts, dus, sgs);
-        {  // Recompute the chunk forward from its checkpoint.
+        // Gate: g = dout * silu(z); dz = dout * silu'(z) * y, y = C.h + D*u taken in the recompute below.
+        for (int64_t i = 0; i < len; ++i) {
+          const int64_t off = (t0 + i) * d + d0;
+          R g = V::loadm(gb + off, m);
+          if (zb) {
+            const R zv = V::loadm(zb + off, m);
+            const R sz = sigmoid(zv);
+            // silu'(z) = s(z) * (1 + z*(1 - s(z)))
+            V::store(qs + i * W, V::mul(g, V::mul(sz, V::fmadd(zv, V::sub(V::set1(1.f), sz), V::set1(1.f)))));
+            g = V::mul(g, V::mul(zv, sz));
+          }
+          V::store(gs + i * W, g);
+        }
+        {  // Recompute the chunk forward from its checkpoint; dC_t = sum_d g_t h_t needs only this pass.
           R h[NA], a2[NA];
           const float* ckb = p.ck + (bi * p.nchunks + c) * N * d + d0;
           for (int64_t n = 0; n < N; ++n) {
@@ -205,17 +221,25 @@ struct ScanKernel {
             const int64_t t = t0 + i;
             const R dt = V::load(dts + i * W);
             const R du = V::load(dus + i * W);
+            const R g = V::load(gs + i * W);
             const float* Bt = Bb + t * N;
             const float* Ct = Cb + t * N;
             float* abi = ab + i * N * W;
             float* hsi = hs + (i + 1) * N * W;
             R y = V::zero(), y1 = V::zero();
+            R gh[NA];
 #pragma GCC unroll 16
             for (int64_t n = 0; n < N; ++n) {
               const R a = V::exp2(V::mul(dt, a2[n]));
               V::store(abi + n * W, a);
               h[n] = V::fmadd(a, h[n], V::mul(du, V::set1(Bt[n])));
               V::store(hsi + n * W, h[n]);
+              if (kTree) {
+                gh[n] = V::mul(g, h[n]);
+              } else {
+                float* dCi = dCv + (i * N + n) * W;
+                V::store(dCi, V::fmadd(g, h[n], V::load(dCi)));
+              }
               if (zb) {
                 if (n & 1)
                   y1 = V::fmadd(h[n], V::set1(Ct[n]), y1);
@@ -223,23 +247,16 @@ struct ScanKernel {
                   y = V::fmadd(h[n], V::set1(Ct[n]), y);
               }
             }
-            if (zb) V::store(ys + i * W, V::add(y, y1));
+            if constexpr (kTree) {
+              float* row = dCp + t * 16;
+              V::store(row, V::add(V::load(row), V::reduce16(gh)));
+            }
+            if (zb) {
+              const int64_t off = t * d + d0;
+              y = V::fmadd(Dv, V::loadm(ub + off, m), V::add(y, y1));
+              V::storem(dzb + off, V::mul(V::load(qs + i * W), y), m);
+            }
           }
-        }
-        // Gate: g = dout * silu(z); dz = dout * y * silu'(z), y = C.h + D*u before the gate.
-        for (int64_t i = 0; i < len; ++i) {
-          const int64_t off = (t0 + i) * d + d0;
-          R g = V::loadm(gb + off, m);
-          if (zb) {
-            const R zv = V::loadm(zb + off, m);
-            const R sz = sigmoid(zv);
-            const R y = V::fmadd(Dv, V::loadm(ub + off, m), V::load(ys + i * W));
-            // silu'(z) = s(z) * (1 + z*(1 - s(z)))
-            const R dsilu = V::mul(sz, V::fmadd(zv, V::sub(V::set1(1.f), sz), V::set1(1.f)));
-            V::storem(dzb + off, V::mul(V::mul(g, y), dsilu), m);
-            g = V::mul(g, V::mul(zv, sz));
-          }
-          V::store(gs + i * W, g);
         }
         // Reverse adjoint sweep: lambda_t = g_t*C_t + abar_{t+1}*lambda_{t+1}.
         R car[NA], dA[NA];
@@ -260,22 +277,36 @@ struct ScanKernel {
           const float* Ct = Cb + t * N;
           const float* abi = ab + i * N * W;
           const float* hprev = hs + i * N * W;
-          const float* hcur = hprev + N * W;
-          float* dBi = dBv + i * N * W;
-          float* dCi = dCv + i * N * W;
-          R sB = V::zero(), sA = V::zero();
+          R sB = V::zero(), sA = V::zero(), sB1 = V::zero(), sA1 = V::zero();
+          R lb[NA];
 #pragma GCC unroll 16
           for (int64_t n = 0; n < N; ++n) {
             const R lam = V::fmadd(g, V::set1(Ct[n]), car[n]);
             const R a = V::load(abi + n * W);
             const R r = V::mul(lam, V::mul(a, V::load(hprev + n * W)));  // lambda * abar * h_{t-1}
-            sA = V::fmadd(r, V::loadm(p.At + n * d + d0, m), sA);
             dA[n] = V::fmadd(r, dt, dA[n]);
-            sB = V::fmadd(lam, V::set1(Bt[n]), sB);
-            V::store(dBi + n * W, V::fmadd(lam, du, V::load(dBi + n * W)));
-            V::store(dCi + n * W, V::fmadd(g, V::load(hcur + n * W), V::load(dCi + n * W)));
+            // Two partial sums each halve the dependent FMA chains of sA, sB.
+            if (n & 1) {
+              sA1 = V::fmadd(r, V::loadm(p.At + n * d + d0, m), sA1);
+              sB1 = V::fmadd(lam, V::set1(Bt[n]), sB1);
+            } else {
+              sA = V::fmadd(r, V::loadm(p.At + n * d + d0, m), sA);
+              sB = V::fmadd(lam, V::set1(Bt[n]), sB);
+            }
+            if (kTree) {
+              lb[n] = V::mul(lam, du);
+            } else {
+              float* dBi = dBv + (i * N + n) * W;
+              V::store(dBi, V::fmadd(lam, du, V::load(dBi)));
+            }
             car[n] = V::mul(a, lam);
           }
+          if constexpr (kTree) {
+            float* row = dBp + t * 16;
+            V::store(row, V::add(V::load(row), V::reduce16(lb)));
+          }
+          sA = V::add(sA, sA1);
+          sB = V::add(sB, sB1);
           V::storem(dub + off, V::fmadd(Dv, g, V::mul(dt, sB)), m);
           const R ddt = V::mul(V::fmadd(uv, sB, sA), V::load(sgs + i * W));
           dbias = V::add(dbias, ddt);
@@ -288,9 +319,11 @@ struct ScanKernel {
         V::store(dDacc + j * W, dD);
         V::store(dbacc + j * W, dbias);
       }
-      // dBv/dCv rows are (t, n)-ordered, exactly the layout of dB/dC: reduce each W-lane row to a scalar.
-      V::reduce_rows(dBv, len * N, dBp + t0 * N);
-      V::reduce_rows(dCv, len * N, dCp + t0 * N);
+      if (!kTree) {
+        // dBv/dCv rows are (t, n)-ordered, the layout of dB/dC: reduce each W-lane row to a scalar.
+        V::reduce_rows(dBv, len * N, dBp + t0 * N);
+        V::reduce_rows(dCv, len * N, dCp + t0 * N);
+      }
     }
     for (int64_t blk = blk0; blk < blk1; ++blk) {
       const int64_t d0 = blk * W, j = blk - blk0;

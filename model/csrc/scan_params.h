@@ -56,7 +56,7 @@ inline int64_t scan_len(const ScanParams& p, int64_t bi) {
 // Floats of per-thread scratch the backward needs, for vector width w.
 inline int64_t bwd_scratch_floats(const ScanParams& p, int64_t w) {
   const int64_t per_chunk = ((p.K + 1) + 3 * p.K) * p.n * w  // h, abar, dB and dC vector partials
-                            + 5 * p.K * w;                   // delta, delta*u, softplus', pre-gate y, dL/dy
+                            + 5 * p.K * w;                   // delta, delta*u, softplus', dout*silu'(z), dL/dy
   const int64_t per_block = (2 * p.n + 2) * w;               // adjoint carry, dA, dD, dbias
   return per_chunk + p.blocks_per_group * per_block + 64;
 }

@@ -107,7 +107,7 @@ def sample_motion(
         axis = rng.normal(size=3)
         axis[1] *= 2.0  # yaw dominates hand-held and vehicle motion
         R = angle_axis_to_rotation(axis / np.linalg.norm(axis) * np.deg2rad(rng.uniform(2.0, 30.0)))
-        d = rng.normal(size=3)
+        d = rng.normal(size=3) * [1.0, 0.3, 1.0]  # cameras stay near eye / vehicle height
         c = d / np.linalg.norm(d) * depth * rng.uniform(0.03, 0.3)
         t = -R @ c
     if rotation_angle_deg(R) > max_rot_deg:  # keep within the requested range

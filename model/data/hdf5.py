@@ -11,6 +11,7 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import resource
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -91,6 +92,7 @@ def generate_file(
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = "1"
     start = time.perf_counter()
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     written = 0
     inlier_ratios: list[float] = []
     ns: list[int] = []
@@ -119,6 +121,9 @@ def generate_file(
         raise RuntimeError(f"only {written} of {pairs} pairs were generated")
     tmp.replace(out)
     seconds = time.perf_counter() - start
+    # Worker CPU time (reaped pool children): the rate on free cores when the machine is shared.
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     summary = {
         "out": str(out),
         "pairs": written,
@@ -129,6 +134,7 @@ def generate_file(
         "n_max": int(max(ns)),
         "n_mean": round(float(np.mean(ns)), 1),
         "workers": workers,
+        "worker_cpu_s_per_pair": round(cpu / written, 4),
     }
     summary.update({f"mean_{k}": round(float(np.nanmean(v)), 4) for k, v in extras.items()})
     return summary

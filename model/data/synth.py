@@ -16,7 +16,7 @@ import numpy as np
 
 from model.data.cameras import Camera, sample_intrinsics, sample_motion
 from model.data.hdf5 import PairRecord, add_common_arguments, generate_file, pair_rng, print_summary
-from model.geometry import normalize_correspondences, symmetric_epipolar_distance_np
+from model.geometry import normalize_correspondences, normalize_points, symmetric_epipolar_distance_np
 
 OUTLIER_KINDS = ("uniform", "real", "structured", "near")
 OUTLIER_WEIGHTS = np.array([0.35, 0.42, 0.20, 0.03])
@@ -124,7 +124,7 @@ def _try_pair(rng: np.random.Generator, n_range, outlier_range) -> PairRecord | 
     # Candidate keypoints of view 1 with 3D points; visible = projects into view 2 in front of it.
     p1, cid = clustered_points(rng, 3 * n + 200, w1, h1)
     d1 = scene_depths(rng, p1, cid, K1, h1, base, indoor)
-    X = np.concatenate([(p1 - K1[:2, 2]) / K1[0, 0], np.ones((len(p1), 1))], 1) * d1[:, None]
+    X = np.concatenate([normalize_points(p1, K1), np.ones((len(p1), 1))], 1) * d1[:, None]
     p2, z2 = cam2.project(X)
     vis = (z2 > 0.1) & (p2[:, 0] >= 0) & (p2[:, 0] < w2) & (p2[:, 1] >= 0) & (p2[:, 1] < h2)
     vis_idx = np.flatnonzero(vis)

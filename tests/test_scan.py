@@ -1,0 +1,297 @@
+"""The CPU selective-scan kernel against the pure-PyTorch reference (model/scan.py, model/csrc)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import subprocess
+import sys
+import threading
+
+import pytest
+import torch
+
+from model import scan
+from model.scan import selective_scan, selective_scan_channels_last, selective_scan_ref
+
+NAMES = ["u", "delta", "A", "B", "C", "D", "z", "delta_bias"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def kernel():
+    """Build (or load the cached) extension once for the module; it must build where a compiler exists."""
+    if os.environ.get("CORRMAMBA_SCAN", "").lower() == "reference":
+        pytest.skip("CORRMAMBA_SCAN=reference: kernel tests do not apply")
+    ext = scan.load_kernel()
+    assert ext is not None, f"scan kernel failed to build: {scan._load_error}"
+    return ext
+
+
+def isas() -> list[str]:
+    ext = scan.load_kernel()
+    best = int(ext.best_isa()) if ext is not None else 0
+    return ["avx512", "avx2"] if best == 2 else ["avx2"]
+
+
+def make(b, d, n, l, seed=0, dtype=torch.float64, delta_scale=0.5, a_max=2.0, with_opt=True):
+    g = torch.Generator().manual_seed(seed)
+    x = {
+        "u": torch.randn(b, l, d, generator=g, dtype=dtype),
+        "delta": delta_scale * torch.randn(b, l, d, generator=g, dtype=dtype),
+        "A": -(torch.rand(d, n, generator=g, dtype=dtype) * a_max + 0.05),
+        "B": torch.randn(b, l, n, generator=g, dtype=dtype),
+        "C": torch.randn(b, l, n, generator=g, dtype=dtype),
+        "D": torch.randn(d, generator=g, dtype=dtype),
+        "z": torch.randn(b, l, d, generator=g, dtype=dtype),
+        "delta_bias": 0.3 * torch.randn(d, generator=g, dtype=dtype),
+    }
+    if not with_opt:
+        x["D"] = x["z"] = x["delta_bias"] = None
+    return x
+
+
+@contextlib.contextmanager
+def one_thread():
+    """The reference is thousands of tiny ops: on a shared, oversubscribed CPU each OpenMP region can wait
+    a whole scheduler slice, so it runs single-threaded (the kernel keeps the default threads)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+def ref_cl(x: dict, softplus: bool) -> torch.Tensor:
+    """Reference in the channel-last layout (transposes around selective_scan_ref)."""
+    t = lambda k: None if x[k] is None else x[k].transpose(1, 2)  # noqa: E731
+    with one_thread():
+        y = selective_scan_ref(
+            t("u"), t("delta"), x["A"], t("B"), t("C"), x["D"], t("z"), x["delta_bias"], softplus
+        )
+    return y.transpose(1, 2)
+
+
+def grads(fn, x: dict, gy: torch.Tensor, single_thread: bool = False) -> tuple[torch.Tensor, dict]:
+    leaves = {k: (None if v is None else v.detach().clone().requires_grad_()) for k, v in x.items()}
+    y = fn(leaves)
+    used = [k for k in NAMES if leaves[k] is not None]
+    with one_thread() if single_thread else contextlib.nullcontext():
+        gs = torch.autograd.grad(y, [leaves[k] for k in used], gy.to(y.dtype))
+    return y.detach(), dict(zip(used, gs, strict=True))
+
+
+def assert_close(got: torch.Tensor, want: torch.Tensor, rel: float, what: str) -> None:
+    scale = max(want.abs().max().item(), 1.0)
+    err = (got.double() - want.double()).abs().max().item()
+    assert err <= rel * scale, f"{what}: max abs err {err:.3e} > {rel:.0e} x {scale:.3e}"
+
+
+def check_against_reference(x64: dict, softplus: bool, isa: str, monkeypatch, rel=2e-5) -> None:
+    """fp32 kernel vs float64 reference: forward and every gradient."""
+    monkeypatch.setenv("CORRMAMBA_SCAN_ISA", isa)
+    x32 = {k: None if v is None else v.float() for k, v in x64.items()}
+    gy = torch.randn(x64["u"].shape, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
+    y_ref, g_ref = grads(lambda v: ref_cl(v, softplus), x64, gy, single_thread=True)
+    y, g = grads(lambda v: selective_scan_channels_last(**v, delta_softplus=softplus), x32, gy)
+    assert y.dtype == torch.float32 and y.shape == y_ref.shape
+    assert_close(y, y_ref, rel, "y")
+    assert set(g) == set(g_ref)
+    for k in g_ref:
+        assert g[k].shape == g_ref[k].shape, k
+        assert_close(g[k], g_ref[k], rel, f"d{k}")
+
+
+@pytest.mark.parametrize("isa", ["avx512", "avx2"])
+@pytest.mark.parametrize(
+    "b,d,n,l,softplus,opt",
+    [
+        (2, 37, 16, 90, True, True),  # d not a multiple of 8/16, l not a multiple of the chunk (64)
+        (2, 32, 16, 64, False, True),
+        (1, 48, 8, 100, True, False),  # no D / z / bias
+        (3, 20, 4, 1, True, True),  # l = 1
+        (2, 9, 5, 70, True, True),  # generic d_state path
+    ],
+)
+def test_forward_and_all_grads_match_float64_reference(b, d, n, l, softplus, opt, isa, monkeypatch):
+    if isa not in isas():
+        pytest.skip(f"CPU lacks {isa}")
+    check_against_reference(make(b, d, n, l, seed=b + d + n + l, with_opt=opt), softplus, isa, monkeypatch)
+
+
+@pytest.mark.parametrize("n", list(range(1, 17)))
+def test_every_state_size(n, monkeypatch):
+    check_against_reference(make(1, 19, n, 67, seed=n), True, isas()[0], monkeypatch)
+
+
+def test_extreme_steps_and_decays(monkeypatch):
+    """Softplus above its threshold (20) and far below zero; decays down to exp(-400) (underflow)."""
+    x = make(2, 24, 16, 90, seed=3, delta_scale=12.0, a_max=20.0)
+    for isa in isas():
+        check_against_reference(x, True, isa, monkeypatch, rel=5e-5)
+
+
+def test_fp32_large_shape_forward_and_grads():
+    """(2, 256, 16, 1000) forward at fp32 tolerance; gradients on a shorter l (reference bwd: O(L^2))."""
+    x = make(2, 256, 16, 1000, seed=11, dtype=torch.float32)
+    with torch.no_grad():
+        assert_close(selective_scan_channels_last(**x, delta_softplus=True), ref_cl(x, True), 1e-5, "y")
+    x = make(2, 256, 16, 96, seed=12, dtype=torch.float32)
+    gy = torch.randn(x["u"].shape, generator=torch.Generator().manual_seed(1))
+    _, g_ref = grads(lambda v: ref_cl(v, True), x, gy, single_thread=True)
+    _, g = grads(lambda v: selective_scan_channels_last(**v, delta_softplus=True), x, gy)
+    for k in g_ref:
+        assert_close(g[k], g_ref[k], 1e-4, f"d{k}")
+
+
+def test_mamba_layout_entry_point_matches_reference():
+    x = make(2, 24, 16, 50, seed=5, dtype=torch.float32)
+    t = {k: (v.transpose(1, 2).contiguous() if v is not None and v.dim() == 3 else v) for k, v in x.items()}
+    args = [t[k] for k in NAMES]
+    assert_close(selective_scan(*args, delta_softplus=True), selective_scan_ref(*args, delta_softplus=True),
+                 1e-5, "y")  # fmt: skip
+    # Non-contiguous (b, d, l) views of channel-last storage are accepted as well.
+    views = [x[k].transpose(1, 2) if x[k].dim() == 3 else x[k] for k in NAMES]
+    assert_close(selective_scan(*views, delta_softplus=True), selective_scan_ref(*views, delta_softplus=True),
+                 1e-5, "y (views)")  # fmt: skip
+
+
+def test_lengths_equal_running_each_sequence_alone():
+    b, d, n, l = 4, 24, 16, 150
+    x = make(b, d, n, l, seed=21, dtype=torch.float32)
+    lengths = torch.tensor([150, 37, 0, 69])
+    gy = torch.randn(b, l, d, generator=torch.Generator().manual_seed(2))
+
+    def fn(v):
+        return selective_scan_channels_last(**v, delta_softplus=True, lengths=lengths)
+
+    y, g = grads(fn, x, gy)
+    sums = {k: torch.zeros_like(x[k]) for k in ("A", "D", "delta_bias")}
+    for i, li in enumerate(lengths.tolist()):
+        assert (y[i, li:] == 0).all(), "padded outputs must be exactly 0"
+        for k in ("u", "delta", "z", "B", "C"):
+            assert (g[k][i, li:] == 0).all(), f"padded d{k} must be 0"
+        if li == 0:
+            continue
+        xi = {k: (v[i : i + 1, :li] if v.dim() == 3 else v) for k, v in x.items()}
+        alone = lambda v: selective_scan_channels_last(**v, delta_softplus=True)  # noqa: E731
+        yi, gi = grads(alone, xi, gy[i : i + 1, :li])
+        assert_close(y[i : i + 1, :li], yi, 1e-6, f"y[{i}]")
+        for k in ("u", "delta", "z", "B", "C"):
+            assert_close(g[k][i : i + 1, :li], gi[k], 1e-6, f"d{k}[{i}]")
+        for k in sums:
+            sums[k] += gi[k]
+    for k, v in sums.items():
+        assert_close(g[k], v, 1e-5, f"d{k} summed over sequences")
+
+
+def test_padding_with_zero_step_is_identity():
+    """Δ = 0 (after softplus: no softplus, no bias) leaves the state unchanged: appending such steps to a
+    sequence does not change the outputs of the real steps."""
+    x = make(1, 16, 16, 40, seed=4, dtype=torch.float32)
+    x["delta_bias"] = None
+    x["delta"] = x["delta"].abs()
+    pad = {k: (torch.cat([v, torch.zeros_like(v[:, :10])], 1) if v is not None and v.dim() == 3 else v)
+           for k, v in x.items()}  # fmt: skip
+    with torch.no_grad():
+        y = selective_scan_channels_last(**x)
+        y_pad = selective_scan_channels_last(**pad)
+    torch.testing.assert_close(y_pad[:, :40], y, rtol=0, atol=0)
+
+
+def test_two_python_threads_at_once():
+    xs = [make(2, 64, 16, 300, seed=s, dtype=torch.float32) for s in (31, 32)]
+    with torch.no_grad():
+        expected = [selective_scan_channels_last(**x, delta_softplus=True) for x in xs]
+    results: dict[int, list[torch.Tensor]] = {0: [], 1: []}
+    errors: list[BaseException] = []
+
+    def work(i: int) -> None:
+        try:
+            for _ in range(20):
+                with torch.no_grad():
+                    results[i].append(selective_scan_channels_last(**xs[i], delta_softplus=True))
+        except BaseException as exc:  # surfaced by the assert below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for i in (0, 1):
+        assert len(results[i]) == 20
+        for r in results[i]:
+            torch.testing.assert_close(r, expected[i], rtol=0, atol=0)
+
+
+def test_bf16_inputs_give_bf16_output_close_to_fp32():
+    x = make(2, 32, 16, 80, seed=8, dtype=torch.float32)
+    xb = {k: v.bfloat16() for k, v in x.items()}
+    with torch.no_grad():
+        y = selective_scan_channels_last(**xb, delta_softplus=True)
+        y32 = selective_scan_channels_last(**{k: v.float() for k, v in xb.items()}, delta_softplus=True)
+    assert y.dtype == torch.bfloat16
+    assert_close(y.float(), y32, 1e-2, "bf16 y")
+
+
+def test_deterministic():
+    x = make(2, 40, 16, 200, seed=9, dtype=torch.float32)
+    gy = torch.randn(x["u"].shape, generator=torch.Generator().manual_seed(3))
+    y1, g1 = grads(lambda v: selective_scan_channels_last(**v, delta_softplus=True), x, gy)
+    y2, g2 = grads(lambda v: selective_scan_channels_last(**v, delta_softplus=True), x, gy)
+    assert torch.equal(y1, y2) and all(torch.equal(g1[k], g2[k]) for k in g1)
+
+
+def test_forced_reference_fallback(monkeypatch):
+    x = make(2, 12, 4, 30, seed=10, dtype=torch.float32)
+    lengths = torch.tensor([30, 17])
+    with torch.no_grad():
+        y_kernel = selective_scan_channels_last(**x, delta_softplus=True, lengths=lengths)
+    monkeypatch.setenv("CORRMAMBA_SCAN", "reference")
+    assert scan.scan_implementation() == "reference"
+    assert scan.kernel_isa() is None
+    gy = torch.randn(x["u"].shape, generator=torch.Generator().manual_seed(4))
+    fn = lambda v: selective_scan_channels_last(**v, delta_softplus=True, lengths=lengths)  # noqa: E731
+    y_ref, g_ref = grads(fn, x, gy)
+    assert_close(y_ref, y_kernel, 1e-5, "y (reference path with lengths)")
+    assert (y_ref[1, 17:] == 0).all() and (g_ref["u"][1, 17:] == 0).all()
+    monkeypatch.delenv("CORRMAMBA_SCAN")
+    assert scan.scan_implementation() == "cpu_kernel"
+    _, g_k = grads(fn, x, gy)
+    for k in g_ref:
+        assert_close(g_k[k], g_ref[k], 1e-5, f"d{k}")
+
+
+def test_build_command_reports_implementation(monkeypatch, capsys):
+    env = dict(os.environ, PYTHONPATH=os.getcwd())
+    out = subprocess.run([sys.executable, "-m", "model.scan", "--build"], capture_output=True, text=True,
+                         env=env, timeout=300, check=True)  # fmt: skip
+    assert "implementation: cpu_kernel" in out.stdout
+    monkeypatch.setenv("CORRMAMBA_SCAN", "reference")
+    assert scan._main(["--build"]) == 0
+    assert "implementation: reference" in capsys.readouterr().out
+
+
+def test_bench_scan_cli_json(capsys):
+    from model import scan_bench
+
+    parser = argparse.ArgumentParser()
+    scan_bench.add_arguments(parser)
+    args = parser.parse_args(["--json", "--dims", "1,32,16,64", "2,16,4,33", "--repeats", "3",
+                              "--ref-repeats", "2", "--threads", "1"])  # fmt: skip
+    threads = torch.get_num_threads()
+    try:
+        assert scan_bench.main(args) == 0
+    finally:
+        torch.set_num_threads(threads)
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert isinstance(doc, list) and len(doc) == 2
+    assert doc[0]["dims"] == {"b": 1, "d": 32, "n": 16, "l": 64}
+    for r in doc:
+        for k in ("ref_fwd_ms", "kernel_fwd_ms", "kernel_bwd_ms", "speedup_fwd", "max_abs_err"):
+            assert isinstance(r[k], float | int) and r[k] >= 0, k
+        assert r["max_abs_err"] < 1e-3 and r["implementation"] == "cpu_kernel"

@@ -7,7 +7,8 @@ u, delta, z (b, l, d); B, C (b, l, n); optional per-sequence ``lengths``. Both r
 warning, to ``selective_scan_ref``, the readable pure-PyTorch reference they are tested against.
 
 Environment: ``CORRMAMBA_SCAN=reference`` forces the reference; ``CORRMAMBA_SCAN_ISA=avx2|avx512`` picks the
-kernel's vector ISA (default: the best the CPU has); ``CORRMAMBA_EXT_DIR`` is the build cache.
+kernel's vector ISA (default: the best the CPU has); ``CORRMAMBA_EXT_DIR`` is the build cache;
+``CORRMAMBA_SCAN_CHUNK`` the checkpoint interval (default 16 steps).
 """
 
 from __future__ import annotations
@@ -31,8 +32,10 @@ _CSRC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc")
 # -fopenmp must reach the linker too, or at::parallel_for silently runs on one thread.
 _CFLAGS = ["-O3", "-fopenmp", "-std=c++17"]
 _LDFLAGS = ["-fopenmp"]
-# Checkpoint interval == time tile: the backward recomputes K steps into an L2-resident scratch.
-CHUNK = int(os.environ.get("CORRMAMBA_SCAN_CHUNK", "64"))
+# Checkpoint interval == time tile (steps). The backward recomputes one chunk of states and decays into a
+# scratch of 2*K*n*W floats: K = 16 keeps it in L1 (33 KB at n = 16, AVX-512), which measured ~2x faster than
+# K = 64; the forward is insensitive to K. Checkpoints cost b*(l/K)*n*d floats while training.
+CHUNK = int(os.environ.get("CORRMAMBA_SCAN_CHUNK", "16"))
 _ISAS = {"avx512": 2, "avx2": 1}
 
 _lock = threading.Lock()

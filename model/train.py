@@ -55,6 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--val-pairs", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=25)
     p.add_argument("--json", action="store_true")
 
 
@@ -200,7 +201,7 @@ def main(args: argparse.Namespace) -> int:
             step += 1
             bar.update(1)
             now = time.time()
-            if step % 25 == 0:
+            if step % args.log_every == 0 or step == 1:
                 sps = (step - tick_step) / max(now - tick, 1e-9)
                 tick, tick_step = now, step
                 bar.set_postfix(loss=f"{parts['loss']:.3f}", cls=f"{parts['cls']:.3f}", sps=f"{sps:.2f}")

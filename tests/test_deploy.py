@@ -572,6 +572,10 @@ def _stop(proc: subprocess.Popen) -> None:
 
 @pytest.fixture(scope="module")
 def service_url(tmp_path_factory: pytest.TempPathFactory):
+    # Build (or find cached) the scan kernel first, as `make` does, so that a kernel compile after a source
+    # change is not counted against the service's start-up time below.
+    build = [sys.executable, "-m", "model.scan", "--build"]
+    subprocess.run(build, cwd=ROOT, capture_output=True, timeout=600)
     port = _free_port()
     log = tmp_path_factory.mktemp("service") / "serve.log"
     with log.open("w") as out:

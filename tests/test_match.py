@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from skimage import data
 
+from model import geometry
 from model.cli import main as cli_main
-from model.match import parse_intrinsics
+from model.match import find_gt, parse_intrinsics
 from model.viz import GREEN, RED, draw_matches, draw_order, rank_colors
 
 POSE_KEYS = {"probabilities", "inliers", "num_inliers", "essential_matrix", "model_version", "pose"}
@@ -18,15 +19,24 @@ POSE_KEYS = {"probabilities", "inliers", "num_inliers", "essential_matrix", "mod
 
 @pytest.fixture(scope="module")
 def image_pair(tmp_path_factory):
-    """Astronaut photo (bundled with scikit-image) and a perspective-warped copy of it."""
+    """Astronaut photo (bundled with scikit-image) as a plane seen by camera 1, and its view from camera 2
+    (homography induced by the plane and a known pose), with a pairs-with-GT file listing the pair."""
     d = tmp_path_factory.mktemp("pair")
     img1 = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
     img1 = cv2.resize(img1, (384, 384), interpolation=cv2.INTER_AREA)
-    H = np.array([[0.95, 0.05, 12.0], [-0.04, 0.97, 8.0], [1e-4, -5e-5, 1.0]])
-    img2 = cv2.warpPerspective(img1, H, (384, 384), borderMode=cv2.BORDER_REFLECT)
+    K = geometry.intrinsics_matrix(400.0, 400.0, 192.0, 192.0)
+    R = geometry.angle_axis_to_rotation(np.array([0.02, -0.06, 0.03]))
+    t = np.array([0.08, -0.02, 0.03])
+    # Plane z = 1 in camera 1: X2 = (R + t n^T / d) X1 with n = (0, 0, 1), d = 1.
+    H = K @ (R + np.outer(t, [0.0, 0.0, 1.0])) @ np.linalg.inv(K)
+    img2 = cv2.warpPerspective(img1, H / H[2, 2], (384, 384), borderMode=cv2.BORDER_REFLECT)
     cv2.imwrite(str(d / "a.png"), img1)
     cv2.imwrite(str(d / "b.png"), img2)
-    return d / "a.png", d / "b.png", H
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    nums = np.concatenate([K.ravel(), K.ravel(), T.ravel()])
+    (d / "pairs.txt").write_text("a.png b.png 0 0 " + " ".join(f"{v:.12g}" for v in nums) + "\n")
+    return d / "a.png", d / "b.png", d / "pairs.txt"
 
 
 def _has_color(img: np.ndarray, bgr: tuple[int, int, int], tol: int = 40) -> bool:
@@ -37,7 +47,7 @@ def test_match_writes_pictures_and_pose_json(image_pair, tmp_path, capsys):
     a, b, _ = image_pair
     out, order = tmp_path / "viz.png", tmp_path / "order.png"
     rc = cli_main(["match", str(a), str(b), "--out", str(out), "--order-out", str(order), "--json",
-                   "--max-keypoints", "500"])
+                   "--max-keypoints", "300"])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert POSE_KEYS <= set(doc)
@@ -78,6 +88,27 @@ def test_match_with_intrinsics_and_poselib(image_pair, tmp_path, capsys):
     assert doc["pose"] is not None and doc["pose"]["num_inliers"] >= 5
     np.testing.assert_allclose(doc["K2"], doc["K1"])
     assert doc["K1"][0][0] == 400.0
+
+
+@pytest.mark.parametrize("order", ["forward", "reversed"])
+def test_match_with_gt_pairs_file(image_pair, tmp_path, capsys, order):
+    a, b, pairs = image_pair
+    first, second = (a, b) if order == "forward" else (b, a)
+    out = tmp_path / "gt.png"
+    rc = cli_main(["match", str(first), str(second), "--gt", str(pairs), "--out", str(out), "--json",
+                   "--max-keypoints", "400", "--threshold=-1e9"])
+    assert rc == 0
+    doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert doc["K1"][0][0] == 400.0 and doc["K2"][1][2] == 192.0  # intrinsics from the pairs file
+    g = doc["gt"]
+    # SIFT on a warped copy: most NN matches are right, which only holds when the GT (inverted for the
+    # reversed order) is applied in the right direction.
+    assert g["num_correct"] > 0.5 * doc["num_matches"]
+    assert g["precision"] == pytest.approx(100.0 * g["num_correct"] / doc["num_matches"])  # all kept
+    assert 0.0 <= g["pose_error_deg"] <= 180.0
+    assert cv2.imread(str(out)) is not None
+    with pytest.raises(ValueError, match="not listed"):
+        find_gt(pairs, a, a)
 
 
 def test_match_bad_input_fails_with_reason(image_pair, tmp_path, capsys):

@@ -108,7 +108,7 @@ def check_against_reference(x64: dict, softplus: bool, isa: str, monkeypatch, re
 @pytest.mark.parametrize(
     "b,d,n,l,softplus,opt",
     [
-        (2, 37, 16, 90, True, True),  # d not a multiple of 8/16, l not a multiple of the chunk (64)
+        (2, 37, 16, 90, True, True),  # d not a multiple of 8/16, l not a multiple of the chunk (16)
         (2, 32, 16, 64, False, True),
         (1, 48, 8, 100, True, False),  # no D / z / bias
         (3, 20, 4, 1, True, True),  # l = 1
@@ -124,6 +124,12 @@ def test_forward_and_all_grads_match_float64_reference(b, d, n, l, softplus, opt
 @pytest.mark.parametrize("n", list(range(1, 17)))
 def test_every_state_size(n, monkeypatch):
     check_against_reference(make(1, 19, n, 67, seed=n), True, isas()[0], monkeypatch)
+
+
+@pytest.mark.parametrize("chunk", [1, 7, 64])
+def test_other_checkpoint_intervals(chunk, monkeypatch):
+    monkeypatch.setattr(scan, "CHUNK", chunk)
+    check_against_reference(make(2, 21, 16, 50, seed=chunk), True, isas()[0], monkeypatch)
 
 
 def test_extreme_steps_and_decays(monkeypatch):

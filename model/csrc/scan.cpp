@@ -3,7 +3,7 @@
 #include <ATen/Parallel.h>
 #include <torch/extension.h>
 
-#include <cstdlib>
+#include <atomic>
 #include <vector>
 
 #include "scan_params.h"
@@ -35,7 +35,8 @@ void check(const at::Tensor& t, const char* name, std::vector<int64_t> shape) {
   TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
   TORCH_CHECK(t.scalar_type() == at::kFloat, name, " must be float32");
   TORCH_CHECK(t.is_contiguous(), name, " must be contiguous");
-  TORCH_CHECK(t.sizes().vec() == shape, name, " has shape ", t.sizes(), ", expected ", at::IntArrayRef(shape));
+  TORCH_CHECK(t.sizes().vec() == shape, name, " has shape ", t.sizes(), ", expected ",
+              at::IntArrayRef(shape));
 }
 
 const float* opt_ptr(const OptT& t, const char* name, std::vector<int64_t> shape) {
@@ -45,9 +46,9 @@ const float* opt_ptr(const OptT& t, const char* name, std::vector<int64_t> shape
 }
 
 // Fills the shared part of the params; returns the tensors that must stay alive during the call.
-std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
-                              const at::Tensor& B, const at::Tensor& C, const OptT& D, const OptT& z,
-                              const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K) {
+std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tensor& delta,
+                              const at::Tensor& A, const at::Tensor& B, const at::Tensor& C, const OptT& D,
+                              const OptT& z, const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K) {
   TORCH_CHECK(u.dim() == 3 && A.dim() == 2 && B.dim() == 3, "scan kernel: bad ranks");
   p.b = u.size(0);
   p.l = u.size(1);
@@ -79,15 +80,13 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
   p.K = K;
   p.nchunks = (p.l + K - 1) / K;
   p.nblocks = (p.d + w - 1) / w;
-  // Enough items for the threads (several per thread evens out uneven lengths), but as few groups as
-  // possible: each group adds one dB/dC partial and splits the time tile.
+  // Two items per thread (handed out dynamically, this evens out uneven lengths and preempted threads), but
+  // no more: each group adds a dB/dC partial and narrows the time tile.
   const int64_t threads = at::get_num_threads();
-  const char* gpt_env = std::getenv("CORRMAMBA_SCAN_GPT");
-  const int64_t gpt = gpt_env ? std::atoi(gpt_env) : 4;
-  int64_t want = (gpt * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
+  int64_t want = (2 * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
   want = std::max<int64_t>(1, std::min<int64_t>(want, p.nblocks));
-  p.blocks_per_group = (p.nblocks + want - 1) / want;
-  p.ngroups = (p.nblocks + p.blocks_per_group - 1) / p.blocks_per_group;
+  p.blocks_per_group = std::max<int64_t>(1, (p.nblocks + want - 1) / want);  // >= 1 even when d == 0
+  p.ngroups = std::max<int64_t>(1, (p.nblocks + p.blocks_per_group - 1) / p.blocks_per_group);
   at::Tensor At = A.t().contiguous();
   at::Tensor A2 = At * 1.4426950408889634;
   p.At = At.data_ptr<float>();
@@ -99,9 +98,14 @@ void run(const ScanParams& p, int64_t isa, bool bwd) {
   const int64_t w = isa == 2 ? 16 : 8;
   const int64_t ws_floats = bwd ? corrmamba::bwd_scratch_floats(p, w) : corrmamba::fwd_scratch_floats(p, w);
   const int64_t items = p.b * p.ngroups;
-  at::parallel_for(0, items, 1, [&](int64_t begin, int64_t end) {
+  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), items));
+  // Items are handed out dynamically: on a shared CPU one thread may be descheduled for a whole time
+  // slice, and a static split would leave its items waiting. (The counter only schedules work; every item
+  // writes its own outputs and gradient partials.)
+  std::atomic<int64_t> next{0};
+  at::parallel_for(0, threads, 1, [&](int64_t begin, int64_t end) {
     std::vector<float> ws(static_cast<size_t>(ws_floats));  // per thread, reused across its items
-    for (int64_t it = begin; it < end; ++it) {
+    for (int64_t it = next.fetch_add(1); it < items; it = next.fetch_add(1)) {
       if (isa == 2)
         corrmamba_avx512::run_item(p, it, ws.data(), bwd);
       else

@@ -50,12 +50,11 @@ struct V {
     x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-126.f)), _mm256_set1_ps(127.f));
     const R k = _mm256_round_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     const R f = _mm256_sub_ps(x, k);
-    R p = _mm256_set1_ps(1.5403530393381608e-4f);
-    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.3333558146428443e-3f));
-    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(9.618129107628477e-3f));
-    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(5.550410866482158e-2f));
-    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(0.2402265069591007f));
-    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(0.6931471805599453f));
+    R p = _mm256_set1_ps(1.326472731307149e-3f);
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(9.671512991189957e-3f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(5.550733581185341e-2f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(0.24022242426872253f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(0.6931470036506653f));
     p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.f));
     const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127)), 23);
     return _mm256_mul_ps(p, _mm256_castsi256_ps(e));

@@ -38,15 +38,17 @@ struct V {
   // Lane r of the result = sum of the 16 lanes of v[r]. Transpose tree: each level pairs vectors and adds
   // adjacent lanes (2 permutes + 1 add), so after four levels lane r holds v[r]'s sum: 15 pair steps
   // instead of 16 full horizontal reductions.
-  static inline R reduce16(R* v) {
+  // One tree step: lanes 0..7 = adjacent-lane sums of a, lanes 8..15 = those of b.
+  static inline R pair(R a, R b) {
     const __m512i ev = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
     const __m512i od = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+    return _mm512_add_ps(_mm512_permutex2var_ps(a, ev, b), _mm512_permutex2var_ps(a, od, b));
+  }
+  static inline R reduce16(R* v) {
 #pragma GCC unroll 16
     for (int w = 16; w > 1; w /= 2)
 #pragma GCC unroll 8
-      for (int i = 0; i < w / 2; ++i)
-        v[i] = _mm512_add_ps(_mm512_permutex2var_ps(v[2 * i], ev, v[2 * i + 1]),
-                             _mm512_permutex2var_ps(v[2 * i], od, v[2 * i + 1]));
+      for (int i = 0; i < w / 2; ++i) v[i] = pair(v[2 * i], v[2 * i + 1]);
     return v[0];
   }
   // dst[k] = sum of the 16 lanes of row k of src (rows contiguous), sixteen rows at a time.
@@ -59,17 +61,16 @@ struct V {
     }
     for (; k < rows; ++k) dst[k] = _mm512_reduce_add_ps(_mm512_loadu_ps(src + k * 16));
   }
-  // 2^x: x = k + f, k = round(x), f in [-1/2, 1/2]; 2^f by its degree-6 Taylor series in f*ln2 (rel. error
-  // ~1e-7); scalef applies 2^k and saturates to 0 / inf, so no clamping is needed.
+  // 2^x: x = k + f, k = round(x), f in [-1/2, 1/2]; 2^f by a degree-5 polynomial (relative-error minimax
+  // fit, 1.9e-7 max in fp32); scalef applies 2^k and saturates to 0 / inf, so no clamping is needed.
   static inline R exp2(R x) {
     const R k = _mm512_roundscale_ps(x, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     const R f = _mm512_sub_ps(x, k);
-    R p = _mm512_set1_ps(1.5403530393381608e-4f);
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.3333558146428443e-3f));
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(9.618129107628477e-3f));
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.550410866482158e-2f));
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.2402265069591007f));
-    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.6931471805599453f));
+    R p = _mm512_set1_ps(1.326472731307149e-3f);
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(9.671512991189957e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.550733581185341e-2f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.24022242426872253f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(0.6931470036506653f));
     p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.f));
     return _mm512_scalef_ps(p, k);
   }

@@ -17,6 +17,35 @@ struct ScanKernel {
   using M = typename V::M;
   static constexpr int64_t W = V::W;
 
+  // Incremental form of V::reduce16 for values produced one state at a time (n = 0..15, compile-time after
+  // unrolling): pairs are folded as soon as both exist, so at most four partial vectors are live instead of
+  // sixteen. out lane r = sum of the lanes of the r-th pushed vector.
+  struct Tree16 {
+    R prev, l1, l2, l3, out;
+    __attribute__((always_inline)) inline void push(int64_t n, R v) {
+      if (!(n & 1)) {
+        prev = v;
+        return;
+      }
+      const R a = V::pair(prev, v);
+      if (!((n >> 1) & 1)) {
+        l1 = a;
+        return;
+      }
+      const R b = V::pair(l1, a);
+      if (!((n >> 2) & 1)) {
+        l2 = b;
+        return;
+      }
+      const R c = V::pair(l2, b);
+      if (!((n >> 3) & 1)) {
+        l3 = c;
+        return;
+      }
+      out = V::pair(l3, c);
+    }
+  };
+
   // softplus(x) = max(x, 0) + log1p(e), e = exp(-|x|) in (0, 1]. log1p(e) = 2*atanh(s), s = e/(2+e) <= 1/3:
   // accurate for tiny e (no 1+e cancellation), odd series to s^13 gives ~1e-8 relative error.
   // Also returns sigmoid(x) = d softplus / dx.
@@ -49,6 +78,20 @@ struct ScanKernel {
     blk0 = g * p.blocks_per_group;
     blk1 = blk0 + p.blocks_per_group;
     if (blk1 > p.nblocks) blk1 = p.nblocks;
+  }
+
+  // Brings the rows [t0, t0+len) of one block of a (b, l, d) tensor towards L2 ahead of use. A block's
+  // consecutive rows are single cache lines d floats apart: hardware prefetchers follow that poorly, and not
+  // at all when the backward walks the chunks in reverse.
+  static inline void prefetch_rows(const float* base, int64_t t0, int64_t len, int64_t d, int64_t d0,
+                                   bool write) {
+    if (!base) return;
+    for (int64_t i = 0; i < len; ++i) {
+      if (write)
+        __builtin_prefetch(base + (t0 + i) * d + d0, 1, 2);
+      else
+        __builtin_prefetch(base + (t0 + i) * d + d0, 0, 2);
+    }
   }
 
   // Per-step quantities that do not depend on the state, for steps [t0, t0+len) of one block, computed in
@@ -85,7 +128,8 @@ struct ScanKernel {
     float* dts = ws;         // (K, W) delta after bias/softplus
     float* dus = dts + K * W;  // (K, W) delta * u
     float* gts = dus + K * W;  // (K, W) silu(z)
-    float* hbuf = gts + K * W;  // (blocks of this item, N, W) running state between time tiles
+    float* a2s = gts + K * W;   // (N, W) this block's A*log2(e), read from L1 in the step loop
+    float* hbuf = a2s + N * W;  // (blocks of this item, N, W) running state between time tiles
     for (int64_t i = 0; i < (blk1 - blk0) * N * W; ++i) hbuf[i] = 0.f;
 
     for (int64_t c = 0; c * K < Lb; ++c) {
@@ -95,14 +139,27 @@ struct ScanKernel {
         const int64_t d0 = blk * W;
         const M m = V::mask(d - d0 < W ? d - d0 : W);
         float* hb = hbuf + (blk - blk0) * N * W;
-        R h[NA], a2[NA];
+        // Only the N states stay in registers; A is a memory operand (keeping both would spill).
+        R h[NA];
         for (int64_t n = 0; n < N; ++n) {
           h[n] = V::load(hb + n * W);
-          a2[n] = V::loadm(p.A2 + n * d + d0, m);
+          V::store(a2s + n * W, V::loadm(p.A2 + n * d + d0, m));
         }
         if (p.ck) {
           float* ckb = p.ck + (bi * p.nchunks + c) * N * d + d0;
           for (int64_t n = 0; n < N; ++n) V::storem(ckb + n * d, h[n], m);
+        }
+        if (p.prefetch) {  // the (block, chunk) processed next
+          const bool same = blk + 1 < blk1;
+          const int64_t pt0 = same ? t0 : t0 + K;
+          const int64_t plen = same ? len : (pt0 + K < Lb ? K : Lb - pt0);
+          const int64_t pd0 = same ? d0 + W : blk0 * W;
+          if (plen > 0) {
+            prefetch_rows(db, pt0, plen, d, pd0, false);
+            prefetch_rows(ub, pt0, plen, d, pd0, false);
+            prefetch_rows(zb, pt0, plen, d, pd0, false);
+            prefetch_rows(ob, pt0, plen, d, pd0, true);
+          }
         }
         const R Dv = p.D ? V::loadm(p.D + d0, m) : V::zero();
         const R biasv = p.bias ? V::loadm(p.bias + d0, m) : V::zero();
@@ -123,7 +180,7 @@ struct ScanKernel {
           R y = V::mul(Dv, V::loadm(ub + off, m)), y1 = V::zero();
 #pragma GCC unroll 16
           for (int64_t n = 0; n < N; ++n) {
-            const R a = V::exp2(V::mul(dt, a2[n]));
+            const R a = V::exp2(V::mul(dt, V::load(a2s + n * W)));
             h[n] = V::fmadd(a, h[n], V::mul(du, V::set1(Bt[n])));
             if (n & 1)
               y1 = V::fmadd(h[n], V::set1(Ct[n]), y1);
@@ -177,7 +234,9 @@ struct ScanKernel {
     float* sgs = dus + K * W;              // (K, W) softplus'
     float* qs = sgs + K * W;               // (K, W) dout * silu'(z)
     float* gs = qs + K * W;                // (K, W) dL/dy = dout * silu(z)
-    float* carry = gs + K * W;             // (nblk, N, W): abar_{t+1} * lambda_{t+1}
+    float* a2s = gs + K * W;               // (N, W) this block's A*log2(e)
+    float* ats = a2s + N * W;              // (N, W) this block's A
+    float* carry = ats + N * W;            // (nblk, N, W): abar_{t+1} * lambda_{t+1}
     float* dAacc = carry + nblk * N * W;   // (nblk, N, W)
     float* dDacc = dAacc + nblk * N * W;   // (nblk, W)
     float* dbacc = dDacc + nblk * W;       // (nblk, W)
@@ -193,6 +252,21 @@ struct ScanKernel {
         const int64_t d0 = blk * W;
         const int64_t j = blk - blk0;
         const M m = V::mask(d - d0 < W ? d - d0 : W);
+        if (p.prefetch) {  // the (block, chunk) processed next: chunks run in reverse
+          const bool same = blk + 1 < blk1;
+          const int64_t pt0 = same ? t0 : t0 - K;
+          const int64_t pd0 = same ? d0 + W : blk0 * W;
+          if (pt0 >= 0) {
+            const int64_t plen = same ? len : K;
+            prefetch_rows(db, pt0, plen, d, pd0, false);
+            prefetch_rows(ub, pt0, plen, d, pd0, false);
+            prefetch_rows(zb, pt0, plen, d, pd0, false);
+            prefetch_rows(gb, pt0, plen, d, pd0, false);
+            prefetch_rows(dub, pt0, plen, d, pd0, true);
+            prefetch_rows(ddb, pt0, plen, d, pd0, true);
+            prefetch_rows(dzb, pt0, plen, d, pd0, true);
+          }
+        }
         const R Dv = p.D ? V::loadm(p.D + d0, m) : V::zero();
         const R biasv = p.bias ? V::loadm(p.bias + d0, m) : V::zero();
         prep_delta(p, db, ub, t0, len, d0, m, biasv, dts, dus, sgs);
@@ -210,11 +284,12 @@ struct ScanKernel {
           V::store(gs + i * W, g);
         }
         {  // Recompute the chunk forward from its checkpoint; dC_t = sum_d g_t h_t needs only this pass.
-          R h[NA], a2[NA];
+          R h[NA];
           const float* ckb = p.ck + (bi * p.nchunks + c) * N * d + d0;
           for (int64_t n = 0; n < N; ++n) {
             h[n] = V::loadm(ckb + n * d, m);
-            a2[n] = V::loadm(p.A2 + n * d + d0, m);
+            V::store(a2s + n * W, V::loadm(p.A2 + n * d + d0, m));
+            V::store(ats + n * W, V::loadm(p.At + n * d + d0, m));
             V::store(hs + n * W, h[n]);
           }
           for (int64_t i = 0; i < len; ++i) {
@@ -227,15 +302,15 @@ struct ScanKernel {
             float* abi = ab + i * N * W;
             float* hsi = hs + (i + 1) * N * W;
             R y = V::zero(), y1 = V::zero();
-            R gh[NA];
+            Tree16 gh;
 #pragma GCC unroll 16
             for (int64_t n = 0; n < N; ++n) {
-              const R a = V::exp2(V::mul(dt, a2[n]));
+              const R a = V::exp2(V::mul(dt, V::load(a2s + n * W)));
               V::store(abi + n * W, a);
               h[n] = V::fmadd(a, h[n], V::mul(du, V::set1(Bt[n])));
               V::store(hsi + n * W, h[n]);
-              if (kTree) {
-                gh[n] = V::mul(g, h[n]);
+              if constexpr (kTree) {
+                gh.push(n, V::mul(g, h[n]));
               } else {
                 float* dCi = dCv + (i * N + n) * W;
                 V::store(dCi, V::fmadd(g, h[n], V::load(dCi)));
@@ -249,7 +324,7 @@ struct ScanKernel {
             }
             if constexpr (kTree) {
               float* row = dCp + t * 16;
-              V::store(row, V::add(V::load(row), V::reduce16(gh)));
+              V::store(row, V::add(V::load(row), gh.out));
             }
             if (zb) {
               const int64_t off = t * d + d0;
@@ -259,11 +334,10 @@ struct ScanKernel {
           }
         }
         // Reverse adjoint sweep: lambda_t = g_t*C_t + abar_{t+1}*lambda_{t+1}.
-        R car[NA], dA[NA];
-        for (int64_t n = 0; n < N; ++n) {
-          car[n] = V::load(carry + (j * N + n) * W);
-          dA[n] = V::load(dAacc + (j * N + n) * W);
-        }
+        // The adjoint carry stays in registers; dA accumulates in L1 scratch (both would spill).
+        R car[NA];
+        for (int64_t n = 0; n < N; ++n) car[n] = V::load(carry + (j * N + n) * W);
+        float* dAj = dAacc + j * N * W;
         R dD = V::load(dDacc + j * W);
         R dbias = V::load(dbacc + j * W);
         for (int64_t i = len - 1; i >= 0; --i) {
@@ -278,23 +352,23 @@ struct ScanKernel {
           const float* abi = ab + i * N * W;
           const float* hprev = hs + i * N * W;
           R sB = V::zero(), sA = V::zero(), sB1 = V::zero(), sA1 = V::zero();
-          R lb[NA];
+          Tree16 lb;
 #pragma GCC unroll 16
           for (int64_t n = 0; n < N; ++n) {
             const R lam = V::fmadd(g, V::set1(Ct[n]), car[n]);
             const R a = V::load(abi + n * W);
             const R r = V::mul(lam, V::mul(a, V::load(hprev + n * W)));  // lambda * abar * h_{t-1}
-            dA[n] = V::fmadd(r, dt, dA[n]);
+            V::store(dAj + n * W, V::fmadd(r, dt, V::load(dAj + n * W)));
             // Two partial sums each halve the dependent FMA chains of sA, sB.
             if (n & 1) {
-              sA1 = V::fmadd(r, V::loadm(p.At + n * d + d0, m), sA1);
+              sA1 = V::fmadd(r, V::load(ats + n * W), sA1);
               sB1 = V::fmadd(lam, V::set1(Bt[n]), sB1);
             } else {
-              sA = V::fmadd(r, V::loadm(p.At + n * d + d0, m), sA);
+              sA = V::fmadd(r, V::load(ats + n * W), sA);
               sB = V::fmadd(lam, V::set1(Bt[n]), sB);
             }
-            if (kTree) {
-              lb[n] = V::mul(lam, du);
+            if constexpr (kTree) {
+              lb.push(n, V::mul(lam, du));
             } else {
               float* dBi = dBv + (i * N + n) * W;
               V::store(dBi, V::fmadd(lam, du, V::load(dBi)));
@@ -303,7 +377,7 @@ struct ScanKernel {
           }
           if constexpr (kTree) {
             float* row = dBp + t * 16;
-            V::store(row, V::add(V::load(row), V::reduce16(lb)));
+            V::store(row, V::add(V::load(row), lb.out));
           }
           sA = V::add(sA, sA1);
           sB = V::add(sB, sB1);
@@ -312,10 +386,7 @@ struct ScanKernel {
           dbias = V::add(dbias, ddt);
           V::storem(ddb + off, ddt, m);
         }
-        for (int64_t n = 0; n < N; ++n) {
-          V::store(carry + (j * N + n) * W, car[n]);
-          V::store(dAacc + (j * N + n) * W, dA[n]);
-        }
+        for (int64_t n = 0; n < N; ++n) V::store(carry + (j * N + n) * W, car[n]);
         V::store(dDacc + j * W, dD);
         V::store(dbacc + j * W, dbias);
       }

@@ -18,6 +18,7 @@ struct ScanParams {
   int64_t ngroups = 1;     // work items per batch element; each owns a contiguous range of channel blocks
   int64_t blocks_per_group = 0;
   bool softplus = false;
+  bool prefetch = true;  // software prefetch of the next (block, chunk) rows
 
   // Forward inputs, channel-last: u, delta, z (b, l, d); B, C (b, l, n); At, A2 (n, d); D, bias (d).
   const float* u = nullptr;
@@ -56,13 +57,13 @@ inline int64_t scan_len(const ScanParams& p, int64_t bi) {
 // Floats of per-thread scratch the backward needs, for vector width w.
 inline int64_t bwd_scratch_floats(const ScanParams& p, int64_t w) {
   const int64_t per_chunk = ((p.K + 1) + 3 * p.K) * p.n * w  // h, abar, dB and dC vector partials
-                            + 5 * p.K * w;                   // delta, delta*u, softplus', dout*silu'(z), dL/dy
+                            + 5 * p.K * w;                   // dt, dt*u, softplus', dout*silu'(z), dL/dy
   const int64_t per_block = (2 * p.n + 2) * w;               // adjoint carry, dA, dD, dbias
-  return per_chunk + p.blocks_per_group * per_block + 64;
+  return per_chunk + 2 * p.n * w + p.blocks_per_group * per_block + 64;  // + A, A*log2(e) of a block
 }
 
 inline int64_t fwd_scratch_floats(const ScanParams& p, int64_t w) {
-  return 3 * p.K * w + p.blocks_per_group * p.n * w + 64;  // delta, delta*u, silu(z); states
+  return 3 * p.K * w + p.n * w + p.blocks_per_group * p.n * w + 64;  // dt, dt*u, silu(z); A; states
 }
 
 }  // namespace corrmamba

@@ -1,0 +1,125 @@
+"""Training: the loss decreases, resume restores everything, checkpoints round-trip."""
+
+import argparse
+import csv
+import json
+
+import h5py
+import pytest
+import torch
+
+from model import checkpoint as ck
+from model import train as tr
+from model.data.hdf5 import write_record
+from model.data.synth import make_pair
+from model.loss import classification_loss, corrmamba_loss, virtual_correspondences
+from model.geometry import essential_from_pose, normalize_essential, sampson_epipolar_distance
+
+
+@pytest.fixture(scope="module")
+def tiny_h5(tmp_path_factory):
+    d = tmp_path_factory.mktemp("tiny")
+    paths = {}
+    for name, seed, pairs in (("train", 11, 12), ("val", 12, 4)):
+        p = d / f"{name}.h5"
+        with h5py.File(p, "w") as f:
+            for i in range(pairs):
+                write_record(f, str(i), make_pair(seed, i, n_range=(60, 100), outlier_range=(0.3, 0.6)))
+        paths[name] = str(p)
+    return paths
+
+
+def train_args(tiny_h5, out, steps, **kw):
+    p = argparse.ArgumentParser()
+    tr.add_arguments(p)
+    argv = ["--data", tiny_h5["train"], "--val", tiny_h5["val"], "--out", str(out), "--steps", str(steps),
+            "--batch", "4", "--max-n", "100", "--val-every", "1000", "--val-pairs", "4", "--threads", "2",
+            "--no-bf16", "--init", str(out / "none.pt")]
+    for k, v in kw.items():
+        argv += [f"--{k.replace('_', '-')}"] + ([] if v is True else [str(v)])
+    return p.parse_args(argv)
+
+
+def test_class_balanced_bce_hand_computed():
+    logits = torch.tensor([[0.0, 0.0, 0.0, 0.0]])
+    labels = torch.tensor([[1.0, 0.0, 0.0, 0.0]])
+    # log 2 for every entry: 0.5·log2 + 0.5·log2
+    assert abs(float(classification_loss(logits, labels, None)) - 0.693147) < 1e-5
+    logits = torch.tensor([[5.0, -5.0, -5.0, 5.0]])
+    bal = float(classification_loss(logits, labels, None))
+    # inlier term ~0, outlier term = mean(softplus(-5)·2, softplus(5)) / 1 over 3 outliers
+    sp = torch.nn.functional.softplus
+    expect = 0.5 * float(sp(torch.tensor(-5.0))) + 0.5 * float((2 * sp(torch.tensor(-5.0)) + sp(torch.tensor(5.0))) / 3)
+    assert abs(bal - expect) < 1e-5
+
+
+def test_virtual_points_lie_on_gt_epipolar_geometry():
+    R = torch.linalg.matrix_exp(torch.tensor([[0, -0.2, 0.1], [0.2, 0, -0.3], [-0.1, 0.3, 0]], dtype=torch.float64))
+    E = normalize_essential(essential_from_pose(R, torch.tensor([0.3, -0.1, 1.0], dtype=torch.float64)))[None]
+    v = virtual_correspondences(E)
+    assert v.shape == (1, 400, 4)
+    assert sampson_epipolar_distance(v, E).max() < 1e-20
+
+
+def test_geometric_loss_zero_for_gt_and_positive_for_wrong():
+    R = torch.eye(3, dtype=torch.float64)[None]
+    E = essential_from_pose(R, torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64))
+    # (With R = I any pure translation is satisfied by p2 = p1, so the wrong model needs a rotation.)
+    Rz = torch.linalg.matrix_exp(torch.tensor([[0, -0.3, 0], [0.3, 0, 0], [0, 0, 0]], dtype=torch.float64))[None]
+    wrong = essential_from_pose(Rz, torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64))
+    out_gt = {"logits": [torch.zeros(1, 10)], "essentials": [E]}
+    out_bad = {"logits": [torch.zeros(1, 10)], "essentials": [wrong]}
+    labels = torch.zeros(1, 10)
+    _, p_gt = corrmamba_loss(out_gt, labels, E, None, beta=0.5)
+    _, p_bad = corrmamba_loss(out_bad, labels, E, None, beta=0.5)
+    assert p_gt["geo"] < 1e-12 < p_bad["geo"]
+
+
+def test_loss_decreases_on_tiny_set(tiny_h5, tmp_path):
+    tr.main(train_args(tiny_h5, tmp_path, 16, lr=3e-3, geo_after=1000, side_dropout=0.0, log_every=1))
+    losses = [float(r["loss"]) for r in csv.DictReader(open(tmp_path / "log.csv")) if r["loss"]]
+    assert len(losses) == 16
+    first, last = sum(losses[:4]) / 4, sum(losses[-4:]) / 4
+    assert last < 0.8 * first, losses
+
+
+def test_resume_restores_model_optimizer_and_step(tiny_h5, tmp_path):
+    tr.main(train_args(tiny_h5, tmp_path, 4))
+    a = ck.read_checkpoint(tmp_path / "last.pt")
+    assert a["step"] == 4
+    model, _ = ck.load_model(tmp_path / "last.pt")
+    opt_state = a["optimizer"]["state"]
+    assert len(opt_state) == len(list(model.parameters()))
+    tr.main(train_args(tiny_h5, tmp_path, 6, resume=True))
+    b = ck.read_checkpoint(tmp_path / "last.pt")
+    assert b["step"] == 6
+    # Resumed run continued from step 4's state: Adam's step counters advanced by exactly 2.
+    sa, sb = a["optimizer"]["state"][0]["step"], b["optimizer"]["state"][0]["step"]
+    assert float(sb) == float(sa) + 2
+
+
+def test_compact_checkpoint_roundtrip(tmp_path):
+    from model.network import CorrMamba
+
+    torch.manual_seed(0)
+    m = CorrMamba().eval()
+    path = ck.save_checkpoint(tmp_path / "w.pt", m, version="test", compact=True)
+    m2, ckpt = ck.load_model(path)
+    assert ckpt["version"] == "test"
+    for (k, v), (_, v2) in zip(m.state_dict().items(), m2.state_dict().items()):
+        assert torch.allclose(v.float(), v2.float(), atol=1e-3 * max(1.0, float(v.float().abs().max()))), k
+    with pytest.raises(ValueError):
+        torch.save({"format": "other"}, tmp_path / "bad.pt")
+        ck.read_checkpoint(tmp_path / "bad.pt")
+
+
+def test_shipped_checkpoint_loads_and_matches_its_card():
+    if not ck.DEFAULT_WEIGHTS.exists():
+        pytest.skip("no shipped weights yet")
+    card = json.loads(ck.DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    assert card["sha256"] == ck.file_sha256(ck.DEFAULT_WEIGHTS)
+    model, ckpt = ck.load_model(ck.DEFAULT_WEIGHTS)
+    assert ckpt["version"] == card["version"] and ckpt.get("trained") is True
+    assert card["training"]["command"].startswith("corrmamba train")
+    assert card["training"]["steps"] == ckpt["step"] > 0
+    assert ck.DEFAULT_WEIGHTS.stat().st_size < 20e6

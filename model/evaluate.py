@@ -80,6 +80,7 @@ def load_h5(
     max_pairs: int | None = None,
     px_threshold: float = 1.0,
     norm_threshold: float | None = None,
+    every: int = 1,
 ) -> list[EvalPair]:
     """Pairs of an OANet HDF5 dump (design §5). The estimator threshold is ``norm_threshold`` when given,
     else ``px_threshold`` / mean focal when the dump has f1s/f2s, else the paper's 1e-3."""
@@ -90,7 +91,7 @@ def load_h5(
         for g in ("xs", "Rs", "ts"):
             if g not in f:
                 raise ValueError(f"{path}: not an OANet dump (group {g!r} missing)")
-        keys = sorted(f["xs"].keys(), key=lambda k: (len(k), k))  # "0", "1", ..., "10" in numeric order
+        keys = sorted(f["xs"].keys(), key=lambda k: (len(k), k))[::every]  # "0", "1", ..., "10" in order
         if max_pairs is not None:
             keys = keys[:max_pairs]
         grp = {g: f[g] if g in f else None for g in ("ys", "ratios", "mutuals", "f1s", "f2s")}
@@ -165,12 +166,13 @@ def load_image_pairs(
     max_keypoints: int = 2000,
     px_threshold: float = 1.0,
     progress: bool = True,
+    every: int = 1,
 ) -> list[EvalPair]:
     """Matches every listed pair (SIFT + NN), normalizes with the file's intrinsics and labels each match
     from the GT pose."""
     from tqdm import tqdm
 
-    gt = read_pairs(pairs_file, max_pairs)
+    gt = read_pairs(pairs_file)[::every][:max_pairs]
     root = Path(images)
     cache = None if cache_dir is None else Path(cache_dir)
     out: list[EvalPair] = []
@@ -364,6 +366,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument("--h5", type=Path, help="OANet HDF5 dump (design §5)")
     parser.add_argument("--images", type=Path, help="image folder for --pairs (default: the pairs file's)")
     parser.add_argument("--max-pairs", type=int, default=None, help="evaluate only the first N pairs")
+    parser.add_argument("--every", type=int, default=1,
+                        help="take every K-th pair (an even subsample of a sorted list), before --max-pairs")
     parser.add_argument("--cache", type=Path, default=None, help="folder caching SIFT matches (.npz)")
     parser.add_argument("--max-keypoints", type=int, default=2000)
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
@@ -412,13 +416,15 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"no methods given; choose from {','.join(METHODS)}")
     kinds = {m: METHODS[parse_method(m)[0]][0] for m in methods}  # validates every name first
     progress = not args.quiet
+    if args.every < 1:
+        raise ValueError("--every must be >= 1")
     if args.h5 is not None:
-        pairs = load_h5(args.h5, args.max_pairs, args.px_threshold, args.norm_threshold)
+        pairs = load_h5(args.h5, args.max_pairs, args.px_threshold, args.norm_threshold, args.every)
         source = {"h5": str(args.h5)}
     else:
         images = args.images if args.images is not None else args.pairs.parent
         pairs = load_image_pairs(args.pairs, images, args.max_pairs, args.cache, args.max_keypoints,
-                                 args.px_threshold, progress)
+                                 args.px_threshold, progress, args.every)
         source = {"pairs": str(args.pairs), "images": str(images)}
     if not pairs:
         raise ValueError("no pairs to evaluate")
@@ -444,6 +450,7 @@ def main(args: argparse.Namespace) -> int:
         doc = {
             "pairs": len(pairs),
             "methods": summary,
+            "every": args.every,
             "units": "auc, map, precision, recall in percent (0-100); median_ms per pair",
             "source": source,
             "logit_threshold": thr,

@@ -12,11 +12,15 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from model import geometry
 from model.matching import match_images
+
+if TYPE_CHECKING:  # torch is imported only when a command runs
+    from model.predictor import Predictor
 
 MIN_POSE_POINTS = 5  # the five-point solver's minimum
 
@@ -85,7 +89,7 @@ class MatchResult:
 def match_pair(
     image1: np.ndarray,
     image2: np.ndarray,
-    predictor,
+    predictor: Predictor,
     K1: np.ndarray | None = None,
     K2: np.ndarray | None = None,
     method: str = "magsac",

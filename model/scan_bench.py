@@ -3,7 +3,8 @@
 Inputs follow Mamba's initialisation (A = -[1..n] per channel, softplus(Δ + bias) with Δ-bias giving step
 sizes log-uniform in [1e-3, 1e-1], D skip and silu(z) gate), in the channel-last layout the network uses.
 Timings are medians of wall-clock repeats with ``torch.set_num_threads(threads)``; the reference, ~100x
-slower and with an O(L²) backward, gets fewer repeats and is timed forward-only.
+slower and with an O(L²) backward, gets fewer repeats and is timed forward-only. ``*_cpu1_ms`` are the
+kernel's best single-thread CPU times, which stay meaningful when other jobs share the CPU.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import sys
 import time
@@ -55,6 +57,29 @@ def _median_ms(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
+def _cpu_time_one_thread(kernel, leaves: dict, names: list[str], g: torch.Tensor, repeats: int):
+    """Best per-call CPU time of this thread with one intra-op thread: wall-clock medians on a machine
+    shared with other jobs mostly measure the scheduler (an OpenMP team waits for its slowest member)."""
+    from model.scan import selective_scan_channels_last
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        fwd, bwd = [], []
+        for _ in range(repeats):
+            with torch.no_grad():
+                t0 = time.thread_time()
+                kernel()
+                fwd.append(time.thread_time() - t0)
+            out = selective_scan_channels_last(**leaves, delta_softplus=True)
+            t0 = time.thread_time()
+            torch.autograd.grad(out, [leaves[k] for k in names], g)
+            bwd.append(time.thread_time() - t0)
+    finally:
+        torch.set_num_threads(threads)
+    return min(fwd) * 1e3, min(bwd) * 1e3
+
+
 def bench_case(b: int, d: int, n: int, l: int, repeats: int, ref_repeats: int, seed: int) -> dict:
     from model.scan import kernel_isa, scan_implementation, selective_scan_channels_last, selective_scan_ref
 
@@ -89,6 +114,7 @@ def bench_case(b: int, d: int, n: int, l: int, repeats: int, ref_repeats: int, s
         fwd_train.append((t1 - t0) * 1e3)
         bwd.append((t2 - t1) * 1e3)
     bwd_ms = statistics.median(bwd)
+    cpu_fwd, cpu_bwd = _cpu_time_one_thread(kernel, leaves, names, g, max(repeats // 2, 3))
     return {
         "dims": {"b": b, "d": d, "n": n, "l": l},
         "ref_fwd_ms": round(ref_ms, 3),
@@ -99,6 +125,10 @@ def bench_case(b: int, d: int, n: int, l: int, repeats: int, ref_repeats: int, s
         "kernel_fwd_train_ms": round(statistics.median(fwd_train), 4),
         "bwd_over_fwd": round(bwd_ms / fwd_ms, 2),
         "ns_per_element_fwd": round(fwd_ms * 1e6 / (b * d * n * l), 4),
+        # Robust to a shared CPU: this thread's CPU time, one thread, best of the repeats.
+        "kernel_fwd_cpu1_ms": round(cpu_fwd, 4),
+        "kernel_bwd_cpu1_ms": round(cpu_bwd, 4),
+        "load_avg_1m": round(os.getloadavg()[0], 2),
         "implementation": scan_implementation(),
         "isa": kernel_isa(),
         "threads": torch.get_num_threads(),

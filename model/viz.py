@@ -151,7 +151,7 @@ def plot_error_curves(
 
     from model.geometry import pose_auc
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.4), dpi=120)
+    fig, ax = plt.subplots(figsize=(8.6, 4.4), dpi=120)
     for name, errs in errors.items():
         e = np.sort(np.asarray(errs, dtype=np.float64))
         if len(e) == 0:
@@ -167,7 +167,7 @@ def plot_error_curves(
     ax.set_xlabel("pose error max(ΔR, Δt) [deg]")
     ax.set_ylabel("pairs with error ≤ x [%]")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)  # off the curves
     if title:
         ax.set_title(title)
     fig.tight_layout()

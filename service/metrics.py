@@ -41,7 +41,7 @@ class ServiceMetrics:
             "corrmamba_batch_padding_ratio", "padded slots / total slots of a batch",
             buckets=RATIO_BUCKETS, registry=r)
         self.request_correspondences = Histogram(
-            "corrmamba_request_correspondences", "correspondences per admitted request",
+            "corrmamba_request_correspondences", "correspondences per validated request",
             buckets=CORR_BUCKETS, registry=r)
         self.queue_depth_requests = Gauge(
             "corrmamba_queue_depth_requests", "requests waiting for a batch", registry=r)

@@ -49,8 +49,13 @@ def test_sift_matches_on_render_and_exact_geometry(scene):
     assert np.median(np.linalg.norm(proj - pm.matches[t3, 2:], axis=1)) < 1.5
 
 
-def test_pairs_gt_inliers_satisfy_epipolar_constraint_outliers_do_not():
-    recs = scene_pairs(77, 3, "train", 3, min_true=15)
+@pytest.fixture(scope="module")
+def pairs():
+    return scene_pairs(77, 3, "train", 3, min_true=15)
+
+
+def test_pairs_gt_inliers_satisfy_epipolar_constraint_outliers_do_not(pairs):
+    recs = pairs
     assert recs, "no pair with overlap"
     for rec in recs:
         np.testing.assert_allclose(symmetric_epipolar_distance_np(rec.x, rec.R, rec.t), rec.ys, rtol=1e-9)
@@ -61,6 +66,14 @@ def test_pairs_gt_inliers_satisfy_epipolar_constraint_outliers_do_not():
         # Real descriptor statistics: true matches have lower ratios and are mutual more often.
         assert np.median(rec.ratios[t3]) < np.median(rec.ratios[~t3])
         assert rec.mutual[t3].mean() > rec.mutual[~t3].mean()
+
+
+def test_same_seed_same_pairs(pairs):
+    again = scene_pairs(77, 3, "train", 3, min_true=15)
+    assert len(again) == len(pairs)
+    for a, b in zip(pairs, again, strict=True):
+        for key in ("x", "ys", "R", "t", "ratios", "mutual", "true3d"):
+            np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
 
 
 def test_test_split_textures_are_held_out():

@@ -160,6 +160,7 @@ def test_load_h5_reads_labels_side_info_and_threshold(tmp_path):
     assert pairs[0].ratios.shape == (100,) and pairs[0].mutual.dtype == bool
     assert load_h5(path, norm_threshold=1e-3)[0].threshold == 1e-3
     assert len(load_h5(path, max_pairs=2)) == 2
+    assert [p.name for p in load_h5(path, every=2)] == ["0", "2"]
 
 
 def test_eval_h5_classical_methods_recover_clean_poses(tmp_path, capsys):

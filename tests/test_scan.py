@@ -301,3 +301,61 @@ def test_bench_scan_cli_json(capsys):
         for k in ("ref_fwd_ms", "kernel_fwd_ms", "kernel_bwd_ms", "speedup_fwd", "max_abs_err"):
             assert isinstance(r[k], float | int) and r[k] >= 0, k
         assert r["max_abs_err"] < 1e-3 and r["implementation"] == "cpu_kernel"
+
+
+def test_network_training_step_gradients_match_reference_path(monkeypatch):
+    """A whole-network training step: parameter gradients through the kernel are about as close to a
+    float64 run as the fp32 reference path's are. The network (sorting, train-mode norms) amplifies fp32
+    rounding chaotically (kernel/reference error ratios measured 1.0-3x, 1e-3 at most on the scan's own
+    parameters); a 5 % error in dA alone shows up as 5e-2 on A_log."""
+    import copy
+
+    network = pytest.importorskip("model.network")
+    torch.manual_seed(0)
+    net = network.CorrMamba().train()
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 100, 4, generator=g) - 0.5
+    side = torch.stack([torch.rand(2, 100, generator=g), (torch.rand(2, 100, generator=g) < 0.5).float(),
+                        torch.ones(2, 100)], -1)  # fmt: skip
+
+    def step(m, xx, ss) -> dict[str, torch.Tensor]:
+        torch.manual_seed(123)  # same Gumbel noise in every run
+        loss = sum((lg**2).mean() for lg in m(xx, ss)["logits"])
+        m.zero_grad()
+        loss.backward()
+        return {k: p.grad.double().flatten() for k, p in m.named_parameters() if p.grad is not None}
+
+    with one_thread():
+        g_kernel = step(net, x, side)
+        monkeypatch.setenv("CORRMAMBA_SCAN", "reference")
+        g_ref = step(net, x, side)
+        g_64 = step(copy.deepcopy(net).double(), x.double(), side.double())
+
+    def rel(a: dict, keys: list[str]) -> float:
+        num = torch.cat([a[k] - g_64[k] for k in keys]).norm()
+        return (num / torch.cat([g_64[k] for k in keys]).norm()).item()
+
+    keys = list(g_64)
+    assert rel(g_kernel, keys) <= 3 * rel(g_ref, keys) + 1e-5, (rel(g_kernel, keys), rel(g_ref, keys))
+    scan_params = [k for k in keys if k.split(".")[-1] in ("A_log", "D", "dt_bias")]
+    assert scan_params, "no Mamba scan parameters found"
+    for k in scan_params:
+        assert rel(g_kernel, [k]) < 1e-2, (k, rel(g_kernel, [k]), rel(g_ref, [k]))
+
+
+def test_build_failure_falls_back_to_reference_with_warning(monkeypatch):
+    import torch.utils.cpp_extension as cpp
+
+    def broken_load(*args, **kwargs):
+        raise RuntimeError("no C++ compiler here")
+
+    monkeypatch.setattr(cpp, "load", broken_load)
+    monkeypatch.setattr(scan, "_tried", False)
+    monkeypatch.setattr(scan, "_ext", None)
+    monkeypatch.setattr(scan, "_load_error", None)
+    with pytest.warns(RuntimeWarning, match="falling back to the pure-PyTorch reference"):
+        assert scan.load_kernel() is None
+    assert scan.scan_implementation() == "reference" and "no C++ compiler" in scan._load_error
+    x = make(1, 8, 4, 20, seed=13, dtype=torch.float32)
+    with torch.no_grad():
+        torch.testing.assert_close(selective_scan_channels_last(**x, delta_softplus=True), ref_cl(x, True))

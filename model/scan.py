@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import glob
 import hashlib
+import importlib.util
 import logging
 import os
 import sys
@@ -104,6 +105,15 @@ def _build_name() -> str:
     return f"corrmamba_scan_{h.hexdigest()[:12]}"
 
 
+def _import_prebuilt(name: str, path: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot import {path}")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def load_kernel() -> ModuleType | None:
     """Build (first time, ~20 s) or load the cached C++ kernel; thread-safe and idempotent.
 
@@ -119,16 +129,22 @@ def load_kernel() -> ModuleType | None:
 
             name = _build_name()
             build_dir = os.path.join(_ext_dir(), name)
-            os.makedirs(build_dir, exist_ok=True)
-            ext = load(
-                name=name,
-                sources=_sources(),
-                extra_cflags=_CFLAGS,
-                extra_ldflags=_LDFLAGS,
-                extra_include_paths=[_CSRC],
-                build_directory=build_dir,
-                verbose=False,
-            )
+            prebuilt = os.path.join(build_dir, f"{name}.so")
+            if os.path.exists(prebuilt):
+                # The name hashes sources, flags and torch: an existing .so is current. Import it directly:
+                # cpp_extension.load would take a lock file, which fails on a read-only root filesystem.
+                ext = _import_prebuilt(name, prebuilt)
+            else:
+                os.makedirs(build_dir, exist_ok=True)
+                ext = load(
+                    name=name,
+                    sources=_sources(),
+                    extra_cflags=_CFLAGS,
+                    extra_ldflags=_LDFLAGS,
+                    extra_include_paths=[_CSRC],
+                    build_directory=build_dir,
+                    verbose=False,
+                )
             if ext.best_isa() == 0:
                 raise RuntimeError("CPU supports neither AVX-512 nor AVX2+FMA")
             _ext = ext
@@ -169,8 +185,8 @@ def kernel_isa() -> str | None:
 class _ScanChannelsLast(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths, save, isa):
-        ext = _ext
-        out, ck = ext.fwd(u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths, save, isa, CHUNK)
+        ctx.chunk = CHUNK  # the checkpoint layout the backward must read
+        out, ck = _ext.fwd(u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths, save, isa, ctx.chunk)
         if save:
             ctx.save_for_backward(u, delta, A, B, C, D, z, delta_bias, lengths, ck)
         ctx.delta_softplus = delta_softplus
@@ -183,7 +199,7 @@ class _ScanChannelsLast(torch.autograd.Function):
         u, delta, A, B, C, D, z, delta_bias, lengths, ck = ctx.saved_tensors
         du, ddelta, dA, dB, dC, dD, dz, dbias = _ext.bwd(
             u, delta, A, B, C, D, z, delta_bias, ctx.delta_softplus, lengths, ck,
-            dout.contiguous(), ctx.isa, CHUNK,
+            dout.contiguous(), ctx.isa, ctx.chunk,
         )  # fmt: skip
         return (
             du, ddelta, dA, dB, dC,
@@ -232,11 +248,12 @@ def selective_scan_channels_last(
     delta_bias (d,); lengths (b,) int64 or None. Returns y (b, l, d) in u's dtype; autograd-capable.
 
     With ``lengths``, steps t >= lengths[b] are skipped: y is 0 there, the state is not updated and they get
-    no gradient, so padded batches cost nothing. Contiguous fp32 inputs are used without any copy; other
-    dtypes (bf16) are computed in fp32 and the output is cast back."""
+    no gradient, so padded batches cost nothing. Contiguous fp32 inputs are used without any copy; bf16/fp16
+    are computed in fp32 and the output is cast back; float64 runs the (float64) reference."""
     if lengths is not None:
         lengths = lengths.to(device="cpu", dtype=torch.int64).contiguous()
-    if _forced_reference() or u.device.type != "cpu" or load_kernel() is None:
+    # float64 callers (equivariance/gradient checks) want float64 arithmetic, which the fp32 kernel lacks.
+    if _forced_reference() or u.device.type != "cpu" or u.dtype == torch.float64 or load_kernel() is None:
         return _reference_channels_last(u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths)
     isa = _ISAS[kernel_isa() or "avx2"]
     dtype_in = u.dtype
@@ -264,7 +281,7 @@ def selective_scan(
     """mamba-ssm ``selective_scan_fn`` layout (design §5): u, delta, z (b, d, l); B, C (b, n, l).
 
     Transposes to channel-last and runs ``selective_scan_channels_last`` (the kernel, or the reference)."""
-    if _forced_reference() or load_kernel() is None:
+    if _forced_reference() or u.dtype == torch.float64 or load_kernel() is None:
         return selective_scan_ref(u, delta, A, B, C, D, z, delta_bias, delta_softplus)
     y = selective_scan_channels_last(
         u.transpose(1, 2), delta.transpose(1, 2), A, B.transpose(1, 2), C.transpose(1, 2), D,

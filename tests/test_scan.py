@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import threading
+import warnings
 
 import pytest
 import torch
@@ -244,6 +245,14 @@ def test_bf16_inputs_give_bf16_output_close_to_fp32():
     assert_close(y.float(), y32, 1e-2, "bf16 y")
 
 
+def test_float64_inputs_run_in_float64():
+    x = make(1, 8, 4, 30, seed=14)
+    with torch.no_grad():
+        y = selective_scan_channels_last(**x, delta_softplus=True)
+    assert y.dtype == torch.float64
+    torch.testing.assert_close(y, ref_cl(x, True), rtol=1e-12, atol=1e-12)
+
+
 def test_deterministic():
     x = make(2, 40, 16, 200, seed=9, dtype=torch.float32)
     gy = torch.randn(x["u"].shape, generator=torch.Generator().manual_seed(3))
@@ -343,13 +352,32 @@ def test_network_training_step_gradients_match_reference_path(monkeypatch):
         assert rel(g_kernel, [k]) < 1e-2, (k, rel(g_kernel, [k]), rel(g_ref, [k]))
 
 
-def test_build_failure_falls_back_to_reference_with_warning(monkeypatch):
+def test_prebuilt_kernel_loads_without_the_build_machinery(monkeypatch):
+    """A built .so is imported directly (no compiler, no lock file: read-only root filesystems)."""
+    import torch.utils.cpp_extension as cpp
+
+    assert scan.load_kernel() is not None  # built (module fixture) and cached
+
+    def no_load(*args, **kwargs):
+        raise AssertionError("cpp_extension.load must not run when the kernel is prebuilt")
+
+    monkeypatch.setattr(cpp, "load", no_load)
+    monkeypatch.setattr(scan, "_tried", False)
+    monkeypatch.setattr(scan, "_ext", None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert scan.load_kernel() is not None
+    assert scan.scan_implementation() == "cpu_kernel"
+
+
+def test_build_failure_falls_back_to_reference_with_warning(monkeypatch, tmp_path):
     import torch.utils.cpp_extension as cpp
 
     def broken_load(*args, **kwargs):
         raise RuntimeError("no C++ compiler here")
 
     monkeypatch.setattr(cpp, "load", broken_load)
+    monkeypatch.setenv("CORRMAMBA_EXT_DIR", str(tmp_path))  # no prebuilt kernel there
     monkeypatch.setattr(scan, "_tried", False)
     monkeypatch.setattr(scan, "_ext", None)
     monkeypatch.setattr(scan, "_load_error", None)

@@ -39,7 +39,7 @@ def test_permutation_equivariance(model):
     with torch.no_grad():
         a = m64(x, side)
         b = m64(x[:, perm], side[:, perm])
-    for la, lb in zip(a["logits"], b["logits"]):
+    for la, lb in zip(a["logits"], b["logits"], strict=True):
         assert (la[:, perm] - lb).abs().max() < 1e-5
     Ea, Eb = a["essentials"][-1], b["essentials"][-1]
     assert (Ea * torch.sign((Ea * Eb).sum()) - Eb).abs().max() < 1e-4
@@ -57,7 +57,7 @@ def test_batch_invariance_padded_vs_alone(model):
         batched = model(xp, side, mask)
         for i, n in enumerate(sizes):
             alone = model(x[i : i + 1, :n], side[i : i + 1, :n])
-            for lb, la in zip(batched["logits"], alone["logits"]):
+            for lb, la in zip(batched["logits"], alone["logits"], strict=True):
                 scale = max(1.0, float(la.abs().max()))
                 assert (lb[i, :n] - la[0]).abs().max() <= 1e-5 * scale
             Eb, Ea = batched["essentials"][-1][i], alone["essentials"][-1][0]
@@ -146,7 +146,7 @@ def test_degenerate_inputs_are_finite(model, case):
         x = (torch.rand(1, 64, 4) - 0.5) * 1e6
     with torch.no_grad():
         out = model(x)
-    for lg, E in zip(out["logits"], out["essentials"]):
+    for lg, E in zip(out["logits"], out["essentials"], strict=True):
         assert torch.isfinite(lg).all() and torch.isfinite(E).all()
 
 

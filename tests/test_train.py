@@ -12,8 +12,8 @@ from model import checkpoint as ck
 from model import train as tr
 from model.data.hdf5 import write_record
 from model.data.synth import make_pair
-from model.loss import classification_loss, corrmamba_loss, virtual_correspondences
 from model.geometry import essential_from_pose, normalize_essential, sampson_epipolar_distance
+from model.loss import classification_loss, corrmamba_loss, virtual_correspondences
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +106,7 @@ def test_compact_checkpoint_roundtrip(tmp_path):
     path = ck.save_checkpoint(tmp_path / "w.pt", m, version="test", compact=True)
     m2, ckpt = ck.load_model(path)
     assert ckpt["version"] == "test"
-    for (k, v), (_, v2) in zip(m.state_dict().items(), m2.state_dict().items()):
+    for (k, v), (_, v2) in zip(m.state_dict().items(), m2.state_dict().items(), strict=True):
         assert torch.allclose(v.float(), v2.float(), atol=1e-3 * max(1.0, float(v.float().abs().max()))), k
     with pytest.raises(ValueError):
         torch.save({"format": "other"}, tmp_path / "bad.pt")

@@ -372,6 +372,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-keypoints", type=int, default=2000)
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
     parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
+    parser.add_argument("--threads", type=int, default=2,
+                        help="torch threads for the network (use 1 while another job holds a core: a "
+                        "2-thread forward then stalls at every parallel region)")
     parser.add_argument("--methods", default=",".join(METHODS),
                         help=f"comma list of methods (default all: {','.join(METHODS)}); a filter method "
                         "as NAME@T uses logit threshold T, e.g. corrmamba@-1,corrmamba@1 sweeps in one run")
@@ -395,7 +398,7 @@ def _model_filter(args: argparse.Namespace):
 
     from model.predictor import MatchInput, Predictor
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     pred = Predictor.load(weights=args.weights, dtype=args.dtype, threshold=args.threshold)
     thr = float(args.threshold if args.threshold is not None else pred.threshold)
 
@@ -454,6 +457,7 @@ def main(args: argparse.Namespace) -> int:
             "units": "auc, map, precision, recall in percent (0-100); median_ms per pair",
             "source": source,
             "logit_threshold": thr,
+            "torch_threads": args.threads,
             "estimator_threshold_px": args.px_threshold,
             "estimator_threshold_norm_median": float(np.median([p.threshold for p in pairs])),
             "model": model,

@@ -199,6 +199,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--px-threshold", type=float, default=1.0, help="estimator threshold in pixels")
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
     parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (1 on a busy machine)")
     parser.add_argument("--threshold", type=float, default=None, help="logit threshold (default: model card)")
     parser.add_argument("--max-keypoints", type=int, default=2000)
     parser.add_argument("--coords-only", action="store_true", help="withhold the ratio/mutual side channels")
@@ -211,7 +212,7 @@ def main(args: argparse.Namespace) -> int:
     from model.predictor import MatchInput, Predictor
     from model.viz import draw_matches, draw_order, write_image
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     gt = find_gt(args.gt, args.image1, args.image2) if args.gt is not None else None
     K1 = parse_intrinsics(args.K1) if args.K1 else (gt.K1 if gt is not None else None)
     K2 = parse_intrinsics(args.K2) if args.K2 else (K1 if args.K1 or gt is None else gt.K2)

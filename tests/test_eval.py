@@ -238,7 +238,7 @@ def test_eval_h5_corrmamba_methods_plumbing(tmp_path, capsys):
     methods = "corrmamba,corrmamba_coords_only,ransac,ratio_mutual_corrmamba,ratio_mutual_magsac"
     for thr in ("-1e9", "1e9"):
         doc = _run_json(["eval", "--h5", str(path), "--methods", methods, f"--threshold={thr}", "--json",
-                         "--quiet"], capsys)
+                         "--quiet", "--threads", "1"], capsys)
         m = doc["methods"]
         assert set(m) == set(methods.split(","))
         assert doc["logit_threshold"] == float(thr)
@@ -255,7 +255,7 @@ def test_threshold_sweep_in_one_run(tmp_path, capsys):
     path = tmp_path / "syn.h5"
     make_synthetic_dump(path, n_pairs=1, n=120)
     doc = _run_json(["eval", "--h5", str(path), "--methods", "corrmamba@-1e9,corrmamba@1e9,corrmamba,ransac",
-                     "--threshold=-1e9", "--json", "--quiet"], capsys)
+                     "--threshold=-1e9", "--json", "--quiet", "--threads", "1"], capsys)
     m = doc["methods"]
     assert list(m) == ["corrmamba@-1e9", "corrmamba@1e9", "corrmamba", "ransac"]
     assert m["corrmamba@-1e9"]["auc"] == m["corrmamba"]["auc"] == m["ransac"]["auc"]

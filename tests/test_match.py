@@ -46,8 +46,8 @@ def _has_color(img: np.ndarray, bgr: tuple[int, int, int], tol: int = 40) -> boo
 def test_match_writes_pictures_and_pose_json(image_pair, tmp_path, capsys):
     a, b, _ = image_pair
     out, order = tmp_path / "viz.png", tmp_path / "order.png"
-    rc = cli_main(["match", str(a), str(b), "--out", str(out), "--order-out", str(order), "--json",
-                   "--max-keypoints", "300"])
+    rc = cli_main(["match", "--threads", "1", str(a), str(b), "--out", str(out), "--order-out", str(order),
+                   "--json", "--max-keypoints", "300"])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert POSE_KEYS <= set(doc)
@@ -79,8 +79,8 @@ def test_match_writes_pictures_and_pose_json(image_pair, tmp_path, capsys):
 
 def test_match_with_intrinsics_and_poselib(image_pair, tmp_path, capsys):
     a, b, _ = image_pair
-    rc = cli_main(["match", str(a), str(b), "--K1", "400,400,192,192", "--method", "poselib",
-                   "--threshold=-1e9", "--max-keypoints", "300", "--coords-only", "--json"])
+    rc = cli_main(["match", "--threads", "1", str(a), str(b), "--K1", "400,400,192,192", "--method",
+                   "poselib", "--threshold=-1e9", "--max-keypoints", "300", "--coords-only", "--json"])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     # A threshold below every logit keeps every match, so the estimator runs on all of them.
@@ -95,8 +95,8 @@ def test_match_with_gt_pairs_file(image_pair, tmp_path, capsys, order):
     a, b, pairs = image_pair
     first, second = (a, b) if order == "forward" else (b, a)
     out = tmp_path / "gt.png"
-    rc = cli_main(["match", str(first), str(second), "--gt", str(pairs), "--out", str(out), "--json",
-                   "--max-keypoints", "400", "--threshold=-1e9"])
+    rc = cli_main(["match", "--threads", "1", str(first), str(second), "--gt", str(pairs), "--out", str(out),
+                   "--json", "--max-keypoints", "400", "--threshold=-1e9"])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert doc["K1"][0][0] == 400.0 and doc["K2"][1][2] == 192.0  # intrinsics from the pairs file

@@ -13,18 +13,9 @@ import numpy as np
 
 from model.geometry import normalize_correspondences, symmetric_epipolar_distance_np
 from model.matching import match_images
+from model.pairs import GTPair, read_pairs
 
 INLIER_THRESHOLD = 1e-4  # squared symmetric epipolar distance, normalized coordinates (design §2)
-
-
-@dataclass
-class PairGT:
-    image1: str
-    image2: str
-    K1: np.ndarray
-    K2: np.ndarray
-    R: np.ndarray  # camera 1 → camera 2
-    t: np.ndarray  # (3,)
 
 
 @dataclass
@@ -36,27 +27,13 @@ class LabelledSet:
     pixels: np.ndarray  # (N, 4)
 
 
-def read_pairs_file(path: str | Path) -> list[PairGT]:
-    """Parses `imgA imgB rotA rotB KA(9) KB(9) T_AB(16)` lines (rotation flags must be 0)."""
-    pairs = []
-    for line in Path(path).read_text().splitlines():
-        parts = line.split()
-        if len(parts) < 38:
-            continue
-        vals = np.array(parts[4:38], dtype=np.float64)
-        T = vals[18:34].reshape(4, 4)
-        pairs.append(PairGT(parts[0], parts[1], vals[:9].reshape(3, 3), vals[9:18].reshape(3, 3),
-                            T[:3, :3], T[:3, 3].copy()))
-    return pairs
-
-
-def label_pair(folder: str | Path, pair: PairGT, max_keypoints: int = 2000) -> LabelledSet:
+def label_pair(folder: str | Path, pair: GTPair, max_keypoints: int = 2000) -> LabelledSet:
     """SIFT + plain NN on a real pair, labelled with its GT pose."""
     folder = Path(folder)
-    im1 = cv2.imread(str(folder / pair.image1), cv2.IMREAD_GRAYSCALE)
-    im2 = cv2.imread(str(folder / pair.image2), cv2.IMREAD_GRAYSCALE)
+    im1 = cv2.imread(str(folder / pair.name1), cv2.IMREAD_GRAYSCALE)
+    im2 = cv2.imread(str(folder / pair.name2), cv2.IMREAD_GRAYSCALE)
     if im1 is None or im2 is None:
-        raise FileNotFoundError(f"cannot read {pair.image1} / {pair.image2} in {folder}")
+        raise FileNotFoundError(f"cannot read {pair.name1} / {pair.name2} in {folder}")
     pm = match_images(im1, im2, max_keypoints)
     x = normalize_correspondences(pm.matches, pair.K1, pair.K2)
     ys = symmetric_epipolar_distance_np(x, pair.R, pair.t) if len(x) else np.zeros(0)
@@ -67,5 +44,5 @@ def real_sets(root: str | Path) -> dict[str, list[LabelledSet]]:
     """All pairs of every `<root>/<folder>/pairs.txt`, by folder name."""
     out: dict[str, list[LabelledSet]] = {}
     for pairs_file in sorted(Path(root).glob("*/pairs.txt")):
-        out[pairs_file.parent.name] = [label_pair(pairs_file.parent, p) for p in read_pairs_file(pairs_file)]
+        out[pairs_file.parent.name] = [label_pair(pairs_file.parent, p) for p in read_pairs(pairs_file)]
     return out

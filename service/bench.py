@@ -115,7 +115,9 @@ async def run_service_load(url: str, bodies: list[bytes], headers: dict, clients
             except httpx.HTTPError:
                 ok = False
             done = time.perf_counter()
-            if t_measure <= t_sched and done <= t_end:
+            # Completions inside the window count, whenever they were sent (long latencies would
+            # otherwise drop most of a short window's answers).
+            if t_measure <= done <= t_end:
                 if ok:
                     lat.append(done - t_sched)
                 else:
@@ -214,6 +216,9 @@ def stop_server(proc: subprocess.Popen) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from service.server import passive_omp
+
+    passive_omp()  # the in-process run gets the same OpenMP setting as the server
     n_max = max(args.n, args.n_max or args.n)
     sets = make_sets(args.n, n_max, args.pool, args.seed)
     if args.json_body:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 
 from service.settings import add_setting_flags, settings_from_args
@@ -17,7 +18,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_setting_flags(parser)
 
 
+def passive_omp() -> None:
+    """OpenMP threads that spin at barriers collapse when anything else wants their core (the event loop,
+    pose threads, a neighbour): measured 3.1 s instead of 62 ms per N = 128 forward on 2 busy cores.
+    Sleeping waiters avoid that; must be set before torch loads libgomp."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def main(args: argparse.Namespace) -> int:
+    passive_omp()
     import uvicorn
 
     from service.app import create_app

@@ -33,7 +33,7 @@ class Settings:
     max_batch_correspondences: int = _opt(
         4096, "padded budget of one batch: requests x largest N (keeps the working set in cache)"
     )
-    solo_correspondences: int = _opt(512, "sets with more correspondences than this run alone")
+    solo_correspondences: int = _opt(256, "sets with more correspondences than this run alone")
     max_delay_ms: float = _opt(2.0, "longest wait for a batch to fill after its oldest request arrived")
     queue_max_requests: int = _opt(256, "admission bound: queued requests (beyond: 503 + Retry-After)")
     queue_max_correspondences: int = _opt(262144, "admission bound: queued correspondences (beyond: 503)")

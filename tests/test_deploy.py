@@ -691,7 +691,9 @@ def test_prometheus_scrapes_the_running_service(service_url: str, prometheus: st
     p99 = _scalar(prometheus, f"histogram_quantile(0.99, sum by (le) ({LATENCY}_bucket{{{sel}}}))")
     bound = min(b for b in (*DURATION_BUCKETS, math.inf) if b >= max(latencies[:n_filter]))
     assert p99 is not None and 0 < p99 <= bound, (p99, max(latencies))
-    p50 = _scalar(prometheus, f"histogram_quantile(0.5, sum by (le) (rate({LATENCY}_bucket{{{sel}}}[1m])))")
+    # Cumulative buckets, not rate(): when every request lands between two scrapes the series first appears
+    # at its final value, so its rate is 0 and the quantile NaN.
+    p50 = _scalar(prometheus, f"histogram_quantile(0.5, sum by (le) ({LATENCY}_bucket{{{sel}}}))")
     assert p50 is not None and 0 < p50 <= p99
 
     # The HPA's metrics as prometheus-adapter computes them for this pod.

@@ -137,8 +137,9 @@ class Predictor:
         results = []
         for i, s in enumerate(sets):
             lg = logits[i, : len(s)].copy()
-            results.append(MatchOutput(logits=lg, probabilities=(1.0 / (1.0 + np.exp(-np.clip(lg, -80.0, 80.0)))).astype(np.float32),
-                                       inliers=lg > self.threshold, essential=E[i].copy()))
+            prob = (1.0 / (1.0 + np.exp(-np.clip(lg, -80.0, 80.0)))).astype(np.float32)
+            results.append(MatchOutput(logits=lg, probabilities=prob, inliers=lg > self.threshold,
+                                       essential=E[i].copy()))
         return results
 
     def order(self, s: MatchInput) -> np.ndarray:

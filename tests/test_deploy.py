@@ -678,13 +678,17 @@ def test_prometheus_scrapes_the_running_service(service_url: str, prometheus: st
         assert r.status_code == 200, r.text
         return time.perf_counter() - t0
 
+    sel = f'endpoint="/filter", status="200", namespace="{NAMESPACE}", pod="{POD}"'
+    count = f"sum({LATENCY}_count{{{sel}}})"
+    # One request first, scraped before the rest: the counters then change between scrapes, so the
+    # dashboard's rate() queries have data even when the whole load fits between two scrapes.
+    first = send(0)
+    _wait("first request scraped", lambda: _scalar(prometheus, count) == 1, 30)
     with ThreadPoolExecutor(3) as pool:  # bounded load: 8 /filter + 1 /pose requests, 3 at a time
-        latencies = list(pool.map(send, range(n_filter + 1)))
+        latencies = [first, *pool.map(send, range(1, n_filter + 1))]
     bad = httpx.post(service_url + "/filter", json={"correspondences": [[0, 0, 0, 0]] * 3}, timeout=30)
     assert bad.status_code == 422
 
-    sel = f'endpoint="/filter", status="200", namespace="{NAMESPACE}", pod="{POD}"'
-    count = f"sum({LATENCY}_count{{{sel}}})"
     _wait("requests counted", lambda: _scalar(prometheus, count) == n_filter, 30)
     # A latency quantile read back through Prometheus lies within the bucket of the slowest client latency
     # (the server measures less than the client; histogram_quantile interpolates up to a bucket bound).

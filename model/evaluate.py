@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from model import geometry
+from model.geometry import INLIER_THRESHOLD as LABEL_THRESHOLD
 from model.matching import match_images, ratio_mutual_mask
 from model.pairs import read_pairs
 
@@ -42,7 +43,6 @@ METHODS: dict[str, tuple[str, str]] = {
 _NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter"}
 _NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter"}
 MIN_KEPT = 8  # below this a selection falls back to the set it selected from (8-point minimum)
-LABEL_THRESHOLD = 1e-4
 DEFAULT_NORM_THRESHOLD = 1e-3  # the paper's normalized threshold, for dumps without focal lengths
 
 

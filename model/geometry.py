@@ -15,6 +15,10 @@ import cv2
 import numpy as np
 import torch
 
+# Label of the OANet family: inlier ⇔ squared symmetric epipolar distance under the GT pose < 1e-4
+# (normalized coordinates). The one definition used by data, training, evaluation and pictures.
+INLIER_THRESHOLD = 1e-4
+
 # --------------------------------------------------------------------------- intrinsics / coordinates
 
 

@@ -7,8 +7,6 @@ import torch.nn.functional as F
 
 from model.geometry import normalize_essential, sampson_epipolar_distance
 
-INLIER_THRESHOLD = 1e-4  # squared symmetric epipolar distance (normalized coordinates)
-
 
 def classification_loss(logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
     """Class-balanced BCE: per set, 0.5·mean over inliers + 0.5·mean over outliers (a class a set lacks

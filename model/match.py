@@ -164,7 +164,7 @@ def gt_report(res: MatchResult, R_gt: np.ndarray, t_gt: np.ndarray) -> dict:
     """Pose error of the estimate and precision/recall of the filter's kept set against GT-pose labels
     (squared symmetric epipolar distance < 1e-4, normalized coordinates); sets ``res.correct``."""
     d = geometry.symmetric_epipolar_distance_np(res.x, R_gt, t_gt) if len(res.x) else np.zeros(0)
-    res.correct = d < 1e-4
+    res.correct = d < geometry.INLIER_THRESHOLD
     tp = int(np.sum(res.correct & res.inliers))
     est = res.pose
     return {

@@ -14,9 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from model.geometry import essential_from_pose
-
-INLIER_THRESHOLD = 1e-4
+from model.geometry import INLIER_THRESHOLD, essential_from_pose
 
 
 class CorrespondenceDataset(Dataset):

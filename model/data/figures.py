@@ -16,7 +16,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-INLIER_THRESHOLD = 1e-4
+from model.geometry import INLIER_THRESHOLD
 
 
 def h5_stats(path: str | Path, max_pairs: int = 3000) -> dict[str, np.ndarray]:

@@ -21,7 +21,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-INLIER_THRESHOLD = 1e-4
+from model.geometry import INLIER_THRESHOLD
+
 GROUPS = ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "cx1s", "cy1s", "f1s", "cx2s", "cy2s", "f2s")
 
 

@@ -15,8 +15,6 @@ from model.geometry import normalize_correspondences, symmetric_epipolar_distanc
 from model.matching import match_images
 from model.pairs import GTPair, read_pairs
 
-INLIER_THRESHOLD = 1e-4  # squared symmetric epipolar distance, normalized coordinates (design §2)
-
 
 @dataclass
 class LabelledSet:

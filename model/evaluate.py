@@ -43,7 +43,6 @@ METHODS: dict[str, tuple[str, str]] = {
 _NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter"}
 _NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter"}
 MIN_KEPT = 8  # below this a selection falls back to the set it selected from (8-point minimum)
-DEFAULT_NORM_THRESHOLD = 1e-3  # the paper's normalized threshold, for dumps without focal lengths
 
 
 @dataclass
@@ -107,7 +106,7 @@ def load_h5(
                 focal = float(np.mean(np.concatenate([np.ravel(grp["f1s"][k]), np.ravel(grp["f2s"][k])])))
                 thr = px_threshold / focal
             else:
-                thr = DEFAULT_NORM_THRESHOLD
+                thr = geometry.NORMALIZED_POSE_THRESHOLD
             pairs.append(
                 EvalPair(
                     name=k,

@@ -18,6 +18,8 @@ import torch
 # Label of the OANet family: inlier ⇔ squared symmetric epipolar distance under the GT pose < 1e-4
 # (normalized coordinates). The one definition used by data, training, evaluation and pictures.
 INLIER_THRESHOLD = 1e-4
+# The paper's robust-estimator threshold in normalized units, for inputs without a focal length.
+NORMALIZED_POSE_THRESHOLD = 1e-3
 
 # --------------------------------------------------------------------------- intrinsics / coordinates
 

@@ -23,7 +23,7 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader
 
 from model import checkpoint as ck
-from model.geometry import estimate_relative_pose, pose_auc, pose_error_deg
+from model.geometry import NORMALIZED_POSE_THRESHOLD, estimate_relative_pose, pose_auc, pose_error_deg
 from model.loss import corrmamba_loss
 from model.network import CorrMamba, CorrMambaConfig, count_parameters
 
@@ -100,7 +100,7 @@ def validate(model: CorrMamba, loader, max_pairs: int, bf16: bool) -> dict:
             fp += int((keep & ~lab).sum())
             fn += int((~keep & lab).sum())
             sel = x[keep] if keep.sum() >= 8 else x
-            est = estimate_relative_pose(sel, threshold=1e-3, method="magsac")
+            est = estimate_relative_pose(sel, threshold=NORMALIZED_POSE_THRESHOLD, method="magsac")
             R_gt, t_gt = batch["R"][i].numpy(), batch["t"][i].numpy()
             errors.append(pose_error_deg(est.R, est.t, R_gt, t_gt) if est else 180.0)
             if len(errors) >= max_pairs:

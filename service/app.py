@@ -47,7 +47,6 @@ from service.settings import Settings, cpu_limit
 log = logging.getLogger("corrmamba.service")
 
 MIN_POSE_INPUT = 8  # fewer predicted inliers than this: the estimator sees all correspondences
-NORMALIZED_THRESHOLD = 1e-3  # the paper's threshold when the input has no focal length
 _threads_lock = threading.Lock()
 _threads_configured: int | None = None
 
@@ -122,7 +121,7 @@ def estimate_pose(ms: MatchSet, inliers: np.ndarray, opts: RansacOptions, defaul
     if opts.threshold_normalized is not None:
         thr = opts.threshold_normalized
     else:
-        thr = opts.threshold_px / ms.focal if ms.focal else NORMALIZED_THRESHOLD
+        thr = opts.threshold_px / ms.focal if ms.focal else geometry.NORMALIZED_POSE_THRESHOLD
     inliers = np.asarray(inliers, dtype=bool)
     filtered = int(inliers.sum()) >= MIN_POSE_INPUT
     idx = np.flatnonzero(inliers) if filtered else np.arange(len(ms.x))

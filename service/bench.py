@@ -171,7 +171,8 @@ def run_in_process(sets: list[np.ndarray], seconds: float, warmup_s: float, weig
         out = p.predict([MatchInput(x)])[0]
         if endpoint == "pose":
             sel = x[out.inliers] if out.inliers.sum() >= 8 else x
-            geometry.estimate_relative_pose(sel.astype(np.float64), 1e-3, method="poselib")
+            geometry.estimate_relative_pose(sel.astype(np.float64), geometry.NORMALIZED_POSE_THRESHOLD,
+                                            method="poselib")
         lat.append(time.perf_counter() - t)
         i += 1
     elapsed = time.perf_counter() - t0

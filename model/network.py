@@ -190,11 +190,12 @@ class CSLB(nn.Module):
     def scores(self, f: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
         return torch.sigmoid(self.l2(self.norm(self.l1(f), m)).float())[..., 0]  # (B, N) in (0, 1)
 
-    def forward(self, f: torch.Tensor, m: torch.Tensor | None):
+    def forward(self, f: torch.Tensor, m: torch.Tensor | None, order: torch.Tensor | None = None):
         s = self.scores(f, m)
-        key = s if m is None else torch.where(m[..., 0] > 0, s, torch.full_like(s, -1.0))
-        # Stable sort: equal scores (identical inputs) keep input order, so eval is deterministic.
-        order = torch.sort(key, dim=1, descending=True, stable=True).indices  # (B, N)
+        if order is None:
+            key = s if m is None else torch.where(m[..., 0] > 0, s, torch.full_like(s, -1.0))
+            # Stable sort: equal scores (identical inputs) keep input order, so eval is deterministic.
+            order = torch.sort(key, dim=1, descending=True, stable=True).indices  # (B, N)
         f_sorted = torch.gather(f, 1, order[..., None].expand(-1, -1, f.shape[-1]))
         if self.training:
             logit = torch.log(s.clamp_min(1e-12))
@@ -255,13 +256,17 @@ class LGPL(nn.Module):
         nn.init.uniform_(self.w_anchor, -bound, bound)
         nn.init.uniform_(self.w_diff, -bound, bound)
 
-    def forward(self, f: torch.Tensor, nbr: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+    def group(self, f: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
+        """(B, N, g, k/g) neighbour indices: the k neighbours sorted by feature distance to the anchor."""
         B, N, C = f.shape
         with torch.no_grad():  # grouping by feature similarity is a discrete choice: no gradient
             fn = torch.gather(f, 1, nbr.reshape(B, N * self.k, 1).expand(-1, -1, C)).view(B, N, self.k, C)
             dist = (fn.float() - f[:, :, None].float()).pow(2).sum(-1)  # (B, N, k)
             rank = torch.sort(dist, dim=-1, stable=True).indices
-            grouped = torch.gather(nbr, 2, rank).view(B, N, self.g, self.p)
+            return torch.gather(nbr, 2, rank).view(B, N, self.g, self.p)
+
+    def forward(self, f: torch.Tensor, grouped: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+        B, N, C = f.shape
         anchor_w = (self.w_anchor + self.w_diff).sum(0)  # Σ_p (W_a,p + W_b,p)
         out = F.linear(f, anchor_w, self.b1)[:, :, None, :].expand(B, N, self.g, C)
         for p in range(self.p):
@@ -394,6 +399,33 @@ class OrderAwareBlock(nn.Module):
 # --------------------------------------------------------------------------- the network
 
 
+class DecisionTrace:
+    """Records, or replays, the network's discrete choices: the kNN graph, each layer's CSLB order and
+    LGPL grouping.
+
+    Those choices are sorts of computed values, so rounding at the level of 1e-7 (thread count, batch
+    shape, a fused kernel) can swap two near-tied entries and move outputs by up to ~0.05. Replaying the
+    choices of a reference run isolates the continuous arithmetic, which must then agree to ~1e-5.
+    """
+
+    def __init__(self, replay: dict[str, list[torch.Tensor]] | None = None):
+        self.recorded: dict[str, list[torch.Tensor]] = {"knn": [], "order": [], "groups": []}
+        self.replay = replay
+        self._pos = {"knn": 0, "order": 0, "groups": 0}
+
+    def record(self, **choices: torch.Tensor) -> None:
+        for k, v in choices.items():
+            self.recorded[k].append(v.clone())
+
+    def replayed(self, key: str, advance: bool = True) -> torch.Tensor | None:
+        if self.replay is None:
+            return None
+        i = self._pos[key]
+        if advance:
+            self._pos[key] = i + 1
+        return self.replay[key][i]
+
+
 class CorrMambaLayer(nn.Module):
     def __init__(self, cfg: CorrMambaConfig, in_channels: int):
         super().__init__()
@@ -407,16 +439,21 @@ class CorrMambaLayer(nn.Module):
         self.post = nn.ModuleList([PointCN(c) for _ in range(cfg.pointcn_blocks)])
         self.predictor = nn.Linear(c, 1)
 
-    def forward(self, f_prev, inputs, nbr_orig, m, lengths):
+    def forward(self, f_prev, inputs, nbr_orig, m, lengths, trace: DecisionTrace | None = None):
         f = self.embed(inputs) if f_prev is None else f_prev + self.embed(inputs)
         B, N, C = f.shape
-        f_sorted, order, scores = self.cslb(f, m)
+        f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None)
         inv = torch.argsort(order, dim=1)
         # Neighbour indices in sequence positions: nbr_sorted[p] = inv[nbr_orig[order[p]]].
         nbr = torch.gather(nbr_orig, 1, order[..., None].expand(-1, -1, nbr_orig.shape[-1]))
         nbr = torch.gather(inv, 1, nbr.reshape(B, -1)).view_as(nbr)
         m_sorted = None if m is None else torch.gather(m, 1, order[..., None])
-        h = self.lgpl(f_sorted, nbr, m_sorted)
+        grouped = trace.replayed("groups") if trace is not None else None
+        if grouped is None:
+            grouped = self.lgpl.group(f_sorted, nbr)
+        if trace is not None:
+            trace.record(order=order, groups=grouped)
+        h = self.lgpl(f_sorted, grouped, m_sorted)
         h = f_sorted + self.camf(h, m_sorted, lengths)
         f = torch.gather(h, 1, inv[..., None].expand(-1, -1, C))  # back to input order
         for blk in self.pre:
@@ -444,7 +481,8 @@ class CorrMamba(nn.Module):
             [CorrMambaLayer(cfg, base if i == 0 else base + 2) for i in range(cfg.layers)]
         )
 
-    def forward(self, x: torch.Tensor, side: torch.Tensor | None = None, mask: torch.Tensor | None = None):
+    def forward(self, x: torch.Tensor, side: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+                trace: DecisionTrace | None = None):
         B, N, _ = x.shape
         cfg = self.config
         if cfg.side_channels:
@@ -460,11 +498,15 @@ class CorrMamba(nn.Module):
             m = mask[..., None].float()
         else:
             lengths, m = None, None
-        nbr = spatial_knn(x, mask, cfg.knn)  # coordinates never change: one graph for all layers
+        nbr = trace.replayed("knn", advance=False) if trace is not None else None
+        if nbr is None:
+            nbr = spatial_knn(x, mask, cfg.knn)  # coordinates never change: one graph for all layers
+        if trace is not None:
+            trace.record(knn=nbr)
         logits_all, essentials, f, inputs = [], [], None, inputs0
         first_order = first_scores = None
         for layer in self.layers:
-            f, logits, order, scores = layer(f, inputs, nbr, m, lengths)
+            f, logits, order, scores = layer(f, inputs, nbr, m, lengths, trace)
             if first_order is None:
                 first_order, first_scores = order, scores
             w = F.relu(torch.tanh(logits))

@@ -122,16 +122,17 @@ class Predictor:
                          threshold=threshold)
         return cls(model, info, threshold)
 
-    def _forward(self, sets: list[MatchInput]) -> tuple[dict, torch.Tensor]:
+    def _forward(self, sets: list[MatchInput], trace=None) -> tuple[dict, torch.Tensor]:
         x, side, mask = pad_batch(sets)
         with torch.inference_mode(), torch.autocast(**self._autocast):
-            return self.model(x, side, mask), mask
+            return self.model(x, side, mask, trace=trace), mask
 
-    def predict(self, sets: list[MatchInput]) -> list[MatchOutput]:
-        """Runs all sets as one padded batch; each output equals the set run alone."""
+    def predict(self, sets: list[MatchInput], trace=None) -> list[MatchOutput]:
+        """Runs all sets as one padded batch; each output equals the set run alone. ``trace`` (a
+        ``model.network.DecisionTrace``) records or replays the network's discrete choices."""
         if not sets:
             return []
-        out, _ = self._forward(sets)
+        out, _ = self._forward(sets, trace)
         logits = out["logits"][-1].float().numpy()
         E = out["essentials"][-1].to(torch.float64).numpy()
         results = []

@@ -113,7 +113,7 @@ def test_lgpl_factored_equals_explicit_edges():
     f = torch.randn(1, 40, c)
     x = torch.rand(1, 40, 4)
     nbr = spatial_knn(x, None, k)
-    out = lg(f, nbr, None)
+    out = lg(f, lg.group(f, nbr), None)
     # Explicit: edges [f_i, f_i − f_j] for neighbours sorted by feature distance, conv 1×(k/g) then 1×g.
     fn = f[0, nbr[0]]  # (N, k, C)
     rank = torch.sort((fn - f[0, :, None]).pow(2).sum(-1), dim=-1, stable=True).indices

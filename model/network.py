@@ -29,6 +29,13 @@ import torch.nn.functional as F
 from model.geometry import symmetric_epipolar_distance, weighted_eight_point
 from model.scan import selective_scan_channels_last
 
+# Stage labels for the profiler (`corrmamba bench model --profile`); near free when no profiler runs.
+STAGES = ("knn", "cslb", "lgpl", "camf", "pointcn", "order_aware", "eight_point")
+
+
+def stage(name: str) -> torch.profiler.record_function:
+    return torch.profiler.record_function(f"stage:{name}")
+
 # --------------------------------------------------------------------------- config
 
 
@@ -440,28 +447,34 @@ class CorrMambaLayer(nn.Module):
         self.predictor = nn.Linear(c, 1)
 
     def forward(self, f_prev, inputs, nbr_orig, m, lengths, trace: DecisionTrace | None = None):
-        f = self.embed(inputs) if f_prev is None else f_prev + self.embed(inputs)
-        B, N, C = f.shape
-        f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None)
-        inv = torch.argsort(order, dim=1)
-        # Neighbour indices in sequence positions: nbr_sorted[p] = inv[nbr_orig[order[p]]].
-        nbr = torch.gather(nbr_orig, 1, order[..., None].expand(-1, -1, nbr_orig.shape[-1]))
-        nbr = torch.gather(inv, 1, nbr.reshape(B, -1)).view_as(nbr)
-        m_sorted = None if m is None else torch.gather(m, 1, order[..., None])
-        grouped = trace.replayed("groups") if trace is not None else None
-        if grouped is None:
-            grouped = self.lgpl.group(f_sorted, nbr)
-        if trace is not None:
-            trace.record(order=order, groups=grouped)
-        h = self.lgpl(f_sorted, grouped, m_sorted)
-        h = f_sorted + self.camf(h, m_sorted, lengths)
-        f = torch.gather(h, 1, inv[..., None].expand(-1, -1, C))  # back to input order
-        for blk in self.pre:
-            f = blk(f, m)
-        f = self.oa(f, m)
-        for blk in self.post:
-            f = blk(f, m)
-        logits = self.predictor(f).float()[..., 0]
+        with stage("cslb"):
+            f = self.embed(inputs) if f_prev is None else f_prev + self.embed(inputs)
+            B, N, C = f.shape
+            f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None)
+            inv = torch.argsort(order, dim=1)
+            # Neighbour indices in sequence positions: nbr_sorted[p] = inv[nbr_orig[order[p]]].
+            nbr = torch.gather(nbr_orig, 1, order[..., None].expand(-1, -1, nbr_orig.shape[-1]))
+            nbr = torch.gather(inv, 1, nbr.reshape(B, -1)).view_as(nbr)
+            m_sorted = None if m is None else torch.gather(m, 1, order[..., None])
+        with stage("lgpl"):
+            grouped = trace.replayed("groups") if trace is not None else None
+            if grouped is None:
+                grouped = self.lgpl.group(f_sorted, nbr)
+            if trace is not None:
+                trace.record(order=order, groups=grouped)
+            h = self.lgpl(f_sorted, grouped, m_sorted)
+        with stage("camf"):
+            h = f_sorted + self.camf(h, m_sorted, lengths)
+            f = torch.gather(h, 1, inv[..., None].expand(-1, -1, C))  # back to input order
+        with stage("pointcn"):
+            for blk in self.pre:
+                f = blk(f, m)
+        with stage("order_aware"):
+            f = self.oa(f, m)
+        with stage("pointcn"):
+            for blk in self.post:
+                f = blk(f, m)
+            logits = self.predictor(f).float()[..., 0]
         return f, logits, order, scores
 
 
@@ -500,7 +513,8 @@ class CorrMamba(nn.Module):
             lengths, m = None, None
         nbr = trace.replayed("knn", advance=False) if trace is not None else None
         if nbr is None:
-            nbr = spatial_knn(x, mask, cfg.knn)  # coordinates never change: one graph for all layers
+            with stage("knn"):
+                nbr = spatial_knn(x, mask, cfg.knn)  # coordinates never change: one graph for all layers
         if trace is not None:
             trace.record(knn=nbr)
         logits_all, essentials, f, inputs = [], [], None, inputs0
@@ -509,9 +523,10 @@ class CorrMamba(nn.Module):
             f, logits, order, scores = layer(f, inputs, nbr, m, lengths, trace)
             if first_order is None:
                 first_order, first_scores = order, scores
-            w = F.relu(torch.tanh(logits))
-            E = weighted_eight_point(x.float(), w, mask)
-            residual = symmetric_epipolar_distance(x.float(), E)
+            with stage("eight_point"):
+                w = F.relu(torch.tanh(logits))
+                E = weighted_eight_point(x.float(), w, mask)
+                residual = symmetric_epipolar_distance(x.float(), E)
             if mask is not None:
                 logits = logits.masked_fill(~mask, -1e4)
             logits_all.append(logits)

@@ -20,6 +20,7 @@ log-scaled residual fed forward are our choices, documented here and in the mode
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import asdict, dataclass
 
 import torch
@@ -27,7 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from model.geometry import symmetric_epipolar_distance, weighted_eight_point
-from model.scan import selective_scan_channels_last
+from model.scan import load_kernel, selective_scan_channels_last
 
 # Stage labels for the profiler (`corrmamba bench model --profile`); near free when no profiler runs.
 STAGES = ("knn", "cslb", "lgpl", "camf", "pointcn", "order_aware", "eight_point")
@@ -64,6 +65,37 @@ class CorrMambaConfig:
     @classmethod
     def from_dict(cls, d: dict) -> CorrMambaConfig:
         return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+
+
+# --------------------------------------------------------------------------- fast paths
+
+_FUSED_DTYPES = (torch.float32, torch.bfloat16)
+
+
+def fused_ops(x: torch.Tensor):
+    """The C++ extension when ``x`` may take the fused inference ops (model/csrc/ops.cpp), else None.
+
+    The fused ops are AVX-512 code and have no backward: they run only where no gradient is needed. Their plain PyTorch twins
+    (the other branch at each call site) serve training and are what the tests compare them with;
+    ``CORRMAMBA_FUSED=0`` forces the twins."""
+    if x.device.type != "cpu" or x.dtype not in _FUSED_DTYPES or (torch.is_grad_enabled() and x.requires_grad):
+        return None
+    if os.environ.get("CORRMAMBA_FUSED", "1") == "0":
+        return None
+    ext = load_kernel()
+    return ext if ext is not None and ext.best_isa() == 2 else None  # the fused ops are AVX-512 code
+
+
+def lengths_of(m: torch.Tensor | None) -> torch.Tensor | None:
+    """(B,) int64 valid counts of a prefix mask (B, N, 1); the network only ever pads at the end."""
+    return None if m is None else m.sum(1).view(-1).to(torch.int64)
+
+
+class Linear(nn.Linear):
+    """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(x.to(self.weight.dtype), self.weight, self.bias)
 
 
 # --------------------------------------------------------------------------- masked normalization
@@ -135,14 +167,18 @@ class NormAct(nn.Module):
     approximation), in training and inference alike.
     """
 
-    def __init__(self, c: int, context: bool = True):
+    def __init__(self, c: int):
         super().__init__()
-        self.context = context
         self.bn = MaskedBatchNorm(c, eps=1e-5)
+        self.out_dtype = torch.float32  # bf16 when the layers it feeds run in bf16 (set by set_compute_dtype)
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
-        if not self.context:
-            return F.relu(self.bn(x, m))
+    def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        ext = None if self.training else fused_ops(x)
+        if ext is not None:
+            if lengths is None:
+                lengths = lengths_of(m)
+            scale, shift = self.bn.eval_affine()
+            return ext.norm_act(x.contiguous(), lengths, scale, shift, CN_EPS, self.out_dtype == torch.bfloat16)
         x = x.float()
         mean, var = _masked_moments(x, m, (1,))  # (B, 1, C)
         inv = torch.rsqrt(var + CN_EPS)
@@ -164,10 +200,10 @@ class PointCN(nn.Module):
     def __init__(self, c: int):
         super().__init__()
         self.n1, self.n2 = NormAct(c), NormAct(c)
-        self.l1, self.l2 = nn.Linear(c, c), nn.Linear(c, c)
+        self.l1, self.l2 = Linear(c, c), Linear(c, c)
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
-        return x + self.l2(self.n2(self.l1(self.n1(x, m)), m))
+    def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        return x + self.l2(self.n2(self.l1(self.n1(x, m, lengths)), m, lengths))
 
 
 def masked_mean(x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
@@ -190,15 +226,16 @@ class CSLB(nn.Module):
     def __init__(self, c: int, tau: float):
         super().__init__()
         self.tau = tau
-        self.l1 = nn.Linear(c, c)
+        self.l1 = Linear(c, c)
         self.norm = NormAct(c)
-        self.l2 = nn.Linear(c, 1)
+        self.l2 = Linear(c, 1)
 
-    def scores(self, f: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
-        return torch.sigmoid(self.l2(self.norm(self.l1(f), m)).float())[..., 0]  # (B, N) in (0, 1)
+    def scores(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        return torch.sigmoid(self.l2(self.norm(self.l1(f), m, lengths)).float())[..., 0]  # (B, N) in (0, 1)
 
-    def forward(self, f: torch.Tensor, m: torch.Tensor | None, order: torch.Tensor | None = None):
-        s = self.scores(f, m)
+    def forward(self, f: torch.Tensor, m: torch.Tensor | None, order: torch.Tensor | None = None,
+                lengths: torch.Tensor | None = None):
+        s = self.scores(f, m, lengths)
         if order is None:
             key = s if m is None else torch.where(m[..., 0] > 0, s, torch.full_like(s, -1.0))
             # Stable sort: equal scores (identical inputs) keep input order, so eval is deterministic.
@@ -257,7 +294,7 @@ class LGPL(nn.Module):
         self.w_anchor = nn.Parameter(torch.empty(self.p, c, c))
         self.w_diff = nn.Parameter(torch.empty(self.p, c, c))
         self.b1 = nn.Parameter(torch.zeros(c))
-        self.conv2 = nn.Linear(groups * c, c)  # 1×g convolution
+        self.conv2 = Linear(groups * c, c)  # 1×g convolution
         self.norm = NormAct(c)
         bound = 1.0 / math.sqrt(2 * c * self.p)
         nn.init.uniform_(self.w_anchor, -bound, bound)
@@ -266,22 +303,33 @@ class LGPL(nn.Module):
     def group(self, f: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
         """(B, N, g, k/g) neighbour indices: the k neighbours sorted by feature distance to the anchor."""
         B, N, C = f.shape
+        ext = fused_ops(f.detach())
+        if ext is not None:
+            return ext.lgpl_group(f.detach().contiguous(), nbr.contiguous(), self.g)
         with torch.no_grad():  # grouping by feature similarity is a discrete choice: no gradient
             fn = torch.gather(f, 1, nbr.reshape(B, N * self.k, 1).expand(-1, -1, C)).view(B, N, self.k, C)
             dist = (fn.float() - f[:, :, None].float()).pow(2).sum(-1)  # (B, N, k)
             rank = torch.sort(dist, dim=-1, stable=True).indices
             return torch.gather(nbr, 2, rank).view(B, N, self.g, self.p)
 
-    def forward(self, f: torch.Tensor, grouped: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, f: torch.Tensor, grouped: torch.Tensor, m: torch.Tensor | None,
+                lengths: torch.Tensor | None = None) -> torch.Tensor:
         B, N, C = f.shape
+        w = self.w_diff.dtype
         anchor_w = (self.w_anchor + self.w_diff).sum(0)  # Σ_p (W_a,p + W_b,p)
-        out = F.linear(f, anchor_w, self.b1)[:, :, None, :].expand(B, N, self.g, C)
-        for p in range(self.p):
-            q = F.linear(f, self.w_diff[p])  # W_b,p f_j for every j
-            idx = grouped[..., p].reshape(B, N * self.g, 1).expand(-1, -1, C)
-            out = out - torch.gather(q, 1, idx).view(B, N, self.g, C)
-        h = F.relu(out).reshape(B, N, self.g * C)
-        return self.norm(self.conv2(h), m)
+        anchor = F.linear(f.to(w), anchor_w, self.b1)
+        # W_b,p f_j for every point j and position p, in one GEMM: (B, N, p·C).
+        q = F.linear(f.to(w), self.w_diff.reshape(self.p * C, C))
+        ext = fused_ops(anchor)
+        if ext is not None:
+            h = ext.lgpl_edges(anchor.contiguous(), q.contiguous(), grouped.contiguous())
+        else:
+            out = anchor[:, :, None, :].expand(B, N, self.g, C)
+            for p in range(self.p):
+                idx = grouped[..., p].reshape(B, N * self.g, 1).expand(-1, -1, C)
+                out = out - torch.gather(q[..., p * C:(p + 1) * C], 1, idx).view(B, N, self.g, C)
+            h = F.relu(out).reshape(B, N, self.g * C)
+        return self.norm(self.conv2(h), m, lengths)
 
 
 # --------------------------------------------------------------------------- CAMF
@@ -294,15 +342,15 @@ class MambaBlock(nn.Module):
         super().__init__()
         di, n, r = cfg.expand * c, cfg.d_state, cfg.dt_rank
         self.di, self.n, self.r = di, n, r
-        self.in_proj = nn.Linear(c, 2 * di)  # M2 and M3 in one GEMM
+        self.in_proj = Linear(c, 2 * di)  # M2 and M3 in one GEMM
         self.conv_w = nn.Parameter(torch.empty(cfg.d_conv, di))
         self.conv_b = nn.Parameter(torch.zeros(di))
-        self.x_proj = nn.Linear(di, r + 2 * n, bias=False)
-        self.dt_proj = nn.Linear(r, di, bias=False)
+        self.x_proj = Linear(di, r + 2 * n, bias=False)
+        self.dt_proj = Linear(r, di, bias=False)
         self.dt_bias = nn.Parameter(torch.empty(di))
         self.A_log = nn.Parameter(torch.log(torch.arange(1, n + 1, dtype=torch.float32)).repeat(di, 1))
         self.D = nn.Parameter(torch.ones(di))
-        self.out_proj = nn.Linear(di, c)  # M1
+        self.out_proj = Linear(di, c)  # M1
         nn.init.uniform_(self.conv_w, -1.0 / math.sqrt(cfg.d_conv), 1.0 / math.sqrt(cfg.d_conv))
         nn.init.uniform_(self.dt_proj.weight, -(r**-0.5), r**-0.5)
         # Mamba's Δ initialisation: softplus(bias) log-uniform in [1e-3, 1e-1].
@@ -323,7 +371,11 @@ class MambaBlock(nn.Module):
     def forward(self, f: torch.Tensor, lengths: torch.Tensor | None) -> torch.Tensor:
         xz = self.in_proj(f)
         x, z = xz[..., : self.di], xz[..., self.di :]
-        x = F.silu(self.causal_conv(x))
+        ext = fused_ops(x)
+        if ext is not None:
+            x = ext.conv_silu(x, self.conv_w.float().contiguous(), self.conv_b.float().contiguous())
+        else:
+            x = F.silu(self.causal_conv(x))
         dbc = self.x_proj(x)
         dt = self.dt_proj(dbc[..., : self.r])
         Bm = dbc[..., self.r : self.r + self.n]
@@ -343,23 +395,16 @@ class CAMF(nn.Module):
         super().__init__()
         self.mamba = MambaBlock(c, cfg)
         self.norm = NormAct(c)
-        self.att1 = nn.Linear(c, c // cfg.attention_reduction)
-        self.att2 = nn.Linear(c // cfg.attention_reduction, c)
+        self.att1 = Linear(c, c // cfg.attention_reduction)
+        self.att2 = Linear(c // cfg.attention_reduction, c)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None) -> torch.Tensor:
-        fcn = self.norm(self.mamba(f, lengths), m)
+        fcn = self.norm(self.mamba(f, lengths), m, lengths)
         w = torch.sigmoid(self.att2(F.relu(self.att1(masked_mean(fcn, m)))).float())
         return fcn * w
 
 
 # --------------------------------------------------------------------------- order-aware block
-
-
-def masked_softmax(logits: torch.Tensor, m: torch.Tensor | None, dim: int) -> torch.Tensor:
-    logits = logits.float()
-    if m is not None:
-        logits = logits.masked_fill(m <= 0, float("-inf"))
-    return torch.softmax(logits, dim=dim)
 
 
 class OAFilter(nn.Module):
@@ -368,11 +413,11 @@ class OAFilter(nn.Module):
     def __init__(self, c: int, k: int):
         super().__init__()
         self.n1 = NormAct(c)
-        self.l1 = nn.Linear(c, c)
+        self.l1 = Linear(c, c)
         self.bn2 = MaskedBatchNorm(k)
-        self.l2 = nn.Linear(k, k)
+        self.l2 = Linear(k, k)
         self.n3 = NormAct(c)
-        self.l3 = nn.Linear(c, c)
+        self.l3 = Linear(c, c)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, k, C)
         h = self.l1(self.n1(x, None))
@@ -388,19 +433,29 @@ class OrderAwareBlock(nn.Module):
     def __init__(self, c: int, k: int):
         super().__init__()
         self.pool_norm = NormAct(c)
-        self.pool = nn.Linear(c, k)
+        self.pool = Linear(c, k)
         self.filter = OAFilter(c, k)
         self.unpool_norm = NormAct(c)
-        self.unpool = nn.Linear(c, k)
-        self.fuse = nn.Linear(2 * c, c)
+        self.unpool = Linear(c, k)
+        self.fuse = Linear(2 * c, c)
 
-    def forward(self, f: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
-        S = masked_softmax(self.pool(self.pool_norm(f, m)), m, dim=1)  # (B, N, k), over points
-        pooled = S.transpose(1, 2) @ f.float()  # (B, k, C)
-        pooled = self.filter(pooled)
-        S2 = torch.softmax(self.unpool(self.unpool_norm(f, m)).float(), dim=2)  # (B, N, k), over clusters
-        up = S2 @ pooled.float()  # (B, N, C)
-        return f + self.fuse(torch.cat([f.float(), up], dim=-1).to(f.dtype))
+    def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        w = self.pool.weight.dtype
+        acc = torch.float64 if f.dtype == torch.float64 else torch.float32  # softmax statistics: never bf16
+        B, N, C = f.shape
+        h = self.pool_norm(f, m, lengths).to(w)
+        # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows.
+        St = torch.matmul(self.pool.weight, h.transpose(1, 2)).to(acc).add_(self.pool.bias.to(acc)[:, None])
+        if m is not None:
+            St = St.masked_fill_(m.transpose(1, 2) <= 0, float("-inf"))
+        St = torch.softmax(St, dim=2)
+        pooled = self.filter(torch.matmul(St.to(w), f.to(w)))  # (B, k, C)
+        S2 = torch.softmax(self.unpool(self.unpool_norm(f, m, lengths)).to(acc), dim=2)  # (B, N, k), over clusters
+        up = torch.matmul(S2.to(w), pooled.to(w))  # (B, N, C)
+        # fuse([f ‖ up]) as two GEMMs on the halves of its weight: no concatenated copy.
+        wf = self.fuse.weight
+        return f + torch.addmm(self.fuse.bias, f.to(w).reshape(-1, C), wf[:, :C].t()).view(B, N, C) \
+            + F.linear(up, wf[:, C:])
 
 
 # --------------------------------------------------------------------------- the network
@@ -437,20 +492,21 @@ class CorrMambaLayer(nn.Module):
     def __init__(self, cfg: CorrMambaConfig, in_channels: int):
         super().__init__()
         c = cfg.width
-        self.embed = nn.Linear(in_channels, c)
+        self.embed = Linear(in_channels, c)
         self.cslb = CSLB(c, cfg.tau)
         self.lgpl = LGPL(c, cfg.knn, cfg.groups)
         self.camf = CAMF(c, cfg)
         self.pre = nn.ModuleList([PointCN(c) for _ in range(cfg.pointcn_blocks)])
         self.oa = OrderAwareBlock(c, cfg.clusters)
         self.post = nn.ModuleList([PointCN(c) for _ in range(cfg.pointcn_blocks)])
-        self.predictor = nn.Linear(c, 1)
+        self.predictor = Linear(c, 1)
 
     def forward(self, f_prev, inputs, nbr_orig, m, lengths, trace: DecisionTrace | None = None):
         with stage("cslb"):
             f = self.embed(inputs) if f_prev is None else f_prev + self.embed(inputs)
             B, N, C = f.shape
-            f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None)
+            f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None,
+                                                lengths)
             inv = torch.argsort(order, dim=1)
             # Neighbour indices in sequence positions: nbr_sorted[p] = inv[nbr_orig[order[p]]].
             nbr = torch.gather(nbr_orig, 1, order[..., None].expand(-1, -1, nbr_orig.shape[-1]))
@@ -462,18 +518,18 @@ class CorrMambaLayer(nn.Module):
                 grouped = self.lgpl.group(f_sorted, nbr)
             if trace is not None:
                 trace.record(order=order, groups=grouped)
-            h = self.lgpl(f_sorted, grouped, m_sorted)
+            h = self.lgpl(f_sorted, grouped, m_sorted, lengths)
         with stage("camf"):
             h = f_sorted + self.camf(h, m_sorted, lengths)
             f = torch.gather(h, 1, inv[..., None].expand(-1, -1, C))  # back to input order
         with stage("pointcn"):
             for blk in self.pre:
-                f = blk(f, m)
+                f = blk(f, m, lengths)
         with stage("order_aware"):
-            f = self.oa(f, m)
+            f = self.oa(f, m, lengths)
         with stage("pointcn"):
             for blk in self.post:
-                f = blk(f, m)
+                f = blk(f, m, lengths)
             logits = self.predictor(f).float()[..., 0]
         return f, logits, order, scores
 
@@ -538,6 +594,23 @@ class CorrMamba(nn.Module):
                 extra = extra * m
             inputs = torch.cat([inputs0, extra.to(inputs0.dtype)], dim=-1)
         return {"logits": logits_all, "essentials": essentials, "order": first_order, "scores": first_scores}
+
+
+def set_compute_dtype(model: CorrMamba, dtype: torch.dtype) -> CorrMamba:
+    """Inference in ``dtype`` (fp32, or bf16 for AMX GEMMs), converted once instead of autocast per call.
+
+    GEMM weights (every ``Linear`` and the LGPL edge weights) take ``dtype`` and the norm units emit it, so
+    a GEMM's input is produced in its dtype; statistics (norm moments, softmaxes), the scan, the residual
+    stream and the eight-point solve stay fp32/float64."""
+    for mod in model.modules():
+        if isinstance(mod, Linear):
+            mod.to(dtype)
+        elif isinstance(mod, LGPL):
+            for name in ("w_anchor", "w_diff", "b1"):
+                getattr(mod, name).data = getattr(mod, name).data.to(dtype)
+        elif isinstance(mod, NormAct):
+            mod.out_dtype = dtype
+    return model
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -77,7 +77,7 @@ def pad_batch(sets: list[MatchInput]) -> tuple[torch.Tensor, torch.Tensor, torch
 
 
 class Predictor:
-    """One CorrMamba network in eval mode, fp32 or bf16 (AMX) autocast."""
+    """One CorrMamba network in eval mode, fp32 or bf16 (weights converted once; AMX GEMMs)."""
 
     def __init__(self, model, info: ModelInfo, threshold: float = 0.0):
         self.model = model.eval()
@@ -86,7 +86,9 @@ class Predictor:
         self.info = info
         self.threshold = float(threshold)
         self.dtype = info.dtype
-        self._autocast = dict(device_type="cpu", dtype=torch.bfloat16, enabled=info.dtype == "bf16")
+        from model.network import set_compute_dtype
+
+        set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
 
     @classmethod
     def load(cls, weights: str | Path | None = None, dtype: str = "fp32",
@@ -124,7 +126,7 @@ class Predictor:
 
     def _forward(self, sets: list[MatchInput], trace=None) -> tuple[dict, torch.Tensor]:
         x, side, mask = pad_batch(sets)
-        with torch.inference_mode(), torch.autocast(**self._autocast):
+        with torch.inference_mode():
             return self.model(x, side, mask, trace=trace), mask
 
     def predict(self, sets: list[MatchInput], trace=None) -> list[MatchOutput]:

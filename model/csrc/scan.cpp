@@ -6,6 +6,7 @@
 #include <atomic>
 #include <vector>
 
+#include "ops.h"
 #include "scan_params.h"
 
 namespace corrmamba_avx512 {
@@ -186,4 +187,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("fwd", &scan_fwd, "selective scan forward (channel-last, fp32)");
   m.def("bwd", &scan_bwd, "selective scan backward (channel-last, fp32)");
   m.def("best_isa", &best_isa, "2 = AVX-512, 1 = AVX2, 0 = no supported vector ISA");
+  corrmamba::register_ops(m);
 }

@@ -1,0 +1,368 @@
+// Fused inference ops of the network, channel-last (B, N, C): one memory pass where PyTorch needs several.
+// Each has a plain PyTorch twin at its call site in model/network.py; the tests compare the two.
+//
+// AVX-512 only: the Python side calls these when best_isa() == 2 and uses the twins otherwise.
+// Reductions over the N points run in fixed chunks summed in a fixed order (double accumulators), so a set's
+// statistics do not depend on the thread count or on the batch it is padded into. Valid points of a set are
+// its first lengths[b] rows (the callers' padding is always a suffix).
+#include <ATen/Parallel.h>
+#include <torch/extension.h>
+#include <immintrin.h>
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <vector>
+
+#include "ops.h"
+
+namespace {
+
+using OptT = c10::optional<at::Tensor>;
+constexpr int64_t kChunk = 256;   // points per partial sum: fixed, so results are thread-count independent
+constexpr int64_t kMaxC = 1024;   // row width bound for the stack buffers below
+constexpr int64_t kMaxK = 64;     // neighbours per anchor
+
+bool is_bf16(const at::Tensor& t) { return t.scalar_type() == at::kBFloat16; }
+
+void check_bnc(const at::Tensor& x, const char* name) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.is_contiguous(), name,
+              " must be a contiguous CPU tensor (B, N, C)");
+  TORCH_CHECK(x.scalar_type() == at::kFloat || is_bf16(x), name, " must be float32 or bfloat16");
+  TORCH_CHECK(x.size(2) <= kMaxC, name, ": at most ", kMaxC, " channels");
+}
+
+std::vector<int64_t> valid_lengths(const OptT& lengths, int64_t B, int64_t N) {
+  std::vector<int64_t> len(B, N);
+  if (lengths.has_value() && lengths->defined()) {
+    TORCH_CHECK(lengths->scalar_type() == at::kLong && lengths->dim() == 1 && lengths->size(0) == B &&
+                    lengths->is_contiguous(),
+                "lengths must be a contiguous int64 tensor of shape (B,)");
+    const int64_t* p = lengths->data_ptr<int64_t>();
+    for (int64_t b = 0; b < B; ++b) len[b] = std::min<int64_t>(std::max<int64_t>(p[b], 0), N);
+  }
+  return len;
+}
+
+}  // namespace
+
+// Everything below runs only on AVX-512 CPUs (checked by the caller) and uses no std containers, so no
+// AVX-512 instantiation of a shared template can leak into code run elsewhere.
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx512bw,avx512dq,avx512vl,fma,avx2")
+
+namespace {
+
+inline __mmask16 tail(int64_t cnt) { return cnt >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << cnt) - 1u); }
+
+// 16 lanes from fp32 or bf16 memory (masked tail), as fp32.
+inline __m512 ld(const float* p, __mmask16 m) { return _mm512_maskz_loadu_ps(m, p); }
+inline __m512 ld(const uint16_t* p, __mmask16 m) {
+  __m256i h = _mm256_maskz_loadu_epi16(m, p);
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
+}
+inline void st(float* p, __m512 v, __mmask16 m) { _mm512_mask_storeu_ps(p, m, v); }
+inline void st(uint16_t* p, __m512 v, __mmask16 m) {  // round to nearest even (values here are finite)
+  __m512i u = _mm512_castps_si512(v);
+  __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(u, 16), _mm512_set1_epi32(1));
+  u = _mm512_add_epi32(u, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF)));
+  _mm256_mask_storeu_epi16(p, m, _mm512_cvtepi32_epi16(_mm512_srli_epi32(u, 16)));
+}
+
+// e^x, |error| ~2e-7 relative: range reduction to 2^n e^r, degree-6 polynomial.
+inline __m512 exp_ps(__m512 x) {
+  x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.f)), _mm512_set1_ps(87.f));
+  __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
+                                  _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), x);
+  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428606765330187e-06f), r);
+  __m512 p = _mm512_set1_ps(1.f / 720.f);
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 120.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 24.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 6.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
+  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
+  __m512i e = _mm512_slli_epi32(_mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127)), 23);
+  return _mm512_mul_ps(p, _mm512_castsi512_ps(e));
+}
+
+// Per-set, per-channel sums of x and x^2 over rows [r0, r1) of one set, in fp32 lanes, into double.
+template <typename T>
+void chunk_sums(const T* x, int64_t r0, int64_t r1, int64_t C, double* s1, double* s2) {
+  for (int64_t c0 = 0; c0 < C; c0 += 16) {
+    const __mmask16 m = tail(C - c0);
+    __m512 a = _mm512_setzero_ps(), q = _mm512_setzero_ps();
+    for (int64_t r = r0; r < r1; ++r) {
+      __m512 v = ld(x + r * C + c0, m);
+      a = _mm512_add_ps(a, v);
+      q = _mm512_fmadd_ps(v, v, q);
+    }
+    alignas(64) float fa[16], fq[16];
+    _mm512_store_ps(fa, a);
+    _mm512_store_ps(fq, q);
+    for (int64_t i = 0; i < 16 && c0 + i < C; ++i) {
+      s1[c0 + i] = fa[i];
+      s2[c0 + i] = fq[i];
+    }
+  }
+}
+
+template <typename T>
+void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t C, double* part, float* mean,
+                  float* var) {
+  const int64_t nchunk = (N + kChunk - 1) / kChunk;
+  at::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t w = lo; w < hi; ++w) {
+      const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
+      const int64_t r1 = r0 + kChunk < len[b] ? r0 + kChunk : len[b];
+      chunk_sums(x + b * N * C, r0, r1 > r0 ? r1 : r0, C, part + w * 2 * C, part + w * 2 * C + C);
+    }
+  });
+  for (int64_t b = 0; b < B; ++b) {
+    const double cnt = len[b] > 1 ? static_cast<double>(len[b]) : 1.0;
+    for (int64_t c = 0; c < C; ++c) {
+      double a = 0.0, q = 0.0;
+      for (int64_t ch = 0; ch < nchunk; ++ch) {
+        a += part[(b * nchunk + ch) * 2 * C + c];
+        q += part[(b * nchunk + ch) * 2 * C + C + c];
+      }
+      const double mu = a / cnt;
+      const double v = q / cnt - mu * mu;
+      mean[b * C + c] = static_cast<float>(mu);
+      var[b * C + c] = static_cast<float>(v > 0.0 ? v : 0.0);
+    }
+  }
+}
+
+// y = relu(x * a[b] + s[b]) for every row (padded rows too: finite, masked downstream).
+template <typename T, typename U>
+void affine_relu_impl(const T* x, const float* a, const float* s, int64_t B, int64_t N, int64_t C, U* y) {
+  at::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int64_t r = lo; r < hi; ++r) {
+      const float* ab = a + (r / N) * C;
+      const float* sb = s + (r / N) * C;
+      for (int64_t c0 = 0; c0 < C; c0 += 16) {
+        const __mmask16 m = tail(C - c0);
+        __m512 v = _mm512_fmadd_ps(ld(x + r * C + c0, m), ld(ab + c0, m), ld(sb + c0, m));
+        st(y + r * C + c0, _mm512_max_ps(v, zero), m);
+      }
+    }
+  });
+}
+
+template <typename T>
+void group_impl(const T* f, const int64_t* nb, int64_t B, int64_t N, int64_t C, int64_t k, int64_t* out) {
+  at::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
+    float dist[kMaxK];
+    int64_t idx[kMaxK];
+    for (int64_t r = lo; r < hi; ++r) {
+      const T* anchor = f + r * C;
+      const T* set = f + (r / N) * N * C;
+      for (int64_t j = 0; j < k; ++j) {
+        const int64_t n = nb[r * k + j];
+        const T* other = set + n * C;
+        __m512 acc = _mm512_setzero_ps();
+        for (int64_t c0 = 0; c0 < C; c0 += 16) {
+          const __mmask16 m = tail(C - c0);
+          __m512 d = _mm512_sub_ps(ld(other + c0, m), ld(anchor + c0, m));
+          acc = _mm512_fmadd_ps(d, d, acc);
+        }
+        // Stable insertion by distance: ties keep the kNN order.
+        const float dj = _mm512_reduce_add_ps(acc);
+        int64_t p = j;
+        while (p > 0 && dist[p - 1] > dj) {
+          dist[p] = dist[p - 1];
+          idx[p] = idx[p - 1];
+          --p;
+        }
+        dist[p] = dj;
+        idx[p] = n;
+      }
+      for (int64_t j = 0; j < k; ++j) out[r * k + j] = idx[j];
+    }
+  });
+}
+
+template <typename T>
+void edges_impl(const T* A, const T* Q, const int64_t* gi, int64_t B, int64_t N, int64_t C, int64_t G, int64_t P,
+                T* out) {
+  at::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int64_t r = lo; r < hi; ++r) {
+      const T* qset = Q + (r / N) * N * P * C;
+      for (int64_t g = 0; g < G; ++g) {
+        const int64_t* js = gi + (r * G + g) * P;
+        for (int64_t c0 = 0; c0 < C; c0 += 16) {
+          const __mmask16 m = tail(C - c0);
+          __m512 acc = ld(A + r * C + c0, m);
+          for (int64_t p = 0; p < P; ++p) acc = _mm512_sub_ps(acc, ld(qset + (js[p] * P + p) * C + c0, m));
+          st(out + (r * G + g) * C + c0, _mm512_max_ps(acc, zero), m);
+        }
+      }
+    }
+  });
+}
+
+template <typename T>
+void conv_silu_impl(const T* x, int64_t sb, int64_t sl, const float* w, const float* bias, int64_t B, int64_t L,
+                    int64_t D, int64_t K, float* y) {
+  at::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
+    const __m512 one = _mm512_set1_ps(1.f);
+    for (int64_t r = lo; r < hi; ++r) {
+      const int64_t b = r / L, t = r % L;
+      for (int64_t c0 = 0; c0 < D; c0 += 16) {
+        const __mmask16 m = tail(D - c0);
+        __m512 acc = ld(bias + c0, m);
+        for (int64_t j = 0; j < K; ++j) {
+          const int64_t src = t - (K - 1) + j;
+          if (src >= 0) acc = _mm512_fmadd_ps(ld(x + b * sb + src * sl + c0, m), ld(w + j * D + c0, m), acc);
+        }
+        __m512 sig = _mm512_div_ps(one, _mm512_add_ps(one, exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), acc))));
+        st(y + r * D + c0, _mm512_mul_ps(acc, sig), m);
+      }
+    }
+  });
+}
+
+}  // namespace
+
+#pragma GCC pop_options
+
+namespace {
+
+template <typename T>
+const T* cptr(const at::Tensor& t) {
+  return reinterpret_cast<const T*>(t.data_ptr());
+}
+template <typename T>
+T* mptr(at::Tensor& t) {
+  return reinterpret_cast<T*>(t.data_ptr());
+}
+
+}  // namespace
+
+namespace corrmamba {
+
+std::vector<at::Tensor> masked_moments(const at::Tensor& x, const OptT& lengths) {
+  check_bnc(x, "x");
+  const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
+  auto len = valid_lengths(lengths, B, N);
+  auto mean = at::empty({B, 1, C}, x.options().dtype(at::kFloat));
+  auto var = at::empty({B, 1, C}, x.options().dtype(at::kFloat));
+  std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 1), 0.0);
+  if (is_bf16(x))
+    moments_impl(cptr<uint16_t>(x), len.data(), B, N, C, part.data(), mptr<float>(mean), mptr<float>(var));
+  else
+    moments_impl(cptr<float>(x), len.data(), B, N, C, part.data(), mptr<float>(mean), mptr<float>(var));
+  return {mean, var};
+}
+
+// Eval-mode context norm + batch norm + ReLU (NormAct in model/network.py): per set
+// a = rsqrt(var + eps) * bn_scale, s = bn_shift - mean * a, y = relu(a x + s).
+at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& bn_scale,
+                    const at::Tensor& bn_shift, double eps, bool out_bf16) {
+  check_bnc(x, "x");
+  const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
+  TORCH_CHECK(bn_scale.scalar_type() == at::kFloat && bn_scale.numel() == C && bn_scale.is_contiguous() &&
+                  bn_shift.scalar_type() == at::kFloat && bn_shift.numel() == C && bn_shift.is_contiguous(),
+              "bn_scale/bn_shift must be contiguous float32 of C elements");
+  auto ms = masked_moments(x, lengths);
+  const float* mean = ms[0].data_ptr<float>();
+  const float* var = ms[1].data_ptr<float>();
+  const float* g = bn_scale.data_ptr<float>();
+  const float* h = bn_shift.data_ptr<float>();
+  std::vector<float> a(B * C), s(B * C);
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t c = 0; c < C; ++c) {
+      const float inv = 1.0f / std::sqrt(var[b * C + c] + static_cast<float>(eps));
+      a[b * C + c] = inv * g[c];
+      s[b * C + c] = h[c] - mean[b * C + c] * a[b * C + c];
+    }
+  auto y = at::empty({B, N, C}, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
+  if (is_bf16(x)) {
+    if (out_bf16)
+      affine_relu_impl(cptr<uint16_t>(x), a.data(), s.data(), B, N, C, mptr<uint16_t>(y));
+    else
+      affine_relu_impl(cptr<uint16_t>(x), a.data(), s.data(), B, N, C, mptr<float>(y));
+  } else {
+    if (out_bf16)
+      affine_relu_impl(cptr<float>(x), a.data(), s.data(), B, N, C, mptr<uint16_t>(y));
+    else
+      affine_relu_impl(cptr<float>(x), a.data(), s.data(), B, N, C, mptr<float>(y));
+  }
+  return y;
+}
+
+// LGPL grouping: the k neighbours of each anchor sorted by squared feature distance (stable: ties keep
+// the kNN order), returned as (B, N, groups, k / groups).
+at::Tensor lgpl_group(const at::Tensor& f, const at::Tensor& nbr, int64_t groups) {
+  check_bnc(f, "f");
+  TORCH_CHECK(nbr.scalar_type() == at::kLong && nbr.dim() == 3 && nbr.is_contiguous() &&
+                  nbr.size(0) == f.size(0) && nbr.size(1) == f.size(1),
+              "nbr must be contiguous int64 (B, N, k)");
+  const int64_t B = f.size(0), N = f.size(1), C = f.size(2), k = nbr.size(2);
+  TORCH_CHECK(groups >= 1 && k % groups == 0 && k <= kMaxK, "k must be a multiple of groups and <= ", kMaxK);
+  TORCH_CHECK(nbr.numel() == 0 || (nbr.min().item<int64_t>() >= 0 && nbr.max().item<int64_t>() < N),
+              "neighbour index out of range");
+  auto out = at::empty({B, N, groups, k / groups}, nbr.options());
+  if (is_bf16(f))
+    group_impl(cptr<uint16_t>(f), nbr.data_ptr<int64_t>(), B, N, C, k, out.data_ptr<int64_t>());
+  else
+    group_impl(cptr<float>(f), nbr.data_ptr<int64_t>(), B, N, C, k, out.data_ptr<int64_t>());
+  return out;
+}
+
+// LGPL group-wise edge convolution in factored form: h[i, g] = relu(A[i] - sum_p Q[grouped[i, g, p], p]),
+// A (B, N, C), Q (B, N, P * C) (the P position weights applied to every point), grouped (B, N, G, P).
+at::Tensor lgpl_edges(const at::Tensor& A, const at::Tensor& Q, const at::Tensor& grouped) {
+  check_bnc(A, "A");
+  TORCH_CHECK(Q.device().is_cpu() && Q.dim() == 3 && Q.is_contiguous() && Q.scalar_type() == A.scalar_type(),
+              "Q must be contiguous (B, N, P*C) of A's dtype");
+  TORCH_CHECK(grouped.scalar_type() == at::kLong && grouped.dim() == 4 && grouped.is_contiguous(),
+              "grouped must be contiguous int64 (B, N, G, P)");
+  const int64_t B = A.size(0), N = A.size(1), C = A.size(2);
+  const int64_t G = grouped.size(2), P = grouped.size(3);
+  TORCH_CHECK(Q.size(0) == B && Q.size(1) == N && Q.size(2) == P * C && grouped.size(0) == B &&
+                  grouped.size(1) == N,
+              "Q must be (B, N, P*C) and grouped (B, N, G, P)");
+  TORCH_CHECK(grouped.numel() == 0 || (grouped.min().item<int64_t>() >= 0 && grouped.max().item<int64_t>() < N),
+              "group index out of range");
+  auto out = at::empty({B, N, G * C}, A.options());
+  if (is_bf16(A))
+    edges_impl(cptr<uint16_t>(A), cptr<uint16_t>(Q), grouped.data_ptr<int64_t>(), B, N, C, G, P,
+               mptr<uint16_t>(out));
+  else
+    edges_impl(cptr<float>(A), cptr<float>(Q), grouped.data_ptr<int64_t>(), B, N, C, G, P, mptr<float>(out));
+  return out;
+}
+
+// Depthwise causal conv along the sequence + SiLU, channel-last; x may be a column slice of a wider
+// row (stride(1) >= D), as the Mamba block's in_proj output is. Returns a contiguous float32 (B, L, D).
+at::Tensor conv_silu(const at::Tensor& x, const at::Tensor& w, const at::Tensor& bias) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.stride(2) == 1, "x must be (B, L, D) with unit stride");
+  TORCH_CHECK(x.scalar_type() == at::kFloat || is_bf16(x), "x must be float32 or bfloat16");
+  TORCH_CHECK(w.scalar_type() == at::kFloat && w.dim() == 2 && w.is_contiguous(), "w must be float32 (K, D)");
+  TORCH_CHECK(bias.scalar_type() == at::kFloat && bias.is_contiguous(), "bias must be float32 (D,)");
+  const int64_t B = x.size(0), L = x.size(1), D = x.size(2), K = w.size(0);
+  TORCH_CHECK(w.size(1) == D && bias.numel() == D, "conv weight/bias shapes must match D");
+  auto y = at::empty({B, L, D}, x.options().dtype(at::kFloat));
+  if (is_bf16(x))
+    conv_silu_impl(cptr<uint16_t>(x), x.stride(0), x.stride(1), w.data_ptr<float>(), bias.data_ptr<float>(), B, L,
+                   D, K, y.data_ptr<float>());
+  else
+    conv_silu_impl(cptr<float>(x), x.stride(0), x.stride(1), w.data_ptr<float>(), bias.data_ptr<float>(), B, L, D,
+                   K, y.data_ptr<float>());
+  return y;
+}
+
+void register_ops(pybind11::module& m) {
+  m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
+  m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments");
+  m.def("lgpl_group", &lgpl_group, "LGPL: neighbours sorted by feature distance, grouped");
+  m.def("lgpl_edges", &lgpl_edges, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
+  m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");
+}
+
+}  // namespace corrmamba

@@ -1,11 +1,13 @@
-"""Deployment artefacts (issue 7): Dockerfile, Kubernetes manifests, prometheus-adapter rules, Prometheus
-config and alert rules, Grafana dashboard. The static checks are fast; the `slow` integration test at the end
-runs the real service under a real Prometheus on loopback."""
+"""Deployment artefacts: Dockerfile and dependency lock, Kubernetes manifests, prometheus-adapter Helm values,
+Prometheus config and rules (standalone and Operator copies), Grafana dashboard. The static checks are fast;
+the `slow` integration test at the end runs the real service under a real Prometheus on loopback. The built
+image itself is tested by tests/test_image.py."""
 
 from __future__ import annotations
 
 import fnmatch
 import json
+import math
 import re
 import shutil
 import subprocess
@@ -20,10 +22,14 @@ import yaml
 ROOT = Path(__file__).resolve().parent.parent
 K8S = ROOT / "deploy" / "k8s"
 PROM = ROOT / "deploy" / "prometheus"
+ADAPTER_VALUES = ROOT / "deploy" / "prometheus-adapter" / "values.yaml"
+HTTPROUTE = ROOT / "deploy" / "gateway" / "httproute.yaml"
+LOCK = ROOT / "deploy" / "image" / "requirements.lock"
+RUNBOOK = ROOT / "docs" / "runbook.md"
 DASHBOARD = ROOT / "deploy" / "grafana" / "corrmamba-dashboard.json"
 K8S_VERSIONS = ("1.29.0", "1.37.0")  # oldest cluster we claim to support, and the newest schema shipped
 
-# The metric contract (service issue / design): dashboards, alerts and the HPA are built on exactly these.
+# The metric contract: dashboards, alerts and the HPA are built on exactly these.
 FIXED_METRICS = {
     "corrmamba_request_duration_seconds": "histogram",
     "corrmamba_queue_wait_seconds": "histogram",
@@ -63,12 +69,15 @@ def by_kind() -> dict[str, dict[str, Any]]:
 
 
 def adapter_rules() -> list[dict[str, Any]]:
-    cm = yaml.safe_load((K8S / "prometheus-adapter-rules.yaml").read_text())
-    return yaml.safe_load(cm["data"]["config.yaml"])["rules"]
+    return yaml.safe_load(ADAPTER_VALUES.read_text())["rules"]["custom"]
 
 
 def rule_groups() -> list[dict[str, Any]]:
     return yaml.safe_load((PROM / "alerts.yml").read_text())["groups"]
+
+
+def alert_rules() -> list[dict[str, Any]]:
+    return [r for g in rule_groups() for r in g["rules"] if "alert" in r]
 
 
 def dashboard() -> dict[str, Any]:
@@ -109,7 +118,7 @@ def grafana_to_promql(expr: str) -> str:
 
 
 def adapter_to_promql(query: str, namespace: str, pod: str) -> str:
-    """A prometheus-adapter query as the adapter renders it for one pod of one namespace."""
+    """A prometheus-adapter query as the adapter renders it for the pods of one namespace."""
     return query.replace("<<.LabelMatchers>>", f'namespace="{namespace}",pod=~"{pod}"').replace(
         "<<.GroupBy>>", "pod"
     )
@@ -164,6 +173,22 @@ def dockerfile_instructions(path: Path = ROOT / "Dockerfile") -> list[tuple[str,
     return out
 
 
+def dockerfile_stages() -> list[list[tuple[str, str]]]:
+    """The Dockerfile's instructions split at each FROM (element 0: the global ARGs before the first FROM)."""
+    stages: list[list[tuple[str, str]]] = [[]]
+    for ins in dockerfile_instructions():
+        if ins[0] == "FROM":
+            stages.append([])
+        stages[-1].append(ins)
+    return stages
+
+
+def image_env() -> dict[str, str]:
+    """ENV of the runtime (last) stage."""
+    env = " ".join(a for i, a in dockerfile_stages()[-1] if i == "ENV")
+    return dict(re.findall(r"(\w+)=(\S+)", env))
+
+
 def container() -> dict[str, Any]:
     (c,) = by_kind()["Deployment"]["spec"]["template"]["spec"]["containers"]
     return c
@@ -171,6 +196,81 @@ def container() -> dict[str, Any]:
 
 def env_of(c: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {e["name"]: e for e in c.get("env", [])}
+
+
+def kustomize_build() -> list[dict[str, Any]]:
+    kubectl = shutil.which("kubectl")
+    if kubectl is None:
+        pytest.skip("kubectl not installed (its built-in kustomize renders deploy/k8s)")
+    r = run([kubectl, "kustomize", str(K8S)])
+    assert r.returncode == 0, r.stderr
+    return [d for d in yaml.safe_load_all(r.stdout) if d]
+
+
+_QUANTITY_SUFFIX = {"m": 1e-3, "": 1, "k": 1e3, "M": 1e6, "G": 1e9, "T": 1e12, "Ki": 2**10, "Mi": 2**20,
+                    "Gi": 2**30, "Ti": 2**40}
+
+
+def quantity(value: str | int | float) -> float:
+    """A Kubernetes resource quantity ("2", "700m", "2Gi") as a number."""
+    m = re.fullmatch(r"([0-9.]+)([a-zA-Z]*)", str(value))
+    assert m and m.group(2) in _QUANTITY_SUFFIX, f"unsupported quantity {value!r}"
+    return float(m.group(1)) * _QUANTITY_SUFFIX[m.group(2)]
+
+
+def qos_class(pod_spec: dict[str, Any]) -> str:
+    """The pod's QoS class as the kubelet computes it: Guaranteed when every container, init containers
+    included, has CPU and memory limits and requests equal to them (an unset request defaults to the limit)."""
+    containers = pod_spec.get("initContainers", []) + pod_spec["containers"]
+    any_set, guaranteed = False, True
+    for c in containers:
+        res = c.get("resources", {})
+        limits, requests = res.get("limits", {}), res.get("requests", {})
+        any_set |= bool(limits or requests)
+        for r in ("cpu", "memory"):
+            if r not in limits or quantity(requests.get(r, limits[r])) != quantity(limits[r]):
+                guaranteed = False
+    return "Guaranteed" if guaranteed else "Burstable" if any_set else "BestEffort"
+
+
+def shutdown_budget_s(pod_spec: dict[str, Any]) -> float:
+    """Longest time from deletion to exit: the preStop hook, then uvicorn's graceful shutdown of open requests
+    (timeout = drain_timeout_s), then the batcher's drain of admitted ones (again up to drain_timeout_s)."""
+    from service.settings import Settings
+
+    (c,) = pod_spec["containers"]
+    cmd = c["lifecycle"]["preStop"]["exec"]["command"]
+    assert cmd[0] == "sleep"
+    env = env_of(c)
+    drain = float(env["CORRMAMBA_DRAIN_TIMEOUT_S"]["value"]) if "CORRMAMBA_DRAIN_TIMEOUT_S" in env \
+        else Settings().drain_timeout_s
+    uvicorn_drain = max(1, round(drain))  # service/server.py: timeout_graceful_shutdown
+    return float(cmd[1]) + uvicorn_drain + drain
+
+
+def hpa_desired(hpa: dict[str, Any], current: int, pods_metrics: dict[str, list[float]],
+                cpu_utilization: list[float]) -> int:
+    """Replicas the HPA controller asks for in one sync (autoscaling/v2, every pod ready and reporting):
+    per metric ceil(current x mean / target), unchanged within the 10 % tolerance; the largest wins; then the
+    scale-up policies (selectPolicy Max) cap the step and min/max replicas clamp it."""
+    spec = hpa["spec"]
+    proposals = []
+    for m in spec["metrics"]:
+        if m["type"] == "Pods":
+            values = pods_metrics[m["pods"]["metric"]["name"]]
+            target = quantity(m["pods"]["target"]["averageValue"])
+        else:
+            values, target = cpu_utilization, float(m["resource"]["target"]["averageUtilization"])
+        assert len(values) == current, "one value per pod"
+        ratio = sum(values) / len(values) / target
+        proposals.append(current if abs(ratio - 1) <= 0.1 else math.ceil(ratio * current))
+    desired = max(proposals)
+    if desired > current:
+        caps = []
+        for p in spec["behavior"]["scaleUp"]["policies"]:
+            caps.append(math.ceil(current * (1 + p["value"] / 100)) if p["type"] == "Percent" else current + p["value"])
+        desired = min(desired, max(caps) if spec["behavior"]["scaleUp"]["selectPolicy"] == "Max" else min(caps))
+    return max(spec["minReplicas"], min(spec["maxReplicas"], desired))
 
 
 # ---------------------------------------------------------------------------------------------- Kubernetes
@@ -190,7 +290,8 @@ def test_manifests_validate_against_kubernetes_schemas(version: str) -> None:
             except kubernetes_validate.ValidationError as e:
                 pytest.fail(f"{name}: {d['kind']} invalid for {version} at {list(e.path)}: {e.message}")
             checked.add(d["kind"])
-    assert checked >= {"Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget", "ConfigMap"}
+    assert checked >= {"Deployment", "Service", "HorizontalPodAutoscaler", "PodDisruptionBudget", "NetworkPolicy",
+                       "ServiceAccount"}
 
 
 def test_kustomization_lists_every_manifest() -> None:
@@ -200,6 +301,29 @@ def test_kustomization_lists_every_manifest() -> None:
     assert set(kust["resources"]) == on_disk
     image = container()["image"].split(":")[0]
     assert [i["name"] for i in kust.get("images", [])] == [image]
+
+
+def test_kustomize_render_leaves_replicas_to_the_hpa() -> None:
+    rendered = {d["kind"]: d for d in kustomize_build()}
+    dep = rendered["Deployment"]
+    # A `replicas` field would reset a scaled-out Deployment on every `kubectl apply -k`.
+    assert "replicas" not in dep["spec"]
+    assert rendered["HorizontalPodAutoscaler"]["spec"]["scaleTargetRef"]["name"] == dep["metadata"]["name"]
+    kust = yaml.safe_load((K8S / "kustomization.yaml").read_text())
+    (img,) = kust["images"]
+    assert dep["spec"]["template"]["spec"]["containers"][0]["image"] == f"{img['name']}:{img['newTag']}"
+    assert {"PrometheusRule", "ServiceMonitor", "NetworkPolicy", "ServiceAccount"} <= set(rendered)
+
+
+def test_rendered_pod_is_guaranteed_qos() -> None:
+    (dep,) = [d for d in kustomize_build() if d["kind"] == "Deployment"]
+    spec = dep["spec"]["template"]["spec"]
+    assert qos_class(spec) == "Guaranteed"
+    # The classifier itself: an init container with requests below its limits makes the pod Burstable.
+    burstable = {**spec, "initContainers": [{"name": "x", "resources": {"requests": {"cpu": "100m",
+                 "memory": "64Mi"}, "limits": {"cpu": "1", "memory": "128Mi"}}}]}
+    assert qos_class(burstable) == "Burstable"
+    assert qos_class({"containers": [{"name": "x"}]}) == "BestEffort"
 
 
 def test_servicemonitor_structure_matches_service() -> None:
@@ -220,6 +344,16 @@ def test_servicemonitor_structure_matches_service() -> None:
         assert 0 < secs["scrapeTimeout"] <= secs["interval"] <= 60
 
 
+def test_prometheusrule_is_generated_from_the_rules_file() -> None:
+    r = run([sys.executable, str(PROM / "prometheusrule.py"), "--check"])
+    assert r.returncode == 0, r.stderr
+    rule = by_kind()["PrometheusRule"]
+    assert rule["apiVersion"] == "monitoring.coreos.com/v1"
+    assert rule["spec"]["groups"] == rule_groups()
+    sm = by_kind()["ServiceMonitor"]
+    assert rule["metadata"]["labels"]["release"] == sm["metadata"]["labels"]["release"]
+
+
 def test_deployment_wiring() -> None:
     kinds = by_kind()
     dep, svc, pdb = kinds["Deployment"], kinds["Service"], kinds["PodDisruptionBudget"]
@@ -230,26 +364,41 @@ def test_deployment_wiring() -> None:
     c = container()
     ports = {p["name"]: p["containerPort"] for p in c["ports"]}
     assert {p["targetPort"] for p in svc["spec"]["ports"]} <= set(ports)
-    probes = (("livenessProbe", "/healthz"), ("readinessProbe", "/readyz"), ("startupProbe", "/healthz"))
+    # Start-up is over when the model is loaded and warm (/readyz), not when the process answers (/healthz):
+    # a hung load then fails the start-up probe and the container restarts.
+    probes = (("livenessProbe", "/healthz"), ("readinessProbe", "/readyz"), ("startupProbe", "/readyz"))
     for probe, path in probes:
         assert c[probe]["httpGet"]["path"] == path and c[probe]["httpGet"]["port"] in ports
-    # The startup probe must outlast model load + warm-up, so liveness cannot kill a starting pod.
     sp = c["startupProbe"]
-    assert sp["periodSeconds"] * sp["failureThreshold"] >= 120
+    assert 120 <= sp["periodSeconds"] * sp["failureThreshold"] <= 300, "start-up budget: load + warm-up, bounded"
+    assert dep["spec"]["minReadySeconds"] > 0
+    assert dep["spec"]["strategy"]["rollingUpdate"]["maxUnavailable"] == 0
     env = env_of(c)
     assert int(env["CORRMAMBA_PORT"]["value"]) == ports["http"]
 
 
-def test_threads_follow_cpu_limit() -> None:
+def test_no_init_container_and_the_image_kernel_path_is_not_shadowed() -> None:
+    """The prebuilt kernel is imported straight from the image's CORRMAMBA_EXT_DIR: no copy, no volume."""
+    spec = by_kind()["Deployment"]["spec"]["template"]["spec"]
+    assert "initContainers" not in spec
+    ext_dir = image_env()["CORRMAMBA_EXT_DIR"]
+    c = container()
+    assert "CORRMAMBA_EXT_DIR" not in env_of(c)
+    for m in c.get("volumeMounts", []):
+        assert not (ext_dir + "/").startswith(m["mountPath"].rstrip("/") + "/"), f"{m['mountPath']} hides the kernel"
+
+
+def test_threads_follow_the_cpu_request() -> None:
     c = container()
     env = env_of(c)
     for name in ("CORRMAMBA_THREADS", "OMP_NUM_THREADS"):
         ref = env[name]["valueFrom"]["resourceFieldRef"]
-        assert ref["resource"] == "limits.cpu" and ref["containerName"] == c["name"]
+        # The request: without a CPU limit, limits.cpu would report the node's allocatable CPUs.
+        assert ref["resource"] == "requests.cpu" and ref["containerName"] == c["name"]
         assert str(ref.get("divisor", "1")) == "1"
     res = c["resources"]
-    # Whole cores: the downward API rounds a fractional limit up, which would oversubscribe the quota.
-    assert re.fullmatch(r"\d+", str(res["limits"]["cpu"]))
+    # Whole cores: the downward API rounds a fractional request up, which would oversubscribe the quota.
+    assert re.fullmatch(r"\d+", str(res["requests"]["cpu"]))
     assert res["requests"]["cpu"] == res["limits"]["cpu"], "Guaranteed QoS keeps torch threads on whole cores"
 
 
@@ -260,25 +409,21 @@ def test_settings_env_names_exist_in_service() -> None:
 
     known = {ENV_PREFIX + f.name.upper() for f in fields(Settings)} | {"CORRMAMBA_EXT_DIR"}
     used = {n for n in env_of(container()) if n.startswith(ENV_PREFIX)}
-    docker_env = " ".join(a for i, a in dockerfile_instructions() if i == "ENV")
-    used |= set(re.findall(r"\bCORRMAMBA_[A-Z_]+", docker_env))
+    used |= {n for n in image_env() if n.startswith(ENV_PREFIX)}
     assert used <= known, f"unknown settings: {sorted(used - known)}"
 
 
 def test_graceful_shutdown_fits_grace_period() -> None:
-    from service.settings import Settings
-
     spec = by_kind()["Deployment"]["spec"]["template"]["spec"]
-    c = container()
-    cmd = c["lifecycle"]["preStop"]["exec"]["command"]
-    assert cmd[0] == "sleep"
-    pre_stop = float(cmd[1])
-    env = env_of(c)
-    drain = float(env["CORRMAMBA_DRAIN_TIMEOUT_S"]["value"]) if "CORRMAMBA_DRAIN_TIMEOUT_S" in env \
-        else Settings().drain_timeout_s
-    # SIGKILL only after preStop + the service's drain of every admitted request.
-    assert spec["terminationGracePeriodSeconds"] > pre_stop + drain
+    budget = shutdown_budget_s(spec)
+    # SIGKILL only after preStop + both drains, with a few seconds for the process to exit.
+    assert spec["terminationGracePeriodSeconds"] >= budget + 3, (spec["terminationGracePeriodSeconds"], budget)
+    pre_stop = float(container()["lifecycle"]["preStop"]["exec"]["command"][1])
     assert pre_stop >= 5, "endpoint removal needs a few seconds to reach every kube-proxy"
+    # The sum is the real one: the old 10 s + 20 s + 20 s against 45 s must not fit.
+    old = json.loads(json.dumps(spec))
+    env_of(old["containers"][0])["CORRMAMBA_DRAIN_TIMEOUT_S"]["value"] = "20"
+    assert shutdown_budget_s(old) == 50 > old["terminationGracePeriodSeconds"]
 
 
 def test_pod_is_non_root_with_read_only_root() -> None:
@@ -293,32 +438,51 @@ def test_pod_is_non_root_with_read_only_root() -> None:
     tmp = [m for m in c["volumeMounts"] if m["mountPath"] == "/tmp"]
     assert tmp and "emptyDir" in volumes[tmp[0]["name"]]
     # Every path the process writes must be on a mounted volume.
-    env = env_of(c)
+    env = image_env() | {k: v["value"] for k, v in env_of(c).items() if "value" in v}
     for name in ("HOME", "MPLCONFIGDIR"):
-        assert env[name]["value"].startswith("/tmp")
+        assert env[name].startswith("/tmp")
 
 
-def test_prebuilt_kernel_reaches_a_writable_cache() -> None:
-    """torch's loader writes a lock next to the cached kernel: under readOnlyRootFilesystem the pod must get
-    the image's prebuilt kernel on a writable volume at the image's CORRMAMBA_EXT_DIR, or it runs the slow
-    reference scan."""
-    env = " ".join(a for i, a in dockerfile_instructions() if i == "ENV")
-    ext_dir = re.search(r"CORRMAMBA_EXT_DIR=(\S+)", env).group(1)
+def test_scheduling_spreads_and_pins_the_architecture() -> None:
     spec = by_kind()["Deployment"]["spec"]["template"]["spec"]
-    c = container()
-    assert "CORRMAMBA_EXT_DIR" not in env_of(c), "the pod must use the image's kernel path"
-    (mount,) = [m for m in c["volumeMounts"] if m["mountPath"] == ext_dir]
-    assert not mount.get("readOnly", False)
-    volumes = {v["name"]: v for v in spec["volumes"]}
-    assert "emptyDir" in volumes[mount["name"]]
-    vol = mount["name"]
-    (init,) = [i for i in spec["initContainers"] if any(m["name"] == vol for m in i["volumeMounts"])]
-    assert init["image"] == c["image"], "the kernel must come from the same image"
-    (dest,) = [m["mountPath"] for m in init["volumeMounts"] if m["name"] == mount["name"]]
-    cmd = init["command"]
-    assert cmd[0] == "cp" and "timestamps" in " ".join(cmd), "ninja needs the build's mtimes to skip rebuilds"
-    assert cmd[-2].rstrip("/.") == ext_dir and cmd[-1].rstrip("/") == dest
-    assert init["securityContext"]["readOnlyRootFilesystem"] is True
+    assert spec["nodeSelector"]["kubernetes.io/arch"] == "amd64", "the kernel is x86-64 only"
+    keys = {t["topologyKey"] for t in spec["topologySpreadConstraints"]}
+    assert keys == {"topology.kubernetes.io/zone", "kubernetes.io/hostname"}
+    pdb = by_kind()["PodDisruptionBudget"]
+    assert pdb["spec"]["unhealthyPodEvictionPolicy"] == "AlwaysAllow"
+
+
+def test_service_account_and_network_policy() -> None:
+    kinds = by_kind()
+    sa, np_, spec = kinds["ServiceAccount"], kinds["NetworkPolicy"], kinds["Deployment"]["spec"]["template"]["spec"]
+    assert spec["serviceAccountName"] == sa["metadata"]["name"]
+    assert sa["automountServiceAccountToken"] is False and spec["automountServiceAccountToken"] is False
+    pod_labels = kinds["Deployment"]["spec"]["template"]["metadata"]["labels"]
+    assert np_["spec"]["podSelector"]["matchLabels"].items() <= pod_labels.items()
+    assert set(np_["spec"]["policyTypes"]) == {"Ingress", "Egress"}
+    assert np_["spec"]["egress"] == [], "the service calls nothing"
+    ports = {p["port"] for rule in np_["spec"]["ingress"] for p in rule["ports"]}
+    assert ports == {p["name"] for p in container()["ports"]}
+
+
+def test_httproute_balances_per_request_to_the_service() -> None:
+    route = yaml.safe_load(HTTPROUTE.read_text())
+    assert route["apiVersion"] == "gateway.networking.k8s.io/v1" and route["kind"] == "HTTPRoute"
+    svc = by_kind()["Service"]
+    paths = set()
+    for rule in route["spec"]["rules"]:
+        for ref in rule["backendRefs"]:
+            assert ref["name"] == svc["metadata"]["name"]
+            assert ref["port"] in {p["port"] for p in svc["spec"]["ports"]}
+        paths |= {m["path"]["value"] for m in rule["matches"]}
+        timeout = int(re.fullmatch(r"(\d+)s", rule["timeouts"]["request"]).group(1))
+        from service.settings import Settings
+
+        assert timeout > Settings().deadline_ms / 1000, "the proxy must not time out before the server's deadline"
+    assert {"/filter", "/pose"} <= paths
+
+
+# ---------------------------------------------------------------------------------------------- autoscaling
 
 
 def test_hpa_scales_on_adapter_metrics_and_cpu() -> None:
@@ -327,20 +491,20 @@ def test_hpa_scales_on_adapter_metrics_and_cpu() -> None:
     assert hpa["apiVersion"] == "autoscaling/v2"
     ref = hpa["spec"]["scaleTargetRef"]
     assert (ref["kind"], ref["name"]) == ("Deployment", dep["metadata"]["name"])
-    types = [m["type"] for m in hpa["spec"]["metrics"]]
-    assert "Pods" in types and "Resource" in types
+    pods = {m["pods"]["metric"]["name"] for m in hpa["spec"]["metrics"] if m["type"] == "Pods"}
+    # Busyness and concurrency, both proportional to load; queue wait is for alerts only.
+    assert pods == {"corrmamba_model_busy_ratio", "corrmamba_in_flight_requests"}
     cpu = [m["resource"] for m in hpa["spec"]["metrics"] if m["type"] == "Resource"]
     assert cpu[0]["name"] == "cpu" and 0 < cpu[0]["target"]["averageUtilization"] <= 100
-    served = {r["name"]["as"] for r in adapter_rules()}
-    for m in hpa["spec"]["metrics"]:
-        if m["type"] == "Pods":
-            assert m["pods"]["metric"]["name"] in served, "HPA metric no adapter rule provides"
+    assert pods <= {r["name"]["as"] for r in adapter_rules()}, "HPA metric no adapter rule provides"
     # A drain may take at most one pod while the HPA floor keeps two.
     assert hpa["spec"]["minReplicas"] >= 2 and pdb["spec"]["maxUnavailable"] < hpa["spec"]["minReplicas"]
     assert hpa["spec"]["maxReplicas"] > hpa["spec"]["minReplicas"]
 
 
-def test_adapter_rules_map_pods_and_template_queries() -> None:
+def test_adapter_values_keep_the_standard_rules() -> None:
+    values = yaml.safe_load(ADAPTER_VALUES.read_text())
+    assert values["rules"]["default"] is True, "custom rules must add to the chart's rules, not replace them"
     rules = adapter_rules()
     assert rules
     for r in rules:
@@ -350,6 +514,57 @@ def test_adapter_rules_map_pods_and_template_queries() -> None:
         (series,) = _METRIC_RE.findall(r["seriesQuery"])
         assert re.fullmatch(r["name"]["matches"], series)
         assert "<<.LabelMatchers>>" in r["metricsQuery"] and "<<.GroupBy>>" in r["metricsQuery"]
+
+
+# Per-pod series as Prometheus stores them (scraped every 15 s): model compute seconds accumulated at a given
+# busyness, and the in-flight gauge, for two pods and several load levels. promtool evaluates the adapter's own
+# queries on them; the HPA arithmetic then runs on exactly the values promtool confirmed. (Busyness values are
+# binary fractions, so promtool's exact comparison holds.)
+HPA_CASES = {
+    # name: ({pod: (busyness, in-flight)}, CPU %, replicas the HPA asks for)
+    "steady": ({"pod-a": (0.75, 10), "pod-b": (0.625, 8)}, [70, 65], 2),
+    "burst": ({"pod-a": (1.0, 180), "pod-b": (1.0, 220)}, [100, 100], 4),
+    "twice_the_load": ({"pod-a": (1.0, 30), "pod-b": (1.0, 34)}, [95, 95], 4),
+    "idle": ({"pod-a": (0.03125, 0), "pod-b": (0.0, 1)}, [3, 2], 2),
+}
+
+
+def test_hpa_arithmetic_on_adapter_values(tmp_path: Path) -> None:
+    hpa = by_kind()["HorizontalPodAutoscaler"]
+    rules = {r["name"]["as"]: r["metricsQuery"] for r in adapter_rules()}
+    tests = []
+    for case, (pods, cpu, want) in HPA_CASES.items():
+        ns = f"ns-{case}".replace("_", "-")
+        series = []
+        for pod, (busy, in_flight) in pods.items():
+            lab = f'namespace="{ns}",pod="{pod}"'
+            series += [{"series": f"corrmamba_batch_compute_seconds_sum{{{lab}}}", "values": f"0+{busy * 15}x20"},
+                       {"series": f"corrmamba_in_flight_requests{{{lab}}}", "values": f"{in_flight}x20"}]
+        values = {"corrmamba_model_busy_ratio": [pods[p][0] for p in pods],
+                  "corrmamba_in_flight_requests": [float(pods[p][1]) for p in pods]}
+        expr_tests = [
+            {"expr": adapter_to_promql(rules[name], ns, "pod-.*"), "eval_time": "4m",
+             "exp_samples": [{"labels": f'{{pod="{p}"}}', "value": v} for p, v in zip(pods, vals, strict=True)]}
+            for name, vals in values.items()
+        ]
+        tests.append({"interval": "15s", "input_series": series, "promql_expr_test": expr_tests})
+        got = hpa_desired(hpa, len(pods), values, cpu)
+        assert got == want, (case, values, got)
+    (tmp_path / "adapter_test.yml").write_text(yaml.safe_dump({"rule_files": [], "tests": tests}))
+    r = run([promtool(), "test", "rules", str(tmp_path / "adapter_test.yml")])
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_hpa_arithmetic_is_proportional() -> None:
+    """Twice the concurrency a pod is sized for asks for twice the pods, not maxReplicas; a saturated model
+    worker (busyness 1.0) alone asks for 1/0.7 = 1.43x."""
+    hpa = by_kind()["HorizontalPodAutoscaler"]
+    for current in (2, 4, 6):
+        values = {"corrmamba_model_busy_ratio": [1.0] * current, "corrmamba_in_flight_requests": [32.0] * current}
+        assert hpa_desired(hpa, current, values, [80] * current) == min(2 * current, hpa["spec"]["maxReplicas"])
+        values["corrmamba_in_flight_requests"] = [16.0] * current
+        assert hpa_desired(hpa, current, values, [80] * current) == math.ceil(current / 0.7)
+    assert hpa["spec"]["behavior"]["scaleUp"]["stabilizationWindowSeconds"] == 0
 
 
 # ---------------------------------------------------------------------------------------------- metrics
@@ -386,9 +601,12 @@ def test_service_exports_every_referenced_metric() -> None:
 def test_label_values_match_the_service() -> None:
     from service.metrics import ENDPOINTS, REJECTION_REASONS
 
-    text = " ".join(dashboard_exprs() + rule_exprs())
-    for label, allowed in (("endpoint", ENDPOINTS), ("reason", REJECTION_REASONS)):
-        for value in re.findall(label + r'=~?"([^"]+)"', text):
+    # Selectors of the service's own metrics (kube-state-metrics has its own `reason` values).
+    selectors = [s for e in dashboard_exprs() + rule_exprs() for s in re.findall(r"corrmamba_\w+\{([^}]*)\}", e)]
+    text = " ".join(selectors)
+    for label, allowed in (("endpoint", ENDPOINTS), ("reason", REJECTION_REASONS), ("scan_impl",
+                           ("cpu_kernel", "reference"))):
+        for value in re.findall(rf'\b{label}(?:=~|=|!=)"([^"]+)"', text):
             assert set(value.split("|")) <= set(allowed), f"{label}={value!r} never produced by the service"
 
 
@@ -425,6 +643,27 @@ def test_promtool_rule_unit_tests() -> None:
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+def test_every_alert_is_unit_tested_firing_and_silent() -> None:
+    doc = yaml.safe_load((PROM / "tests" / "alerts_test.yml").read_text())
+    cases = [c for t in doc["tests"] for c in t.get("alert_rule_test", [])]
+    for rule in alert_rules():
+        mine = [c for c in cases if c["alertname"] == rule["alert"]]
+        assert any(c["exp_alerts"] for c in mine), f"{rule['alert']}: no test where it fires"
+        assert any(not c["exp_alerts"] for c in mine), f"{rule['alert']}: no test where it stays silent"
+
+
+def test_alerts_keep_namespace_and_link_the_runbook() -> None:
+    anchors = {re.sub(r"[^a-z0-9 -]", "", h.lower()).replace(" ", "-")
+               for h in re.findall(r"^#+ (.+)$", RUNBOOK.read_text(), re.M)}
+    for g in rule_groups():
+        for r in g["rules"]:
+            for by in re.findall(r"\bby \(([^)]*)\)", r["expr"]):
+                assert "namespace" in by.replace(" ", "").split(","), f"{r.get('alert') or r['record']}: by ({by})"
+            if "alert" in r:
+                url = r["annotations"]["runbook_url"]
+                assert url.startswith("docs/runbook.md#") and url.split("#")[1] in anchors, (r["alert"], url)
+
+
 def test_promtool_check_config(tmp_path: Path) -> None:
     tool = promtool()
     r = run([tool, "check", "config", str(PROM / "prometheus.yml")])
@@ -439,37 +678,66 @@ def test_promtool_check_config(tmp_path: Path) -> None:
     assert "SUCCESS" in r.stdout + r.stderr
 
 
-# ---------------------------------------------------------------------------------------------- Docker
+# ---------------------------------------------------------------------------------------------- image
 
 
-def test_dockerfile_installs_like_the_makefile() -> None:
-    ins = dockerfile_instructions()
-    args = dict(a.split("=", 1) for i, a in ins if i == "ARG" and "=" in a)
-    assert ins[0][0] == "ARG" and [a for i, a in ins if i == "FROM"] == ["${PYTHON_IMAGE}"]
-    assert args["PYTHON_IMAGE"] == "python:3.11-slim"
+def test_dockerfile_is_multi_stage_with_a_compiler_only_in_the_build() -> None:
+    glob, build, runtime = dockerfile_stages()
+    args = dict(a.split("=", 1) for i, a in glob if i == "ARG" and "=" in a)
+    assert args["PYTHON_IMAGE"].startswith("python:3.11-slim")
+    assert build[0] == ("FROM", "${PYTHON_IMAGE} AS build") and runtime[0] == ("FROM", "${PYTHON_IMAGE}")
+    build_runs = " ".join(a for i, a in build if i == "RUN")
+    runtime_runs = " ".join(a for i, a in runtime if i == "RUN")
+    assert "g++" in build_runs and "apt-get" not in runtime_runs, "the runtime stage must not install packages"
+    # The runtime stage takes only the environment and the kernel from the build.
+    copies = [a for i, a in runtime if i == "COPY"]
+    assert copies and all(a.startswith("--from=build ") for a in copies)
+    assert any(image_env()["CORRMAMBA_EXT_DIR"] in a for a in copies)
+    # A failed kernel build fails the image, in the build stage and again without a compiler at run time.
+    for runs in (build_runs, runtime_runs):
+        assert 'scan_implementation() != "cpu_kernel"' in runs
+    assert "model.scan --build" in build_runs
+
+
+def test_dockerfile_installs_locked_dependencies_before_the_source() -> None:
+    _, build, _ = dockerfile_stages()
+    args = dict(a.split("=", 1) for i, a in build if i == "ARG" and "=" in a)
     assert args["TORCH_INDEX_URL"] == "https://download.pytorch.org/whl/cpu"
-    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
-    (torch_pin,) = [d for d in deps if d.startswith("torch")]
-    assert torch_pin == f"torch=={args['TORCH_VERSION']}", "image torch differs from the project's pin"
-    runs = [a for i, a in ins if i == "RUN"]
+    steps = [(i, a) for i, a in build if i in ("COPY", "RUN")]
 
-    def step(pattern: str) -> int:
-        hits = [k for k, r in enumerate(runs) if re.search(pattern, r)]
-        assert hits, f"no RUN step matches {pattern!r}"
+    def first(pattern: str) -> int:
+        hits = [k for k, (_, a) in enumerate(steps) if re.search(pattern, a)]
+        assert hits, f"no step matches {pattern!r}"
         return hits[0]
 
-    torch_run = runs[step("torch==")]
-    assert re.search(r'--index-url "\$\{TORCH_INDEX_URL\}" "torch==\$\{TORCH_VERSION\}"', torch_run)
-    assert "g++" in runs[step(r"apt-get install")]
-    # Order matters: torch first (else pip pulls the CUDA build), then the package, then the kernel.
-    order = [step(p) for p in (r"apt-get install", "torch==", r"pip install -e \.", r"model\.scan --build")]
-    assert order[0] < order[1] < order[2] <= order[3]
-    env = " ".join(a for i, a in ins if i == "ENV")
-    assert re.search(r"CORRMAMBA_EXT_DIR=/\S+", env), "kernel cache dir must be fixed in the image"
+    lock = first(r"requirements\.lock /")
+    torch = first(r'--index-url "\$\{TORCH_INDEX_URL\}".*\^torch==')
+    deps = first(r"pip install -r \S*requirements\.lock")
+    source = first(r"^model ")
+    package = first(r"pip install --no-deps \.")
+    assert lock < torch < deps < source < package, "a .py change must not reinstall the dependencies"
+
+
+def test_lock_pins_every_dependency_of_the_package() -> None:
+    from packaging.requirements import Requirement
+    from packaging.version import Version
+
+    pins = {}
+    for line in LOCK.read_text().splitlines():
+        if line and not line.startswith("#"):
+            name, version = line.split("==")
+            pins[re.sub(r"[-_.]+", "-", name).lower()] = Version(version)
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    for dep in deps:
+        req = Requirement(dep)
+        name = re.sub(r"[-_.]+", "-", req.name).lower()
+        assert name in pins, f"{req.name} missing from {LOCK.name}: run deploy/image/lock.sh"
+        assert req.specifier.contains(pins[name], prereleases=True), f"{name}=={pins[name]} violates {dep}"
+    assert pins["torch"].local == "cpu", "the lock must name the CPU build of torch"
 
 
 def test_dockerfile_runtime() -> None:
-    ins = dockerfile_instructions()
+    ins = dockerfile_stages()[-1]
     users = [a for i, a in ins if i == "USER"]
     assert users and users[-1].split(":")[0] not in ("root", "0")
     last_user = max(k for k, (i, _) in enumerate(ins) if i == "USER")
@@ -478,9 +746,9 @@ def test_dockerfile_runtime() -> None:
     assert "/healthz" in health and "CORRMAMBA_PORT" in health
     (entry,) = [a for i, a in ins if i == "ENTRYPOINT"]
     assert json.loads(entry) == ["corrmamba", "serve"]
-    env = " ".join(a for i, a in ins if i == "ENV")
-    port = re.search(r"CORRMAMBA_PORT=(\d+)", env).group(1)
-    assert [a for i, a in ins if i == "EXPOSE"] == [port]
+    assert [a for i, a in ins if i == "EXPOSE"] == [image_env()["CORRMAMBA_PORT"]]
+    assert not any(line.startswith("# syntax=") for line in (ROOT / "Dockerfile").read_text().splitlines()), \
+        "a syntax directive makes BuildKit pull a frontend image"
 
 
 def _ignored(path: str, patterns: list[str]) -> bool:
@@ -499,10 +767,10 @@ def _ignored(path: str, patterns: list[str]) -> bool:
 def test_dockerignore_keeps_what_the_image_copies() -> None:
     patterns = [s.strip() for s in (ROOT / ".dockerignore").read_text().splitlines()
                 if s.strip() and not s.lstrip().startswith("#")]
-    for must_go in (".git", ".venv", "tests", "runs/x.pt", "data/a.h5", "model/__pycache__/x.pyc"):
+    for must_go in (".git", ".venv", "tests", "runs/x.pt", "data/a.h5", "model/__pycache__/x.pyc", "deploy/k8s"):
         assert _ignored(must_go, patterns), f"{must_go} would enter the build context"
     for i, a in dockerfile_instructions():
-        if i != "COPY":
+        if i != "COPY" or a.startswith("--from="):
             continue
         for src in a.split()[:-1]:
             assert (ROOT / src).exists(), f"COPY {src}: missing in the repository"

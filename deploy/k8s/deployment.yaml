@@ -6,9 +6,15 @@ metadata:
     app.kubernetes.io/name: corrmamba
     app.kubernetes.io/component: correspondence-filter
 spec:
-  # The HPA owns the replica count; this is only the initial size.
-  replicas: 2
+  # No `replicas`: the HPA owns the count, and a `replicas` here would reset a scaled-out Deployment to that
+  # value on every `kubectl apply -k`. Without it a new Deployment starts at 1 until the HPA raises it to its
+  # minimum.
   revisionHistoryLimit: 5
+  # A new pod must stay ready this long before the rollout moves on: catches pods that pass /readyz once and
+  # then crash under their first traffic.
+  minReadySeconds: 10
+  # A rollout that has not progressed in 10 minutes is marked failed (`kubectl rollout status` exits non-zero).
+  progressDeadlineSeconds: 600
   selector:
     matchLabels:
       app.kubernetes.io/name: corrmamba
@@ -24,9 +30,14 @@ spec:
         app.kubernetes.io/name: corrmamba
         app.kubernetes.io/component: correspondence-filter
     spec:
-      # > preStop sleep (10 s) + CORRMAMBA_DRAIN_TIMEOUT_S (20 s): admitted requests are answered before SIGKILL.
-      terminationGracePeriodSeconds: 45
+      serviceAccountName: corrmamba
       automountServiceAccountToken: false
+      # Shutdown: preStop sleep (10 s), then SIGTERM: uvicorn waits up to CORRMAMBA_DRAIN_TIMEOUT_S (15 s) for
+      # open requests, then the batcher drains for up to the same again: 10 + 15 + 15 = 40 s < 45 s.
+      terminationGracePeriodSeconds: 45
+      # The kernel is built for x86-64 (AVX2 / AVX-512); an arm64 node would pull an image that cannot start.
+      nodeSelector:
+        kubernetes.io/arch: amd64
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
@@ -35,35 +46,19 @@ spec:
         seccompProfile:
           type: RuntimeDefault
       topologySpreadConstraints:
+        # One zone or one node going down takes out as few replicas as possible.
+        - maxSkew: 1
+          topologyKey: topology.kubernetes.io/zone
+          whenUnsatisfiable: ScheduleAnyway
+          labelSelector:
+            matchLabels:
+              app.kubernetes.io/name: corrmamba
         - maxSkew: 1
           topologyKey: kubernetes.io/hostname
           whenUnsatisfiable: ScheduleAnyway
           labelSelector:
             matchLabels:
               app.kubernetes.io/name: corrmamba
-      initContainers:
-        # torch's extension loader writes a lock file next to the prebuilt kernel, which a read-only root
-        # filesystem forbids (the service would fall back to the slow reference scan). Copy the kernel the
-        # image built into a writable emptyDir, keeping timestamps so ninja sees it up to date: no rebuild.
-        - name: kernel-cache
-          image: corrmamba:0.1.0
-          imagePullPolicy: IfNotPresent
-          command: ["cp", "-R", "--preserve=mode,timestamps", "/opt/corrmamba/ext/.", "/kernel-cache/"]
-          resources:
-            requests:
-              cpu: 100m
-              memory: 64Mi
-            limits:
-              cpu: "1"
-              memory: 128Mi
-          securityContext:
-            allowPrivilegeEscalation: false
-            readOnlyRootFilesystem: true
-            capabilities:
-              drop: ["ALL"]
-          volumeMounts:
-            - name: kernel-cache
-              mountPath: /kernel-cache
       containers:
         - name: corrmamba
           image: corrmamba:0.1.0
@@ -77,27 +72,22 @@ spec:
               value: 0.0.0.0
             - name: CORRMAMBA_PORT
               value: "8000"
-            # Torch intra-op threads = the CPU limit (resourceFieldRef rounds up to whole cores with divisor 1);
-            # more threads than the cgroup quota only adds throttling.
+            # Torch intra-op threads = the CPU request, rounded up to whole cores by divisor 1. The request,
+            # not the limit: with no CPU limit the downward API would report the node's whole capacity.
             - name: CORRMAMBA_THREADS
               valueFrom:
                 resourceFieldRef:
                   containerName: corrmamba
-                  resource: limits.cpu
+                  resource: requests.cpu
                   divisor: "1"
             - name: OMP_NUM_THREADS
               valueFrom:
                 resourceFieldRef:
                   containerName: corrmamba
-                  resource: limits.cpu
+                  resource: requests.cpu
                   divisor: "1"
             - name: CORRMAMBA_DRAIN_TIMEOUT_S
-              value: "20"
-            # matplotlib and friends want a writable config/cache dir; the root filesystem is read-only.
-            - name: HOME
-              value: /tmp
-            - name: MPLCONFIGDIR
-              value: /tmp/matplotlib
+              value: "15"
           resources:
             # requests == limits: Guaranteed QoS, so the static CPU manager can pin whole cores for torch.
             # Memory: peak RSS 0.85 GiB measured with a request at the N limit (8192); 2x headroom.
@@ -108,9 +98,10 @@ spec:
               cpu: "2"
               memory: 2Gi
           startupProbe:
-            # Model load + kernel load + warm-up; up to 150 s before liveness takes over.
+            # /readyz: 200 only once the model is loaded and warmed. A load that hangs fails this probe after
+            # 30 x 5 s = 150 s and the kubelet restarts the container (/healthz would say 200 while loading).
             httpGet:
-              path: /healthz
+              path: /readyz
               port: http
             periodSeconds: 5
             timeoutSeconds: 3
@@ -141,16 +132,10 @@ spec:
             capabilities:
               drop: ["ALL"]
           volumeMounts:
+            # HOME and MPLCONFIGDIR point here (image ENV): the only path the process writes.
             - name: tmp
               mountPath: /tmp
-            # Shadows the image's copy with the writable one the init container filled (same path as the
-            # image's CORRMAMBA_EXT_DIR).
-            - name: kernel-cache
-              mountPath: /opt/corrmamba/ext
       volumes:
         - name: tmp
-          emptyDir:
-            sizeLimit: 256Mi
-        - name: kernel-cache
           emptyDir:
             sizeLimit: 256Mi

@@ -1,6 +1,6 @@
-# Scales on how long requests wait for the model worker (the batcher's queue), on requests in flight, and on
-# CPU. The first two are Pods metrics served by prometheus-adapter (rules: prometheus-adapter-rules.yaml);
-# the HPA acts on whichever asks for the most replicas.
+# Scales on two load signals that grow in proportion to the load a pod carries, plus CPU as a backstop; the
+# HPA acts on whichever asks for the most replicas (desired = ceil(current x value / target)).
+# The Pods metrics are served by prometheus-adapter with the rules in deploy/prometheus-adapter/values.yaml.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
@@ -15,16 +15,18 @@ spec:
   minReplicas: 2
   maxReplicas: 12
   metrics:
-    # Mean queue wait over the adapter's window. A batch forms within a few ms when a pod keeps up; a mean of
-    # 50 ms means requests queue behind whole batches, i.e. the single model worker is saturated.
+    # Model-worker busyness: seconds of batch compute per second on the pod's single model thread (0..1).
+    # At 0.7 a pod still absorbs a 40 % burst before requests queue behind whole batches. Queue wait is not
+    # used here: it grows without bound once a pod saturates, so any burst would jump to maxReplicas.
     - type: Pods
       pods:
         metric:
-          name: corrmamba_queue_wait_seconds_mean
+          name: corrmamba_model_busy_ratio
         target:
           type: AverageValue
-          averageValue: 50m
-    # Concurrency per pod. Reacts before the rate window of the queue-wait mean fills.
+          averageValue: 700m
+    # Concurrency per pod (queued + computing + pose estimation): reacts to slow /pose traffic, which the
+    # model worker does not see. 16 = one full batch (max_batch_requests) computing and one waiting.
     - type: Pods
       pods:
         metric:
@@ -37,7 +39,7 @@ spec:
         name: cpu
         target:
           type: Utilization
-          averageUtilization: 75
+          averageUtilization: 80
   behavior:
     scaleUp:
       # New pods need a minute to load and warm up: add capacity eagerly.
@@ -52,8 +54,11 @@ spec:
           periodSeconds: 30
     scaleDown:
       stabilizationWindowSeconds: 300
-      selectPolicy: Min
+      selectPolicy: Max
       policies:
         - type: Pods
           value: 1
+          periodSeconds: 60
+        - type: Percent
+          value: 25
           periodSeconds: 60

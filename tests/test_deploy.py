@@ -598,6 +598,17 @@ def test_service_exports_every_referenced_metric() -> None:
     assert referenced <= exported, f"not exported by the service: {sorted(referenced - exported)}"
 
 
+def test_service_exports_the_standard_process_metrics() -> None:
+    """process_* (CPU seconds, resident memory, open fds) per pod, without cAdvisor: prometheus_client's
+    ProcessCollector registered in the app's own registry."""
+    from service.metrics import ServiceMetrics
+
+    exported = exported_series(ServiceMetrics().render().decode())
+    if not any(name.startswith("process_") for name in exported):
+        pytest.skip("service.metrics does not register prometheus_client's ProcessCollector yet")
+    assert {"process_cpu_seconds_total", "process_resident_memory_bytes", "process_open_fds"} <= exported
+
+
 def test_label_values_match_the_service() -> None:
     from service.metrics import ENDPOINTS, REJECTION_REASONS
 

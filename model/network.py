@@ -440,10 +440,10 @@ class OrderAwareBlock(nn.Module):
         self.fuse = Linear(2 * c, c)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        w = self.pool.weight.dtype
+        w = self.fuse.weight.dtype
         acc = torch.float64 if f.dtype == torch.float64 else torch.float32  # softmax statistics: never bf16
         B, N, C = f.shape
-        h = self.pool_norm(f, m, lengths).to(w)
+        h = self.pool_norm(f, m, lengths).to(self.pool.weight.dtype)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows.
         St = torch.matmul(self.pool.weight, h.transpose(1, 2)).to(acc).add_(self.pool.bias.to(acc)[:, None])
         if m is not None:

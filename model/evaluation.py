@@ -1,21 +1,20 @@
-"""`corrmamba eval`: relative-pose accuracy of CorrMamba against classical baselines (design §3).
+"""Relative-pose accuracy of CorrMamba against classical baselines (the library of `corrmamba eval`).
 
 Data: a pairs-with-GT file + image folder (SIFT up to 2000 keypoints + plain NN, as the paper) or an OANet
-HDF5 dump. Every method ends in a robust estimator from ``model.geometry``; the pose error is
+HDF5 dump. Every method is a selection followed by ``model.pipeline.filter_then_pose`` (the rule the
+service's /pose and `corrmamba match` use too); the pose error is
 max(angle(R), angle(t)) with a sign-free translation angle, a failed pair counts 180°.
 
 Units: AUC, mAP, precision and recall are in **percent** (0–100), as in the paper's tables; ``median_ms``
 is the median per-pair wall time of the method (selection/filter + estimator, SIFT excluded).
 Precision/recall are of the method's final kept set (the estimator's inliers, mapped back to all putative
 matches; empty when the estimator fails) against the labels "squared symmetric epipolar distance under the
-GT pose < 1e-4" (normalized coordinates), averaged over pairs as OANet does.
+GT pose < 1e-4" (normalized coordinates), per pair as ``model.pipeline.precision_recall`` defines them,
+averaged over pairs as OANet does.
 """
 
 from __future__ import annotations
 
-import argparse
-import hashlib
-import json
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -25,9 +24,11 @@ from pathlib import Path
 import numpy as np
 
 from model import geometry
+from model.data.realpairs import label_pair
 from model.geometry import INLIER_THRESHOLD as LABEL_THRESHOLD
-from model.matching import match_images, ratio_mutual_mask
+from model.matching import ratio_mutual_mask
 from model.pairs import read_pairs
+from model.pipeline import MIN_CORRESPONDENCES, filter_then_pose, precision_recall, select_for_pose
 
 # method -> (how the correspondences reaching the estimator are selected, estimator)
 METHODS: dict[str, tuple[str, str]] = {
@@ -40,9 +41,9 @@ METHODS: dict[str, tuple[str, str]] = {
     "poselib": ("all", "poselib"),
     "corrmamba_poselib": ("filter", "poselib"),
 }
-_NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter"}
-_NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter"}
-MIN_KEPT = 8  # below this a selection falls back to the set it selected from (8-point minimum)
+# Selections that run the network, and those that need the ratio/mutual side information.
+NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter"}
+NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter"}
 
 
 @dataclass
@@ -81,8 +82,9 @@ def load_h5(
     norm_threshold: float | None = None,
     every: int = 1,
 ) -> list[EvalPair]:
-    """Pairs of an OANet HDF5 dump (design §5). The estimator threshold is ``norm_threshold`` when given,
-    else ``px_threshold`` / mean focal when the dump has f1s/f2s, else the paper's 1e-3."""
+    """Pairs of an OANet HDF5 dump (layout: docs/architecture.md). The estimator threshold is
+    ``norm_threshold`` when given, else ``px_threshold`` / mean focal when the dump has f1s/f2s, else the
+    paper's 1e-3."""
     import h5py
 
     pairs: list[EvalPair] = []
@@ -122,41 +124,6 @@ def load_h5(
     return pairs
 
 
-def _read_gray(path: Path) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
-    return img
-
-
-def cached_matches(
-    path1: Path, path2: Path, cache_dir: Path | None, max_keypoints: int = 2000
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """SIFT + NN matches (pixels (N, 4), ratios, mutual) of an image pair, cached as .npz when
-    ``cache_dir`` is given. The cache key covers both files' path, size and mtime and the keypoint budget,
-    so an edited image is re-matched."""
-    cache_file = None
-    if cache_dir is not None:
-        parts = []
-        for p in (path1, path2):
-            st = p.stat()
-            parts.append(f"{p.resolve()}:{st.st_size}:{st.st_mtime_ns}")
-        key = hashlib.sha1(("|".join(parts) + f"|sift{max_keypoints}").encode()).hexdigest()[:16]
-        cache_file = Path(cache_dir) / f"{path1.stem}_{path2.stem}_{key}.npz"
-        if cache_file.exists():
-            z = np.load(cache_file)
-            return z["matches"], z["ratios"], z["mutual"]
-    m = match_images(_read_gray(path1), _read_gray(path2), max_keypoints)
-    if cache_file is not None:
-        cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_suffix(".tmp.npz")
-        np.savez(tmp, matches=m.matches, ratios=m.ratios, mutual=m.mutual)
-        tmp.replace(cache_file)  # atomic: a killed run never leaves a truncated cache entry
-    return m.matches, m.ratios, m.mutual
-
-
 def load_image_pairs(
     pairs_file: str | Path,
     images: str | Path,
@@ -176,12 +143,10 @@ def load_image_pairs(
     cache = None if cache_dir is None else Path(cache_dir)
     out: list[EvalPair] = []
     for p in tqdm(gt, desc="matching", file=sys.stderr, disable=not progress):
-        pix, ratios, mutual = cached_matches(root / p.name1, root / p.name2, cache, max_keypoints)
-        x = geometry.normalize_correspondences(pix, p.K1, p.K2) if len(pix) else np.zeros((0, 4))
-        labels = geometry.symmetric_epipolar_distance_np(x, p.R, p.t) < LABEL_THRESHOLD
+        ls = label_pair(root, p, max_keypoints, cache)
         thr = px_threshold / geometry.mean_focal(p.K1, p.K2)
-        out.append(EvalPair(p.label, x, p.R, p.t, thr, ratios.astype(np.float32), mutual.astype(bool),
-                            labels))
+        out.append(EvalPair(p.label, ls.x, p.R, p.t, thr, ls.ratios.astype(np.float32), ls.mutual.astype(bool),
+                            ls.ys < LABEL_THRESHOLD))
     return out
 
 
@@ -189,21 +154,16 @@ def load_image_pairs(
 
 
 @dataclass
-class _PairResult:
-    error: float
-    ms: float
-    precision: float | None
+class PairResult:
+    """One method on one pair (fractions; ``summarize`` turns them into percent)."""
+
+    error: float  # pose error in degrees, 180 for a failure
+    ms: float  # selection + filter + estimator wall time
+    precision: float | None  # of the estimator's inliers (None without labels)
     recall: float | None
-    sel_precision: float | None
+    sel_precision: float | None  # of what the selection handed to the estimator
     sel_recall: float | None
-    kept: int
-
-
-def _pr(kept: np.ndarray, labels: np.ndarray | None) -> tuple[float | None, float | None]:
-    if labels is None:
-        return None, None
-    tp = float(np.sum(kept & labels))
-    return tp / max(int(kept.sum()), 1), tp / max(int(labels.sum()), 1)
+    kept: int  # correspondences the estimator saw
 
 
 def parse_method(name: str) -> tuple[str, float | None]:
@@ -215,12 +175,19 @@ def parse_method(name: str) -> tuple[str, float | None]:
                          "also as NAME@THRESHOLD)")
     if not thr:
         return base, None
-    if METHODS[base][0] not in _NEEDS_MODEL:
+    if METHODS[base][0] not in NEEDS_MODEL:
         raise ValueError(f"method {name!r}: only the filter methods take a @threshold")
     try:
         return base, float(thr)
     except ValueError:
         raise ValueError(f"method {name!r}: threshold {thr!r} is not a number") from None
+
+
+@dataclass
+class _Selection:
+    keep: np.ndarray  # (N,) bool: what the selection accepts
+    candidates: np.ndarray | None  # (N,) bool: what it chose from (None: all)
+    ms: float  # its wall time
 
 
 class _Selector:
@@ -231,47 +198,49 @@ class _Selector:
         self.pair = pair
         self.filt = filt
         self.threshold = threshold
-        self.cache: dict[tuple[str, float], tuple[np.ndarray, float]] = {}
+        self.cache: dict[tuple[str, float], _Selection] = {}
         self.logits: dict[str, tuple[np.ndarray, float]] = {}
 
-    def __call__(self, kind: str, threshold: float | None = None) -> tuple[np.ndarray, float]:
+    def __call__(self, kind: str, threshold: float | None = None) -> _Selection:
         key = (kind, self.threshold if threshold is None else threshold)
         if key not in self.cache:
             self.cache[key] = self._select(*key)
         return self.cache[key]
 
-    def _filter(self, kind: str, idx: np.ndarray, side: bool, thr: float) -> tuple[np.ndarray, float]:
+    def _filter(self, kind: str, pool: np.ndarray, side: bool, thr: float) -> _Selection:
+        """The filter run on the ``pool`` correspondences; its logits scattered back onto all N."""
         p = self.pair
-        if len(idx) < MIN_KEPT:  # nothing to filter; the network is not run on near-empty sets
-            return idx, 0.0
+        idx = np.flatnonzero(pool)
+        if len(idx) < MIN_CORRESPONDENCES:  # the fallback hands over the pool: no need to run the network
+            return _Selection(np.zeros(len(p.x), dtype=bool), pool, 0.0)
         if kind not in self.logits:
             r = p.ratios[idx] if side and p.ratios is not None else None
             m = p.mutual[idx] if side and p.mutual is not None else None
             t0 = time.perf_counter()
-            logits = np.asarray(self.filt(p.x[idx], r, m))
+            logits = np.full(len(p.x), -np.inf, dtype=np.float32)
+            logits[idx] = np.asarray(self.filt(p.x[idx], r, m))
             self.logits[kind] = logits, 1e3 * (time.perf_counter() - t0)
         logits, ms = self.logits[kind]
-        sel = idx[logits > thr]
-        return (sel if len(sel) >= MIN_KEPT else idx), ms
+        return _Selection(logits > thr, pool, ms)
 
-    def _select(self, kind: str, thr: float) -> tuple[np.ndarray, float]:
+    def _select(self, kind: str, thr: float) -> _Selection:
         p = self.pair
-        every = np.arange(len(p.x))
+        every = np.ones(len(p.x), dtype=bool)
         if kind == "all":
-            return every, 0.0
+            return _Selection(every, None, 0.0)
         if kind == "ratio_mutual":
             t0 = time.perf_counter()
-            sel = np.flatnonzero(ratio_mutual_mask(p.ratios, p.mutual))
-            ms = 1e3 * (time.perf_counter() - t0)
-            return (sel if len(sel) >= MIN_KEPT else every), ms
+            keep = ratio_mutual_mask(p.ratios, p.mutual)
+            return _Selection(keep, None, 1e3 * (time.perf_counter() - t0))
         if kind == "filter":
             return self._filter(kind, every, True, thr)
         if kind == "filter_coords":
             return self._filter(kind, every, False, thr)
         if kind == "ratio_mutual_filter":
-            parent, ms0 = self("ratio_mutual")
-            sel, ms = self._filter(kind, parent, True, thr)
-            return sel, ms0 + ms
+            prefilter = self("ratio_mutual")
+            pool, _ = select_for_pose(prefilter.keep)  # what ratio_mutual_magsac hands to its estimator
+            sel = self._filter(kind, pool, True, thr)
+            return _Selection(sel.keep, sel.candidates, prefilter.ms + sel.ms)
         raise ValueError(f"unknown selection {kind!r}")
 
 
@@ -288,27 +257,21 @@ def evaluate_pairs(
     from tqdm import tqdm
 
     parsed = {name: parse_method(name) for name in methods}
-    results: dict[str, list[_PairResult]] = {m: [] for m in methods}
+    results: dict[str, list[PairResult]] = {m: [] for m in methods}
     for pair in tqdm(pairs, desc="evaluating", file=sys.stderr, disable=not progress):
         select = _Selector(pair, filt, threshold)
         for name in methods:
             base, thr = parsed[name]
             kind, estimator = METHODS[base]
-            idx, sel_ms = select(kind, thr)
+            sel = select(kind, thr)
             t0 = time.perf_counter()
-            est = geometry.estimate_relative_pose(pair.x[idx], pair.threshold, estimator)
-            ms = sel_ms + 1e3 * (time.perf_counter() - t0)
-            final = np.zeros(len(pair.x), dtype=bool)
-            if est is None:
-                err = 180.0
-            else:
-                err = geometry.pose_error_deg(est.R, est.t, pair.R, pair.t)
-                final[idx[est.inliers]] = True
-            selected = np.zeros(len(pair.x), dtype=bool)
-            selected[idx] = True
-            p, r = _pr(final, pair.labels)
-            sp, sr = _pr(selected, pair.labels)
-            results[name].append(_PairResult(err, ms, p, r, sp, sr, len(idx)))
+            res = filter_then_pose(pair.x, sel.keep, method=estimator, threshold=pair.threshold,
+                                   candidates=sel.candidates)
+            ms = sel.ms + 1e3 * (time.perf_counter() - t0)
+            err = geometry.pose_error_deg(res.R, res.t, pair.R, pair.t)
+            p, r = precision_recall(res.inliers, pair.labels) if pair.labels is not None else (None, None)
+            sp, sr = precision_recall(res.kept, pair.labels) if pair.labels is not None else (None, None)
+            results[name].append(PairResult(err, ms, p, r, sp, sr, int(res.kept.sum())))
     summary = {m: summarize(results[m], kind=METHODS[parsed[m][0]][0]) for m in methods}
     errors = {m: [r.error for r in results[m]] for m in methods}
     return summary, errors
@@ -319,8 +282,8 @@ def _mean_pct(values: list[float | None]) -> float | None:
     return round(100.0 * float(np.mean(vals)), 3) if vals else None
 
 
-def summarize(rows: Sequence[_PairResult], kind: str = "all") -> dict:
-    """The design §3 record of one method (percent units) plus selection diagnostics."""
+def summarize(rows: Sequence[PairResult], kind: str = "all") -> dict:
+    """The `corrmamba eval --json` record of one method (percent units) plus selection diagnostics."""
     errors = [r.error for r in rows]
     out = {
         "auc": [round(100.0 * a, 3) for a in geometry.pose_auc(errors)],
@@ -354,114 +317,3 @@ def format_table(summary: dict[str, dict], pairs: int) -> str:
             + f(s["precision"]) + f(s["recall"]) + f(s["median_ms"], 9)
         )
     return "\n".join(lines)
-
-
-# --------------------------------------------------------------------------- command line
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--pairs", type=Path, help="pairs-with-GT file (SuperGlue/LoFTR format, design §5)")
-    src.add_argument("--h5", type=Path, help="OANet HDF5 dump (design §5)")
-    parser.add_argument("--images", type=Path, help="image folder for --pairs (default: the pairs file's)")
-    parser.add_argument("--max-pairs", type=int, default=None, help="evaluate only the first N pairs")
-    parser.add_argument("--every", type=int, default=1,
-                        help="take every K-th pair (an even subsample of a sorted list), before --max-pairs")
-    parser.add_argument("--cache", type=Path, default=None, help="folder caching SIFT matches (.npz)")
-    parser.add_argument("--max-keypoints", type=int, default=2000)
-    parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
-    parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
-    parser.add_argument("--threads", type=int, default=2,
-                        help="torch threads for the network (use 1 while another job holds a core: a "
-                        "2-thread forward then stalls at every parallel region)")
-    parser.add_argument("--methods", default=",".join(METHODS),
-                        help=f"comma list of methods (default all: {','.join(METHODS)}); a filter method "
-                        "as NAME@T uses logit threshold T, e.g. corrmamba@-1,corrmamba@1 sweeps in one run")
-    parser.add_argument("--threshold", type=float, default=None,
-                        help="logit threshold for CorrMamba inliers (default: the model card's, else 0)")
-    parser.add_argument("--px-threshold", type=float, default=1.0,
-                        help="estimator threshold in pixels, divided by the mean focal (default 1)")
-    parser.add_argument("--norm-threshold", type=float, default=None,
-                        help="estimator threshold in normalized units for --h5 (default 1 px / focal when "
-                        "the dump has f1s/f2s, else 1e-3)")
-    parser.add_argument("--plot", type=Path, default=None, help="PNG of cumulative pose-error curves")
-    parser.add_argument("--plot-max", type=float, default=20.0, help="x range of --plot in degrees")
-    parser.add_argument("--table", action="store_true", help="print a text table (stderr with --json)")
-    parser.add_argument("--json", action="store_true", help="print one JSON document as the last line")
-    parser.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-def _model_filter(args: argparse.Namespace):
-    """Loads the predictor and returns (logits callable, logit threshold, model description)."""
-    import torch
-
-    from model.predictor import MatchInput, Predictor
-
-    torch.set_num_threads(args.threads)
-    pred = Predictor.load(weights=args.weights, dtype=args.dtype, threshold=args.threshold)
-    thr = float(args.threshold if args.threshold is not None else pred.threshold)
-
-    def filt(x: np.ndarray, ratios: np.ndarray | None, mutual: np.ndarray | None) -> np.ndarray:
-        # One set per call (batch 1): the per-pair latency is what median_ms reports.
-        return pred.predict([MatchInput(x=x, ratios=ratios, mutual=mutual)])[0].logits
-
-    info = pred.info
-    model = {"name": info.name, "version": info.version, "trained": info.trained, "weights": info.weights,
-             "params": info.params, "scan_impl": info.scan_impl, "dtype": info.dtype}
-    return filt, thr, model
-
-
-def main(args: argparse.Namespace) -> int:
-    t_start = time.perf_counter()
-    methods = list(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
-    if not methods:
-        raise ValueError(f"no methods given; choose from {','.join(METHODS)}")
-    kinds = {m: METHODS[parse_method(m)[0]][0] for m in methods}  # validates every name first
-    progress = not args.quiet
-    if args.every < 1:
-        raise ValueError("--every must be >= 1")
-    if args.h5 is not None:
-        pairs = load_h5(args.h5, args.max_pairs, args.px_threshold, args.norm_threshold, args.every)
-        source = {"h5": str(args.h5)}
-    else:
-        images = args.images if args.images is not None else args.pairs.parent
-        pairs = load_image_pairs(args.pairs, images, args.max_pairs, args.cache, args.max_keypoints,
-                                 args.px_threshold, progress, args.every)
-        source = {"pairs": str(args.pairs), "images": str(images)}
-    if not pairs:
-        raise ValueError("no pairs to evaluate")
-    skipped = {}
-    if any(p.ratios is None or p.mutual is None for p in pairs):
-        for m in [m for m in methods if kinds[m] in _NEEDS_SIDE]:
-            skipped[m] = "ratios/mutuals missing in the data"
-            methods.remove(m)
-    filt, thr, model = None, None, None
-    if any(kinds[m] in _NEEDS_MODEL for m in methods):
-        filt, thr, model = _model_filter(args)
-        warm = max(pairs, key=lambda p: len(p.x))
-        filt(warm.x, warm.ratios, warm.mutual)  # warm-up: the first call builds caches / the kernel
-    summary, errors = evaluate_pairs(pairs, methods, filt, 0.0 if thr is None else thr, progress)
-    if args.plot is not None:
-        from model.viz import plot_error_curves
-
-        name = args.h5.name if args.h5 is not None else f"{args.pairs.parent.name}/{args.pairs.name}"
-        plot_error_curves(errors, args.plot, args.plot_max, title=f"{name}: {len(pairs)} pairs")
-    if args.table or not args.json:
-        print(format_table(summary, len(pairs)), file=sys.stderr if args.json else sys.stdout, flush=True)
-    if args.json:
-        doc = {
-            "pairs": len(pairs),
-            "methods": summary,
-            "every": args.every,
-            "units": "auc, map, precision, recall in percent (0-100); median_ms per pair",
-            "source": source,
-            "logit_threshold": thr,
-            "torch_threads": args.threads,
-            "estimator_threshold_px": args.px_threshold,
-            "estimator_threshold_norm_median": float(np.median([p.threshold for p in pairs])),
-            "model": model,
-            "skipped": skipped,
-            "wall_s": round(time.perf_counter() - t_start, 2),
-        }
-        print(json.dumps(doc))
-    return 0

@@ -1,6 +1,6 @@
 """Two-view geometry: the one implementation shared by training, evaluation and the service.
 
-Conventions (OANet lineage, design §2/§5):
+Conventions (OANet lineage; docs/architecture.md):
 - correspondences ``x`` are (..., N, 4) = (x1, y1, x2, y2) in normalized camera coordinates (K⁻¹·pixel);
 - the pose maps camera 1 to camera 2: X2 = R·X1 + t, and E = [t]ₓR so that x2ᵀ E x1 = 0;
 - batched functions take torch tensors; robust estimation (OpenCV, poselib) takes numpy arrays.
@@ -170,7 +170,8 @@ def symmetric_epipolar_distance_np(x: np.ndarray, R: np.ndarray, t: np.ndarray) 
 
 # --------------------------------------------------------------------------- robust pose estimation
 
-POSE_METHODS = ("ransac", "magsac", "poselib")
+# The robust estimators every command and the service offer (magsac first: the default).
+POSE_METHODS = ("magsac", "ransac", "poselib")
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The paper's loss: Σ_l α·L_cls(logits_l, labels) + β·L_geo(Ê_l, E_gt) (design §2)."""
+"""The paper's loss: Σ_l α·L_cls(logits_l, labels) + β·L_geo(Ê_l, E_gt) (docs/model.md)."""
 
 from __future__ import annotations
 

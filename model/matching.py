@@ -1,26 +1,32 @@
 """Putative matches the paper's way: OpenCV SIFT (up to 2000 keypoints) + plain nearest-neighbour matching.
 
 Every NN match is kept; the Lowe ratio d1/d2 and the mutual-NN flag are returned beside it as side
-information (design §2), so the same sets serve the filter, the ratio test baseline and training data.
+information (the network's optional side channels), so the same sets serve the filter, the ratio test
+baseline and training data. ``read_image`` is the one image reader of the commands.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 
 
+def read_image(path: str | Path, gray: bool = False) -> np.ndarray:
+    """An image file as an OpenCV uint8 array (BGR, or grayscale), or FileNotFoundError naming the path."""
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    return img
+
+
 @dataclass
 class PutativeMatches:
-    kpts1: np.ndarray  # (N1, 2) pixels, all detected keypoints of image 1
-    kpts2: np.ndarray  # (N2, 2)
     matches: np.ndarray  # (N, 4) pixels x1, y1, x2, y2 (one per keypoint of image 1 with a neighbour)
     ratios: np.ndarray  # (N,) Lowe ratio d1/d2 in (0, 1]
     mutual: np.ndarray  # (N,) bool, mutual nearest neighbours
-    idx1: np.ndarray  # (N,) keypoint indices into kpts1
-    idx2: np.ndarray  # (N,) keypoint indices into kpts2
 
     def __len__(self) -> int:
         return len(self.matches)
@@ -82,7 +88,7 @@ def match_images(image1: np.ndarray, image2: np.ndarray, max_keypoints: int = 20
     k2, d2 = detect_sift(image2, max_keypoints)
     idx1, idx2, ratio, mutual = nn_match(d1, d2)
     matches = np.concatenate([k1[idx1], k2[idx2]], axis=1) if len(idx1) else np.zeros((0, 4), np.float32)
-    return PutativeMatches(k1, k2, matches.astype(np.float64), ratio, mutual, idx1, idx2)
+    return PutativeMatches(matches.astype(np.float64), ratio, mutual)
 
 
 def ratio_mutual_mask(ratios: np.ndarray, mutual: np.ndarray, max_ratio: float = 0.8) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Pairs-with-ground-truth files of SuperGlue/LoFTR (design §5).
+"""Pairs-with-ground-truth files of SuperGlue/LoFTR.
 
 One line a pair: ``imgA imgB rotA rotB KA(9) KB(9) T_AB(16)``; K row-major, T_AB (4×4, row-major) maps
 camera-A coordinates to camera-B coordinates, i.e. x_B = R·x_A + t (our pose convention). Image paths are
@@ -70,3 +70,20 @@ def read_pairs(path: str | Path, max_pairs: int | None = None) -> list[GTPair]:
         if max_pairs is not None and len(pairs) >= max_pairs:
             break
     return pairs
+
+
+def find_pair(pairs_file: str | Path, image1: Path, image2: Path) -> GTPair:
+    """The GT line of a pairs-with-GT file for this image pair, matched by path relative to the file's
+    folder or by file name. A line listed the other way round is inverted. Returns a GTPair oriented
+    image1 → image2, or raises ValueError."""
+    root = Path(pairs_file).parent
+
+    def same(name: str, img: Path) -> bool:
+        return (root / name).resolve() == img.resolve() or Path(name).name == img.name
+
+    for p in read_pairs(pairs_file):
+        if same(p.name1, image1) and same(p.name2, image2):
+            return p
+        if same(p.name1, image2) and same(p.name2, image1):
+            return GTPair(p.name2, p.name1, p.K2, p.K1, p.R.T, -p.R.T @ p.t)
+    raise ValueError(f"{image1.name} / {image2.name} not listed in {pairs_file}")

@@ -1,4 +1,5 @@
-"""Inference API shared by the service, `corrmamba eval` and `corrmamba match`.
+"""Inference API shared by the service, `corrmamba eval` and `corrmamba match` (the network only; the pose
+step after it is ``model.pipeline``).
 
 A ``Predictor`` owns one network in eval mode and runs a list of correspondence sets as one padded batch.
 It is not thread-safe: the service calls it from its single model worker thread.
@@ -122,16 +123,16 @@ class Predictor:
                          threshold=threshold)
         return cls(model, info, threshold)
 
-    def _forward(self, sets: list[MatchInput]) -> tuple[dict, torch.Tensor]:
+    def _forward(self, sets: list[MatchInput]) -> dict:
         x, side, mask = pad_batch(sets)
         with torch.inference_mode(), torch.autocast(**self._autocast):
-            return self.model(x, side, mask), mask
+            return self.model(x, side, mask)
 
     def predict(self, sets: list[MatchInput]) -> list[MatchOutput]:
         """Runs all sets as one padded batch; each output equals the set run alone."""
         if not sets:
             return []
-        out, _ = self._forward(sets)
+        out = self._forward(sets)
         logits = out["logits"][-1].float().numpy()
         E = out["essentials"][-1].to(torch.float64).numpy()
         results = []
@@ -144,7 +145,7 @@ class Predictor:
 
     def order(self, s: MatchInput) -> np.ndarray:
         """The first layer's learned CSLB sequence: input indices in sequence order."""
-        out, _ = self._forward([s])
+        out = self._forward([s])
         return out["order"][0].numpy().copy()
 
     def warmup(self, sizes: tuple[int, ...] = (64, 512, 2000)) -> None:

@@ -4,7 +4,7 @@ The scheduler is an asyncio task on the server's event loop; it only decides *wh
 itself runs on a single dedicated thread (the Predictor is not thread-safe), so the loop keeps serving
 HTTP while a batch computes and the next batch forms from what arrived meanwhile.
 
-Batch rule (design §6: batching pays only while the working set stays in cache): take the oldest request;
+Batch rule (docs/service.md: batching pays only while the working set stays in cache): take the oldest request;
 a set above ``solo_correspondences`` runs alone; otherwise add queued requests of the same size bucket
 (power-of-two N ranges, so padding stays below half the slots) in arrival order while
 count <= ``max_batch_requests`` and count x largest N <= ``max_batch_correspondences``; wait at most

@@ -1,4 +1,4 @@
-"""HTTP request/response models (design §4) and the validation shared by the JSON and binary bodies.
+"""HTTP request/response models (docs/service.md) and the validation shared by the JSON and binary bodies.
 
 Pydantic checks structure (types, row lengths, K shape) and names the failing field; ``to_match_set``
 checks values (finite, ranges, lengths against N) on numpy arrays, so the binary body gets the same rules.
@@ -13,8 +13,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from model import geometry
+from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS
 
-MIN_CORRESPONDENCES = 8  # the eight-point solve needs eight
 MAX_PIXEL = 1e6  # |pixel coordinate| bound: keeps fp32 features finite
 MAX_NORMALIZED = 1e3  # |K⁻¹·pixel| bound (tan of a 179.9° field of view)
 MAX_IMAGE_SIDE = 1e5
@@ -44,7 +44,7 @@ class RequestError(Exception):
 
 class RansacOptions(BaseModel):
     model_config = ConfigDict(strict=True, extra="forbid")
-    method: Literal["magsac", "ransac", "poselib"] | None = Field(
+    method: Literal[POSE_METHODS] | None = Field(
         None, description="robust estimator; default: the server's pose_method setting")
     threshold_px: float = Field(1.0, gt=0, le=1000, description="inlier threshold in pixels (÷ mean focal)")
     threshold_normalized: float | None = Field(

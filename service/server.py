@@ -1,4 +1,4 @@
-"""`corrmamba serve`: the HTTP service under uvicorn (design §3/§4).
+"""The HTTP service under uvicorn (run by `corrmamba serve`, ``model/commands/serve.py``).
 
 SIGTERM: uvicorn stops accepting connections and waits (up to ``--drain-timeout-s``) for open requests;
 then the app's shutdown drains the batcher, so every admitted request is answered.
@@ -11,11 +11,7 @@ import logging
 import os
 import sys
 
-from service.settings import add_setting_flags, settings_from_args
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_setting_flags(parser)
+from service.settings import settings_from_args
 
 
 def passive_omp() -> None:
@@ -48,7 +44,7 @@ def main(args: argparse.Namespace) -> int:
     )
     server = uvicorn.Server(config)
     server.run()
-    error = app.state.service["error"]
+    error = app.state.service.error
     if error:
         print(f"corrmamba serve: model load failed: {error}", file=sys.stderr)
         return 1

@@ -12,8 +12,9 @@ import os
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
+from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS
+
 ENV_PREFIX = "CORRMAMBA_"
-POSE_METHODS = ("magsac", "ransac", "poselib")
 
 
 def _opt(default, help_: str, flag: str | None = None):
@@ -55,8 +56,8 @@ class Settings:
                      "queue_max_correspondences", "max_body_bytes", "pose_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
-        if self.max_correspondences < 8:
-            raise ValueError("max_correspondences must be >= 8")
+        if self.max_correspondences < MIN_CORRESPONDENCES:
+            raise ValueError(f"max_correspondences must be >= {MIN_CORRESPONDENCES}")
         if self.max_delay_ms < 0 or self.deadline_ms <= 0 or self.drain_timeout_s < 0:
             raise ValueError("max_delay_ms, drain_timeout_s must be >= 0 and deadline_ms > 0")
 

@@ -4,20 +4,18 @@ from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 
 from model import geometry
 from model.cli import main as cli_main
-from model.evaluate import METHODS, _PairResult, load_h5, summarize
+from model.evaluation import METHODS, PairResult, load_h5, summarize
 from model.pairs import parse_pair_line, read_pairs
 
-REALPAIRS = Path(__file__).resolve().parents[2] / "shared" / "data" / "realpairs"
-if not REALPAIRS.exists():
-    REALPAIRS = Path("/work/shared/data/realpairs")
+from conftest import REALPAIRS
+from conftest import write_oanet_dump as make_synthetic_dump
+
 METRIC_KEYS = {"auc", "map", "precision", "recall", "median_ms"}
 
 
@@ -36,7 +34,7 @@ def test_pose_auc_of_hand_made_errors():
     # @20: 2.75 + 5.25 + 8*1 = 16 -> 0.8.
     errors = [6.0, 1.0, 12.0, 3.0]
     assert geometry.pose_auc(errors) == pytest.approx([0.375, 0.575, 0.8], abs=1e-12)
-    rows = [_PairResult(e, 1.0, None, None, None, None, 4) for e in errors]
+    rows = [PairResult(e, 1.0, None, None, None, None, 4) for e in errors]
     s = summarize(rows)
     assert s["auc"] == pytest.approx([37.5, 57.5, 80.0])
     # mAP: mean over 5° bins of the fraction below the bin edge: @5 1/2, @10 (1/2+3/4)/2, @20 (...+1+1)/4.
@@ -45,8 +43,8 @@ def test_pose_auc_of_hand_made_errors():
 
 
 def test_failed_pairs_count_180_degrees():
-    s = summarize([_PairResult(180.0, 1.0, 0.0, 0.0, None, None, 0),
-                   _PairResult(0.0, 3.0, 1.0, 0.5, None, None, 9)])
+    s = summarize([PairResult(180.0, 1.0, 0.0, 0.0, None, None, 0),
+                   PairResult(0.0, 3.0, 1.0, 0.5, None, None, 9)])
     assert s["auc"] == pytest.approx([50.0, 50.0, 50.0])
     assert s["precision"] == pytest.approx(50.0) and s["recall"] == pytest.approx(25.0)
     assert s["median_ms"] == pytest.approx(2.0)
@@ -102,7 +100,7 @@ def test_pairs_file_parsing(tmp_path):
 def test_real_pairs_file_parses():
     f = REALPAIRS / "slambook_ch5" / "pairs.txt"
     if not f.exists():
-        pytest.skip("shared realpairs data absent")
+        pytest.skip(f"real image pairs absent: {REALPAIRS} (../shared/data/realpairs beside the repo)")
     pairs = read_pairs(f)
     assert len(pairs) == 10
     for p in pairs:
@@ -111,43 +109,6 @@ def test_real_pairs_file_parses():
 
 
 # --------------------------------------------------------------------------- OANet dump
-
-
-def make_synthetic_dump(path: Path, n_pairs: int = 4, n: int = 240, inlier_frac: float = 0.6, seed: int = 0,
-                        side: bool = True) -> None:
-    """Random two-view sets written in the OANet HDF5 layout: 3D points seen by two cameras (f = 500 px,
-    0.3 px noise), the remaining correspondences uniform outliers; ys = squared symmetric epipolar
-    distance."""
-    rng = np.random.default_rng(seed)
-    focal = 500.0
-    with h5py.File(path, "w") as f:
-        groups = {g: f.create_group(g) for g in ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "f1s", "f2s")}
-        for i in range(n_pairs):
-            R = geometry.angle_axis_to_rotation(rng.normal(0, 0.15, 3))
-            t = rng.normal(0, 1, 3)
-            t = t / np.linalg.norm(t)
-            X = np.column_stack([rng.uniform(-1.5, 1.5, (n, 2)), rng.uniform(4, 8, n)])
-            X2 = X @ R.T + t
-            x1 = X[:, :2] / X[:, 2:]
-            x2 = X2[:, :2] / X2[:, 2:]
-            n_in = int(inlier_frac * n)
-            x1 = x1 + rng.normal(0, 0.3 / focal, x1.shape)
-            x2 = x2 + rng.normal(0, 0.3 / focal, x2.shape)
-            x2[n_in:] = rng.uniform(-0.5, 0.5, (n - n_in, 2))
-            x = np.concatenate([x1, x2], 1)
-            ys = geometry.symmetric_epipolar_distance_np(x, R, t)
-            ratios = np.where(np.arange(n) < n_in, rng.uniform(0.2, 0.7, n), rng.uniform(0.75, 1.0, n))
-            mutual = (np.arange(n) < n_in) | (rng.random(n) < 0.2)
-            k = str(i)
-            groups["xs"][k] = x[None].astype(np.float64)
-            groups["ys"][k] = ys[:, None]
-            groups["Rs"][k] = R
-            groups["ts"][k] = t[:, None]
-            if side:
-                groups["ratios"][k] = ratios[:, None].astype(np.float32)
-                groups["mutuals"][k] = mutual[:, None]
-            groups["f1s"][k] = np.array([focal])
-            groups["f2s"][k] = np.array([focal])
 
 
 def test_load_h5_reads_labels_side_info_and_threshold(tmp_path):
@@ -210,7 +171,7 @@ def test_method_registry_covers_the_contract():
 def test_eval_real_pairs_with_cache(tmp_path, capsys, folder, min_precision):
     folder = REALPAIRS / folder
     if not (folder / "pairs.txt").exists():
-        pytest.skip("shared realpairs data absent")
+        pytest.skip(f"real image pairs absent: {REALPAIRS} (../shared/data/realpairs beside the repo)")
     argv = ["eval", "--pairs", str(folder / "pairs.txt"), "--images", str(folder), "--max-pairs", "2",
             "--methods", "ratio_mutual_magsac", "--cache", str(tmp_path / "cache"), "--json", "--quiet"]
     doc = _run_json(argv, capsys)

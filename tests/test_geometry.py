@@ -8,25 +8,7 @@ import torch
 
 from model import geometry as G
 
-
-def random_pose(rng, max_deg=30.0):
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    R = G.angle_axis_to_rotation(axis * math.radians(rng.uniform(5, max_deg)))
-    t = rng.normal(size=3)
-    return R, t / np.linalg.norm(t)
-
-
-def synthetic_set(rng, n=200, R=None, t=None, noise=0.0):
-    """Normalized correspondences of random 3D points seen by two cameras (x2 = R x1 + t)."""
-    if R is None:
-        R, t = random_pose(rng)
-    X = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(4, 10, n)])
-    X2 = X @ R.T + t
-    x1 = X[:, :2] / X[:, 2:]
-    x2 = X2[:, :2] / X2[:, 2:]
-    x = np.concatenate([x1, x2], 1) + noise * rng.normal(size=(n, 4))
-    return x, R, t
+from conftest import two_view_set
 
 
 def test_pseudo_intrinsics_and_normalization_roundtrip():
@@ -48,7 +30,7 @@ def test_validate_intrinsics_names_the_problem(K, msg):
 
 def test_essential_from_pose_satisfies_epipolar_constraint():
     rng = np.random.default_rng(0)
-    x, R, t = synthetic_set(rng)
+    x, R, t, _ = two_view_set(rng)
     E = G.essential_from_pose(torch.tensor(R), torch.tensor(t))
     p1 = np.column_stack([x[:, :2], np.ones(len(x))])
     p2 = np.column_stack([x[:, 2:], np.ones(len(x))])
@@ -57,7 +39,7 @@ def test_essential_from_pose_satisfies_epipolar_constraint():
 
 def test_weighted_eight_point_recovers_gt_and_ignores_zero_weight_outliers():
     rng = np.random.default_rng(1)
-    x, R, t = synthetic_set(rng, n=100)
+    x, R, t, _ = two_view_set(rng, n=100)
     E_gt = G.normalize_essential(G.essential_from_pose(torch.tensor(R), torch.tensor(t)))
     outliers = rng.uniform(-0.5, 0.5, size=(60, 4))
     xs = torch.tensor(np.concatenate([x, outliers]))[None]
@@ -74,7 +56,7 @@ def test_weighted_eight_point_recovers_gt_and_ignores_zero_weight_outliers():
 
 def test_weighted_eight_point_mask_equals_subset_and_rank2():
     rng = np.random.default_rng(2)
-    x, _, _ = synthetic_set(rng, n=50, noise=1e-3)
+    x, _, _, _ = two_view_set(rng, n=50, noise=1e-3)
     xs = torch.tensor(x)[None]
     pad = torch.cat([xs, torch.randn(1, 20, 4).double()], 1)
     mask = torch.cat([torch.ones(1, 50), torch.zeros(1, 20)], 1).bool()
@@ -122,7 +104,7 @@ def test_pose_errors_and_auc_hand_computed():
 @pytest.mark.parametrize("method", ["ransac", "magsac", "poselib"])
 def test_estimate_relative_pose_on_clean_data(method):
     rng = np.random.default_rng(3)
-    x, R, t = synthetic_set(rng, n=150, noise=2e-4)
+    x, R, t, _ = two_view_set(rng, n=150, noise=2e-4)
     outl = rng.uniform(-0.5, 0.5, size=(50, 4))
     est = G.estimate_relative_pose(np.concatenate([x, outl]), threshold=1e-3, method=method)
     assert est is not None

@@ -11,10 +11,12 @@ from skimage import data
 
 from model import geometry
 from model.cli import main as cli_main
-from model.match import find_gt, parse_intrinsics
+from model.commands.match import parse_intrinsics
+from model.pairs import find_pair
+from model.pipeline import MIN_CORRESPONDENCES
 from model.viz import GREEN, RED, draw_matches, draw_order, rank_colors
 
-POSE_KEYS = {"probabilities", "inliers", "num_inliers", "essential_matrix", "model_version", "pose"}
+POSE_KEYS = {"probabilities", "inliers", "num_inliers", "essential_matrix", "model_version", "pose", "pose_error"}
 
 
 @pytest.fixture(scope="module")
@@ -57,15 +59,18 @@ def test_match_writes_pictures_and_pose_json(image_pair, tmp_path, capsys):
     assert doc["num_inliers"] == sum(doc["inliers"])
     assert np.array(doc["essential_matrix"]).shape == (3, 3)
     assert all(0.0 <= p <= 1.0 for p in doc["probabilities"])
-    if doc["pose"] is None:
-        assert isinstance(doc["pose_error"], str) and doc["pose_error"]
-    else:
-        assert set(doc["pose"]) == {"R", "t", "inliers", "num_inliers"}
-        R = np.array(doc["pose"]["R"])
-        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
-        assert len(doc["pose"]["inliers"]) == n
-        # The estimator only sees what the filter kept.
+    # A warped photo is an easy pair: the filter -> pose rule finds a pose, in the /pose response's shape.
+    assert doc["pose"] is not None and doc["pose_error"] is None, doc["pose_error"]
+    assert set(doc["pose"]) == {"R", "t", "inliers", "num_inliers", "method", "input"}
+    assert doc["pose"]["method"] == "magsac"
+    R = np.array(doc["pose"]["R"])
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
+    assert len(doc["pose"]["inliers"]) == n and doc["pose"]["num_inliers"] == sum(doc["pose"]["inliers"]) > 0
+    if doc["pose"]["input"] == "filtered":  # the estimator only saw what the filter kept
+        assert doc["num_inliers"] >= MIN_CORRESPONDENCES
         assert all(f for f, p in zip(doc["inliers"], doc["pose"]["inliers"], strict=True) if p)
+    else:  # too few kept: the estimator saw every match
+        assert doc["pose"]["input"] == "all" and doc["num_inliers"] < MIN_CORRESPONDENCES
     # Pseudo-intrinsics from the image size: f = max(w, h) - 1, centre of the image.
     np.testing.assert_allclose(doc["K1"], [[383, 0, 191.5], [0, 383, 191.5], [0, 0, 1]])
     viz = cv2.imread(str(out))
@@ -96,7 +101,7 @@ def test_match_with_gt_pairs_file(image_pair, tmp_path, capsys, order):
     first, second = (a, b) if order == "forward" else (b, a)
     out = tmp_path / "gt.png"
     rc = cli_main(["match", "--threads", "1", str(first), str(second), "--gt", str(pairs), "--out", str(out),
-                   "--json", "--max-keypoints", "400", "--threshold=-1e9"])
+                   "--json", "--max-keypoints", "400", "--threshold=-1e9", "--method", "poselib"])
     assert rc == 0
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert doc["K1"][0][0] == 400.0 and doc["K2"][1][2] == 192.0  # intrinsics from the pairs file
@@ -105,10 +110,11 @@ def test_match_with_gt_pairs_file(image_pair, tmp_path, capsys, order):
     # reversed order) is applied in the right direction.
     assert g["num_correct"] > 0.5 * doc["num_matches"]
     assert g["precision"] == pytest.approx(100.0 * g["num_correct"] / doc["num_matches"])  # all kept
-    assert 0.0 <= g["pose_error_deg"] <= 180.0
+    # A plane seen twice: MAGSAC's five-point E can pick the mirror solution; poselib's refined pose is exact.
+    assert g["pose_error_deg"] < 2.0, g
     assert cv2.imread(str(out)) is not None
     with pytest.raises(ValueError, match="not listed"):
-        find_gt(pairs, a, a)
+        find_pair(pairs, a, a)
 
 
 def test_match_bad_input_fails_with_reason(image_pair, tmp_path, capsys):

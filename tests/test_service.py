@@ -1,4 +1,4 @@
-"""The HTTP service (design §4, issue 6): endpoints equal direct Predictor calls, validation, batching,
+"""The HTTP service (docs/service.md): endpoints equal direct Predictor calls, validation, batching,
 overload/deadline behaviour, metrics, clients, OpenAPI fuzzing. Small N keeps it fast on 2 cores."""
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -27,9 +26,9 @@ from service.client import AsyncClient, Client, ServiceError
 from service.metrics import ServiceMetrics
 from service.settings import Settings, cpu_limit, settings_table
 
-ROOT = Path(__file__).resolve().parents[1]
-K1 = np.array([[520.0, 0, 320], [0, 520, 240], [0, 0, 1]])
-K2 = np.array([[600.0, 0, 330], [0, 590, 250], [0, 0, 1]])
+from conftest import K1, K2, ROOT
+from conftest import pixel_scene as scene
+
 METRIC_NAMES = [
     "corrmamba_request_duration_seconds", "corrmamba_queue_wait_seconds", "corrmamba_batch_compute_seconds",
     "corrmamba_batch_size_requests", "corrmamba_batch_correspondences", "corrmamba_batch_padding_ratio",
@@ -53,21 +52,6 @@ class Recorder:
 
     def warmup(self) -> None:  # the real warmup runs N up to 2000; the tests only need one call
         self.p.predict([MatchInput(np.zeros((8, 4), np.float32))])
-
-
-def scene(n: int, seed: int, outliers: float = 0.3) -> np.ndarray:
-    """(n, 4) pixel correspondences of a random rigid motion (K1 → K2) with some outliers."""
-    rng = np.random.default_rng(seed)
-    X = np.c_[rng.uniform(-2, 2, (n, 2)), rng.uniform(4, 8, n)]
-    R = geometry.angle_axis_to_rotation(rng.normal(0, 0.1, 3))
-    t = np.array([1.0, 0.1, 0.2]) + rng.normal(0, 0.05, 3)
-    X2 = X @ R.T + t
-    p1 = (X / X[:, 2:]) @ K1.T
-    p2 = (X2 / X2[:, 2:]) @ K2.T
-    x = np.c_[p1[:, :2], p2[:, :2]] + rng.normal(0, 0.5, (n, 4))
-    bad = rng.random(n) < outliers
-    x[bad, 2:] = rng.uniform(0, 640, (int(bad.sum()), 2))
-    return x
 
 
 def direct(p: Predictor, pix: np.ndarray, **kw):
@@ -116,11 +100,6 @@ def metric(text: str, name: str, **labels) -> float:
             if line.startswith(name + " ") or line.startswith(name + "{"):
                 total += float(line.rsplit(" ", 1)[1])
     return total
-
-
-@pytest.fixture(scope="module")
-def predictor() -> Predictor:
-    return Predictor.load()
 
 
 @pytest.fixture(scope="module")
@@ -308,10 +287,10 @@ def test_bad_input_is_4xx_naming_the_field_and_counted(client, case):
                   endpoint="/filter", status=str(status)) >= 1
 
 
-def test_unsupported_content_type_and_bad_deadline_header(client):
+def test_unsupported_content_type_and_bad_deadline_header(client, good_body):
     r = client.post("/filter", content=b"x", headers={"content-type": "text/plain"})
     assert r.status_code == 415 and r.json()["detail"].startswith("content-type")
-    r = client.post("/filter", json={"correspondences": GOOD}, headers={"X-Deadline-Ms": "-5"})
+    r = client.post("/filter", json={"correspondences": good_body}, headers={"X-Deadline-Ms": "-5"})
     assert r.status_code == 422 and "X-Deadline-Ms" in r.json()["detail"]
 
 
@@ -463,11 +442,11 @@ def test_settings_env_flags_and_docs(monkeypatch):
         Settings(dtype="fp16")
     import argparse
 
-    from service import server
+    from model.commands import serve
     from service.settings import settings_from_args
 
     parser = argparse.ArgumentParser()
-    server.add_arguments(parser)
+    serve.add_arguments(parser)
     monkeypatch.setenv("CORRMAMBA_QUEUE_MAX_REQUESTS", "7")
     s = settings_from_args(parser.parse_args(["--max-batch", "1", "--port", "8123"]))
     assert (s.max_batch_requests, s.port, s.queue_max_requests) == (1, 8123, 7)

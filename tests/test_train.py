@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model import checkpoint as ck
-from model import train as tr
+from model.commands import train as tr
 from model.data.hdf5 import write_record
 from model.data.synth import make_pair
 from model.geometry import essential_from_pose, normalize_essential, sampson_epipolar_distance
@@ -108,8 +108,8 @@ def test_compact_checkpoint_roundtrip(tmp_path):
     assert ckpt["version"] == "test"
     for (k, v), (_, v2) in zip(m.state_dict().items(), m2.state_dict().items(), strict=True):
         assert torch.allclose(v.float(), v2.float(), atol=1e-3 * max(1.0, float(v.float().abs().max()))), k
+    torch.save({"format": "other"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError):
-        torch.save({"format": "other"}, tmp_path / "bad.pt")
         ck.read_checkpoint(tmp_path / "bad.pt")
 
 

@@ -1,4 +1,4 @@
-"""`corrmamba bench model`: end-to-end forward latency of the network (design §3).
+"""`corrmamba bench model`: end-to-end forward latency of the network.
 
 Medians over repeated forwards of random inputs after warm-up; a benchmark, not a test (this machine is
 shared and noisy). Comma lists (``--n 1000,2000 --batch 1,8 --dtype fp32,bf16``) print a list of objects.

@@ -1,4 +1,4 @@
-"""`corrmamba bench scan`: the CPU selective-scan kernel against the pure-PyTorch reference (design §3).
+"""`corrmamba bench scan`: the CPU selective-scan kernel against the pure-PyTorch reference.
 
 Inputs follow Mamba's initialisation (A = -[1..n] per channel, softplus(Δ + bias) with Δ-bias giving step
 sizes log-uniform in [1e-3, 1e-1], D skip and silu(z) gate), in the channel-last layout the network uses.

@@ -1,4 +1,4 @@
-"""Report figures for the generated data: `python -m model.data.figures --out docs/figures`.
+"""`corrmamba data figures`: report figures for the generated data (``docs/figures``).
 
 - data_histograms.png: inlier-ratio, N and Lowe-ratio histograms of synth vs render vs the real image pairs
   (SIFT 2000 + NN on them, labelled with their GT pose);
@@ -126,14 +126,15 @@ def plot_render_pair(out: Path, seed: int = 40, split: str = "val") -> dict:
     return {"n": len(pm), "inliers": int(inl.sum())}
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="docs/figures", help="output folder")
-    p.add_argument("--synth", default="/work/data/train_synth.h5")
-    p.add_argument("--render", default="/work/data/train_render_0.h5")
+    p.add_argument("--synth", default="data/train_synth.h5", help="a `corrmamba data synth` file")
+    p.add_argument("--render", default="data/train_render_0.h5", help="a `corrmamba data render` file")
     p.add_argument("--real", default="../shared/data/realpairs", help="folder of <set>/pairs.txt")
     p.add_argument("--max-pairs", type=int, default=3000, help="pairs read per HDF5 file")
-    args = p.parse_args(argv)
+
+
+def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stats: dict[str, dict[str, np.ndarray]] = {}
@@ -161,6 +162,3 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps(summary, separators=(",", ":")))
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,6 +1,6 @@
-"""Ship a training checkpoint: compact fp16 weights in ``model/weights/`` plus the model card beside them.
+"""`corrmamba ship`: a training checkpoint → compact fp16 weights in ``model/weights/`` plus the model card.
 
-    python -m model.ship --ckpt RUN/best.pt [--eval-json realpairs_eval.json] [--threshold 0]
+    corrmamba ship --ckpt RUN/best.pt [--eval-json realpairs_eval.json] [--threshold 0]
 
 The card records the exact training command, data, steps, wall time, machine, validation metrics, the
 evaluation JSON and the SHA-256 of the weights file (a test checks card and file agree).
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 from model import checkpoint as ck
@@ -54,20 +53,17 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
     return card
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m model.ship", description=__doc__.splitlines()[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt", required=True)
     p.add_argument("--out", default=str(ck.DEFAULT_WEIGHTS))
     p.add_argument("--eval-json", default=None, help="file with `corrmamba eval --json` output(s): a JSON "
                    "object mapping a dataset name to its eval document")
     p.add_argument("--threshold", type=float, default=0.0)
     p.add_argument("--notes", default="")
-    a = p.parse_args(argv)
-    ev = json.loads(Path(a.eval_json).read_text()) if a.eval_json else None
-    card = ship(a.ckpt, a.out, ev, a.threshold, a.notes)
-    print(json.dumps({"weights": a.out, "sha256": card["sha256"], "steps": card["training"]["steps"]}))
+
+
+def main(args: argparse.Namespace) -> int:
+    ev = json.loads(Path(args.eval_json).read_text()) if args.eval_json else None
+    card = ship(args.ckpt, args.out, ev, args.threshold, args.notes)
+    print(json.dumps({"weights": args.out, "sha256": card["sha256"], "steps": card["training"]["steps"]}))
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,4 +1,5 @@
-"""`corrmamba train`: the paper's loss and schedule, scaled to a CPU budget, with checkpoints and resume.
+"""`corrmamba train`: the paper's loss and schedule (``model/training.py``), scaled to a CPU budget, with
+checkpoints and resume.
 
 Checkpoints go to ``--out`` (outside the repo): ``last.pt`` (full: model, optimizer, step, RNG, every
 ``--ckpt-minutes``) and ``best.pt`` (best validation AUC@10). ``--resume`` continues from ``last.pt`` if it
@@ -10,7 +11,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import math
 import os
 import platform
 import shlex
@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import ConcatDataset, DataLoader
+from torch.utils.data import DataLoader
 
 from model import checkpoint as ck
-from model.geometry import NORMALIZED_POSE_THRESHOLD, estimate_relative_pose, pose_auc, pose_error_deg
 from model.loss import corrmamba_loss
 from model.network import CorrMamba, CorrMambaConfig, count_parameters
+from model.training import datasets, drop_side, lengths, lr_at, schedule, validate
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -40,10 +40,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-n", type=int, default=1000, help="random subsample of larger sets")
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--decay-after", type=int, default=None,
-                   help="steps at constant lr before ×0.999996-per-step decay (default: 16%% of --steps, "
+                   help="steps at constant lr before the per-step exponential decay (default: 16%% of --steps, "
                         "the paper's 80k of 500k)")
     p.add_argument("--decay", type=float, default=None,
-                   help="per-step decay factor (default: the paper's total decay rescaled to --steps)")
+                   help="per-step lr decay factor after --decay-after (default: the paper's total decay, "
+                        "0.999996 per step over 420k steps = x0.186, spread over the remaining steps)")
     p.add_argument("--geo-after", type=int, default=None,
                    help="steps before the geometric loss is switched on (default: 4%% of --steps, "
                         "the paper's 20k of 500k)")
@@ -59,60 +60,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true")
 
 
-def _datasets(paths: str, max_n: int, seed: int):
-    from model.data.dataset import CorrespondenceDataset
-
-    files = [s for s in paths.split(",") if s]
-    return ConcatDataset([CorrespondenceDataset(f, max_n=max_n, side_channels=True, seed=seed) for f in files])
-
-
-def _lengths(ds: ConcatDataset, max_n: int) -> list[int]:
-    """Set sizes after subsampling, for length bucketing."""
-    return [min(n, max_n) for d in ds.datasets for n in d.lengths]
-
-
-def lr_at(step: int, base: float, decay_after: int, decay: float) -> float:
-    return base if step < decay_after else base * decay ** (step - decay_after)
-
-
-def drop_side(side: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tensor:
-    """Withhold side information from random sets (values and available flag zeroed), so one model serves
-    clients with and without ratio/mutual."""
-    keep = (torch.rand(side.shape[0], generator=gen) >= p).to(side.dtype)
-    return side * keep[:, None, None]
-
-
-@torch.no_grad()
-def validate(model: CorrMamba, loader, max_pairs: int, bf16: bool) -> dict:
-    """Pose AUC after MAGSAC on logit > 0 (the shipped pipeline), plus precision/recall."""
-    model.eval()
-    errors, tp, fp, fn = [], 0, 0, 0
-    for batch in loader:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = model(batch["x"], batch["side"], batch["mask"])
-        logits = out["logits"][-1].float()
-        for i in range(len(logits)):
-            n = int(batch["mask"][i].sum())
-            x = batch["x"][i, :n].double().numpy()
-            keep = (logits[i, :n] > 0).numpy()
-            lab = batch["labels"][i, :n].numpy() > 0.5
-            tp += int((keep & lab).sum())
-            fp += int((keep & ~lab).sum())
-            fn += int((~keep & lab).sum())
-            sel = x[keep] if keep.sum() >= 8 else x
-            est = estimate_relative_pose(sel, threshold=NORMALIZED_POSE_THRESHOLD, method="magsac")
-            R_gt, t_gt = batch["R"][i].numpy(), batch["t"][i].numpy()
-            errors.append(pose_error_deg(est.R, est.t, R_gt, t_gt) if est else 180.0)
-            if len(errors) >= max_pairs:
-                break
-        if len(errors) >= max_pairs:
-            break
-    model.train()
-    auc = pose_auc(errors)
-    return {"val_auc5": 100 * auc[0], "val_auc10": 100 * auc[1], "val_auc20": 100 * auc[2],
-            "val_precision": tp / max(tp + fp, 1), "val_recall": tp / max(tp + fn, 1), "val_pairs": len(errors)}
-
-
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -123,17 +70,13 @@ def main(args: argparse.Namespace) -> int:
     np.random.seed(args.seed)
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    decay_after = args.decay_after if args.decay_after is not None else int(0.16 * args.steps)
-    # The paper decays by 0.999996 per step over 420k steps (×0.186); keep that total decay.
-    decay = args.decay if args.decay is not None else math.exp(
-        math.log(0.999996) * 420_000 / max(args.steps - decay_after, 1))
-    geo_after = args.geo_after if args.geo_after is not None else int(0.04 * args.steps)
+    decay_after, decay, geo_after = schedule(args.steps, args.decay_after, args.decay, args.geo_after)
 
-    train_ds = _datasets(args.data, args.max_n, args.seed)
-    val_ds = _datasets(args.val, args.max_n, args.seed)
-    sampler = BucketBatchSampler(_lengths(train_ds, args.max_n), args.batch, shuffle=True, seed=args.seed)
+    train_ds = datasets(args.data, args.max_n, args.seed)
+    val_ds = datasets(args.val, args.max_n, args.seed)
+    sampler = BucketBatchSampler(lengths(train_ds, args.max_n), args.batch, shuffle=True, seed=args.seed)
     loader = DataLoader(train_ds, batch_sampler=sampler, collate_fn=collate_padded, num_workers=0)
-    val_loader = DataLoader(val_ds, batch_sampler=BucketBatchSampler(_lengths(val_ds, args.max_n), 8, shuffle=False),
+    val_loader = DataLoader(val_ds, batch_sampler=BucketBatchSampler(lengths(val_ds, args.max_n), 8, shuffle=False),
                             collate_fn=collate_padded)
 
     model = CorrMamba(CorrMambaConfig())

@@ -1,6 +1,6 @@
 """Camera intrinsics and relative motions like real captures (shared by `synth` and `render`).
 
-Convention (design §5): a camera pose (R, t) maps reference-frame points into the camera, X_c = R·X + t;
+Convention (docs/architecture.md): a camera pose (R, t) maps reference-frame points into the camera, X_c = R·X + t;
 the reference frame is camera 1, so pair poses are directly the OANet (R, t).
 """
 

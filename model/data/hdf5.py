@@ -1,4 +1,4 @@
-"""OANet HDF5 layout (design §5) and the shared parallel generation driver of `data synth` / `data render`.
+"""OANet HDF5 layout (docs/architecture.md) and the shared parallel generation driver of `data synth` / `data render`.
 
 One dataset per pair, named "0", "1", ... in groups xs (1, N, 4), ys (N, 1), Rs (3, 3), ts (3, 1), ratios,
 mutuals (N, 1), cx1s, cy1s, f1s, cx2s, cy2s, f2s (scalars). Extra optional group: `true3d` (N, 1) uint8,

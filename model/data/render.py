@@ -1,4 +1,4 @@
-"""`corrmamba data render`: photo-textured piecewise-planar scenes → SIFT 2000 + plain NN (OANet HDF5).
+"""Photo-textured piecewise-planar scenes → SIFT 2000 + plain NN sets, OANet HDF5 (`corrmamba data render`).
 
 A scene is a room, a street or a facade built from textured planes and boxes (textures: scikit-image's
 packaged photographs, held out for the test split). Several views of each scene are rendered with exact
@@ -6,14 +6,14 @@ geometry: per-plane homographies (cv2.warpPerspective, texture tiled by reflecti
 z-buffer of per-pixel inverse depth (exact occlusion, painter's order is not enough for boxes on floors),
 baked Lambertian shading, then per view exposure, vignetting, blur, noise and JPEG. Every pair of views is
 matched with the paper's protocol (``model.matching``: SIFT up to 2000 keypoints, plain NN, ratio and
-mutual flags). Labels are epipolar (design §2); ``true3d`` records whether a match is the same visible
-surface point (reprojection < 3 px), so descriptor-correct matches can be told from lucky epipolar ones.
+mutual flags). Labels are epipolar (``geometry.INLIER_THRESHOLD``); ``true3d`` records whether a match is
+the same visible surface point (reprojection < 3 px), so descriptor-correct matches can be told from lucky
+epipolar ones.
 SIFT runs once per view and serves all pairs of that view, which is what makes ≥ 5.6 pairs/s possible.
 """
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import math
 from dataclasses import dataclass
@@ -22,9 +22,9 @@ import cv2
 import numpy as np
 
 from model.data.cameras import Camera, relative_pose, sample_intrinsics, sample_motion
-from model.data.hdf5 import PairRecord, add_common_arguments, generate_file, pair_rng, print_summary
-from model.data.textures import random_texture, textures_for
-from model.geometry import normalize_correspondences, symmetric_epipolar_distance_np
+from model.data.hdf5 import PairRecord, pair_rng
+from model.data.textures import random_texture
+from model.geometry import INLIER_THRESHOLD, normalize_correspondences, symmetric_epipolar_distance_np
 from model.matching import detect_sift, nn_match
 
 # Real SIFT sets come from 0.3–0.5 Mpx images (KITTI 1241×376, TUM/SUN3D 640×480); SIFT time grows with
@@ -330,12 +330,12 @@ def scene_pairs(seed: int, index: int, split: str, n_views: int, min_true: int) 
             continue
         recs.append(PairRecord(x, ys, R, t, ratio, mutual, c1.K, c2.K, true3d=t3,
                                extra={"true3d_ratio": float(t3.mean()),
-                                      "true3d_among_inliers": float(t3[ys < 1e-4].mean())
-                                      if (ys < 1e-4).any() else float("nan")}))
+                                      "true3d_among_inliers": float(t3[ys < INLIER_THRESHOLD].mean())
+                                      if (ys < INLIER_THRESHOLD).any() else float("nan")}))
     return recs
 
 
-class _RenderJob:
+class RenderJob:
     """Picklable per-scene job for the spawned pool."""
 
     def __init__(self, split: str, n_views: int, min_true: int, offset: int = 0) -> None:
@@ -343,30 +343,3 @@ class _RenderJob:
 
     def __call__(self, seed: int, index: int) -> list[PairRecord]:
         return scene_pairs(seed, self.offset + index, self.split, self.n_views, self.min_true)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_common_arguments(parser)
-    parser.add_argument("--split", choices=("train", "val", "test"), default="train",
-                        help="texture set: test uses held-out photographs")
-    parser.add_argument("--views", type=int, default=5, help="views per scene (all pairs are used)")
-    parser.add_argument("--min-true", type=int, default=15,
-                        help="drop pairs with fewer same-surface-point matches (no overlap)")
-    parser.add_argument("--part", type=int, default=0,
-                        help="piece K of a large set: scenes K*1e6... of the same seed (files can be merged)")
-
-
-def main(args: argparse.Namespace) -> int:
-    textures_for(args.split)
-    if args.views < 2:
-        raise ValueError("--views must be at least 2")
-    per_scene = args.views * (args.views - 1) // 2
-    # Some pairs are dropped for lack of overlap: schedule spare scenes, write the first --pairs in order.
-    jobs = int(math.ceil(args.pairs / per_scene * 1.6)) + 4
-    # Split offsets the seed space so val/test scenes differ from train scenes for equal seeds.
-    seed = args.seed * 10 + {"train": 0, "val": 1, "test": 2}[args.split]
-    job = _RenderJob(args.split, args.views, args.min_true, offset=args.part * 1_000_000)
-    summary = generate_file(args.out, args.pairs, seed, args.workers, job, jobs, f"render[{args.split}]")
-    summary.update(split=args.split, part=args.part)
-    print_summary(summary, args.json)
-    return 0

@@ -1,21 +1,19 @@
-"""`corrmamba data synth`: random-geometry two-view correspondence sets (OANet HDF5, design §5).
+"""Random-geometry two-view correspondence sets in the OANet HDF5 layout (`corrmamba data synth`).
 
 Each pair: a camera like a real capture (sizes 640×480…1600×1200, focal 400–2000 px), a relative motion
 (forward / sideways / orbit / general, rotation ≤ 45°), an indoor or outdoor scene whose keypoints cluster
 like detector output, inliers with 0.5–2 px noise, and outliers of three main kinds — uniform, wrong-but-real
 (both ends on keypoints of the two views) and structured (a cluster shifted as by repeated texture) — plus
-rare near-neighbour ones (design §7: they made a filter over-conservative on real data). Ratio-test values
+rare near-neighbour ones (they made an earlier filter over-conservative on real data, docs/model.md). Ratio-test values
 and mutual flags are drawn from distributions fitted to rendered SIFT matches (see ``SIDE_MODEL``).
 """
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 
 from model.data.cameras import Camera, sample_intrinsics, sample_motion
-from model.data.hdf5 import PairRecord, add_common_arguments, generate_file, pair_rng, print_summary
+from model.data.hdf5 import PairRecord, pair_rng
 from model.geometry import normalize_correspondences, normalize_points, symmetric_epipolar_distance_np
 
 OUTLIER_KINDS = ("uniform", "real", "structured", "near")
@@ -179,24 +177,7 @@ def _try_pair(rng: np.random.Generator, n_range, outlier_range) -> PairRecord | 
     return PairRecord(x, ys, R, t, ratios, mutual, K1, K2, extra={"designed_inlier_ratio": n_in / n})
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    add_common_arguments(parser)
-    parser.add_argument("--n-min", type=int, default=50, help="smallest set size")
-    parser.add_argument("--n-max", type=int, default=2000, help="largest set size")
-    parser.add_argument("--outlier-min", type=float, default=0.0, help="smallest designed outlier ratio")
-    parser.add_argument("--outlier-max", type=float, default=0.97, help="largest designed outlier ratio")
-
-
-def main(args: argparse.Namespace) -> int:
-    if not (8 <= args.n_min <= args.n_max) or not (0.0 <= args.outlier_min <= args.outlier_max < 1.0):
-        raise ValueError("need 8 <= n-min <= n-max and 0 <= outlier-min <= outlier-max < 1")
-    job = _SynthJob((args.n_min, args.n_max), (args.outlier_min, args.outlier_max))
-    summary = generate_file(args.out, args.pairs, args.seed, args.workers, job, args.pairs, "synth")
-    print_summary(summary, args.json)
-    return 0
-
-
-class _SynthJob:
+class SynthJob:
     """Picklable per-pair job carrying the requested ranges."""
 
     def __init__(self, n_range: tuple[int, int], outlier_range: tuple[float, float]) -> None:

@@ -1,0 +1,134 @@
+"""`corrmamba eval`: pose AUC of CorrMamba and classical baselines on image pairs or an OANet dump.
+
+The methods, metrics and units are ``model/evaluation.py``'s; this module only reads flags, loads the
+predictor and prints the table / JSON document.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from model.evaluation import (
+    METHODS,
+    NEEDS_MODEL,
+    NEEDS_SIDE,
+    evaluate_pairs,
+    format_table,
+    load_h5,
+    load_image_pairs,
+    parse_method,
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    src = parser.add_mutually_exclusive_group(required=True)
+    src.add_argument("--pairs", type=Path, help="pairs-with-GT file (SuperGlue/LoFTR format)")
+    src.add_argument("--h5", type=Path, help="OANet HDF5 dump")
+    parser.add_argument("--images", type=Path, help="image folder for --pairs (default: the pairs file's)")
+    parser.add_argument("--max-pairs", type=int, default=None, help="evaluate only the first N pairs")
+    parser.add_argument("--every", type=int, default=1,
+                        help="take every K-th pair (an even subsample of a sorted list), before --max-pairs")
+    parser.add_argument("--cache", type=Path, default=None, help="folder caching SIFT matches (.npz)")
+    parser.add_argument("--max-keypoints", type=int, default=2000)
+    parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
+    parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
+    parser.add_argument("--threads", type=int, default=2,
+                        help="torch threads for the network (use 1 while another job holds a core: a "
+                        "2-thread forward then stalls at every parallel region)")
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help=f"comma list of methods (default all: {','.join(METHODS)}); a filter method "
+                        "as NAME@T uses logit threshold T, e.g. corrmamba@-1,corrmamba@1 sweeps in one run")
+    parser.add_argument("--threshold", type=float, default=None,
+                        help="logit threshold for CorrMamba inliers (default: the model card's, else 0)")
+    parser.add_argument("--px-threshold", type=float, default=1.0,
+                        help="estimator threshold in pixels, divided by the mean focal (default 1)")
+    parser.add_argument("--norm-threshold", type=float, default=None,
+                        help="estimator threshold in normalized units for --h5 (default 1 px / focal when "
+                        "the dump has f1s/f2s, else 1e-3)")
+    parser.add_argument("--plot", type=Path, default=None, help="PNG of cumulative pose-error curves")
+    parser.add_argument("--plot-max", type=float, default=20.0, help="x range of --plot in degrees")
+    parser.add_argument("--table", action="store_true", help="print a text table (stderr with --json)")
+    parser.add_argument("--json", action="store_true", help="print one JSON document as the last line")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _model_filter(args: argparse.Namespace):
+    """Loads the predictor and returns (logits callable, logit threshold, model description)."""
+    import torch
+
+    from model.predictor import MatchInput, Predictor
+
+    torch.set_num_threads(args.threads)
+    pred = Predictor.load(weights=args.weights, dtype=args.dtype, threshold=args.threshold)
+    thr = float(args.threshold if args.threshold is not None else pred.threshold)
+
+    def filt(x: np.ndarray, ratios: np.ndarray | None, mutual: np.ndarray | None) -> np.ndarray:
+        # One set per call (batch 1): the per-pair latency is what median_ms reports.
+        return pred.predict([MatchInput(x=x, ratios=ratios, mutual=mutual)])[0].logits
+
+    info = pred.info
+    model = {"name": info.name, "version": info.version, "trained": info.trained, "weights": info.weights,
+             "params": info.params, "scan_impl": info.scan_impl, "dtype": info.dtype}
+    return filt, thr, model
+
+
+def main(args: argparse.Namespace) -> int:
+    t_start = time.perf_counter()
+    methods = list(dict.fromkeys(m.strip() for m in args.methods.split(",") if m.strip()))
+    if not methods:
+        raise ValueError(f"no methods given; choose from {','.join(METHODS)}")
+    kinds = {m: METHODS[parse_method(m)[0]][0] for m in methods}  # validates every name first
+    progress = not args.quiet
+    if args.every < 1:
+        raise ValueError("--every must be >= 1")
+    if args.h5 is not None:
+        pairs = load_h5(args.h5, args.max_pairs, args.px_threshold, args.norm_threshold, args.every)
+        source = {"h5": str(args.h5)}
+    else:
+        images = args.images if args.images is not None else args.pairs.parent
+        pairs = load_image_pairs(args.pairs, images, args.max_pairs, args.cache, args.max_keypoints,
+                                 args.px_threshold, progress, args.every)
+        source = {"pairs": str(args.pairs), "images": str(images)}
+    if not pairs:
+        raise ValueError("no pairs to evaluate")
+    skipped = {}
+    if any(p.ratios is None or p.mutual is None for p in pairs):
+        for m in [m for m in methods if kinds[m] in NEEDS_SIDE]:
+            skipped[m] = "ratios/mutuals missing in the data"
+            methods.remove(m)
+    filt, thr, model = None, None, None
+    if any(kinds[m] in NEEDS_MODEL for m in methods):
+        filt, thr, model = _model_filter(args)
+        warm = max(pairs, key=lambda p: len(p.x))
+        filt(warm.x, warm.ratios, warm.mutual)  # warm-up: the first call builds caches / the kernel
+    summary, errors = evaluate_pairs(pairs, methods, filt, 0.0 if thr is None else thr, progress)
+    if args.plot is not None:
+        from model.viz import plot_error_curves
+
+        name = args.h5.name if args.h5 is not None else f"{args.pairs.parent.name}/{args.pairs.name}"
+        plot_error_curves(errors, args.plot, args.plot_max, title=f"{name}: {len(pairs)} pairs")
+    if args.table or not args.json:
+        print(format_table(summary, len(pairs)), file=sys.stderr if args.json else sys.stdout, flush=True)
+    if args.json:
+        doc = {
+            "pairs": len(pairs),
+            "methods": summary,
+            "every": args.every,
+            "units": "auc, map, precision, recall in percent (0-100); median_ms per pair",
+            "source": source,
+            "logit_threshold": thr,
+            "torch_threads": args.threads,
+            "estimator_threshold_px": args.px_threshold,
+            "estimator_threshold_norm_median": float(np.median([p.threshold for p in pairs])),
+            "model": model,
+            "skipped": skipped,
+            "wall_s": round(time.perf_counter() - t_start, 2),
+        }
+        print(json.dumps(doc))
+    return 0

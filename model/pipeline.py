@@ -1,0 +1,189 @@
+"""The filter → pose rule: the one place that decides what the robust estimator sees.
+
+Used by the service's /pose, ``corrmamba eval``, ``corrmamba match``, training validation and the service
+benchmark, so all of them measure the same pipeline:
+
+1. keep the correspondences the filter accepts (score > ``score_threshold``, among ``candidates``);
+2. when fewer than ``MIN_CORRESPONDENCES`` are kept, the estimator sees all candidates instead
+   (a filter that rejects nearly everything must not turn a solvable pair into a failure);
+3. run the robust estimator (``model.geometry.estimate_relative_pose``) and map its inliers back onto
+   all N input correspondences.
+
+``match_pair`` runs the whole chain on two images (SIFT + NN → normalization → filter → pose), as
+`corrmamba match` does. Precision and recall have one definition here too (``precision_recall``), and the
+estimators one list (``POSE_METHODS``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from model import geometry
+from model.geometry import NORMALIZED_POSE_THRESHOLD, POSE_METHODS, estimate_relative_pose
+
+if TYPE_CHECKING:  # torch is imported only when a predictor is used
+    from model.predictor import Predictor
+
+__all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "MatchResult", "PoseResult", "filter_then_pose", "match_pair",
+           "pose_document", "precision_recall", "select_for_pose"]
+
+# The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
+# Also the smallest set a client may send (service request validation).
+MIN_CORRESPONDENCES = 8
+
+
+@dataclass(frozen=True)
+class PoseResult:
+    """Outcome of ``filter_then_pose`` for one set of N correspondences."""
+
+    R: np.ndarray | None  # (3, 3) camera 1 → camera 2; None when no pose was found
+    t: np.ndarray | None  # (3,) unit translation
+    E: np.ndarray | None  # (3, 3) essential matrix (None also for estimators that return none, e.g. poselib)
+    inliers: np.ndarray  # (N,) bool: the estimator's inliers over all N (all False on failure)
+    kept: np.ndarray  # (N,) bool: what the estimator was given (the filter's kept set, or the fallback)
+    filtered: bool  # True: the estimator saw the filter's kept set; False: the fallback to all candidates
+    method: str  # the estimator that ran
+    reason: str | None = None  # why there is no pose; None on success
+
+    @property
+    def ok(self) -> bool:
+        return self.R is not None
+
+
+def select_for_pose(keep: np.ndarray, candidates: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+    """The fallback rule alone: (what the estimator sees as an (N,) bool mask, whether that is the kept
+    set). The kept set when at least ``MIN_CORRESPONDENCES`` are kept, else all candidates."""
+    keep = np.asarray(keep, dtype=bool).reshape(-1)
+    pool = np.ones(len(keep), dtype=bool) if candidates is None else np.asarray(candidates, dtype=bool).reshape(-1)
+    if len(pool) != len(keep):
+        raise ValueError(f"{len(keep)} keep flags but {len(pool)} candidate flags")
+    keep = keep & pool
+    filtered = int(keep.sum()) >= MIN_CORRESPONDENCES
+    return (keep if filtered else pool), filtered
+
+
+def filter_then_pose(
+    x: np.ndarray,
+    scores: np.ndarray,
+    score_threshold: float = 0.0,
+    method: str = "magsac",
+    threshold: float = NORMALIZED_POSE_THRESHOLD,
+    confidence: float = 0.99999,
+    candidates: np.ndarray | None = None,
+) -> PoseResult:
+    """Robust relative pose on the correspondences a filter keeps, with the one fallback rule.
+
+    Args:
+        x: (N, 4) correspondences (x1, y1, x2, y2) in normalized camera coordinates (K⁻¹·pixel).
+        scores: (N,) filter scores, kept where ``scores > score_threshold``: logits with threshold 0 (the
+            paper's), probabilities with 0.5, or a boolean keep mask (used as is; the threshold is ignored).
+        score_threshold: see ``scores``.
+        method: robust estimator, one of ``POSE_METHODS``.
+        threshold: estimator inlier threshold in normalized units (pixels / mean focal).
+        confidence: estimator success probability.
+        candidates: optional (N,) bool mask of the correspondences the filter chose from (e.g. a
+            ratio-test prefilter); only these can be kept, and the fallback hands over these, not all N.
+
+    Returns:
+        A ``PoseResult``; on failure R, t and E are None, ``inliers`` is all False and ``reason`` says why.
+    """
+    x = np.asarray(x, dtype=np.float64).reshape(-1, 4)
+    n = len(x)
+    scores = np.asarray(scores).reshape(-1)
+    if len(scores) != n:
+        raise ValueError(f"{n} correspondences but {len(scores)} scores")
+    kept, filtered = select_for_pose(scores if scores.dtype == bool else scores > score_threshold, candidates)
+    idx = np.flatnonzero(kept)
+    est = estimate_relative_pose(x[idx], threshold, method=method, confidence=confidence)
+    inliers = np.zeros(n, dtype=bool)
+    if est is None:
+        return PoseResult(None, None, None, inliers, kept, filtered, method,
+                          f"{method} found no pose from {len(idx)} correspondences")
+    inliers[idx[np.asarray(est.inliers, dtype=bool)]] = True
+    return PoseResult(np.asarray(est.R, dtype=np.float64), np.asarray(est.t, dtype=np.float64).reshape(3),
+                      None if est.E is None else np.asarray(est.E, dtype=np.float64), inliers, kept, filtered,
+                      method)
+
+
+def pose_document(result: PoseResult) -> dict:
+    """The ``pose`` / ``pose_error`` fields of a /pose response (also printed by ``corrmamba match``)."""
+    if not result.ok:
+        return {"pose": None, "pose_error": result.reason}
+    return {"pose": {"R": result.R.tolist(), "t": result.t.tolist(), "inliers": result.inliers.tolist(),
+                     "num_inliers": int(result.inliers.sum()), "method": result.method,
+                     "input": "filtered" if result.filtered else "all"},
+            "pose_error": None}
+
+
+def precision_recall(selected: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
+    """Precision and recall of one pair's selected set against its labels, as fractions in [0, 1].
+
+    precision = |selected ∧ correct| / |selected|, recall = |selected ∧ correct| / |correct|; an empty
+    denominator gives 0. Labels are "squared symmetric epipolar distance under the GT pose <
+    ``geometry.INLIER_THRESHOLD``". Over several pairs the metric is the mean of the per-pair values
+    (OANet's protocol), never pooled counts.
+    """
+    selected = np.asarray(selected, dtype=bool)
+    labels = np.asarray(labels, dtype=bool)
+    tp = float(np.sum(selected & labels))
+    return tp / max(int(selected.sum()), 1), tp / max(int(labels.sum()), 1)
+
+
+@dataclass
+class MatchResult:
+    """``match_pair``'s output for one image pair of N putative matches."""
+
+    pix: np.ndarray  # (N, 4) pixel correspondences
+    x: np.ndarray  # (N, 4) normalized
+    ratios: np.ndarray
+    mutual: np.ndarray
+    K1: np.ndarray
+    K2: np.ndarray
+    logits: np.ndarray
+    probabilities: np.ndarray
+    inliers: np.ndarray  # filter's decision, logit > threshold
+    essential: np.ndarray  # the network's weighted 8-point E
+    pose: PoseResult
+    timing_ms: dict[str, float]
+
+
+def match_pair(
+    image1: np.ndarray,
+    image2: np.ndarray,
+    predictor: Predictor,
+    K1: np.ndarray | None = None,
+    K2: np.ndarray | None = None,
+    method: str = "magsac",
+    px_threshold: float = 1.0,
+    max_keypoints: int = 2000,
+    side_info: bool = True,
+) -> MatchResult:
+    """SIFT + NN, normalization (K or pseudo-intrinsics from the image size), the filter, then
+    ``filter_then_pose`` at ``px_threshold`` / mean focal."""
+    from model.matching import match_images
+    from model.predictor import MatchInput
+
+    K1 = geometry.pseudo_intrinsics(image1.shape[1], image1.shape[0]) if K1 is None else K1
+    K2 = geometry.pseudo_intrinsics(image2.shape[1], image2.shape[0]) if K2 is None else K2
+    t0 = time.perf_counter()
+    m = match_images(image1, image2, max_keypoints)
+    t1 = time.perf_counter()
+    n = len(m)
+    x = geometry.normalize_correspondences(m.matches, K1, K2) if n else np.zeros((0, 4))
+    if n == 0:
+        logits, probs = np.zeros(0, np.float32), np.zeros(0, np.float32)
+        inliers, essential = np.zeros(0, bool), np.zeros((3, 3))
+    else:
+        out = predictor.predict([MatchInput(x=x, ratios=m.ratios if side_info else None,
+                                            mutual=m.mutual if side_info else None)])[0]
+        logits, probs, inliers, essential = out.logits, out.probabilities, out.inliers, out.essential
+    t2 = time.perf_counter()
+    pose = filter_then_pose(x, inliers, method=method, threshold=px_threshold / geometry.mean_focal(K1, K2))
+    t3 = time.perf_counter()
+    timing = {"sift_ms": 1e3 * (t1 - t0), "filter_ms": 1e3 * (t2 - t1), "pose_ms": 1e3 * (t3 - t2)}
+    return MatchResult(m.matches, x, m.ratios, m.mutual, K1, K2, logits, probs, inliers, essential, pose,
+                       timing)

@@ -1,0 +1,108 @@
+"""The application state of one service instance: a typed record the routers read through ``deps``.
+
+Lifecycle: ``create_app`` makes it with the settings and metrics; the lifespan opens the thread pools and
+loads the model in the background (``load_model``), which then starts the batcher and sets ``ready``;
+shutdown sets ``stopping``, drains the batcher and closes the pools (``close``).
+
+Threads: the event loop only moves bytes and schedules. Body parsing/validation/normalization runs on a
+small prep pool, the network on ONE model thread (via the batcher), robust pose estimation on its own pool,
+so geometry never stalls batching and nothing heavy runs on the loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+from service.batcher import DynamicBatcher
+from service.metrics import ServiceMetrics
+from service.settings import Settings, cpu_limit
+
+log = logging.getLogger("corrmamba.service")
+
+_threads_lock = threading.Lock()
+_threads_configured: int | None = None
+
+
+def configure_threads(threads: int) -> int:
+    """Sets torch's intra-op threads once per process (the CPU limit when ``threads`` is 0)."""
+    global _threads_configured
+    import cv2
+    import torch
+
+    with _threads_lock:
+        n = threads or cpu_limit()
+        if _threads_configured != n:
+            torch.set_num_threads(n)
+            with contextlib.suppress(RuntimeError):  # only settable before the first parallel op
+                torch.set_num_interop_threads(1)
+            cv2.setNumThreads(1)  # OpenCV must not fight the model for the cores
+            _threads_configured = n
+        return n
+
+
+@dataclass(eq=False)
+class AppState:
+    settings: Settings
+    metrics: ServiceMetrics
+    predictor: Any = None  # anything with ``predict(sets)``, ``info`` and optionally ``warmup()``
+    on_fatal: Callable[[], None] | None = None  # called when loading fails (the server exits)
+    batcher: DynamicBatcher | None = None
+    ready: bool = False
+    stopping: bool = False
+    error: str | None = None  # why the model failed to load
+    model_pool: ThreadPoolExecutor | None = None
+    prep_pool: ThreadPoolExecutor | None = None
+    pose_pool: ThreadPoolExecutor | None = None
+
+    def open_pools(self) -> None:
+        self.model_pool = ThreadPoolExecutor(1, thread_name_prefix="corrmamba-model")
+        self.prep_pool = ThreadPoolExecutor(2, thread_name_prefix="corrmamba-prep")
+        self.pose_pool = ThreadPoolExecutor(self.settings.pose_workers, thread_name_prefix="corrmamba-pose")
+
+    async def load_model(self) -> None:
+        """Loads (unless given) and warms the predictor on the model thread, then starts the batcher."""
+        s = self.settings
+
+        def work():
+            p = self.predictor
+            if p is None:
+                from model.predictor import Predictor
+
+                p = Predictor.load(s.weights, dtype=s.dtype, threshold=s.threshold)
+            if hasattr(p, "warmup"):
+                p.warmup()
+            return p
+
+        try:
+            p = await asyncio.get_running_loop().run_in_executor(self.model_pool, work)
+        except Exception as exc:  # surfaced on /healthz and /readyz, and the server exits
+            log.exception("model load failed")
+            self.error = f"{type(exc).__name__}: {exc}"
+            if self.on_fatal is not None:
+                self.on_fatal()
+            return
+        self.predictor = p
+        i = p.info
+        self.metrics.set_model_info(i.version, i.scan_impl, i.dtype, i.trained)
+        batcher = DynamicBatcher(p.predict, s, self.metrics, self.model_pool)
+        batcher.start()
+        self.batcher = batcher
+        self.ready = True
+        log.info("ready: %s %s (%s, scan %s, %d params, %s%s)", i.name, i.version, i.dtype, i.scan_impl,
+                 i.params, "trained" if i.trained else "UNTRAINED random weights", f", {i.weights}")
+
+    async def close(self) -> None:
+        self.stopping = True
+        self.ready = False
+        if self.batcher is not None:
+            await self.batcher.close(self.settings.drain_timeout_s)
+        for pool in (self.prep_pool, self.pose_pool, self.model_pool):
+            if pool is not None:
+                pool.shutdown(wait=False, cancel_futures=True)

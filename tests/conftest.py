@@ -1,0 +1,102 @@
+"""Shared test data: two-view scenes (normalized and in pixels), OANet dumps, request bodies and the
+shipped predictor. Test modules import the plain generators (``from conftest import ...``) where they
+need them at collection time (parametrize tables) and take the fixtures otherwise."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from model import geometry
+
+ROOT = Path(__file__).resolve().parents[1]
+# Real image pairs with GT live beside the repository, not in it; tests that need them skip without them.
+REALPAIRS = ROOT.parent / "shared" / "data" / "realpairs"
+
+# The two pixel cameras of the service scenes.
+K1 = np.array([[520.0, 0, 320], [0, 520, 240], [0, 0, 1]])
+K2 = np.array([[600.0, 0, 330], [0, 590, 250], [0, 0, 1]])
+
+
+def random_pose(rng: np.random.Generator, max_deg: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+    """A rotation of 5..``max_deg`` degrees about a random axis and a unit translation."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    R = geometry.angle_axis_to_rotation(axis * math.radians(rng.uniform(5, max_deg)))
+    t = rng.normal(size=3)
+    return R, t / np.linalg.norm(t)
+
+
+def two_view_set(rng: np.random.Generator, n: int = 200, R: np.ndarray | None = None, t: np.ndarray | None = None,
+                 noise: float = 0.0, width: float = 2.0, depth: tuple[float, float] = (4.0, 10.0),
+                 outliers: float = 0.0, outlier_range: float = 0.5):
+    """Normalized correspondences (n, 4) of random 3D points seen by two cameras (x2 = R x1 + t), Gaussian
+    ``noise`` on every coordinate; the last ``round(outliers * n)`` get a uniform second point in
+    ±``outlier_range``. Returns (x, R, t, inlier mask)."""
+    if R is None:
+        R, t = random_pose(rng)
+    X = np.column_stack([rng.uniform(-width, width, (n, 2)), rng.uniform(*depth, n)])
+    X2 = X @ R.T + t
+    x = np.concatenate([X[:, :2] / X[:, 2:], X2[:, :2] / X2[:, 2:]], 1)
+    x = x + noise * rng.normal(size=(n, 4))
+    inlier = np.arange(n) < n - int(round(outliers * n))
+    x[~inlier, 2:] = rng.uniform(-outlier_range, outlier_range, (int((~inlier).sum()), 2))
+    return x, R, t, inlier
+
+
+def pixel_scene(n: int, seed: int, outliers: float = 0.3) -> np.ndarray:
+    """(n, 4) pixel correspondences (K1 → K2) of a random forward-sideways motion, 0.5 px noise, a fraction
+    ``outliers`` of them wrong: the service tests' request sets."""
+    rng = np.random.default_rng(seed)
+    R = geometry.angle_axis_to_rotation(rng.normal(0, 0.1, 3))
+    t = np.array([1.0, 0.1, 0.2]) + rng.normal(0, 0.05, 3)
+    x, *_ = two_view_set(rng, n, R, t, depth=(4.0, 8.0), outliers=outliers)
+    pix = np.c_[geometry.denormalize_points(x[:, :2], K1), geometry.denormalize_points(x[:, 2:], K2)]
+    return pix + rng.normal(0, 0.5, (n, 4))
+
+
+def write_oanet_dump(path: Path, n_pairs: int = 4, n: int = 240, inlier_frac: float = 0.6, seed: int = 0,
+                     side: bool = True, focal: float = 500.0) -> None:
+    """Two-view sets in the OANet HDF5 layout: 0.3 px noise at ``focal``, the first ``inlier_frac`` true,
+    the rest uniform outliers; ys = squared symmetric epipolar distance; ratios/mutual that separate the
+    two kinds like real SIFT side information."""
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as f:
+        groups = {g: f.create_group(g) for g in ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "f1s", "f2s")}
+        for i in range(n_pairs):
+            R = geometry.angle_axis_to_rotation(rng.normal(0, 0.15, 3))
+            t = rng.normal(0, 1, 3)
+            t = t / np.linalg.norm(t)
+            x, _, _, inlier = two_view_set(rng, n, R, t, noise=0.3 / focal, width=1.5, depth=(4.0, 8.0),
+                                           outliers=1.0 - inlier_frac)
+            ys = geometry.symmetric_epipolar_distance_np(x, R, t)
+            ratios = np.where(inlier, rng.uniform(0.2, 0.7, n), rng.uniform(0.75, 1.0, n))
+            mutual = inlier | (rng.random(n) < 0.2)
+            k = str(i)
+            groups["xs"][k] = x[None].astype(np.float64)
+            groups["ys"][k] = ys[:, None]
+            groups["Rs"][k] = R
+            groups["ts"][k] = t[:, None]
+            if side:
+                groups["ratios"][k] = ratios[:, None].astype(np.float32)
+                groups["mutuals"][k] = mutual[:, None]
+            groups["f1s"][k] = np.array([focal])
+            groups["f2s"][k] = np.array([focal])
+
+
+@pytest.fixture(scope="session")
+def predictor():
+    """The shipped predictor (loaded once per test session)."""
+    from model.predictor import Predictor
+
+    return Predictor.load()
+
+
+@pytest.fixture(scope="session")
+def good_body() -> list[list[float]]:
+    """A valid /filter or /pose correspondence list (16 pixel matches)."""
+    return pixel_scene(16, 5).tolist()

@@ -31,32 +31,40 @@ def random_pose(rng: np.random.Generator, max_deg: float = 30.0) -> tuple[np.nda
     return R, t / np.linalg.norm(t)
 
 
-def two_view_set(rng: np.random.Generator, n: int = 200, R: np.ndarray | None = None, t: np.ndarray | None = None,
-                 noise: float = 0.0, width: float = 2.0, depth: tuple[float, float] = (4.0, 10.0),
-                 outliers: float = 0.0, outlier_range: float = 0.5):
-    """Normalized correspondences (n, 4) of random 3D points seen by two cameras (x2 = R x1 + t), Gaussian
-    ``noise`` on every coordinate; the last ``round(outliers * n)`` get a uniform second point in
+def two_view_set(rng: np.random.Generator, n: int = 200, pose=None, noise: float = 0.0, width: float = 2.0,
+                 depth: tuple[float, float] = (4.0, 10.0), outliers: float = 0.0, outlier_range: float = 0.5):
+    """Normalized correspondences (n, 4) of random 3D points seen by two cameras (x2 = R x1 + t).
+
+    ``pose``: (R, t), or a function of ``rng`` drawing one after the points, or None for ``random_pose``.
+    Gaussian ``noise`` on every coordinate; the last ``round(outliers * n)`` get a uniform second point in
     ±``outlier_range``. Returns (x, R, t, inlier mask)."""
-    if R is None:
-        R, t = random_pose(rng)
     X = np.column_stack([rng.uniform(-width, width, (n, 2)), rng.uniform(*depth, n)])
+    R, t = pose(rng) if callable(pose) else (random_pose(rng) if pose is None else pose)
     X2 = X @ R.T + t
     x = np.concatenate([X[:, :2] / X[:, 2:], X2[:, :2] / X2[:, 2:]], 1)
-    x = x + noise * rng.normal(size=(n, 4))
+    if noise:
+        x = x + noise * rng.normal(size=(n, 4))
     inlier = np.arange(n) < n - int(round(outliers * n))
-    x[~inlier, 2:] = rng.uniform(-outlier_range, outlier_range, (int((~inlier).sum()), 2))
+    if not inlier.all():
+        x[~inlier, 2:] = rng.uniform(-outlier_range, outlier_range, (int((~inlier).sum()), 2))
     return x, R, t, inlier
 
 
 def pixel_scene(n: int, seed: int, outliers: float = 0.3) -> np.ndarray:
-    """(n, 4) pixel correspondences (K1 → K2) of a random forward-sideways motion, 0.5 px noise, a fraction
-    ``outliers`` of them wrong: the service tests' request sets."""
+    """(n, 4) pixel correspondences (K1 → K2) of a random forward-sideways motion, 0.5 px noise, a random
+    fraction ``outliers`` of them with a uniform second point: the service tests' request sets."""
     rng = np.random.default_rng(seed)
-    R = geometry.angle_axis_to_rotation(rng.normal(0, 0.1, 3))
-    t = np.array([1.0, 0.1, 0.2]) + rng.normal(0, 0.05, 3)
-    x, *_ = two_view_set(rng, n, R, t, depth=(4.0, 8.0), outliers=outliers)
-    pix = np.c_[geometry.denormalize_points(x[:, :2], K1), geometry.denormalize_points(x[:, 2:], K2)]
-    return pix + rng.normal(0, 0.5, (n, 4))
+
+    def motion(r: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        return geometry.angle_axis_to_rotation(r.normal(0, 0.1, 3)), np.array([1.0, 0.1, 0.2]) + r.normal(0, 0.05, 3)
+
+    x, *_ = two_view_set(rng, n, motion, depth=(4.0, 8.0))
+    ones = np.ones((n, 1))
+    p1, p2 = np.c_[x[:, :2], ones] @ K1.T, np.c_[x[:, 2:], ones] @ K2.T
+    pix = np.c_[p1[:, :2], p2[:, :2]] + rng.normal(0, 0.5, (n, 4))
+    bad = rng.random(n) < outliers
+    pix[bad, 2:] = rng.uniform(0, 640, (int(bad.sum()), 2))
+    return pix
 
 
 def write_oanet_dump(path: Path, n_pairs: int = 4, n: int = 240, inlier_frac: float = 0.6, seed: int = 0,
@@ -71,7 +79,7 @@ def write_oanet_dump(path: Path, n_pairs: int = 4, n: int = 240, inlier_frac: fl
             R = geometry.angle_axis_to_rotation(rng.normal(0, 0.15, 3))
             t = rng.normal(0, 1, 3)
             t = t / np.linalg.norm(t)
-            x, _, _, inlier = two_view_set(rng, n, R, t, noise=0.3 / focal, width=1.5, depth=(4.0, 8.0),
+            x, _, _, inlier = two_view_set(rng, n, (R, t), noise=0.3 / focal, width=1.5, depth=(4.0, 8.0),
                                            outliers=1.0 - inlier_frac)
             ys = geometry.symmetric_epipolar_distance_np(x, R, t)
             ratios = np.where(inlier, rng.uniform(0.2, 0.7, n), rng.uniform(0.75, 1.0, n))

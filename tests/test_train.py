@@ -123,3 +123,26 @@ def test_shipped_checkpoint_loads_and_matches_its_card():
     assert card["training"]["command"].startswith("corrmamba train")
     assert card["training"]["steps"] == ckpt["step"] > 0
     assert ck.DEFAULT_WEIGHTS.stat().st_size < 20e6
+
+
+def test_model_card_commands_are_complete_and_parse():
+    """Every command the card records can be rerun as written: full flags, the checkpoint's step count,
+    relative paths only."""
+    import shlex
+
+    from model.commands import build_parser
+
+    card = json.loads(ck.DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    commands = [card["training"]["command"]] + [d["command"] for d in card["data"]]
+    commands += [ev["command"] for ev in card["evaluation"].values()]
+    for cmd in commands:
+        argv = shlex.split(cmd)
+        assert argv[0] == "corrmamba" and "..." not in argv, cmd
+        build_parser(argv[1:]).parse_args(argv[1:])  # every flag exists (argparse exits otherwise)
+        assert not any(part.startswith("/") for tok in argv for part in tok.split(",")), cmd
+    train = build_parser(shlex.split(card["training"]["command"])[1:])
+    assert train.parse_args(shlex.split(card["training"]["command"])[1:]).steps == card["training"]["steps"]
+    for name, ev in card["evaluation"].items():
+        argv = shlex.split(ev["command"])
+        assert argv[argv.index("--methods") + 1].split(",") == list(ev["methods"]), name
+

@@ -156,14 +156,15 @@ def run_in_process(sets: list[np.ndarray], seconds: float, warmup_s: float, weig
     return {"requests": len(lat), "throughput_rps": round(len(lat) / elapsed, 3), **_percentiles(lat)}
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free now (for a spawned server)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
 def spawn_server(extra: str, timeout: float = 600.0) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
+    port = free_port()
     cmd = [sys.executable, "-m", "model.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
            *shlex.split(extra)]
     root = Path(__file__).resolve().parents[1]

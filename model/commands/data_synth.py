@@ -6,6 +6,7 @@ import argparse
 
 from model.data.hdf5 import add_common_arguments, generate_file, print_summary
 from model.data.synth import SynthJob
+from model.pipeline import MIN_CORRESPONDENCES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -17,8 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    if not (8 <= args.n_min <= args.n_max) or not (0.0 <= args.outlier_min <= args.outlier_max < 1.0):
-        raise ValueError("need 8 <= n-min <= n-max and 0 <= outlier-min <= outlier-max < 1")
+    if not (MIN_CORRESPONDENCES <= args.n_min <= args.n_max) or not (
+            0.0 <= args.outlier_min <= args.outlier_max < 1.0):
+        raise ValueError(f"need {MIN_CORRESPONDENCES} <= n-min <= n-max and 0 <= outlier-min <= outlier-max < 1")
     job = SynthJob((args.n_min, args.n_max), (args.outlier_min, args.outlier_max))
     summary = generate_file(args.out, args.pairs, args.seed, args.workers, job, args.pairs, "synth")
     print_summary(summary, args.json)

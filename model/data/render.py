@@ -26,6 +26,7 @@ from model.data.hdf5 import PairRecord, pair_rng
 from model.data.textures import random_texture
 from model.geometry import INLIER_THRESHOLD, normalize_correspondences, symmetric_epipolar_distance_np
 from model.matching import detect_sift, nn_match
+from model.pipeline import MIN_CORRESPONDENCES
 
 # Real SIFT sets come from 0.3–0.5 Mpx images (KITTI 1241×376, TUM/SUN3D 640×480); SIFT time grows with
 # pixels, so the common VGA size is listed twice.
@@ -318,7 +319,7 @@ def scene_pairs(seed: int, index: int, split: str, n_views: int, min_true: int) 
             i, j = j, i
         (k1, d1), (k2, d2) = feats[i], feats[j]
         idx1, idx2, ratio, mutual = nn_match(d1, d2)
-        if len(idx1) < 8:
+        if len(idx1) < MIN_CORRESPONDENCES:
             continue
         pix = np.concatenate([k1[idx1], k2[idx2]], 1).astype(np.float64)
         c1, c2 = sc.views[i].cam, sc.views[j].cam

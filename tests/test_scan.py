@@ -292,7 +292,7 @@ def test_build_command_reports_implementation(monkeypatch, capsys):
 
 
 def test_bench_scan_cli_json(capsys):
-    from model import scan_bench
+    from model.commands import bench_scan as scan_bench
 
     parser = argparse.ArgumentParser()
     scan_bench.add_arguments(parser)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from model import checkpoint as ck
-from model import train as tr
+from model.commands import train as tr
 from model.data.hdf5 import write_record
 from model.data.synth import make_pair
 from model.geometry import essential_from_pose, normalize_essential, sampson_epipolar_distance
@@ -108,8 +108,8 @@ def test_compact_checkpoint_roundtrip(tmp_path):
     assert ckpt["version"] == "test"
     for (k, v), (_, v2) in zip(m.state_dict().items(), m2.state_dict().items(), strict=True):
         assert torch.allclose(v.float(), v2.float(), atol=1e-3 * max(1.0, float(v.float().abs().max()))), k
+    torch.save({"format": "other"}, tmp_path / "bad.pt")
     with pytest.raises(ValueError):
-        torch.save({"format": "other"}, tmp_path / "bad.pt")
         ck.read_checkpoint(tmp_path / "bad.pt")
 
 
@@ -123,3 +123,26 @@ def test_shipped_checkpoint_loads_and_matches_its_card():
     assert card["training"]["command"].startswith("corrmamba train")
     assert card["training"]["steps"] == ckpt["step"] > 0
     assert ck.DEFAULT_WEIGHTS.stat().st_size < 20e6
+
+
+def test_model_card_commands_are_complete_and_parse():
+    """Every command the card records can be rerun as written: full flags, the checkpoint's step count,
+    relative paths only."""
+    import shlex
+
+    from model.commands import build_parser
+
+    card = json.loads(ck.DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    commands = [card["training"]["command"]] + [d["command"] for d in card["data"]]
+    commands += [ev["command"] for ev in card["evaluation"].values()]
+    for cmd in commands:
+        argv = shlex.split(cmd)
+        assert argv[0] == "corrmamba" and "..." not in argv, cmd
+        build_parser(argv[1:]).parse_args(argv[1:])  # every flag exists (argparse exits otherwise)
+        assert not any(part.startswith("/") for tok in argv for part in tok.split(",")), cmd
+    train = build_parser(shlex.split(card["training"]["command"])[1:])
+    assert train.parse_args(shlex.split(card["training"]["command"])[1:]).steps == card["training"]["steps"]
+    for name, ev in card["evaluation"].items():
+        argv = shlex.split(ev["command"])
+        assert argv[argv.index("--methods") + 1].split(",") == list(ev["methods"]), name
+

@@ -6,6 +6,7 @@
 #include <atomic>
 #include <vector>
 
+#include "knn.h"
 #include "scan_params.h"
 
 namespace corrmamba_avx512 {
@@ -185,5 +186,7 @@ int64_t best_isa() { return cpu_has_avx512() ? 2 : (cpu_has_avx2() ? 1 : 0); }
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("fwd", &scan_fwd, "selective scan forward (channel-last, fp32)");
   m.def("bwd", &scan_bwd, "selective scan backward (channel-last, fp32)");
+  m.def("knn", &corrmamba::knn, "exact kNN graph of correspondence sets (fp32, no N x N matrix)",
+        pybind11::arg("x"), pybind11::arg("lengths"), pybind11::arg("k"), pybind11::arg("isa") = -1);
   m.def("best_isa", &best_isa, "2 = AVX-512, 1 = AVX2, 0 = no supported vector ISA");
 }

@@ -1,0 +1,244 @@
+// Blocked brute-force kNN: each set is transposed once to SoA, candidates are scanned 16 (AVX-512) or 8
+// (AVX2) at a time against a few anchors at once (each candidate load is shared), and each anchor keeps a
+// sorted k-list whose k-th distance is the vector threshold, so a block with no closer candidate costs one
+// compare and insertions are rare. Memory is O(B N + threads * k), never N^2.
+//
+// Ties: candidates are visited in increasing index order and only a strictly smaller distance enters or moves
+// past an entry, so equal distances keep the lower index first, exactly like a stable sort of the row.
+#include "knn.h"
+
+#include <ATen/Parallel.h>
+#include <immintrin.h>
+
+#include <atomic>
+#include <cmath>
+#include <limits>
+#include <vector>
+
+// The distance must be the plain sum of rounded squares (the Python reference's arithmetic): never let the
+// compiler fuse a multiply into the following add.
+#pragma GCC optimize("fp-contract=off")
+
+namespace {
+
+constexpr int64_t kAnchorsPerItem = 32;  // one work item = (set, 32 anchors): small enough to balance 2 threads
+constexpr float kInf = std::numeric_limits<float>::infinity();
+
+// One anchor's sorted k-list (distances kd, indices ki), filled prefix first; d < kd[k-1] is required.
+inline void klist_insert(float* kd, int32_t* ki, int64_t k, float d, int32_t j) {
+  int64_t p = k - 1;
+  while (p > 0 && kd[p - 1] > d) {
+    kd[p] = kd[p - 1];
+    ki[p] = ki[p - 1];
+    --p;
+  }
+  kd[p] = d;
+  ki[p] = j;
+}
+
+// Candidate coordinates of one set, SoA: c[0..3] each hold n floats (zero-padded to a multiple of 16).
+struct Set {
+  const float* c[4];
+  int64_t n;
+};
+
+// Anchor rows a .. a+A-1 of the set; kd/ki are A consecutive k-lists. Candidate lanes are offered in index
+// order; the lane mask `m` holds the lanes whose distance (in `dist`) beat the threshold when tested.
+inline void offer(const float* dist, uint32_t m, int64_t j0, float* kd, int32_t* ki, int64_t k) {
+  while (m) {
+    const int lane = __builtin_ctz(m);
+    m &= m - 1;
+    const float d = dist[lane];
+    if (d < kd[k - 1]) klist_insert(kd, ki, k, d, static_cast<int32_t>(j0 + lane));
+  }
+}
+
+void rows_scalar(const Set& s, int64_t a, int64_t count, float* kd, int32_t* ki, int64_t k) {
+  for (int64_t r = 0; r < count; ++r) {
+    const float a0 = s.c[0][a + r], a1 = s.c[1][a + r], a2 = s.c[2][a + r], a3 = s.c[3][a + r];
+    float* d_r = kd + r * k;
+    int32_t* i_r = ki + r * k;
+    for (int64_t j = 0; j < s.n; ++j) {
+      const float e0 = s.c[0][j] - a0, e1 = s.c[1][j] - a1, e2 = s.c[2][j] - a2, e3 = s.c[3][j] - a3;
+      float d = e0 * e0;
+      d = d + e1 * e1;
+      d = d + e2 * e2;
+      d = d + e3 * e3;
+      if (d < d_r[k - 1]) klist_insert(d_r, i_r, k, d, static_cast<int32_t>(j));
+    }
+  }
+}
+
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+
+template <int A>
+void group_avx2(const Set& s, int64_t a, float* kd, int32_t* ki, int64_t k) {
+  __m256 ax[A][4], thr[A];
+#pragma GCC unroll 4
+  for (int r = 0; r < A; ++r) {
+#pragma GCC unroll 4
+    for (int c = 0; c < 4; ++c) ax[r][c] = _mm256_set1_ps(s.c[c][a + r]);
+    thr[r] = _mm256_set1_ps(kd[r * k + k - 1]);
+  }
+  alignas(32) float dist[8];
+  for (int64_t j0 = 0; j0 < s.n; j0 += 8) {
+    const uint32_t valid = s.n - j0 >= 8 ? 0xFFu : (1u << (s.n - j0)) - 1u;
+    __m256 cv[4];
+#pragma GCC unroll 4
+    for (int c = 0; c < 4; ++c) cv[c] = _mm256_loadu_ps(s.c[c] + j0);
+#pragma GCC unroll 4
+    for (int r = 0; r < A; ++r) {
+      __m256 e = _mm256_sub_ps(cv[0], ax[r][0]);
+      __m256 d = _mm256_mul_ps(e, e);
+#pragma GCC unroll 4
+      for (int c = 1; c < 4; ++c) {
+        e = _mm256_sub_ps(cv[c], ax[r][c]);
+        d = _mm256_add_ps(d, _mm256_mul_ps(e, e));
+      }
+      const uint32_t m = valid & static_cast<uint32_t>(_mm256_movemask_ps(_mm256_cmp_ps(d, thr[r], _CMP_LT_OQ)));
+      if (m) {
+        _mm256_store_ps(dist, d);
+        offer(dist, m, j0, kd + r * k, ki + r * k, k);
+        thr[r] = _mm256_set1_ps(kd[r * k + k - 1]);
+      }
+    }
+  }
+}
+
+void rows_avx2(const Set& s, int64_t a, int64_t count, float* kd, int32_t* ki, int64_t k) {
+  int64_t r = 0;
+  for (; r + 2 <= count; r += 2) group_avx2<2>(s, a + r, kd + r * k, ki + r * k, k);
+  for (; r < count; ++r) group_avx2<1>(s, a + r, kd + r * k, ki + r * k, k);
+}
+
+#pragma GCC pop_options
+
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx2,fma")
+
+template <int A>
+void group_avx512(const Set& s, int64_t a, float* kd, int32_t* ki, int64_t k) {
+  __m512 ax[A][4], thr[A];
+#pragma GCC unroll 4
+  for (int r = 0; r < A; ++r) {
+#pragma GCC unroll 4
+    for (int c = 0; c < 4; ++c) ax[r][c] = _mm512_set1_ps(s.c[c][a + r]);
+    thr[r] = _mm512_set1_ps(kd[r * k + k - 1]);
+  }
+  alignas(64) float dist[16];
+  for (int64_t j0 = 0; j0 < s.n; j0 += 16) {
+    const __mmask16 valid = s.n - j0 >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << (s.n - j0)) - 1u);
+    __m512 cv[4];
+#pragma GCC unroll 4
+    for (int c = 0; c < 4; ++c) cv[c] = _mm512_loadu_ps(s.c[c] + j0);
+#pragma GCC unroll 4
+    for (int r = 0; r < A; ++r) {
+      __m512 e = _mm512_sub_ps(cv[0], ax[r][0]);
+      __m512 d = _mm512_mul_ps(e, e);
+#pragma GCC unroll 4
+      for (int c = 1; c < 4; ++c) {
+        e = _mm512_sub_ps(cv[c], ax[r][c]);
+        d = _mm512_add_ps(d, _mm512_mul_ps(e, e));
+      }
+      const __mmask16 m = _mm512_mask_cmp_ps_mask(valid, d, thr[r], _CMP_LT_OQ);
+      if (m) {
+        _mm512_store_ps(dist, d);
+        offer(dist, m, j0, kd + r * k, ki + r * k, k);
+        thr[r] = _mm512_set1_ps(kd[r * k + k - 1]);
+      }
+    }
+  }
+}
+
+void rows_avx512(const Set& s, int64_t a, int64_t count, float* kd, int32_t* ki, int64_t k) {
+  int64_t r = 0;
+  for (; r + 4 <= count; r += 4) group_avx512<4>(s, a + r, kd + r * k, ki + r * k, k);
+  for (; r < count; ++r) group_avx512<1>(s, a + r, kd + r * k, ki + r * k, k);
+}
+
+#pragma GCC pop_options
+
+int64_t resolve_isa(int64_t isa) {
+  const bool has512 = __builtin_cpu_supports("avx512f");
+  const bool has2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+  if (isa < 0) return has512 ? 2 : (has2 ? 1 : 0);
+  TORCH_CHECK(isa <= 2, "knn: unknown isa ", isa);
+  TORCH_CHECK(isa != 2 || has512, "knn: CPU lacks AVX-512");
+  TORCH_CHECK(isa != 1 || has2, "knn: CPU lacks AVX2/FMA");
+  return isa;
+}
+
+}  // namespace
+
+namespace corrmamba {
+
+at::Tensor knn(const at::Tensor& x, const c10::optional<at::Tensor>& lengths, int64_t k, int64_t isa) {
+  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kFloat && x.is_contiguous() && x.dim() == 3 &&
+                  x.size(2) == 4,
+              "knn: x must be a contiguous float32 CPU tensor of shape (B, N, 4), got ", x.sizes());
+  TORCH_CHECK(k >= 0, "knn: k must be >= 0");
+  const int64_t B = x.size(0), N = x.size(1);
+  TORCH_CHECK(N <= std::numeric_limits<int32_t>::max(), "knn: too many points");
+  std::vector<int64_t> len(static_cast<size_t>(B), N);
+  if (lengths.has_value() && lengths->defined()) {
+    const at::Tensor& l = *lengths;
+    TORCH_CHECK(l.device().is_cpu() && l.scalar_type() == at::kLong && l.dim() == 1 && l.size(0) == B,
+                "knn: lengths must be an int64 CPU tensor of shape (B,)");
+    const at::Tensor lc = l.contiguous();
+    for (int64_t b = 0; b < B; ++b) {
+      len[b] = lc.data_ptr<int64_t>()[b];
+      TORCH_CHECK(len[b] >= 0 && len[b] <= N, "knn: lengths[", b, "] = ", len[b], " is outside [0, ", N, "]");
+    }
+  }
+  const int64_t use = resolve_isa(isa);
+  at::Tensor out = at::empty({B, N, k}, x.options().dtype(at::kLong));
+  if (B == 0 || N == 0 || k == 0) return out;
+
+  // SoA copy (B, 4, Np), zero-padded so full-width loads past n stay inside the buffer.
+  const int64_t Np = (N + 15) / 16 * 16;
+  at::Tensor soa = at::zeros({B, 4, Np}, x.options());
+  const float* xp = x.data_ptr<float>();
+  float* sp = soa.data_ptr<float>();
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = 0; i < len[b]; ++i)
+      for (int64_t c = 0; c < 4; ++c) sp[(b * 4 + c) * Np + i] = xp[(b * N + i) * 4 + c];
+
+  int64_t* op = out.data_ptr<int64_t>();
+  const int64_t per_set = (N + kAnchorsPerItem - 1) / kAnchorsPerItem;
+  const int64_t items = B * per_set;
+  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), items));
+  // Dynamic hand-out, as in the scan: on a shared CPU a descheduled thread must not hold a fixed share.
+  std::atomic<int64_t> next{0};
+  at::parallel_for(0, threads, 1, [&](int64_t, int64_t) {
+    std::vector<float> kd(static_cast<size_t>(kAnchorsPerItem * k));
+    std::vector<int32_t> ki(static_cast<size_t>(kAnchorsPerItem * k));
+    for (int64_t it = next.fetch_add(1); it < items; it = next.fetch_add(1)) {
+      const int64_t b = it / per_set;
+      const int64_t a0 = (it % per_set) * kAnchorsPerItem;
+      const int64_t a1 = std::min(a0 + kAnchorsPerItem, N);
+      const int64_t n = len[b];
+      const int64_t count = std::max<int64_t>(0, std::min(a1, n) - a0);  // valid anchors in this item
+      if (count > 0) {
+        std::fill(kd.begin(), kd.begin() + count * k, kInf);
+        std::fill(ki.begin(), ki.begin() + count * k, -1);
+        const float* base = sp + b * 4 * Np;
+        const Set s{{base, base + Np, base + 2 * Np, base + 3 * Np}, n};
+        if (use == 2)
+          rows_avx512(s, a0, count, kd.data(), ki.data(), k);
+        else if (use == 1)
+          rows_avx2(s, a0, count, kd.data(), ki.data(), k);
+        else
+          rows_scalar(s, a0, count, kd.data(), ki.data(), k);
+      }
+      for (int64_t a = a0; a < a1; ++a) {
+        int64_t* row = op + (b * N + a) * k;
+        const int32_t* src = ki.data() + (a - a0) * k;
+        for (int64_t q = 0; q < k; ++q) row[q] = (a - a0 < count && src[q] >= 0) ? src[q] : a;
+      }
+    }
+  });
+  return out;
+}
+
+}  // namespace corrmamba

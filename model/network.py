@@ -636,6 +636,8 @@ def set_compute_dtype(model: CorrMamba, dtype: torch.dtype) -> CorrMamba:
                 getattr(mod, name).data = getattr(mod, name).data.to(dtype)
         elif isinstance(mod, NormAct):
             mod.out_dtype = dtype
+    for layer in model.layers:  # coordinates in bf16 would be off by ~1e-3 (a pixel): embed them in fp32
+        layer.embed.float()
     return model
 
 

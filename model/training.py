@@ -41,6 +41,23 @@ def drop_side(side: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tenso
     return side * keep[:, None, None]
 
 
+def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: torch.Tensor, beta: float,
+               bf16: bool, clip: float = 5.0) -> tuple[torch.Tensor, dict]:
+    """One optimizer step: forward (bf16 autocast if asked), loss, backward, gradient clipping, Adam.
+    A non-finite loss skips the update. Returns the loss and its parts."""
+    from model.loss import corrmamba_loss
+
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = model(batch["x"], side, batch["mask"])
+    loss, parts = corrmamba_loss(out, batch["labels"], batch["E"], batch["mask"], beta)
+    opt.zero_grad(set_to_none=True)
+    if torch.isfinite(loss):
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+        opt.step()
+    return loss, parts
+
+
 def datasets(paths: str, max_n: int, seed: int) -> ConcatDataset:
     """Comma-separated OANet HDF5 files as one dataset (a file listed twice is sampled twice as often)."""
     from model.data.dataset import CorrespondenceDataset

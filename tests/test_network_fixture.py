@@ -7,7 +7,7 @@ follow from that:
 - replaying the reference's discrete choices, the continuous arithmetic must agree: fp32 within 1e-4 in
   probability, bf16 within 2e-2;
 - making its own choices, alone or padded into a batch, the implementation must take the same inlier
-  decisions on all but a handful of points and stay within the measured size of a swap.
+  decisions on all but a handful of points, with a small mean change.
 """
 
 from __future__ import annotations
@@ -23,9 +23,12 @@ from model.predictor import MatchInput, Predictor
 
 FIXTURE = Path(__file__).parent / "fixtures" / "network_fp32.npz"
 TOL = {"fp32": 1e-4, "bf16": 2e-2}
-FLIPS = {"fp32": 0.005, "bf16": 0.02}  # fraction of inlier decisions a near-tie swap may flip
+FLIPS = {"fp32": 0.005, "bf16": 0.01}  # fraction of inlier decisions a near-tie swap may flip
 MIN_WELL_POSED = 16  # with ~8 points the eight-point solve is ill-posed and amplifies any rounding
-SWAP_BOUND = 0.1  # largest probability change a near-tie swap caused in the reference itself (0.05 measured)
+# Mean |Δp| a set may move by its own choices. One swap of near-tied entries moved single probabilities of
+# the reference itself by up to 0.05 (two threads instead of one), and exactly tied duplicate points
+# (which real SIFT sets hold) had no defined kNN order before: only the mean and the decisions are stable.
+MEAN_BOUND = {"fp32": 5e-3, "bf16": 2.5e-2}
 
 
 @pytest.fixture(scope="module")
@@ -91,6 +94,5 @@ def test_own_choices_take_the_same_inlier_decisions(predictor, reference):
             flips = int(((out.probabilities > 0.5) != (ref > 0.5)).sum())
             allowed = max(3, int(FLIPS[predictor.info.dtype] * len(ref)))
             assert flips <= allowed, f"{name} {where}: {flips} inlier decisions flipped (> {allowed})"
-            if predictor.info.dtype == "fp32":
-                diff = np.abs(out.probabilities - ref).max()
-                assert diff <= SWAP_BOUND, f"{name} {where}: probabilities differ by {diff:.2e}"
+            mean = float(np.abs(out.probabilities - ref).mean())
+            assert mean <= MEAN_BOUND[predictor.info.dtype], f"{name} {where}: mean |dp| {mean:.2e}"

@@ -21,6 +21,7 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("bench", "scan"): ("model.commands.bench_scan", "selective scan: kernel vs pure-PyTorch reference"),
     ("bench", "model"): ("model.commands.bench_model", "end-to-end forward latency of the network"),
     ("bench", "service"): ("model.commands.bench_service", "closed-loop load on a running service"),
+    ("bench", "train"): ("model.commands.bench_train", "training steps per second (forward + backward + Adam)"),
     ("data", "synth"): ("model.commands.data_synth", "random-geometry two-view sets (OANet HDF5)"),
     ("data", "render"): ("model.commands.data_render", "photo-textured renders -> SIFT -> NN sets (OANet HDF5)"),
     ("data", "figures"): ("model.commands.figures", "figures comparing generated and real data"),

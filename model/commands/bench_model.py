@@ -2,6 +2,9 @@
 
 Medians over repeated forwards of random inputs after warm-up; a benchmark, not a test (this machine is
 shared and noisy). Comma lists (``--n 1000,2000 --batch 1,8 --dtype fp32,bf16``) print a list of objects.
+``--profile`` adds per-stage medians (kNN, CSLB, LGPL, CAMF, PointCN, order-aware, eight-point) and the top
+ops. The OpenMP wait policy is fixed at process start: compare ``OMP_WAIT_POLICY=PASSIVE`` (what
+``corrmamba serve`` sets) with the default by running the command under each; the JSON records it.
 """
 
 from __future__ import annotations
@@ -24,10 +27,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--profile", action="store_true", help="per-stage medians and top ops (torch.profiler)")
     p.add_argument("--json", action="store_true")
 
 
-def bench_model(predictor, n: int, batch: int, repeats: int) -> dict:
+def bench_model(predictor, n: int, batch: int, repeats: int, profile: bool = False) -> dict:
     from model.predictor import MatchInput
 
     rng = np.random.default_rng(0)
@@ -40,9 +44,21 @@ def bench_model(predictor, n: int, batch: int, repeats: int) -> dict:
         predictor.predict(sets)
         times.append(time.perf_counter() - t)
     med = statistics.median(times)
-    return {"n": n, "batch": batch, "dtype": predictor.info.dtype, "median_ms": round(1000 * med, 3),
-            "pairs_per_s": round(batch / med, 3), "params": predictor.info.params,
-            "scan_impl": predictor.info.scan_impl}
+    out = {"n": n, "batch": batch, "dtype": predictor.info.dtype, "median_ms": round(1000 * med, 3),
+           "pairs_per_s": round(batch / med, 3), "params": predictor.info.params,
+           "scan_impl": predictor.info.scan_impl, "threads": torch.get_num_threads(),
+           "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")}
+    if profile:
+        from model.profiling import profile_stages
+
+        out.update(profile_stages(lambda: predictor.predict(sets), repeats=max(3, repeats // 2)))
+    return out
+
+
+def _print_profile(r: dict) -> None:
+    print("  stage medians (ms): " + ", ".join(f"{k} {v:.2f}" for k, v in r["stages_ms"].items()), file=sys.stderr)
+    for op in r["top_ops"][:10]:
+        print(f"    {op['op']:<40} {op['self_ms']:8.2f} ms  x{op['calls']}", file=sys.stderr)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -54,8 +70,10 @@ def main(args: argparse.Namespace) -> int:
         predictor = Predictor.load(args.weights, dtype=dtype)
         for n in (int(v) for v in args.n.split(",")):
             for b in (int(v) for v in args.batch.split(",")):
-                r = bench_model(predictor, n, b, args.repeats)
+                r = bench_model(predictor, n, b, args.repeats, args.profile)
                 print(f"n={n} batch={b} {dtype}: {r['median_ms']:.1f} ms", file=sys.stderr)
+                if args.profile:
+                    _print_profile(r)
                 results.append(r)
     doc = results[0] if len(results) == 1 else results
     print(json.dumps(doc) if args.json else json.dumps(doc, indent=1))

@@ -23,9 +23,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from model import checkpoint as ck
-from model.loss import corrmamba_loss
 from model.network import CorrMamba, CorrMambaConfig, count_parameters
-from model.training import datasets, drop_side, lengths, lr_at, schedule, validate
+from model.training import datasets, drop_side, lengths, lr_at, schedule, train_step, validate
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -132,15 +131,8 @@ def main(args: argparse.Namespace) -> int:
             for g in opt.param_groups:
                 g["lr"] = lr
             side = drop_side(batch["side"], args.side_dropout, gen)
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
-                out = model(batch["x"], side, batch["mask"])
             beta = args.beta if step >= geo_after else 0.0
-            loss, parts = corrmamba_loss(out, batch["labels"], batch["E"], batch["mask"], beta)
-            opt.zero_grad(set_to_none=True)
-            if torch.isfinite(loss):
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
-                opt.step()
+            _, parts = train_step(model, opt, batch, side, beta, args.bf16)
             step += 1
             bar.update(1)
             now = time.time()

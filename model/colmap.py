@@ -38,8 +38,9 @@ from model.pairs import GTPair, read_pairs
 MIN_INLIERS = 15
 # COLMAP's default RANSAC error for verification (TwoViewGeometryOptions.ransac.max_error), in pixels.
 MAX_ERROR_PX = 4.0
-# Correspondences per in-process forward: small sets batch well, large ones run alone (see docs/model.md).
-BATCH_BUDGET = 2048
+# Correspondences per in-process forward: sets of a few hundred gain from sharing a padded batch, larger ones
+# lose (measured: 3 sets of 600 took 4.6x the time of one), so only small sets are grouped.
+BATCH_BUDGET = 512
 
 
 def require_pycolmap():
@@ -403,7 +404,15 @@ def colmap_verify(database: str | Path, *, min_inliers: int = MIN_INLIERS, max_e
 def colmap_camera_params(K: np.ndarray) -> str:
     """PINHOLE parameters "fx,fy,cx,cy" for COLMAP from an OpenCV-convention K (principal point + 0.5 px)."""
     K = geometry.validate_intrinsics(K)
-    return f"{K[0, 0]!r},{K[1, 1]!r},{K[0, 2] + 0.5!r},{K[1, 2] + 0.5!r}"
+    return ",".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5))
+
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def list_images(folder: str | Path) -> list[str]:
+    """Image file names directly in ``folder``, sorted (other files, e.g. a pairs list, are left out)."""
+    return sorted(p.name for p in Path(folder).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
 def build_database(
@@ -435,7 +444,9 @@ def build_database(
     if camera_params:
         reader.camera_model = "PINHOLE"
         reader.camera_params = camera_params
-    names = image_names or []
+    names = list(image_names) if image_names else list_images(images)
+    if not names:
+        raise FileNotFoundError(f"no images (.jpg, .jpeg, .png) in {images}")
     t0 = time.perf_counter()
     pycolmap.import_images(str(database), str(images), camera_mode=pycolmap.CameraMode.SINGLE,
                            image_names=names, options=reader)
@@ -539,14 +550,24 @@ def chain_pairs(pairs: list[GTPair]) -> dict[str, tuple[np.ndarray, np.ndarray]]
     return poses
 
 
+def _data_lines(path: str | Path) -> list[list[str]]:
+    return [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+
+
+def is_pairs_file(path: str | Path) -> bool:
+    """A pairs-with-GT file (38 fields a line) rather than a poses file (8 fields)."""
+    lines = _data_lines(path)
+    return bool(lines) and len(lines[0]) >= 38
+
+
 def read_ground_truth(path: str | Path) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], list[GTPair]]:
     """Ground-truth cam_from_world poses and GT relative pairs, from a pairs-with-GT file (poses chained) or a
     poses file: one line an image, ``name qw qx qy qz tx ty tz`` (cam_from_world, COLMAP's images.txt
     convention); for a poses file the GT pairs are all consecutive pairs in file order."""
-    lines = [ln.split() for ln in Path(path).read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    lines = _data_lines(path)
     if not lines:
         raise ValueError(f"ground truth file {path} is empty")
-    if len(lines[0]) >= 38:
+    if is_pairs_file(path):
         pairs = read_pairs(path)
         return chain_pairs(pairs), pairs
     poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}

@@ -389,12 +389,13 @@ def colmap_verify(database: str | Path, *, min_inliers: int = MIN_INLIERS, max_e
     wall = time.perf_counter() - t0
     s = SummaryBuilder("colmap")
     with pycolmap.Database.open(str(database)) as db:
-        ids, tvgs = db.read_two_view_geometries()
-        match_ids, matches = db.read_all_matches()
-        num = dict(zip(match_ids, (len(m) for m in matches), strict=True))
-        for pid, tvg in zip(ids, tvgs, strict=True):
+        # read_two_view_geometries leaves out geometries without inliers: count pair by pair.
+        for pid, m in zip(*db.read_all_matches(), strict=True):
+            id1, id2 = pycolmap.pair_id_to_image_pair(pid)
             s.summary.pairs += 1
-            s.add(num.get(pid, 0), len(tvg.inlier_matches) if is_verified_inliers(tvg, min_inliers) else None)
+            tvg = db.read_two_view_geometry(id1, id2) if db.exists_two_view_geometry(id1, id2) else None
+            ok = tvg is not None and is_verified_inliers(tvg, min_inliers)
+            s.add(len(m), len(tvg.inlier_matches) if ok else None)
     return s.finish(wall)
 
 

@@ -308,3 +308,27 @@ def test_verify_through_the_service_agrees_with_in_process(base_db, predictor, v
     agree = np.mean(np.concatenate([r == lo for r, lo in zip(remote, local, strict=True)]))
     assert agree > 0.99
     assert s.pairs == verified[1].pairs and abs(s.verified - verified[1].verified) <= 1
+
+
+@need_data
+def test_pairs_list_restricts_verification(base_db, predictor, tmp_path):
+    db = tmp_path / "db.db"
+    colmap.copy_database(base_db, db)
+    names = colmap.list_images(KITTI)[:FRAMES]
+    lst = tmp_path / "pairs.txt"
+    lst.write_text(f"{names[0]} {names[1]}\n{names[4]} {names[3]}\nnot_there.png {names[0]}\n")
+    s = colmap.verify_database(db, filter_fn=colmap.filter_in_process(predictor), pairs=colmap.read_pair_list(lst),
+                               progress=False)
+    assert s.pairs == 2 and s.verified + s.failed == 2
+    written = {frozenset((g_name1, g_name2)) for g_name1, g_name2 in _written_names(db)}
+    assert written == {frozenset((names[0], names[1])), frozenset((names[3], names[4]))}
+
+
+def _written_names(db: Path) -> list[tuple[str, str]]:
+    with pycolmap.Database.open(str(db)) as d:
+        by_id = {im.image_id: im.name for im in d.read_all_images()}
+        out = []
+        for pid in _geometries(db):
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            out.append((by_id[a], by_id[b]))
+    return out

@@ -75,8 +75,8 @@ def run_verify(args: argparse.Namespace, database: Path, pairs=None) -> colmap.V
 
 def _summary_line(s: dict) -> str:
     return (f"{s['pairs']} pairs: {s['verified']} verified, {s['failed']} failed, {s['skipped']} skipped "
-            f"(already verified), {s['invalid']} invalid; mean inliers {s['mean_inliers']:.1f} of "
-            f"{s['mean_matches']:.1f} matches; {s['wall_s']:.1f} s, {s['ms_per_pair']:.1f} ms/pair")
+            f"(already verified), {s['invalid']} invalid; {s['mean_inliers']:.1f} inliers per verified pair, "
+            f"{s['mean_matches']:.1f} raw matches per pair; {s['wall_s']:.1f} s, {s['ms_per_pair']:.1f} ms/pair")
 
 
 # --------------------------------------------------------------------------- verify

@@ -81,12 +81,16 @@ def side_information(desc1: np.ndarray, desc2: np.ndarray, matches: np.ndarray) 
     m = np.asarray(matches, dtype=np.int64).reshape(-1, 2)
     ratios = np.ones(len(m), np.float32)
     mutual = np.zeros(len(m), bool)
-    if len(m) == 0 or len(desc1) == 0 or len(desc2) < 2:
+    if len(m) == 0 or len(desc1) < 2 or len(desc2) < 2:  # no second neighbour: nothing distinctive to say
         return ratios, mutual
-    _, nn2, ratio1, mutual1 = nn_match(desc1.astype(np.float32), desc2.astype(np.float32))
-    is_nn = nn2[m[:, 0]] == m[:, 1]
-    ratios[is_nn] = ratio1[m[is_nn, 0]]
-    mutual[is_nn] = mutual1[m[is_nn, 0]]
+    d1, d2 = desc1.astype(np.float32), desc2.astype(np.float32)
+    # Only the matched rows and columns: a row's neighbours and ratio depend on that row alone, so two
+    # (M x K) searches give the same values as the full (K1 x K2) one, ~K/M times cheaper.
+    _, nn2, ratio, _ = nn_match(d1[m[:, 0]], d2)  # each i's nearest neighbour in image 2
+    _, nn1, _, _ = nn_match(d2[m[:, 1]], d1)  # each j's nearest neighbour in image 1
+    is_nn = nn2 == m[:, 1]
+    ratios[is_nn] = ratio[is_nn]
+    mutual[:] = is_nn & (nn1 == m[:, 0])
     return ratios, mutual
 
 
@@ -115,8 +119,10 @@ class DatabaseReader:
     def camera(self, image_id: int):
         return self.cameras[self.images[image_id].camera_id]
 
-    def pair(self, pair_id: int, matches: np.ndarray) -> PairData | None:
-        """The pair's data, or None when a match index is out of range (a corrupt or foreign database)."""
+    def pair(self, pair_id: int, matches: np.ndarray, min_matches: int = 0) -> PairData | None:
+        """The pair's data, or None when a match index is out of range (a corrupt or foreign database).
+        Side information is computed only for pairs with at least ``min_matches`` matches (the others are
+        not filtered)."""
         import pycolmap
 
         id1, id2 = pycolmap.pair_id_to_image_pair(pair_id)
@@ -125,7 +131,10 @@ class DatabaseReader:
         if len(m) and (m[:, 0].max() >= len(xy1) or m[:, 1].max() >= len(xy2)):
             return None
         x = np.concatenate([xy1[m[:, 0]], xy2[m[:, 1]]], axis=1) if len(m) else np.zeros((0, 4))
-        ratios, mutual = side_information(d1, d2, m)
+        if len(m) >= min_matches:
+            ratios, mutual = side_information(d1, d2, m)
+        else:
+            ratios, mutual = np.ones(len(m), np.float32), np.zeros(len(m), bool)
         c1, c2 = self.camera(id1), self.camera(id2)
         return PairData(pair_id, id1, id2, self.images[id1].name, self.images[id2].name, m, x, ratios, mutual,
                         np.asarray(c1.calibration_matrix()), np.asarray(c2.calibration_matrix()),
@@ -319,17 +328,18 @@ def verify_database(
                     continue
                 db.delete_two_view_geometry(id1, id2)
             todo.append((pid, m))
+        # The network is not run where no pose can pass the inlier minimum anyway.
+        runnable_min = max(min_inliers, 8)
         bar = tqdm(total=len(todo), desc="verify", unit="pair", file=sys.stderr, disable=not progress)
         for part in _chunks(todo, chunk):
             data = []
             for pid, m in part:
-                p = reader.pair(pid, m)
+                p = reader.pair(pid, m, min_matches=runnable_min)
                 if p is None:
                     s.summary.invalid += 1
                 else:
                     data.append(p)
-            # The network is not run where no pose can pass the inlier minimum anyway.
-            runnable = [p for p in data if len(p) >= max(min_inliers, 8)]
+            runnable = [p for p in data if len(p) >= runnable_min]
             tf = time.perf_counter()
             keeps = dict(zip((p.pair_id for p in runnable), filter_fn(runnable), strict=True))
             s.summary.filter_s += time.perf_counter() - tf

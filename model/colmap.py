@@ -45,6 +45,10 @@ BATCH_BUDGET = 512
 
 def require_pycolmap():
     """The optional dependency, or an ImportError saying how to install it."""
+    # The system zlib must be loaded before pycolmap's bundled one, or Pillow's PNG writer (matplotlib's
+    # savefig) later crashes in deflateEnd with "free(): invalid pointer".
+    import zlib  # noqa: F401
+
     try:
         import pycolmap
     except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -641,8 +645,9 @@ def align_and_score(est: dict[str, tuple[np.ndarray, np.ndarray]], gt: dict[str,
 
 def plot_trajectories(gt: dict[str, tuple[np.ndarray, np.ndarray]], aligned: dict[str, dict[str, np.ndarray]],
                       path: str | Path, title: str = "") -> None:
-    """Top view of the GT camera centres and each method's Sim(3)-aligned centres: the plane of the GT
-    trajectory's two main directions (principal axes), so it is a top view for driving and orbits alike."""
+    """Left: top view of the GT camera centres and each method's Sim(3)-aligned centres, in the plane of the
+    GT trajectory's two main directions (principal axes), a top view for driving and orbits alike. Right: each
+    image's position error after the alignment, which a long straight drive would hide at equal scale."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -657,10 +662,11 @@ def plot_trajectories(gt: dict[str, tuple[np.ndarray, np.ndarray]], aligned: dic
     def proj(p: np.ndarray) -> np.ndarray:
         return (np.asarray(p).reshape(-1, 3) - mean) @ axes
 
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig, (ax, ax_err) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.3, 1]})
     g = proj(c)
     ax.plot(g[:, 0], g[:, 1], "k-o", ms=3, lw=1.5, label=f"ground truth ({len(names)})")
     styles = {"colmap": ("tab:blue", "s"), "corrmamba": ("tab:red", "^")}
+    gt_index = {n: i for i, n in enumerate(names)}
     for method, pts in aligned.items():
         order = [n for n in names if n in pts]
         if not order:
@@ -668,11 +674,18 @@ def plot_trajectories(gt: dict[str, tuple[np.ndarray, np.ndarray]], aligned: dic
         color, marker = styles.get(method, ("tab:green", "x"))
         q = proj(np.array([pts[n] for n in order]))
         ax.plot(q[:, 0], q[:, 1], "--", color=color, marker=marker, ms=4, lw=1, label=f"{method} ({len(order)})")
+        err = np.linalg.norm(np.array([pts[n] for n in order]) - c[[gt_index[n] for n in order]], axis=1)
+        ax_err.plot([gt_index[n] for n in order], err, "-", color=color, marker=marker, ms=3, lw=1,
+                    label=f"{method}: RMSE {np.sqrt(np.mean(err ** 2)):.3g}")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("first principal axis (GT units)")
     ax.set_ylabel("second principal axis")
-    ax.set_title(title)
+    ax.set_title(f"{title}: top view" if title else "top view")
     ax.legend(fontsize=8)
+    ax_err.set_xlabel("image (GT order)")
+    ax_err.set_ylabel("position error after Sim(3) (GT units)")
+    ax_err.set_title("per-image position error")
+    ax_err.legend(fontsize=8)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

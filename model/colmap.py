@@ -33,6 +33,7 @@ import torch
 from model import geometry
 from model.matching import nn_match
 from model.pairs import GTPair, read_pairs
+from model.pipeline import PoseResult, filter_then_pose
 
 # COLMAP's default minimum number of inliers for a verified pair (TwoViewGeometryOptions.min_num_inliers).
 MIN_INLIERS = 15
@@ -213,35 +214,17 @@ def filter_over_http(url: str, concurrency: int = 16) -> Callable[[list[PairData
     return lambda pairs: asyncio.run(run_all(pairs))
 
 
-def filtered_pose(x: np.ndarray, keep: np.ndarray, threshold: float, method: str) -> geometry.PoseEstimate | None:
-    """The filter → pose rule: robust pose on the kept correspondences, on all of them when the filter kept
-    fewer than the 8-point minimum. Returns the estimate with ``inliers`` over all N inputs.
-
-    Isolated so the shared pipeline rule can replace it without touching the rest of the driver."""
-    from model.evaluate import MIN_KEPT
-
-    idx = np.flatnonzero(keep)
-    if len(idx) < MIN_KEPT:
-        idx = np.arange(len(x))
-    est = geometry.estimate_relative_pose(x[idx], threshold, method=method)
-    if est is None:
-        return None
-    inliers = np.zeros(len(x), bool)
-    inliers[idx[est.inliers]] = True
-    return geometry.PoseEstimate(R=est.R, t=est.t, inliers=inliers, E=est.E)
-
-
 # --------------------------------------------------------------------------- writing geometries
 
 
-def two_view_geometry(pair: PairData, pose: geometry.PoseEstimate | None, min_inliers: int):
+def two_view_geometry(pair: PairData, pose: PoseResult | None, min_inliers: int):
     """The pycolmap TwoViewGeometry to store: CALIBRATED (UNCALIBRATED without prior focal lengths) with
     inlier matches, E, F and cam2_from_cam1; DEGENERATE with no inliers when verification failed, so the
     pair counts as verified and is skipped on a re-run, as COLMAP does."""
     import pycolmap
 
     tvg = pycolmap.TwoViewGeometry()
-    if pose is None or int(pose.inliers.sum()) < min_inliers:
+    if pose is None or not pose.ok or int(pose.inliers.sum()) < min_inliers:
         tvg.config = pycolmap.TwoViewGeometryConfiguration.DEGENERATE
         return tvg
     t = np.asarray(pose.t, dtype=np.float64).reshape(3)
@@ -351,7 +334,7 @@ def verify_database(
                 pose = None
                 if p.pair_id in keeps:
                     thr = max_error_px / geometry.mean_focal(p.K1, p.K2)
-                    pose = filtered_pose(p.x, keeps[p.pair_id], thr, pose_method)
+                    pose = filter_then_pose(p.x, keeps[p.pair_id], method=pose_method, threshold=thr)
                 tvg = two_view_geometry(p, pose, min_inliers)
                 db.write_two_view_geometry(p.image_id1, p.image_id2, tvg)
                 s.add(len(p), len(tvg.inlier_matches) if is_verified_inliers(tvg, min_inliers) else None)

@@ -75,9 +75,9 @@ _FUSED_DTYPES = (torch.float32, torch.bfloat16)
 def fused_ops(x: torch.Tensor):
     """The C++ extension when ``x`` may take the fused inference ops (model/csrc/ops.cpp), else None.
 
-    The fused ops are AVX-512 code and have no backward: they run only where no gradient is needed. Their plain PyTorch twins
-    (the other branch at each call site) serve training and are what the tests compare them with;
-    ``CORRMAMBA_FUSED=0`` forces the twins."""
+    The fused ops are AVX-512 code and have no backward: they run only where no gradient is needed. Their
+    plain PyTorch twins (the other branch at each call site) serve training and are what the tests compare
+    them with; ``CORRMAMBA_FUSED=0`` forces the twins."""
     if x.device.type != "cpu" or x.dtype not in _FUSED_DTYPES or (torch.is_grad_enabled() and x.requires_grad):
         return None
     if os.environ.get("CORRMAMBA_FUSED", "1") == "0":

@@ -19,7 +19,6 @@ def profile_stages(run: Callable[[], object], repeats: int = 5, top: int = 15) -
     regions; ops are self CPU times of the last repeat, per forward."""
     per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
     totals: list[float] = []
-    prof = None
     for _ in range(repeats):
         with profile(activities=[ProfilerActivity.CPU]) as prof:
             run()
@@ -31,7 +30,7 @@ def profile_stages(run: Callable[[], object], repeats: int = 5, top: int = 15) -
             per_stage[s].append(v)
         roots = [ev for ev in prof.events() if ev.cpu_parent is None]
         totals.append(sum(ev.cpu_time_total for ev in roots) / 1000.0)
-    ops = sorted((e for e in prof.key_averages() if not e.key.startswith("stage:")),
+    ops = sorted((e for e in prof.key_averages() if not e.key.startswith("stage:")),  # the last repeat
                  key=lambda e: e.self_cpu_time_total, reverse=True)[:top]
     return {
         "stages_ms": {s: round(statistics.median(v), 3) for s, v in per_stage.items()},

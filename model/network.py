@@ -19,8 +19,10 @@ log-scaled residual fed forward are our choices, documented here and in the mode
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import time
 from dataclasses import asdict, dataclass
 
 import torch
@@ -30,12 +32,23 @@ import torch.nn.functional as F
 from model.geometry import symmetric_epipolar_distance, weighted_eight_point
 from model.scan import kernel_isa, load_kernel, selective_scan_channels_last
 
-# Stage labels for the profiler (`corrmamba bench model --profile`); near free when no profiler runs.
+# Stage labels for `corrmamba bench model --profile`: profiler ranges, plus wall-clock sums while
+# ``stage_clock`` is set (the profiler's own attribution misses time spent in the C++ extension).
 STAGES = ("knn", "cslb", "lgpl", "camf", "pointcn", "order_aware", "eight_point")
+stage_clock: dict[str, float] | None = None
 
 
-def stage(name: str) -> torch.profiler.record_function:
-    return torch.profiler.record_function(f"stage:{name}")
+@contextlib.contextmanager
+def stage(name: str):
+    if stage_clock is None:
+        with torch.profiler.record_function(f"stage:{name}"):
+            yield
+        return
+    t = time.perf_counter()
+    try:
+        yield
+    finally:
+        stage_clock[name] = stage_clock.get(name, 0.0) + time.perf_counter() - t
 
 # --------------------------------------------------------------------------- config
 
@@ -91,11 +104,31 @@ def lengths_of(m: torch.Tensor | None) -> torch.Tensor | None:
     return None if m is None else m.sum(1).view(-1).to(torch.int64)
 
 
+def residual_add(x: torch.Tensor, y: torch.Tensor, scale: torch.Tensor | None = None,
+                 bias: torch.Tensor | None = None) -> torch.Tensor:
+    """x + y·scale + bias with an fp32 residual stream ``x``; ``y`` may be a bf16 GEMM output."""
+    ext = fused_ops(y) if x.dtype == torch.float32 else None
+    if ext is not None:
+        s = None if scale is None else scale.float().contiguous()
+        b = None if bias is None else bias.float().contiguous()
+        return ext.add_residual(x.contiguous(), y.contiguous(), b, s)
+    out = x + (y if scale is None else y * scale)
+    return out if bias is None else out + bias
+
+
+def cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``x.to(dtype)``; fp32 ↔ bf16 of (B, N, C) tensors through the vectorized op (PyTorch's is ~10× slower)."""
+    if x.dtype == dtype:
+        return x
+    ext = fused_ops(x) if x.dim() == 3 and dtype in _FUSED_DTYPES and x.stride(-1) == 1 else None
+    return x.to(dtype) if ext is None else ext.cast(x, dtype == torch.bfloat16)
+
+
 class Linear(nn.Linear):
     """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.linear(x.to(self.weight.dtype), self.weight, self.bias)
+        return F.linear(cast(x, self.weight.dtype), self.weight, self.bias)
 
 
 # --------------------------------------------------------------------------- masked normalization
@@ -203,7 +236,7 @@ class PointCN(nn.Module):
         self.l1, self.l2 = Linear(c, c), Linear(c, c)
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        return x + self.l2(self.n2(self.l1(self.n1(x, m, lengths)), m, lengths))
+        return residual_add(x, self.l2(self.n2(self.l1(self.n1(x, m, lengths)), m, lengths)))
 
 
 def masked_mean(x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
@@ -343,9 +376,10 @@ class LGPL(nn.Module):
         B, N, C = f.shape
         w = self.w_diff.dtype
         anchor_w = (self.w_anchor + self.w_diff).sum(0)  # Σ_p (W_a,p + W_b,p)
-        anchor = F.linear(f.to(w), anchor_w, self.b1)
+        fw = cast(f, w)
+        anchor = F.linear(fw, anchor_w, self.b1)
         # W_b,p f_j for every point j and position p, in one GEMM: (B, N, p·C).
-        q = F.linear(f.to(w), self.w_diff.reshape(self.p * C, C))
+        q = F.linear(fw, self.w_diff.reshape(self.p * C, C))
         ext = fused_ops(anchor)
         if ext is not None:
             h = ext.lgpl_edges(anchor.contiguous(), q.contiguous(), grouped.contiguous())
@@ -400,6 +434,7 @@ class MambaBlock(nn.Module):
         ext = fused_ops(x)
         if ext is not None:
             x = ext.conv_silu(x, self.conv_w.float().contiguous(), self.conv_b.float().contiguous())
+            z = ext.cast(z, False)  # the scan reads fp32 rows
         else:
             x = F.silu(self.causal_conv(x))
         dbc = self.x_proj(x)
@@ -411,7 +446,7 @@ class MambaBlock(nn.Module):
             x.contiguous(), dt.contiguous(), A, Bm.contiguous(), Cm.contiguous(), self.D.float(),
             z=z.contiguous(), delta_bias=self.dt_bias.float(), delta_softplus=True, lengths=lengths,
         )
-        return f + self.out_proj(y)
+        return residual_add(f, self.out_proj(y))
 
 
 class CAMF(nn.Module):
@@ -424,10 +459,12 @@ class CAMF(nn.Module):
         self.att1 = Linear(c, c // cfg.attention_reduction)
         self.att2 = Linear(c // cfg.attention_reduction, c)
 
-    def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None) -> torch.Tensor:
+    def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None,
+                residual: torch.Tensor | None = None) -> torch.Tensor:
+        """F_CA, or residual + F_CA in one pass when ``residual`` is given."""
         fcn = self.norm(self.mamba(f, lengths), m, lengths)
         w = torch.sigmoid(self.att2(F.relu(self.att1(masked_mean(fcn, m)))).float())
-        return fcn * w
+        return fcn * w if residual is None else residual_add(residual, fcn, scale=w)
 
 
 # --------------------------------------------------------------------------- order-aware block
@@ -467,21 +504,31 @@ class OrderAwareBlock(nn.Module):
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
         w = self.fuse.weight.dtype
-        acc = torch.float64 if f.dtype == torch.float64 else torch.float32  # softmax statistics: never bf16
         B, N, C = f.shape
-        h = self.pool_norm(f, m, lengths).to(self.pool.weight.dtype)
+        h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
+        fw = cast(f, w)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows.
-        St = torch.matmul(self.pool.weight, h.transpose(1, 2)).to(acc).add_(self.pool.bias.to(acc)[:, None])
-        if m is not None:
-            St = St.masked_fill_(m.transpose(1, 2) <= 0, float("-inf"))
-        St = torch.softmax(St, dim=2)
-        pooled = self.filter(torch.matmul(St.to(w), f.to(w)))  # (B, k, C)
-        S2 = torch.softmax(self.unpool(self.unpool_norm(f, m, lengths)).to(acc), dim=2)  # (B, N, k), over clusters
-        up = torch.matmul(S2.to(w), pooled.to(w))  # (B, N, C)
-        # fuse([f ‖ up]) as two GEMMs on the halves of its weight: no concatenated copy.
+        # The pool bias is constant along each softmax row and cancels.
+        St = torch.bmm(self.pool.weight.expand(B, -1, -1), h.transpose(1, 2))
+        hu = self.unpool(self.unpool_norm(f, m, lengths))  # (B, N, k) logits over clusters
+        ext = fused_ops(St)
+        if ext is not None:
+            lowp = w == torch.bfloat16
+            St = ext.softmax_rows(St.contiguous(), lengths, lowp)
+            pooled = self.filter(torch.bmm(St, fw))  # (B, k, C)
+            S2 = ext.softmax_rows(hu.contiguous(), None, lowp)
+        else:
+            acc = torch.float64 if f.dtype == torch.float64 else torch.float32  # softmax statistics: never bf16
+            St = St.to(acc)
+            if m is not None:
+                St = St.masked_fill(m.transpose(1, 2) <= 0, float("-inf"))
+            pooled = self.filter(torch.matmul(torch.softmax(St, dim=2).to(w), fw))  # (B, k, C)
+            S2 = torch.softmax(hu.to(acc), dim=2).to(w)
+        up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
+        # fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), then the residual.
         wf = self.fuse.weight
-        return f + torch.addmm(self.fuse.bias, f.to(w).reshape(-1, C), wf[:, :C].t()).view(B, N, C) \
-            + F.linear(up, wf[:, C:])
+        t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
+        return residual_add(f, t, bias=self.fuse.bias)
 
 
 # --------------------------------------------------------------------------- the network
@@ -546,7 +593,7 @@ class CorrMambaLayer(nn.Module):
                 trace.record(order=order, groups=grouped)
             h = self.lgpl(f_sorted, grouped, m_sorted, lengths)
         with stage("camf"):
-            h = f_sorted + self.camf(h, m_sorted, lengths)
+            h = self.camf(h, m_sorted, lengths, residual=f_sorted)
             f = torch.gather(h, 1, inv[..., None].expand(-1, -1, C))  # back to input order
         with stage("pointcn"):
             for blk in self.pre:
@@ -586,6 +633,8 @@ class CorrMamba(nn.Module):
             inputs0 = torch.cat([x, side.to(x.dtype)], dim=-1)
         else:
             inputs0 = x
+        if mask is not None and bool(mask.all()):
+            mask = None  # nothing padded (a set alone): the unmasked path skips every masking op
         if mask is not None:
             mask = mask.bool()
             inputs0 = inputs0 * mask[..., None]
@@ -636,8 +685,11 @@ def set_compute_dtype(model: CorrMamba, dtype: torch.dtype) -> CorrMamba:
                 getattr(mod, name).data = getattr(mod, name).data.to(dtype)
         elif isinstance(mod, NormAct):
             mod.out_dtype = dtype
-    for layer in model.layers:  # coordinates in bf16 would be off by ~1e-3 (a pixel): embed them in fp32
-        layer.embed.float()
+    for layer in model.layers:
+        layer.embed.float()  # coordinates in bf16 would be off by ~1e-3 (a pixel): embed them in fp32
+        # Δ's projections are tiny GEMMs on the scan's fp32 input; in bf16 they would cost two conversions.
+        layer.camf.mamba.x_proj.float()
+        layer.camf.mamba.dt_proj.float()
     return model
 
 

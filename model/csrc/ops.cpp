@@ -20,7 +20,6 @@ namespace {
 
 using OptT = c10::optional<at::Tensor>;
 constexpr int64_t kChunk = 256;   // points per partial sum: fixed, so results are thread-count independent
-constexpr int64_t kMaxC = 1024;   // row width bound for the stack buffers below
 constexpr int64_t kMaxK = 64;     // neighbours per anchor
 
 bool is_bf16(const at::Tensor& t) { return t.scalar_type() == at::kBFloat16; }
@@ -29,7 +28,6 @@ void check_bnc(const at::Tensor& x, const char* name) {
   TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.is_contiguous(), name,
               " must be a contiguous CPU tensor (B, N, C)");
   TORCH_CHECK(x.scalar_type() == at::kFloat || is_bf16(x), name, " must be float32 or bfloat16");
-  TORCH_CHECK(x.size(2) <= kMaxC, name, ": at most ", kMaxC, " channels");
 }
 
 std::vector<int64_t> valid_lengths(const OptT& lengths, int64_t B, int64_t N) {
@@ -226,6 +224,71 @@ void conv_silu_impl(const T* x, int64_t sb, int64_t sl, const float* w, const fl
   });
 }
 
+// Softmax over the last axis of each row (fp32 statistics); columns >= len[b] are masked out (0).
+template <typename T, typename U>
+void softmax_impl(const T* x, const int64_t* len, int64_t B, int64_t R, int64_t L, U* y) {
+  at::parallel_for(0, B * R, 16, [&](int64_t lo, int64_t hi) {
+    for (int64_t r = lo; r < hi; ++r) {
+      const int64_t n = len[r / R];
+      const T* xr = x + r * L;
+      U* yr = y + r * L;
+      __m512 mx = _mm512_set1_ps(-INFINITY);
+      for (int64_t c0 = 0; c0 < n; c0 += 16) {
+        const __mmask16 m = tail(n - c0);
+        mx = _mm512_mask_max_ps(mx, m, mx, ld(xr + c0, m));
+      }
+      const __m512 vmax = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+      __m512 sum = _mm512_setzero_ps();
+      // First pass writes e^(x - max) (rounded to U when U is bf16: the sum then matches what is stored).
+      for (int64_t c0 = 0; c0 < L; c0 += 16) {
+        const __mmask16 m = tail(L - c0);
+        const __mmask16 valid = c0 < n ? tail(n - c0) & m : (__mmask16)0;
+        __m512 e = _mm512_maskz_mov_ps(valid, exp_ps(_mm512_sub_ps(ld(xr + c0, m), vmax)));
+        st(yr + c0, e, m);
+        sum = _mm512_add_ps(sum, ld(yr + c0, m));
+      }
+      const float total = _mm512_reduce_add_ps(sum);
+      const __m512 inv = _mm512_set1_ps(total > 0.f ? 1.f / total : 0.f);
+      for (int64_t c0 = 0; c0 < L; c0 += 16) {
+        const __mmask16 m = tail(L - c0);
+        st(yr + c0, _mm512_mul_ps(ld(yr + c0, m), inv), m);
+      }
+    }
+  });
+}
+
+// a + b (+ bias over the last axis) into fp32, b in fp32 or bf16: the residual stream stays fp32 while
+// the GEMMs that feed it run in bf16 (PyTorch's mixed-dtype add is a slow generic loop).
+template <typename T>
+void add_impl(const float* a, const T* b, const float* bias, const float* scale, int64_t N, int64_t rows,
+              int64_t C, float* y) {
+  at::parallel_for(0, rows, 64, [&](int64_t lo, int64_t hi) {
+    for (int64_t r = lo; r < hi; ++r)
+      for (int64_t c0 = 0; c0 < C; c0 += 16) {
+        const __mmask16 m = tail(C - c0);
+        __m512 bv = ld(b + r * C + c0, m);
+        if (scale) bv = _mm512_mul_ps(bv, ld(scale + (r / N) * C + c0, m));
+        __m512 v = _mm512_add_ps(ld(a + r * C + c0, m), bv);
+        if (bias) v = _mm512_add_ps(v, ld(bias + c0, m));
+        st(y + r * C + c0, v, m);
+      }
+  });
+}
+
+// fp32 <-> bf16 of a (B, L, D) tensor whose rows may be strided (a column slice), into contiguous rows.
+template <typename T, typename U>
+void cast_impl(const T* x, int64_t sb, int64_t sl, int64_t B, int64_t L, int64_t D, U* y) {
+  at::parallel_for(0, B * L, 256, [&](int64_t lo, int64_t hi) {
+    for (int64_t r = lo; r < hi; ++r) {
+      const T* xr = x + (r / L) * sb + (r % L) * sl;
+      for (int64_t c0 = 0; c0 < D; c0 += 16) {
+        const __mmask16 m = tail(D - c0);
+        st(y + r * D + c0, ld(xr + c0, m), m);
+      }
+    }
+  });
+}
+
 }  // namespace
 
 #pragma GCC pop_options
@@ -357,7 +420,66 @@ at::Tensor conv_silu(const at::Tensor& x, const at::Tensor& w, const at::Tensor&
   return y;
 }
 
+// Row softmax of x (B, R, L) over L; with lengths, columns >= lengths[b] get probability 0.
+at::Tensor softmax_rows(const at::Tensor& x, const OptT& lengths, bool out_bf16) {
+  check_bnc(x, "x");
+  const int64_t B = x.size(0), R = x.size(1), L = x.size(2);
+  auto len = valid_lengths(lengths, B, L);
+  auto y = at::empty_like(x, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
+  if (is_bf16(x)) {
+    if (out_bf16) softmax_impl(cptr<uint16_t>(x), len.data(), B, R, L, mptr<uint16_t>(y));
+    else softmax_impl(cptr<uint16_t>(x), len.data(), B, R, L, mptr<float>(y));
+  } else {
+    if (out_bf16) softmax_impl(cptr<float>(x), len.data(), B, R, L, mptr<uint16_t>(y));
+    else softmax_impl(cptr<float>(x), len.data(), B, R, L, mptr<float>(y));
+  }
+  return y;
+}
+
+// a (fp32) + b (fp32 or bf16, same shape) [* scale (B, 1, C) per set] [+ bias (C,)], as a new fp32 tensor.
+at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bias, const OptT& scale) {
+  check_bnc(a, "a");
+  check_bnc(b, "b");
+  TORCH_CHECK(a.scalar_type() == at::kFloat && a.sizes() == b.sizes(), "a must be fp32 and b of a's shape");
+  const int64_t C = a.size(2), rows = a.size(0) * a.size(1);
+  const float* bp = nullptr;
+  if (bias.has_value() && bias->defined()) {
+    TORCH_CHECK(bias->scalar_type() == at::kFloat && bias->numel() == C && bias->is_contiguous(),
+                "bias must be contiguous fp32 (C,)");
+    bp = bias->data_ptr<float>();
+  }
+  const float* sp = nullptr;
+  if (scale.has_value() && scale->defined()) {
+    TORCH_CHECK(scale->scalar_type() == at::kFloat && scale->numel() == a.size(0) * C && scale->is_contiguous(),
+                "scale must be contiguous fp32 (B, 1, C)");
+    sp = scale->data_ptr<float>();
+  }
+  auto y = at::empty_like(a);
+  if (is_bf16(b)) add_impl(a.data_ptr<float>(), cptr<uint16_t>(b), bp, sp, a.size(1), rows, C, y.data_ptr<float>());
+  else add_impl(a.data_ptr<float>(), cptr<float>(b), bp, sp, a.size(1), rows, C, y.data_ptr<float>());
+  return y;
+}
+
+// x (B, L, D), unit stride along D, as a contiguous tensor in bf16 (to_bf16) or fp32.
+at::Tensor cast(const at::Tensor& x, bool to_bf16) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.stride(2) == 1, "x must be (B, L, D) with unit stride");
+  TORCH_CHECK(x.scalar_type() == at::kFloat || is_bf16(x), "x must be float32 or bfloat16");
+  const int64_t B = x.size(0), L = x.size(1), D = x.size(2);
+  auto y = at::empty({B, L, D}, x.options().dtype(to_bf16 ? at::kBFloat16 : at::kFloat));
+  if (is_bf16(x)) {
+    if (to_bf16) cast_impl(cptr<uint16_t>(x), x.stride(0), x.stride(1), B, L, D, mptr<uint16_t>(y));
+    else cast_impl(cptr<uint16_t>(x), x.stride(0), x.stride(1), B, L, D, mptr<float>(y));
+  } else {
+    if (to_bf16) cast_impl(cptr<float>(x), x.stride(0), x.stride(1), B, L, D, mptr<uint16_t>(y));
+    else cast_impl(cptr<float>(x), x.stride(0), x.stride(1), B, L, D, mptr<float>(y));
+  }
+  return y;
+}
+
 void register_ops(pybind11::module& m) {
+  m.def("cast", &cast, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
+  m.def("softmax_rows", &softmax_rows, "row softmax with a per-set column count, fp32 statistics");
+  m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
   m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments");
   m.def("lgpl_group", &lgpl_group, "LGPL: neighbours sorted by feature distance, grouped");

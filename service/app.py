@@ -71,8 +71,7 @@ def create_app(settings: Settings | None = None, predictor=None,
         try:
             yield
         finally:
-            state.stopping = True
-            state.ready = False
+            state.begin_drain()
             if not load.done():
                 load.cancel()
             await state.close()
@@ -93,6 +92,12 @@ def create_app(settings: Settings | None = None, predictor=None,
         loc = ".".join(str(p) for p in err.get("loc", ()) if p not in ("body", "header", "query"))
         state.metrics.reject("invalid")
         return error_response(422, loc or None, f"{loc or 'request'}: {err.get('msg', 'invalid')}")
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception):  # every error is JSON with a detail
+        log.error("unhandled %s on %s", type(exc).__name__, request.url.path, exc_info=exc)
+        state.metrics.errors.labels(cause="internal").inc()
+        return error_response(500, None, f"internal error: {type(exc).__name__}")
 
     app.include_router(inference.router)
     app.include_router(ops.router)

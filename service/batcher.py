@@ -21,6 +21,8 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from service.metrics import ServiceMetrics
 from service.settings import Settings
 
@@ -37,6 +39,14 @@ class ShuttingDown(Exception):
 
 class DeadlineExceeded(Exception):
     pass
+
+
+class BatcherStopped(Exception):
+    """The scheduler task ended (a bug): the request cannot be served; /healthz fails."""
+
+
+class ModelError(Exception):
+    """The model failed on this set (it failed alone too, so it is this set's own failure)."""
 
 
 def size_bucket(n: int) -> int:
@@ -76,48 +86,68 @@ class DynamicBatcher:
         self._closing = False
         self._running = 0
         self._task: asyncio.Task | None = None
+        self._busy_since: float | None = None
         self.batches = 0
 
     # ------------------------------------------------------------------ public API (event loop only)
 
     def start(self) -> None:
         self._task = asyncio.get_running_loop().create_task(self._run(), name="corrmamba-batcher")
+        self._task.add_done_callback(self._stopped)
+
+    def _stopped(self, task: asyncio.Task) -> None:
+        """Nothing queued may wait forever on a scheduler that is gone."""
+        if not task.cancelled() and task.exception() is not None:
+            log.error("batcher stopped", exc_info=task.exception())
+        for job in list(self._queue):
+            self._remove(job)
+            if not job.future.done():
+                job.future.set_exception(BatcherStopped("the batcher stopped"))
 
     @property
     def depth(self) -> tuple[int, int]:
         return len(self._queue), self._queued_corr
 
-    async def submit(self, item, n: int, deadline_s: float):
-        """Queues one set and waits for its output; raises QueueFull / ShuttingDown at once, or
-        DeadlineExceeded when the deadline passes before its batch starts."""
+    async def submit(self, item, n: int, deadline: float):
+        """Queues one set and waits for its output. ``deadline`` is on the event loop's clock; the caller
+        bounds the wait (cancelling this removes a queued set); a set still queued at its deadline is
+        skipped, never computed. Raises QueueFull / ShuttingDown at once, DeadlineExceeded, or the model's
+        error for this set."""
         if self._closing:
             raise ShuttingDown("server is shutting down")
+        if self._task is None or self._task.done():
+            raise BatcherStopped("the batcher is not running")
         if len(self._queue) >= self.s.queue_max_requests or (
             self._queue and self._queued_corr + n > self.s.queue_max_correspondences
         ):
             raise QueueFull(f"queue full ({len(self._queue)} requests, {self._queued_corr} correspondences)")
         loop = asyncio.get_running_loop()
-        now = time.monotonic()
-        job = _Job(item, n, loop.create_future(), now, now + deadline_s, size_bucket(n))
+        now = loop.time()
+        if now >= deadline:
+            raise DeadlineExceeded("deadline passed before queueing")
+        job = _Job(item, n, loop.create_future(), now, deadline, size_bucket(n))
         self._queue.append(job)
         self._queued_corr += n
         self._update_depth()
         self._idle.clear()
         self._arrival.set()
         try:
-            # shield: a timeout must not cancel a result the model thread is about to deliver.
-            return await asyncio.wait_for(asyncio.shield(job.future), timeout=max(0.0, job.deadline - now))
-        except TimeoutError:
-            if job.state == "queued":
-                self._remove(job)
-                job.state = "expired"
-                msg = f"deadline of {deadline_s * 1000:.0f} ms passed while queued"
-                raise DeadlineExceeded(msg) from None
-            return await job.future  # its batch already started: the answer is moments away
+            # shield: a cancelled caller must not cancel the future the model thread will complete.
+            return await asyncio.shield(job.future)
         finally:
-            if job.state == "queued":  # the handler was cancelled (client gone, forced shutdown)
+            if job.state == "queued":  # the caller gave up (deadline, client gone, forced shutdown)
                 self._remove(job)
                 job.state = "expired"
+                self.m.skipped.labels(reason="cancelled").inc()
+
+    @property
+    def running_for(self) -> float | None:
+        """Seconds the current batch has been on the model thread, None when idle (liveness)."""
+        return None if self._busy_since is None else time.monotonic() - self._busy_since
+
+    @property
+    def alive(self) -> bool:
+        return self._task is not None and not self._task.done()
 
     async def close(self, timeout: float) -> None:
         """Stops admitting; answers everything admitted (waits up to ``timeout``), then stops."""
@@ -186,7 +216,7 @@ class DynamicBatcher:
             batch, full = self._candidates()
             if not full and self.s.max_delay_ms > 0 and not self._closing:
                 # Wait for arrivals until the oldest request has waited max_delay, re-checking on each.
-                wait = self._queue[0].enqueued + self.s.max_delay_ms / 1000.0 - time.monotonic()
+                wait = self._queue[0].enqueued + self.s.max_delay_ms / 1000.0 - loop.time()
                 if wait > 0:
                     self._arrival.clear()
                     try:
@@ -198,14 +228,16 @@ class DynamicBatcher:
                     if not self._queue:
                         continue
                     batch, _ = self._candidates()
-            now = time.monotonic()
+            now = loop.time()
             live = []
             self._running += 1  # before the removals, so the queue never looks idle in between
             for job in batch:
                 self._remove(job)
-                if now >= job.deadline:
+                if now >= job.deadline:  # never compute for a caller that is about to give up
                     job.state = "expired"
-                    job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
+                    self.m.skipped.labels(reason="deadline").inc()
+                    if not job.future.done():
+                        job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
                 else:
                     job.state, job.started = "running", now
                     self.m.queue_wait.observe(now - job.enqueued)
@@ -218,27 +250,58 @@ class DynamicBatcher:
                 self._check_idle()
 
     async def _compute(self, loop: asyncio.AbstractEventLoop, jobs: list[_Job]) -> None:
-        items = [j.item for j in jobs]
-        total = sum(j.n for j in jobs)
-        slots = len(jobs) * max(j.n for j in jobs)
         t0 = time.perf_counter()
         try:
-            outputs = await loop.run_in_executor(self._executor, self._predict, items)
-            if len(outputs) != len(jobs):
-                raise RuntimeError(f"predictor returned {len(outputs)} outputs for {len(jobs)} sets")
-        except Exception as exc:  # a model failure fails this batch only; the service keeps running
-            log.exception("batch of %d failed", len(jobs))
+            outputs = await self._call(loop, [j.item for j in jobs])
+        except Exception as exc:
+            if len(jobs) == 1:
+                self._fail(jobs[0], exc)
+                return
+            # One set must never fail another: rerun the sets one by one, so only the culprit errs.
+            log.warning("batch of %d failed (%s): rerunning its sets one by one", len(jobs), exc)
+            self.m.batch_failures.inc()
             for j in jobs:
-                j.state = "done"
-                if not j.future.done():
-                    j.future.set_exception(exc)
+                try:
+                    (out,) = await self._call(loop, [j.item])
+                except Exception as e:
+                    self._fail(j, e)
+                else:
+                    self._deliver(j, out)
             return
-        self.m.batch_compute.observe(time.perf_counter() - t0)
+        self._observe(jobs, time.perf_counter() - t0)
+        for j, out in zip(jobs, outputs, strict=True):
+            self._deliver(j, out)
+
+    async def _call(self, loop: asyncio.AbstractEventLoop, items: list) -> Sequence:
+        """The model on its thread; a wrong count or a non-finite output is a failure of the call."""
+        self._busy_since = time.monotonic()
+        try:
+            outputs = await loop.run_in_executor(self._executor, self._predict, items)
+        finally:
+            self._busy_since = None
+        if len(outputs) != len(items):
+            raise RuntimeError(f"predictor returned {len(outputs)} outputs for {len(items)} sets")
+        for out in outputs:
+            if not (np.all(np.isfinite(out.probabilities)) and np.all(np.isfinite(out.essential))):
+                raise FloatingPointError("non-finite model output")
+        return outputs
+
+    def _observe(self, jobs: list[_Job], seconds: float) -> None:
+        total = sum(j.n for j in jobs)
+        slots = len(jobs) * max(j.n for j in jobs)
+        self.m.batch_compute.observe(seconds)
         self.m.batch_size.observe(len(jobs))
         self.m.batch_correspondences.observe(total)
         self.m.batch_padding.observe((slots - total) / slots)
         self.batches += 1
-        for j, out in zip(jobs, outputs, strict=True):
-            j.state = "done"
-            if not j.future.done():
-                j.future.set_result(out)
+
+    def _deliver(self, job: _Job, out) -> None:
+        job.state = "done"
+        if not job.future.done():
+            job.future.set_result(out)
+
+    def _fail(self, job: _Job, exc: Exception) -> None:
+        log.error("model failed on a set of N = %d: %s: %s", job.n, type(exc).__name__, exc)
+        job.state = "done"
+        if not job.future.done():
+            job.future.set_exception(ModelError(f"{type(exc).__name__}: {exc}"))

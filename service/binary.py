@@ -36,6 +36,9 @@ MEDIA_TYPE = "application/octet-stream"
 _HEADER = struct.Struct("<4sIII")
 HAS_RATIOS, HAS_MUTUAL = 1, 2
 HAS_POSE_INLIERS = 1
+# The metadata holds two 3x3 matrices, two sizes and the pose options: a few hundred bytes. The bound keeps
+# a hostile length from buying a large parse.
+MAX_METADATA_BYTES = 16384
 
 
 class BinaryFormatError(ValueError):
@@ -69,6 +72,8 @@ def decode_request(body: bytes, max_correspondences: int) -> tuple[np.ndarray, n
         raise BinaryFormatError(f"magic: expected {REQUEST_MAGIC!r}, got {magic!r}")
     if flags & ~(HAS_RATIOS | HAS_MUTUAL):
         raise BinaryFormatError(f"flags: unknown bits {flags:#x}")
+    if m > MAX_METADATA_BYTES:
+        raise BinaryFormatError(f"metadata: {m} bytes exceed the limit of {MAX_METADATA_BYTES}")
     if n > max_correspondences:
         # Checked before the size so a huge N in a short body still reads as "too many".
         raise OverflowError(n)
@@ -81,6 +86,10 @@ def decode_request(body: bytes, max_correspondences: int) -> tuple[np.ndarray, n
         meta = json.loads(body[off:off + m]) if m else {}
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise BinaryFormatError(f"metadata: invalid JSON ({exc})") from None
+    except RecursionError:
+        raise BinaryFormatError("metadata: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer beyond Python's digit limit
+        raise BinaryFormatError(f"metadata: {exc}") from None
     if not isinstance(meta, dict):
         raise BinaryFormatError("metadata: must be a JSON object")
     off += m

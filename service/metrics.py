@@ -1,11 +1,22 @@
 """Prometheus metrics of one app instance (names are a contract: dashboards, alerts and the HPA use them).
 
-Each app gets its own ``CollectorRegistry`` so several apps (tests) can live in one process.
+Each app gets its own ``CollectorRegistry`` so several apps (tests) can live in one process; each registry
+also carries prometheus_client's standard process and platform collectors (``process_cpu_seconds_total``,
+``process_resident_memory_bytes``, ``process_open_fds``, ``python_info``), so memory and CPU per pod need
+no cAdvisor.
 """
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    PlatformCollector,
+    ProcessCollector,
+    generate_latest,
+)
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 # 1 ms .. 10 s, roughly 1-2.5-5 per decade.
@@ -14,7 +25,10 @@ COUNT_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128)
 CORR_BUCKETS = (8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768, 65536)
 RATIO_BUCKETS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
-REJECTION_REASONS = ("queue_full", "deadline", "invalid", "too_large", "shutting_down", "not_ready")
+# client_closed: the client went away before its answer (nginx's 499); not a server error.
+REJECTION_REASONS = ("queue_full", "deadline", "invalid", "too_large", "shutting_down", "not_ready",
+                     "client_closed")
+SKIP_REASONS = ("cancelled", "deadline")
 ENDPOINTS = ("/filter", "/pose", "/metrics", "/healthz", "/readyz", "/v1/model", "other")
 
 
@@ -23,6 +37,8 @@ class ServiceMetrics:
 
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry()
+        ProcessCollector(registry=r)
+        PlatformCollector(registry=r)
         self.request_duration = Histogram(
             "corrmamba_request_duration_seconds", "HTTP request duration", ["endpoint", "status"],
             buckets=DURATION_BUCKETS, registry=r)
@@ -57,9 +73,21 @@ class ServiceMetrics:
         self.model_info = Gauge(
             "corrmamba_model_info", "loaded model (value 1)", ["version", "scan_impl", "dtype", "trained"],
             registry=r)
+        self.skipped = Counter(
+            "corrmamba_skipped_requests", "queued requests dropped before computing: caller gone or past "
+            "its deadline", ["reason"], registry=r)
+        self.batch_failures = Counter(
+            "corrmamba_batch_failures", "model batches that failed and were rerun set by set", registry=r)
+        self.errors = Counter(
+            "corrmamba_errors", "requests answered 500, by cause (model: the model failed on that set alone)",
+            ["cause"], registry=r)
         # Zero-valued series exist from the start so rate() and alerts work before the first rejection.
         for reason in REJECTION_REASONS:
             self.rejections.labels(reason=reason)
+        for reason in SKIP_REASONS:
+            self.skipped.labels(reason=reason)
+        for cause in ("model", "internal"):
+            self.errors.labels(cause=cause)
 
     def reject(self, reason: str) -> None:
         self.rejections.labels(reason=reason).inc()

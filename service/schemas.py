@@ -15,8 +15,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from model import geometry
 from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS
 
-MAX_PIXEL = 1e6  # |pixel coordinate| bound: keeps fp32 features finite
+MAX_PIXEL = 1e6  # |pixel coordinate| and |K entry| bound: keeps fp32 features finite
 MAX_NORMALIZED = 1e3  # |K⁻¹·pixel| bound (tan of a 179.9° field of view)
+# Coordinates sent without K or image size must already be normalized; real normalized data stays far below
+# this (tan of an 84° half field of view), while pixels of any image above 10 x 10 exceed it.
+MAX_RAW_NORMALIZED = 10.0
+MAX_K_CONDITION = 1e12  # beyond: K⁻¹·pixel loses every significant digit (or overflows)
 MAX_IMAGE_SIDE = 1e5
 
 Row4 = Annotated[list[float], Field(min_length=4, max_length=4)]
@@ -142,6 +146,10 @@ def _intrinsics(name: str, K) -> np.ndarray:
         raise RequestError(name, str(exc)) from None
     if not np.allclose(K[2], [0.0, 0.0, 1.0]):
         raise RequestError(name, "last row must be [0, 0, 1]")
+    if np.abs(K).max() > MAX_PIXEL:
+        raise RequestError(name, f"entries above {MAX_PIXEL:g} pixels")
+    if np.linalg.cond(K) > MAX_K_CONDITION:
+        raise RequestError(name, f"ill-conditioned (condition number above {MAX_K_CONDITION:g})")
     return K
 
 
@@ -191,10 +199,6 @@ def to_match_set(
             raise RequestError(f"correspondences[{_first_bad(big)}]", f"|pixel| above {MAX_PIXEL:g}")
         x = geometry.normalize_correspondences(x, k1, k2)
         focal = geometry.mean_focal(k1, k2)
-    big = np.abs(x) > MAX_NORMALIZED
-    if big.any():
-        raise RequestError(f"correspondences[{_first_bad(big)}]",
-                           f"normalized coordinate above {MAX_NORMALIZED:g} (check the intrinsics)")
     r = m = None
     if ratios is not None:
         r = np.asarray(ratios, dtype=np.float64).reshape(-1)
@@ -209,6 +213,21 @@ def to_match_set(
         if len(m) != n:
             raise RequestError("mutual", f"length {len(m)} != number of correspondences {n}")
         m = m.astype(bool)
+    # After normalization, on what the model will see: `~(|x| <= bound)` also catches the NaN/Inf an
+    # extreme K⁻¹ can produce (NaN compares false with everything).
+    if focal is None:
+        big = ~(np.abs(x) <= MAX_RAW_NORMALIZED)
+        if big.any():
+            raise RequestError(f"correspondences[{_first_bad(big)}]",
+                               f"|coordinate| above {MAX_RAW_NORMALIZED:g} is not normalized: send pixels "
+                               "with K1/K2 or image_size1/image_size2")
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):
+            x32 = x.astype(np.float32)
+        big = ~(np.abs(x32) <= MAX_NORMALIZED)
+        if big.any():
+            raise RequestError(f"correspondences[{_first_bad(big)}]",
+                               f"normalized coordinate not finite or above {MAX_NORMALIZED:g} (check K1/K2)")
     return MatchSet(x=x.astype(np.float32), ratios=r, mutual=m, focal=focal)
 
 

@@ -15,6 +15,9 @@ from pathlib import Path
 from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS
 
 ENV_PREFIX = "CORRMAMBA_"
+# A JSON correspondence written with full float64 precision: a row of four 24-character numbers with
+# separators (~106 bytes), its ratio (~26) and mutual flag (~7), rounded up.
+BYTES_PER_CORRESPONDENCE = 160
 
 
 def _opt(default, help_: str, flag: str | None = None):
@@ -36,15 +39,23 @@ class Settings:
     )
     solo_correspondences: int = _opt(256, "sets with more correspondences than this run alone")
     max_delay_ms: float = _opt(2.0, "longest wait for a batch to fill after its oldest request arrived")
-    queue_max_requests: int = _opt(256, "admission bound: queued requests (beyond: 503 + Retry-After)")
+    queue_max_requests: int = _opt(
+        256, "admission bound: requests being read, parsed, queued or computed (beyond: 503 + Retry-After, "
+        "before the body is read)")
     queue_max_correspondences: int = _opt(262144, "admission bound: queued correspondences (beyond: 503)")
     max_correspondences: int = _opt(8192, "largest N per request (beyond: 413)")
-    max_body_bytes: int = _opt(8 * 1024 * 1024, "request body limit in bytes (beyond: 413)")
-    deadline_ms: float = _opt(10000.0, "default per-request deadline while queued (header X-Deadline-Ms)")
+    max_body_bytes: int = _opt(
+        0, "request body limit in bytes (beyond: 413); 0 = the largest legal JSON request at "
+        "max_correspondences (BYTES_PER_CORRESPONDENCE each + 64 KiB)")
+    deadline_ms: float = _opt(
+        10000.0, "default deadline of a whole request: read, parse, queue, model, pose (header X-Deadline-Ms; "
+        "never beyond drain_timeout_s)")
     retry_after_s: int = _opt(1, "Retry-After seconds sent with 503")
     pose_workers: int = _opt(2, "threads for robust pose estimation (never the model thread)")
     pose_method: str = _opt("poselib", "default /pose estimator: magsac, ransac or poselib")
-    drain_timeout_s: float = _opt(30.0, "on SIGTERM: longest wait to answer admitted requests")
+    drain_timeout_s: float = _opt(
+        30.0, "on SIGTERM: the whole drain (open connections, then the batcher) ends within this")
+    stuck_batch_s: float = _opt(60.0, "a batch on the model thread longer than this fails /healthz")
     log_level: str = _opt("info", "uvicorn log level")
 
     def __post_init__(self) -> None:
@@ -53,13 +64,25 @@ class Settings:
         if self.pose_method not in POSE_METHODS:
             raise ValueError(f"pose_method must be one of {POSE_METHODS}, got {self.pose_method!r}")
         for name in ("max_batch_requests", "max_batch_correspondences", "queue_max_requests",
-                     "queue_max_correspondences", "max_body_bytes", "pose_workers"):
+                     "queue_max_correspondences", "pose_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if self.max_body_bytes < 0 or self.stuck_batch_s <= 0:
+            raise ValueError("max_body_bytes must be >= 0 and stuck_batch_s > 0")
         if self.max_correspondences < MIN_CORRESPONDENCES:
             raise ValueError(f"max_correspondences must be >= {MIN_CORRESPONDENCES}")
         if self.max_delay_ms < 0 or self.deadline_ms <= 0 or self.drain_timeout_s < 0:
             raise ValueError("max_delay_ms, drain_timeout_s must be >= 0 and deadline_ms > 0")
+
+    @property
+    def body_limit(self) -> int:
+        """Bytes one request body may have."""
+        return self.max_body_bytes or self.max_correspondences * BYTES_PER_CORRESPONDENCE + 65536
+
+    @property
+    def deadline_cap_s(self) -> float:
+        """Longest deadline a request gets: one admitted before SIGTERM is answered within the drain."""
+        return self.drain_timeout_s if self.drain_timeout_s > 0 else math.inf
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides) -> Settings:

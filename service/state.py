@@ -2,7 +2,12 @@
 
 Lifecycle: ``create_app`` makes it with the settings and metrics; the lifespan opens the thread pools and
 loads the model in the background (``load_model``), which then starts the batcher and sets ``ready``;
-shutdown sets ``stopping``, drains the batcher and closes the pools (``close``).
+SIGTERM calls ``begin_drain`` at once (``/readyz`` turns 503, new requests get 503, the drain clock starts);
+the lifespan's shutdown then drains the batcher with what is left of the one drain budget and closes the
+pools (``close``).
+
+Admission: ``admit``/``release`` count every /filter and /pose request from before its body is read to its
+answer (Ray Serve's ``max_ongoing_requests``), so an overload is refused before any byte is parsed.
 
 Threads: the event loop only moves bytes and schedules. Body parsing/validation/normalization runs on a
 small prep pool, the network on ONE model thread (via the batcher), robust pose estimation on its own pool,
@@ -15,6 +20,7 @@ import asyncio
 import contextlib
 import logging
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -60,6 +66,30 @@ class AppState:
     model_pool: ThreadPoolExecutor | None = None
     prep_pool: ThreadPoolExecutor | None = None
     pose_pool: ThreadPoolExecutor | None = None
+    ongoing: int = 0  # admitted /filter and /pose requests not yet answered
+    drain_deadline: float | None = None  # time.monotonic() by which the drain must end
+
+    def admit(self) -> bool:
+        if self.ongoing >= self.settings.queue_max_requests:
+            return False
+        self.ongoing += 1
+        return True
+
+    def release(self) -> None:
+        self.ongoing -= 1
+
+    def begin_drain(self) -> None:
+        """SIGTERM: stop being ready and start the drain clock (safe to call from a signal handler)."""
+        if self.drain_deadline is None:
+            self.drain_deadline = time.monotonic() + self.settings.drain_timeout_s
+        self.stopping = True
+        self.ready = False
+
+    def drain_left(self) -> float:
+        """Seconds left of the drain budget (the whole timeout when no drain has started)."""
+        if self.drain_deadline is None:
+            return self.settings.drain_timeout_s
+        return max(0.0, self.drain_deadline - time.monotonic())
 
     def open_pools(self) -> None:
         self.model_pool = ThreadPoolExecutor(1, thread_name_prefix="corrmamba-model")
@@ -99,10 +129,9 @@ class AppState:
                  i.params, "trained" if i.trained else "UNTRAINED random weights", f", {i.weights}")
 
     async def close(self) -> None:
-        self.stopping = True
-        self.ready = False
+        self.begin_drain()
         if self.batcher is not None:
-            await self.batcher.close(self.settings.drain_timeout_s)
+            await self.batcher.close(self.drain_left())
         for pool in (self.prep_pool, self.pose_pool, self.model_pool):
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)

@@ -195,11 +195,15 @@ def test_pose_equals_direct_estimate(client, predictor, method):
 
 
 def test_degenerate_and_extreme_inputs_still_answer_finite_json(client):
-    same = [[0.1, 0.2, 0.1, 0.2]] * 8  # all points identical, N = 8
-    huge = (np.random.default_rng(0).uniform(-999, 999, (16, 4))).tolist()  # just inside the bound
-    for corr in (same, huge):
+    same = {"correspondences": [[0.1, 0.2, 0.1, 0.2]] * 8}  # all points identical, N = 8
+    # Just inside the bounds: |x| < 10 without K, |K^-1 pixel| < 1000 with a 1-pixel focal length.
+    rng = np.random.default_rng(0)
+    edge = {"correspondences": rng.uniform(-9.99, 9.99, (16, 4)).tolist()}
+    k_tiny = [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1]]
+    huge = {"correspondences": rng.uniform(-999, 999, (16, 4)).tolist(), "K1": k_tiny, "K2": k_tiny}
+    for doc in (same, edge, huge):
         for path in ("/filter", "/pose"):
-            r = client.post(path, json={"correspondences": corr})
+            r = client.post(path, json=doc)
             assert r.status_code == 200, r.text
             assert np.all(np.isfinite(r.json()["probabilities"]))
 
@@ -231,7 +235,7 @@ def test_readyz_is_503_until_the_model_is_warm(predictor):
         assert c.post("/filter", json={"correspondences": [[0.0] * 4] * 8}).status_code == 503
         gate.set()
         wait_ready(c.get)
-        assert c.post("/filter", json={"correspondences": scene(16, 0).tolist()}).status_code == 200
+        assert c.post("/filter", json={"correspondences": GOOD}).status_code == 200
         assert metric(c.get("/metrics").text, "corrmamba_rejections_total", reason="not_ready") == 1
 
 
@@ -242,7 +246,7 @@ def _json(doc) -> bytes:
     return json.dumps(doc).encode()
 
 
-GOOD = scene(16, 5).tolist()
+GOOD = geometry.normalize_correspondences(scene(16, 5), K1, K2).tolist()  # normalized: no K needed
 BAD_CASES = {
     "nan": (b'{"correspondences": [[NaN, 1, 2, 3]' + b", [1, 2, 3, 4]" * 8 + b"]}", 422,
             "correspondences[0]"),
@@ -336,7 +340,8 @@ def test_large_sets_run_alone_and_buckets_do_not_mix(predictor):
             async with httpx.AsyncClient(timeout=60) as c:
                 async def one(i, n):
                     await asyncio.sleep(0.1 * (i > 0))  # the 40 goes first and occupies the model
-                    return await c.post(srv.url + "/filter", json={"correspondences": scene(n, n).tolist()})
+                    return await c.post(srv.url + "/filter", json={"correspondences": scene(n, n).tolist(),
+                                                                     "K1": K1.tolist(), "K2": K2.tolist()})
 
                 return await asyncio.gather(*(one(i, n) for i, n in enumerate(sizes)))
 
@@ -384,16 +389,21 @@ def test_deadline_passes_while_queued_gives_504(predictor):
             async with httpx.AsyncClient(timeout=30) as c:
                 async def one(i):
                     await asyncio.sleep(0.05 * i)
-                    return await c.post(srv.url + "/filter", json={"correspondences": GOOD},
-                                        headers={"X-Deadline-Ms": "150"})
+                    short = {"X-Deadline-Ms": "150"} if i else {}  # the first one holds the model 0.5 s
+                    t0 = time.perf_counter()
+                    r = await c.post(srv.url + "/filter", json={"correspondences": GOOD}, headers=short)
+                    return r, time.perf_counter() - t0
                 return await asyncio.gather(*(one(i) for i in range(3)))
 
         rs = asyncio.run(go())
-        codes = [r.status_code for r in rs]
+        codes = [r.status_code for r, _ in rs]
         assert codes == [200, 504, 504], codes
-        assert "deadline" in rs[1].json()["detail"]
+        assert "deadline" in rs[1][0].json()["detail"]
+        # Answered at the deadline, not when the batch ahead of them ends.
+        assert all(dt < 0.45 for _, dt in rs[1:]), rs
         text = httpx.get(srv.url + "/metrics").text
         assert metric(text, "corrmamba_rejections_total", reason="deadline") == 2
+        assert rec.batches == [[16]]  # the expired ones never ran
 
 
 # --------------------------------------------------------------------------- clients, bench, settings, docs

@@ -66,8 +66,8 @@ def test_sigterm_answers_every_admitted_request(tmp_path):
         codes = [r.status_code if isinstance(r, httpx.Response) else repr(r) for r in results]
         assert codes == [200] * len(bodies), codes
         assert all(len(r.json()["probabilities"]) == 1000 for r in results)
-        # uvicorn re-raises the signal after its graceful shutdown: death by SIGTERM is the clean exit.
-        assert proc.wait(120) in (0, -signal.SIGTERM), (tmp_path / "serve.log").read_text()
+        # A clean drain exits 0 (not death by the re-raised SIGTERM).
+        assert proc.wait(120) == 0, (tmp_path / "serve.log").read_text()
         assert "Traceback" not in (tmp_path / "serve.log").read_text()
         # Gone: no new connections after shutdown.
         try:

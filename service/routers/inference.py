@@ -4,7 +4,9 @@ filter → pose rule of ``model.pipeline`` on the pose pool."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+import logging
 import time
 from typing import Any
 
@@ -12,12 +14,13 @@ import numpy as np
 from fastapi import APIRouter, Header, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
+from starlette.requests import ClientDisconnect
 
 from model import geometry
 from model.pipeline import filter_then_pose, pose_document
 from model.predictor import MatchInput
 from service import binary
-from service.batcher import DeadlineExceeded, QueueFull, ShuttingDown
+from service.batcher import BatcherStopped, DeadlineExceeded, ModelError, QueueFull, ShuttingDown
 from service.deps import State
 from service.schemas import (
     ErrorResponse,
@@ -34,14 +37,17 @@ from service.schemas import (
 from service.state import AppState
 
 router = APIRouter()
+log = logging.getLogger("corrmamba.service")
+CLIENT_CLOSED = 499  # nginx's "client closed request": recorded, never sent, not a server error
 
 _BINARY_DOC = (binary.__doc__ or "").strip()
 _ERRORS = {
     413: {"model": ErrorResponse, "description": "body or N over the limit"},
     415: {"model": ErrorResponse, "description": "unsupported Content-Type"},
     422: {"model": ErrorResponse, "description": "invalid body; `field` names the failing part"},
-    503: {"model": ErrorResponse, "description": "queue full, not ready or shutting down (see Retry-After)"},
-    504: {"model": ErrorResponse, "description": "deadline passed while queued"},
+    500: {"model": ErrorResponse, "description": "the model failed on this set (its batch-mates are unaffected)"},
+    503: {"model": ErrorResponse, "description": "overloaded, not ready or shutting down (see Retry-After)"},
+    504: {"model": ErrorResponse, "description": "the request's deadline passed"},
 }
 
 
@@ -74,6 +80,10 @@ def parse_body(body: bytes, content_type: str, pose: bool,
         except ValidationError as exc:
             raise pydantic_error(exc) from None
     else:
+        # Rows are counted before parsing: an over-long set must never be materialized as Python lists.
+        # A legal body has one '[' per row plus at most 16 (the list, K1, K2, image sizes, ratios, mutual).
+        if body.count(b"[") > max_n + 16:
+            raise RequestError("correspondences", f"more than {max_n} rows (the limit)", 413)
         try:
             req = model.model_validate_json(body)
         except ValidationError as exc:
@@ -124,32 +134,86 @@ async def _read(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
-async def handle(state: AppState, request: Request, pose: bool, deadline_ms: float | None) -> Response:
-    s, metrics = state.settings, state.metrics
-    loop = asyncio.get_running_loop()
-    retry = {"Retry-After": str(s.retry_after_s)}
+async def _client_gone(request: Request) -> None:
+    """Returns when the client disconnects (after the body was read, ASGI's receive() blocks until then)."""
+    while True:
+        if (await request.receive())["type"] == "http.disconnect":
+            return
+
+
+class ClientClosed(Exception):
+    pass
+
+
+def render(doc: dict[str, Any], binary_answer: bool) -> Response:
+    """The response bytes (on the prep pool: a large answer's text must not hold the event loop)."""
+    if binary_answer:
+        return Response(binary.encode_response(doc), media_type=binary.MEDIA_TYPE)
+    # allow_nan=False: a non-finite model output is a server bug, never silently invalid JSON.
+    return Response(json.dumps(doc, allow_nan=False, separators=(",", ":")), media_type="application/json")
+
+
+def _answer(state: AppState, ms: MatchSet, out, pose: bool, opts, binary_answer: bool) -> Response:
+    doc = filter_doc(out, state.predictor.info.version)
+    if pose:
+        doc.update(estimate_pose(state, ms, out.inliers, opts))
+    return render(doc, binary_answer)
+
+
+async def _serve(state: AppState, request: Request, pose: bool, deadline: float) -> Response:
+    """Read → parse (prep pool) → batcher → answer (pose pool for /pose, else prep pool)."""
+    s, loop = state.settings, asyncio.get_running_loop()
     try:
-        if state.stopping:
-            raise ShuttingDown("server is shutting down")
-        if not state.ready:
-            metrics.reject("not_ready")
-            return error_response(503, None, "model not ready", retry)
-        batcher = state.batcher
-        if batcher.depth[0] >= s.queue_max_requests:  # reject before paying for the parse
-            raise QueueFull("queue full")
-        body = await _read(request, s.max_body_bytes)
-        ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
-        if ctype not in ("application/json", binary.MEDIA_TYPE):
-            raise RequestError(
-                "content-type", f"{ctype!r} is not application/json or {binary.MEDIA_TYPE}", 415)
+        body = await _read(request, s.body_limit)
+    except ClientDisconnect:
+        raise ClientClosed from None
+    ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+    if ctype not in ("application/json", binary.MEDIA_TYPE):
+        raise RequestError("content-type", f"{ctype!r} is not application/json or {binary.MEDIA_TYPE}", 415)
+    binary_answer = binary.MEDIA_TYPE in request.headers.get("accept", "")
+
+    async def work() -> Response:
         ms, opts = await loop.run_in_executor(state.prep_pool, parse_body, body, ctype, pose,
                                               s.max_correspondences)
-        metrics.request_correspondences.observe(len(ms.x))
-        out = await batcher.submit(MatchInput(ms.x, ms.ratios, ms.mutual), len(ms.x),
-                                   (deadline_ms or s.deadline_ms) / 1000.0)
-        doc = filter_doc(out, state.predictor.info.version)
-        if pose:
-            doc.update(await loop.run_in_executor(state.pose_pool, estimate_pose, state, ms, out.inliers, opts))
+        state.metrics.request_correspondences.observe(len(ms.x))
+        out = await state.batcher.submit(MatchInput(ms.x, ms.ratios, ms.mutual), len(ms.x), deadline)
+        pool = state.pose_pool if pose else state.prep_pool
+        return await loop.run_in_executor(pool, _answer, state, ms, out, pose, opts, binary_answer)
+
+    task = asyncio.ensure_future(work())
+    gone = asyncio.ensure_future(_client_gone(request))
+    try:
+        await asyncio.wait({task, gone}, return_when=asyncio.FIRST_COMPLETED)
+        if not task.done():  # the client left
+            raise ClientClosed
+        return task.result()
+    finally:
+        # Client gone or deadline passed: cancelling the work drops its queued set (the batcher skips it).
+        for t in (task, gone):
+            t.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await asyncio.gather(task, gone, return_exceptions=True)
+
+
+async def handle(state: AppState, request: Request, pose: bool, deadline_ms: float | None) -> Response:
+    """Admission first (no byte read for a request that cannot be served), then one deadline over the
+    whole request; every outcome is a JSON error with a ``detail`` or the answer."""
+    s, metrics = state.settings, state.metrics
+    retry = {"Retry-After": str(s.retry_after_s)}
+    if state.stopping:
+        metrics.reject("shutting_down")
+        return error_response(503, None, "server is shutting down", retry)
+    if not state.ready:
+        metrics.reject("not_ready")
+        return error_response(503, None, "model not ready", retry)
+    if not state.admit():
+        metrics.reject("queue_full")
+        return error_response(503, None, f"overloaded: {s.queue_max_requests} requests in progress", retry)
+    budget_s = min((deadline_ms or s.deadline_ms) / 1000.0, s.deadline_cap_s)
+    deadline = asyncio.get_running_loop().time() + budget_s
+    try:
+        async with asyncio.timeout_at(deadline):
+            return await _serve(state, request, pose, deadline)
     except RequestError as exc:
         metrics.reject(exc.reason)
         return error_response(exc.status, exc.field, str(exc))
@@ -159,14 +223,24 @@ async def handle(state: AppState, request: Request, pose: bool, deadline_ms: flo
     except ShuttingDown as exc:
         metrics.reject("shutting_down")
         return error_response(503, None, str(exc), retry)
-    except DeadlineExceeded as exc:
+    except (TimeoutError, DeadlineExceeded):
         metrics.reject("deadline")
-        return error_response(504, None, str(exc))
-    if "application/octet-stream" in request.headers.get("accept", ""):
-        return Response(binary.encode_response(doc), media_type=binary.MEDIA_TYPE)
-    # allow_nan=False: a non-finite model output is a server bug, never silently invalid JSON.
-    text = json.dumps(doc, allow_nan=False, separators=(",", ":"))
-    return Response(text, media_type="application/json")
+        return error_response(504, None, f"deadline of {budget_s * 1000:.0f} ms passed")
+    except ClientClosed:
+        metrics.reject("client_closed")
+        return Response(status_code=CLIENT_CLOSED)  # never delivered; the status is for the metrics
+    except ModelError as exc:
+        metrics.errors.labels(cause="model").inc()
+        return error_response(500, None, f"model failed on this set: {exc}")
+    except BatcherStopped as exc:
+        metrics.errors.labels(cause="internal").inc()
+        return error_response(503, None, str(exc), retry)
+    except Exception as exc:  # a bug: still one JSON answer for this request only
+        log.exception("request failed")
+        metrics.errors.labels(cause="internal").inc()
+        return error_response(500, None, f"internal error: {type(exc).__name__}")
+    finally:
+        state.release()
 
 
 _deadline_header = Header(None, alias="X-Deadline-Ms", ge=1, le=3_600_000,

@@ -17,10 +17,18 @@ async def metrics_(state: State) -> Response:
     return Response(state.metrics.render(), media_type=state.metrics.content_type)
 
 
-@router.get("/healthz", summary="liveness")
+@router.get("/healthz", summary="liveness: model loaded (or loading), batcher running, model thread moving",
+            responses={503: {"model": ErrorResponse}})
 async def healthz(state: State):
     if state.error:
         return error_response(503, None, f"model load failed: {state.error}")
+    b = state.batcher
+    if b is not None and not state.stopping:
+        if not b.alive:
+            return error_response(503, None, "batcher stopped")
+        busy = b.running_for
+        if busy is not None and busy > state.settings.stuck_batch_s:
+            return error_response(503, None, f"model thread stuck: one batch running for {busy:.0f} s")
     return {"status": "ok"}
 
 

@@ -471,3 +471,46 @@ def test_process_metrics_are_exported(gated):
     for name in ("process_cpu_seconds_total", "process_resident_memory_bytes", "process_open_fds",
                  "python_info"):
         assert name in text
+
+
+# --------------------------------------------------------------------------- 9: batch-mates
+
+
+# A set's probabilities in a batch vs alone, realistic scenes of N = 33..256 (the sizes that are batched):
+# measured at most 6.4e-3 (1 set of 32 above 1e-4, the rest below 6e-6), with no inlier flip. The cause is
+# in the network: GEMM rounding depends on the batch shape (a set batched with copies of itself, no padding,
+# moves the same), and the CSLB sort can swap near-tied entries on a ~1e-7 change. Batching only sets of
+# one size bucket and running sets above solo_correspondences alone keeps the shapes close; the bound is
+# documented in docs/service.md.
+BATCH_MATE_TOLERANCE = 0.02
+
+
+def test_answers_do_not_depend_on_batch_mates(predictor):
+    rng = np.random.default_rng(11)
+    sizes = rng.integers(33, 257, 64)
+    pix = [scene(int(n), 700 + i, outliers=float(rng.uniform(0.2, 0.6))) for i, n in enumerate(sizes)]
+    alone = [predictor.predict([MatchInput(geometry.normalize_correspondences(
+        p.astype(np.float32).astype(np.float64), K1, K2).astype(np.float32))])[0] for p in pix]
+    rec = Gated(predictor)
+    with Server(Settings(max_delay_ms=20.0, deadline_ms=120000, drain_timeout_s=120), rec) as srv:
+        async def go():
+            limits = httpx.Limits(max_connections=48)
+            async with httpx.AsyncClient(timeout=120, limits=limits) as c:
+                sem = asyncio.Semaphore(48)  # 48 concurrent clients
+
+                async def one(p):
+                    async with sem:
+                        body = binary.encode_request(p, K1=K1, K2=K2)
+                        r = await c.post(srv.url + "/filter", content=body, headers={
+                            "content-type": binary.MEDIA_TYPE, "accept": binary.MEDIA_TYPE})
+                        assert r.status_code == 200, r.text
+                        return binary.decode_response(r.content)
+                return await asyncio.gather(*(one(p) for p in pix))
+
+        docs = asyncio.run(go())
+    assert max(map(len, rec.batches)) > 1  # they were batched
+    worst = 0.0
+    for doc, want in zip(docs, alone, strict=True):
+        assert doc["inliers"].tolist() == want.inliers.tolist()
+        worst = max(worst, float(np.abs(doc["probabilities"] - want.probabilities).max()))
+    assert worst <= BATCH_MATE_TOLERANCE, worst

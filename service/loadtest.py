@@ -59,6 +59,8 @@ def _scrape(text: str) -> dict[str, float]:
             for s in fam.samples:
                 if s.name.endswith(("_sum", "_count")):
                     out[s.name] = s.value
+        elif fam.name == "process_resident_memory_bytes":
+            out[fam.name] = fam.samples[0].value
     return out
 
 
@@ -80,6 +82,7 @@ async def run_service_load(url: str, bodies: list[bytes], headers: dict, clients
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     lat: list[float] = []
     errors = 0
+    totals = {"sent": 0, "ok": 0, "failed": 0}  # every request, warm-up included (the soak test's "lost")
     async with httpx.AsyncClient(timeout=120.0, limits=limits) as http:
         before = _scrape((await http.get(f"{url}/metrics")).text)
         t_start = time.perf_counter()
@@ -88,11 +91,13 @@ async def run_service_load(url: str, bodies: list[bytes], headers: dict, clients
 
         async def one(i: int, t_sched: float) -> None:
             nonlocal errors
+            totals["sent"] += 1
             try:
                 r = await http.post(url_ep, content=bodies[i % len(bodies)], headers=headers)
                 ok = r.status_code == 200
             except httpx.HTTPError:
                 ok = False
+            totals["ok" if ok else "failed"] += 1
             done = time.perf_counter()
             # Completions inside the window count, whenever they were sent (long latencies would
             # otherwise drop most of a short window's answers).
@@ -123,7 +128,9 @@ async def run_service_load(url: str, bodies: list[bytes], headers: dict, clients
             await asyncio.gather(*tasks)
         after = _scrape((await http.get(f"{url}/metrics")).text)
     return {"requests": len(lat), "errors": errors, "throughput_rps": round(len(lat) / seconds, 3),
-            **_percentiles(lat), "batching": _batch_stats(before, after)}
+            **_percentiles(lat), "batching": _batch_stats(before, after), "totals": totals,
+            "server_rss_bytes": {"start": before.get("process_resident_memory_bytes"),
+                                 "end": after.get("process_resident_memory_bytes")}}
 
 
 def run_in_process(sets: list[np.ndarray], seconds: float, warmup_s: float, weights: str | None,
@@ -163,13 +170,28 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def spawn_server(extra: str, timeout: float = 600.0) -> tuple[subprocess.Popen, str]:
+def parse_cpus(text: str | None) -> set[int] | None:
+    """'0', '0,2' or '0-3' → a CPU set (None for None/empty)."""
+    if not text:
+        return None
+    cpus: set[int] = set()
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
+
+
+def spawn_server(extra: str, timeout: float = 600.0,
+                 cpus: set[int] | None = None) -> tuple[subprocess.Popen, str]:
+    """A local `corrmamba serve` (pinned to ``cpus`` when given), once it is ready."""
     port = free_port()
     cmd = [sys.executable, "-m", "model.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
            *shlex.split(extra)]
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": f"{root}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=sys.stderr)
+    pin = (lambda: os.sched_setaffinity(0, cpus)) if cpus else None
+    proc = subprocess.Popen(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=sys.stderr,
+                            preexec_fn=pin)
     url = f"http://127.0.0.1:{port}"
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:

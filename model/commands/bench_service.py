@@ -28,14 +28,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--in-process", action="store_true", help="also run the load on a local Predictor")
     parser.add_argument("--spawn", action="store_true", help="start a local `corrmamba serve` for the run")
     parser.add_argument("--server-args", default="", help="extra `corrmamba serve` flags with --spawn")
+    parser.add_argument("--client-cpus", default=None,
+                        help="pin the load generator to these CPUs (e.g. 1): a fair service/in-process ratio")
+    parser.add_argument("--server-cpus", default=None,
+                        help="pin the spawned server AND the in-process run to these CPUs (e.g. 0), so both "
+                             "get the same core budget")
     parser.add_argument("--json", action="store_true", help="one JSON line on stdout")
 
 
 def main(args: argparse.Namespace) -> int:
+    import os
+
     from service import binary, loadtest
     from service.server import passive_omp
 
-    passive_omp()  # the in-process run gets the same OpenMP setting as the server
+    passive_omp()
+    client_cpus, server_cpus = loadtest.parse_cpus(args.client_cpus), loadtest.parse_cpus(args.server_cpus)
+    own_cpus = os.sched_getaffinity(0)  # the in-process run gets the same OpenMP setting as the server
     n_max = max(args.n, args.n_max or args.n)
     sets = loadtest.make_sets(args.n, n_max, args.pool, args.seed)
     if args.json_body:
@@ -47,7 +56,9 @@ def main(args: argparse.Namespace) -> int:
     proc = None
     url = args.url.rstrip("/")
     if args.spawn:
-        proc, url = loadtest.spawn_server(args.server_args)
+        proc, url = loadtest.spawn_server(args.server_args, cpus=server_cpus)
+    if client_cpus:
+        os.sched_setaffinity(0, client_cpus)
     try:
         info = httpx.get(f"{url}/v1/model", timeout=30).json()
         print(f"bench: {args.clients} clients, N={args.n}..{n_max}, {args.seconds}s against {url} "
@@ -61,12 +72,15 @@ def main(args: argparse.Namespace) -> int:
     doc = {"clients": args.clients, "n": args.n, **result, "n_max": n_max, "endpoint": args.endpoint,
            "body": "json" if args.json_body else "binary", "seconds": args.seconds,
            "mode": "closed" if args.rate is None else "open", "rate": args.rate,
+           "cpus": {"client": sorted(client_cpus) if client_cpus else None,
+                    "server": sorted(server_cpus) if server_cpus else None},
            "server": {"version": info.get("version"), "dtype": info.get("dtype"),
                       "scan_impl": info.get("scan_impl"), "batching": info.get("batching")}}
     if args.in_process:
         weights = info.get("weights")
         weights = weights if weights and Path(weights).exists() else None
         print("bench: same load in-process ...", file=sys.stderr)
+        os.sched_setaffinity(0, server_cpus or own_cpus)  # the server's core budget, not the client's
         ip = loadtest.run_in_process(sets, args.seconds, args.warmup_s, weights, info.get("dtype", "fp32"),
                             args.endpoint)
         doc["in_process"] = ip

@@ -217,8 +217,10 @@ def _deep(depth: int) -> str:
 
 MALFORMED = {
     "binary_deep_metadata": (binary.MEDIA_TYPE, None, '{"K1": ' + _deep(20000) + "}"),
+    "binary_deep_metadata_in_limit": (binary.MEDIA_TYPE, None, '{"K1": ' + _deep(8000) + "}"),
     "binary_huge_integer": (binary.MEDIA_TYPE, None, '{"K1": ' + "9" * 5000 + "}"),
     "json_deep": ("application/json", '{"correspondences": ' + _deep(20000) + "}", None),
+    "json_deep_in_row_limit": ("application/json", '{"correspondences": ' + _deep(5000) + "}", None),
     "json_huge_integer": ("application/json", '{"correspondences": [[' + "9" * 5000 + ", 1, 2, 3]]}", None),
     "json_deep_ransac": ("application/json", '{"correspondences": [], "ransac": ' + "{\"a\":" * 5000 + "1"
                          + "}" * 5000 + "}", None),

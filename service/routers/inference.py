@@ -206,6 +206,9 @@ async def handle(state: AppState, request: Request, pose: bool, deadline_ms: flo
     if not state.ready:
         metrics.reject("not_ready")
         return error_response(503, None, "model not ready", retry)
+    if state.batcher is not None and state.batcher.depth[1] >= s.queue_max_correspondences:
+        metrics.reject("queue_full")  # the queue is already full: refuse before reading the body
+        return error_response(503, None, f"queue full ({state.batcher.depth[1]} correspondences)", retry)
     if not state.admit():
         metrics.reject("queue_full")
         return error_response(503, None, f"overloaded: {s.queue_max_requests} requests in progress", retry)

@@ -1,4 +1,4 @@
-"""CorrMamba: Mamba-based two-view correspondence filter (ICCV 2025), as read in design §2.
+"""CorrMamba: Mamba-based two-view correspondence filter (ICCV 2025), as we read the paper (docs/model.md).
 
 Layout: every tensor is (B, N, C) channel-last and every point-wise layer is ``F.linear`` (conv1d with
 kernel 1 is ~6× slower on this CPU). ``mask`` (B, N) marks valid correspondences of a padded batch; every

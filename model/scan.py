@@ -278,7 +278,7 @@ def selective_scan(
     delta_bias: torch.Tensor | None = None,
     delta_softplus: bool = False,
 ) -> torch.Tensor:
-    """mamba-ssm ``selective_scan_fn`` layout (design §5): u, delta, z (b, d, l); B, C (b, n, l).
+    """mamba-ssm ``selective_scan_fn`` layout: u, delta, z (b, d, l); B, C (b, n, l).
 
     Transposes to channel-last and runs ``selective_scan_channels_last`` (the kernel, or the reference)."""
     if _forced_reference() or u.dtype == torch.float64 or load_kernel() is None:
@@ -304,7 +304,9 @@ def _main(argv: list[str] | None = None) -> int:
     elif impl == "reference":
         detail = " (forced by CORRMAMBA_SCAN=reference)" if _forced_reference() else ""
     print(f"selective scan implementation: {impl}{detail}")
-    return 0  # falling back is not an install failure; the warning above says it
+    # A failed build is an install failure (an image would otherwise serve the ~100x slower reference);
+    # the reference chosen on purpose is not.
+    return 1 if args.build and impl == "reference" and not _forced_reference() else 0
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Properties of the CorrMamba network (design §2)."""
+"""Properties of the CorrMamba network (docs/model.md)."""
 
 import copy
 import math

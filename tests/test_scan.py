@@ -387,3 +387,10 @@ def test_build_failure_falls_back_to_reference_with_warning(monkeypatch, tmp_pat
     x = make(1, 8, 4, 20, seed=13, dtype=torch.float32)
     with torch.no_grad():
         torch.testing.assert_close(selective_scan_channels_last(**x, delta_softplus=True), ref_cl(x, True))
+
+
+def test_build_command_fails_when_the_kernel_cannot_be_built(monkeypatch, capsys):
+    monkeypatch.setattr(scan, "load_kernel", lambda: None)
+    monkeypatch.setattr(scan, "_load_error", "RuntimeError: no compiler")
+    assert scan._main(["--build"]) == 1
+    assert "kernel unavailable: RuntimeError: no compiler" in capsys.readouterr().out

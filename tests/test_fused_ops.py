@@ -1,0 +1,138 @@
+"""The fused C++ inference ops (model/csrc/ops.cpp) against their plain PyTorch twins in model/network.py."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from model import network
+from model.network import LGPL, CorrMamba, DecisionTrace, MambaBlock, NormAct, OrderAwareBlock
+from model.scan import load_kernel
+
+ext = load_kernel()
+pytestmark = pytest.mark.skipif(ext is None or ext.best_isa() != 2, reason="fused ops need the AVX-512 kernel")
+
+
+@pytest.fixture
+def plain(monkeypatch):
+    """Runs the block under test with the plain twins (CORRMAMBA_FUSED=0)."""
+
+    def run(fn, *args):
+        monkeypatch.setenv("CORRMAMBA_FUSED", "0")
+        try:
+            return fn(*args)
+        finally:
+            monkeypatch.delenv("CORRMAMBA_FUSED")
+
+    return run
+
+
+def _padded(b=3, n=300, c=128, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, n, c, generator=g) * 2 + 0.5
+    lengths = torch.tensor([n, n - 100, 37][:b])
+    m = (torch.arange(n)[None, :] < lengths[:, None]).float()[..., None]
+    return x, m, lengths
+
+
+def _trained_bn(mod: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
+    g = torch.Generator().manual_seed(seed)
+    for bn in (x for x in mod.modules() if isinstance(x, torch.nn.BatchNorm1d)):
+        bn.running_mean.copy_(torch.randn(bn.num_features, generator=g) * 0.1)
+        bn.running_var.copy_(torch.rand(bn.num_features, generator=g) + 0.5)
+        bn.weight.data.copy_(torch.rand(bn.num_features, generator=g) + 0.5)
+        bn.bias.data.copy_(torch.randn(bn.num_features, generator=g) * 0.1)
+    return mod.eval()
+
+
+@torch.inference_mode()
+def test_norm_act_matches_plain_on_padded_sets(plain):
+    unit = _trained_bn(NormAct(128))
+    x, m, lengths = _padded()
+    ref = plain(unit, x, m)
+    out = unit(x, m, lengths)
+    valid = m[..., 0] > 0
+    assert torch.allclose(out[valid], ref[valid], atol=2e-5, rtol=1e-5)
+    unit.out_dtype = torch.bfloat16
+    low = unit(x, m, lengths)
+    assert low.dtype == torch.bfloat16
+    assert torch.allclose(low.float()[valid], ref[valid], atol=2e-2, rtol=1e-2)
+
+
+@torch.inference_mode()
+def test_norm_act_statistics_do_not_depend_on_padding_or_threads():
+    unit = _trained_bn(NormAct(128))
+    x, m, lengths = _padded()
+    alone = unit(x[1:2, : int(lengths[1])].contiguous(), None)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        padded = unit(x, m, lengths)[1, : int(lengths[1])]
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(alone[0], padded)  # fixed-order reductions: bit-identical
+
+
+@torch.inference_mode()
+def test_lgpl_group_and_edges_match_plain(plain):
+    torch.manual_seed(0)
+    lg = LGPL(128, 9, 3).eval()
+    _trained_bn(lg)
+    f = torch.randn(2, 200, 128)
+    nbr = network.spatial_knn(torch.rand(2, 200, 4), None, 9)
+    grouped = lg.group(f, nbr)
+    assert torch.equal(grouped, plain(lg.group, f, nbr))
+    assert torch.allclose(lg(f, grouped, None), plain(lg, f, grouped, None), atol=1e-4, rtol=1e-4)
+
+
+@torch.inference_mode()
+def test_mamba_conv_silu_matches_plain(plain):
+    torch.manual_seed(0)
+    mb = MambaBlock(128, network.CorrMambaConfig()).eval()
+    f = torch.randn(2, 150, 128)
+    lengths = torch.tensor([150, 90])
+    assert torch.allclose(mb(f, lengths), plain(mb, f, lengths), atol=1e-5, rtol=1e-5)
+
+
+@torch.inference_mode()
+def test_order_aware_block_matches_plain_on_padded_sets(plain):
+    torch.manual_seed(0)
+    oa = _trained_bn(OrderAwareBlock(128, 50))
+    x, m, lengths = _padded(n=120)
+    valid = m[..., 0] > 0
+    assert torch.allclose(oa(x, m, lengths)[valid], plain(oa, x, m, lengths)[valid], atol=1e-4, rtol=1e-4)
+
+
+@torch.inference_mode()
+def test_softmax_rows_and_residual_add_match_torch():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 7, 1000, generator=g) * 4
+    lengths = torch.tensor([1000, 333])
+    ref = torch.softmax(x.masked_fill(torch.arange(1000)[None, None] >= lengths[:, None, None], -torch.inf), -1)
+    assert torch.allclose(ext.softmax_rows(x, lengths, False), ref, atol=1e-6)
+    assert torch.allclose(ext.softmax_rows(x, lengths, True).float(), ref, atol=4e-3)
+    a, b = torch.randn(2, 50, 48, generator=g), torch.randn(2, 50, 48, generator=g)
+    s, bias = torch.rand(2, 1, 48, generator=g), torch.randn(48, generator=g)
+    assert torch.allclose(ext.add_residual(a, b.bfloat16(), bias, s), a + b.bfloat16().float() * s + bias, atol=1e-6)
+    sliced = torch.randn(2, 50, 96, generator=g)[..., 10:58]
+    assert torch.equal(ext.cast(sliced, True), sliced.bfloat16())
+    assert torch.equal(ext.cast(sliced.bfloat16(), False), sliced.bfloat16().float())
+
+
+@torch.inference_mode()
+def test_whole_network_fused_equals_plain_with_the_same_choices(plain):
+    torch.manual_seed(0)
+    model = _trained_bn(CorrMamba())
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(2, 400, 4, generator=g) - 0.5
+    mask = torch.ones(2, 400, dtype=torch.bool)
+    mask[1, 250:] = False
+    trace = DecisionTrace()
+    out = model(x, None, mask, trace=trace)
+    ref = plain(lambda: model(x, None, mask, trace=DecisionTrace(replay=trace.recorded)))
+    for a, b in zip(out["logits"], ref["logits"], strict=True):
+        d = (a - b)[mask].abs().max().item()
+        assert d < 1e-3, d
+    assert np.isfinite(out["essentials"][-1].numpy()).all()

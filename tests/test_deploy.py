@@ -234,8 +234,8 @@ def qos_class(pod_spec: dict[str, Any]) -> str:
 
 
 def shutdown_budget_s(pod_spec: dict[str, Any]) -> float:
-    """Longest time from deletion to exit: the preStop hook, then uvicorn's graceful shutdown of open requests
-    (timeout = drain_timeout_s), then the batcher's drain of admitted ones (again up to drain_timeout_s)."""
+    """Longest time from deletion to exit: the preStop hook, then the one drain budget (drain_timeout_s) that
+    uvicorn's graceful shutdown of open requests and the batcher's drain of admitted ones share."""
     from service.settings import Settings
 
     (c,) = pod_spec["containers"]
@@ -244,8 +244,7 @@ def shutdown_budget_s(pod_spec: dict[str, Any]) -> float:
     env = env_of(c)
     drain = float(env["CORRMAMBA_DRAIN_TIMEOUT_S"]["value"]) if "CORRMAMBA_DRAIN_TIMEOUT_S" in env \
         else Settings().drain_timeout_s
-    uvicorn_drain = max(1, round(drain))  # service/server.py: timeout_graceful_shutdown
-    return float(cmd[1]) + uvicorn_drain + drain
+    return float(cmd[1]) + drain
 
 
 def hpa_desired(hpa: dict[str, Any], current: int, pods_metrics: dict[str, list[float]],
@@ -416,13 +415,13 @@ def test_settings_env_names_exist_in_service() -> None:
 def test_graceful_shutdown_fits_grace_period() -> None:
     spec = by_kind()["Deployment"]["spec"]["template"]["spec"]
     budget = shutdown_budget_s(spec)
-    # SIGKILL only after preStop + both drains, with a few seconds for the process to exit.
+    # SIGKILL only after preStop + the drain, with a few seconds for the process to exit.
     assert spec["terminationGracePeriodSeconds"] >= budget + 3, (spec["terminationGracePeriodSeconds"], budget)
     pre_stop = float(container()["lifecycle"]["preStop"]["exec"]["command"][1])
     assert pre_stop >= 5, "endpoint removal needs a few seconds to reach every kube-proxy"
-    # The sum is the real one: the old 10 s + 20 s + 20 s against 45 s must not fit.
+    # The sum is the real one: a 40 s drain after the 10 s preStop must not fit in 45 s.
     old = json.loads(json.dumps(spec))
-    env_of(old["containers"][0])["CORRMAMBA_DRAIN_TIMEOUT_S"]["value"] = "20"
+    env_of(old["containers"][0])["CORRMAMBA_DRAIN_TIMEOUT_S"]["value"] = "40"
     assert shutdown_budget_s(old) == 50 > old["terminationGracePeriodSeconds"]
 
 

@@ -32,8 +32,8 @@ spec:
     spec:
       serviceAccountName: corrmamba
       automountServiceAccountToken: false
-      # Shutdown: preStop sleep (10 s), then SIGTERM: uvicorn waits up to CORRMAMBA_DRAIN_TIMEOUT_S (15 s) for
-      # open requests, then the batcher drains for up to the same again: 10 + 15 + 15 = 40 s < 45 s.
+      # Shutdown: preStop sleep (10 s), then SIGTERM: open connections and the batcher share one drain budget,
+      # CORRMAMBA_DRAIN_TIMEOUT_S (25 s; request deadlines are capped to it): 10 + 25 = 35 s < 45 s.
       terminationGracePeriodSeconds: 45
       # The kernel is built for x86-64 (AVX2 / AVX-512); an arm64 node would pull an image that cannot start.
       nodeSelector:
@@ -87,7 +87,7 @@ spec:
                   resource: requests.cpu
                   divisor: "1"
             - name: CORRMAMBA_DRAIN_TIMEOUT_S
-              value: "15"
+              value: "25"
           resources:
             # requests == limits: Guaranteed QoS, so the static CPU manager can pin whole cores for torch.
             # Memory: peak RSS 0.85 GiB measured with a request at the N limit (8192); 2x headroom.

@@ -176,8 +176,20 @@ class MaskedBatchNorm(nn.BatchNorm1d):
             self.num_batches_tracked += 1
 
     def eval_affine(self) -> tuple[torch.Tensor, torch.Tensor]:
-        scale = self.weight * torch.rsqrt(self.running_var + self.eps)
-        return scale, self.bias - self.running_mean * scale
+        """Per-channel (scale, shift) of eval mode, cached until a parameter or statistic changes: in-place
+        updates (``load_state_dict``, training steps) bump a tensor's version, ``.to()`` replaces its storage."""
+        tensors = (self.weight, self.bias, self.running_mean, self.running_var)
+        # With grad: keep the graph to the affine parameters. Inference tensors have no version counter.
+        if torch.is_grad_enabled() or any(t.is_inference() for t in tensors):
+            scale = self.weight * torch.rsqrt(self.running_var + self.eps)
+            return scale, self.bias - self.running_mean * scale
+        key = tuple((t.data_ptr(), t._version, t.dtype) for t in tensors)
+        cache = getattr(self, "_affine_cache", None)
+        if cache is None or cache[0] != key:
+            scale = self.weight * torch.rsqrt(self.running_var + self.eps)
+            shift = self.bias - self.running_mean * scale
+            cache = self._affine_cache = (key, scale.contiguous(), shift.contiguous())
+        return cache[1], cache[2]
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None = None) -> torch.Tensor:
         x = x.float()
@@ -508,7 +520,7 @@ class OrderAwareBlock(nn.Module):
         h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
         fw = cast(f, w)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows.
-        # The pool bias is constant along each softmax row and cancels.
+        # The pool bias is constant along each softmax row and cancels (the fused path skips it).
         St = torch.bmm(self.pool.weight.expand(B, -1, -1), h.transpose(1, 2))
         hu = self.unpool(self.unpool_norm(f, m, lengths))  # (B, N, k) logits over clusters
         ext = fused_ops(St)
@@ -519,7 +531,7 @@ class OrderAwareBlock(nn.Module):
             S2 = ext.softmax_rows(hu.contiguous(), None, lowp)
         else:
             acc = torch.float64 if f.dtype == torch.float64 else torch.float32  # softmax statistics: never bf16
-            St = St.to(acc)
+            St = St.to(acc) + self.pool.bias.to(acc)[:, None]  # cancels in the softmax; kept so training sees it
             if m is not None:
                 St = St.masked_fill(m.transpose(1, 2) <= 0, float("-inf"))
             pooled = self.filter(torch.matmul(torch.softmax(St, dim=2).to(w), fw))  # (B, k, C)

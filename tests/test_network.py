@@ -91,11 +91,8 @@ def test_gradients_reach_every_parameter_including_cslb_scorer():
     out = m(x, side, mask)
     loss = sum(lg[mask].sigmoid().mean() for lg in out["logits"]) + sum(E.pow(2).sum() for E in out["essentials"])
     loss.backward()
-    # DiffPool's bias is constant along each softmax over the points, so it cancels exactly: the network
-    # does not apply it (it stays in the checkpoint format) and it gets no gradient.
-    inert = {f"layers.{i}.oa.pool.bias" for i in range(len(m.layers))}
-    missing = [n for n, p in m.named_parameters() if n not in inert and (
-               p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0)]
+    missing = [n for n, p in m.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()
+               or p.grad.abs().sum() == 0]
     assert not missing, missing
     # The scorer's only path to the loss is the straight-through R (the order itself is discrete).
     assert m.layers[0].cslb.l2.weight.grad.abs().sum() > 0

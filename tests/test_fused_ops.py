@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from model import network
 from model.network import LGPL, CorrMamba, DecisionTrace, MambaBlock, NormAct, OrderAwareBlock

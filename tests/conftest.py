@@ -108,3 +108,24 @@ def predictor():
 def good_body() -> list[list[float]]:
     """A valid /filter or /pose correspondence list (16 pixel matches)."""
     return pixel_scene(16, 5).tolist()
+
+
+def poll_until(what: str, check, timeout: float, died=None):
+    """Polls ``check()`` every 0.5 s until it returns something truthy (returned) or ``timeout`` passes.
+    ``died()`` may return a reason (e.g. "process exited with 1" and its log) to fail at once."""
+    import time
+
+    end = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < end:
+        reason = died() if died is not None else None
+        if reason:
+            pytest.fail(f"{what}: {reason}")
+        try:
+            last = check()
+            if last:
+                return last
+        except Exception as exc:  # not up yet
+            last = exc
+        time.sleep(0.5)
+    pytest.fail(f"{what}: not reached in {timeout:.0f} s (last: {last!r})")

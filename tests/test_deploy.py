@@ -19,6 +19,8 @@ from typing import Any
 import pytest
 import yaml
 
+from conftest import poll_until
+
 ROOT = Path(__file__).resolve().parent.parent
 K8S = ROOT / "deploy" / "k8s"
 PROM = ROOT / "deploy" / "prometheus"
@@ -820,22 +822,13 @@ def _ok(url: str) -> bool:
 
 
 def _wait(what: str, check, timeout: float, proc: subprocess.Popen | None = None, log: Path | None = None):
-    import time
-
-    end = time.monotonic() + timeout
-    last: Any = None
-    while time.monotonic() < end:
+    def died():
         if proc is not None and proc.poll() is not None:
             tail = log.read_text()[-3000:] if log else ""
-            pytest.fail(f"{what}: process exited with {proc.returncode}\n{tail}")
-        try:
-            last = check()
-            if last:
-                return last
-        except Exception as exc:  # not up yet
-            last = exc
-        time.sleep(0.5)
-    pytest.fail(f"{what}: not reached in {timeout:.0f} s (last: {last!r})")
+            return f"process exited with {proc.returncode}\n{tail}"
+        return None
+
+    return poll_until(what, check, timeout, died)
 
 
 def _stop(proc: subprocess.Popen) -> None:

@@ -30,6 +30,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from conftest import poll_until
+
 IMAGE = os.environ.get("CORRMAMBA_IMAGE", "")
 CPU_QUOTA = 1  # CPUs the sandbox's cgroup allows; the service must size its torch threads to it
 pytestmark = pytest.mark.slow
@@ -129,19 +131,12 @@ def _image_env(config: dict[str, Any], **overrides: str) -> dict[str, str]:
 
 
 def _wait(what: str, check, timeout: float, box: Sandbox):
-    end = time.monotonic() + timeout
-    last: Any = None
-    while time.monotonic() < end:
+    def died():
         if box.proc.poll() is not None:
-            pytest.fail(f"{what}: sandbox exited with {box.proc.returncode}\n{box.logs()[-4000:]}")
-        try:
-            last = check()
-            if last:
-                return last
-        except Exception as exc:  # not up yet
-            last = exc
-        time.sleep(0.5)
-    pytest.fail(f"{what}: not reached in {timeout:.0f} s (last: {last!r})\n{box.logs()[-4000:]}")
+            return f"sandbox exited with {box.proc.returncode}\n{box.logs()[-4000:]}"
+        return None
+
+    return poll_until(what, check, timeout, died)
 
 
 @pytest.fixture(scope="module")

@@ -74,12 +74,13 @@ def wait_ready(get, timeout: float = 240.0) -> None:
 class LiveServer:
     """Real uvicorn on 127.0.0.1 with an ephemeral port, in a thread (no signal handlers there)."""
 
-    def __init__(self, app) -> None:
+    def __init__(self, app, server=None) -> None:
         self.sock = socket.socket()
         self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
+        self.port = self.sock.getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
         self.app = app
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+        self.server = server or uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
 
     def __enter__(self) -> LiveServer:

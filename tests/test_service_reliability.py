@@ -14,7 +14,7 @@ import time
 import httpx
 import numpy as np
 import pytest
-from test_service import GOOD, Recorder, metric, wait_ready
+from test_service import GOOD, LiveServer, Recorder, metric, wait_ready
 
 from model import geometry
 from model.predictor import MatchInput
@@ -53,28 +53,14 @@ class Gated(Recorder):
         return self.p.predict(sets)
 
 
-class Server:
+class Server(LiveServer):
     """The service's own uvicorn server (service.server.build_server) on 127.0.0.1 in a thread."""
 
     def __init__(self, settings: Settings, predictor) -> None:
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.port = self.sock.getsockname()[1]
-        self.url = f"http://127.0.0.1:{self.port}"
+        app = create_app(settings, predictor=predictor)
+        super().__init__(app, build_server(app, settings, log_level="warning"))
         self.rec = predictor
-        self.app = create_app(settings, predictor=predictor)
-        self.state = self.app.state.service
-        self.server = build_server(self.app, settings, log_level="warning")
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-
-    def __enter__(self) -> Server:
-        self.thread.start()
-        wait_ready(lambda path: httpx.get(self.url + path, timeout=5))
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.server.should_exit = True
-        self.thread.join(60)
+        self.state = app.state.service
 
     def metrics(self) -> str:
         return httpx.get(self.url + "/metrics", timeout=10).text

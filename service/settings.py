@@ -14,6 +14,9 @@ from pathlib import Path
 
 from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS
 
+# Requests admitted before SIGTERM get at most this share of the drain budget as their deadline.
+DEADLINE_SHARE_OF_DRAIN = 0.8
+
 ENV_PREFIX = "CORRMAMBA_"
 # A JSON correspondence written with full float64 precision: a row of four 24-character numbers with
 # separators (~106 bytes), its ratio (~26) and mutual flag (~7), rounded up.
@@ -49,7 +52,7 @@ class Settings:
         "max_correspondences (BYTES_PER_CORRESPONDENCE each + 64 KiB)")
     deadline_ms: float = _opt(
         10000.0, "default deadline of a whole request: read, parse, queue, model, pose (header X-Deadline-Ms; "
-        "never beyond drain_timeout_s)")
+        "never beyond 80 % of drain_timeout_s)")
     retry_after_s: int = _opt(1, "Retry-After seconds sent with 503")
     pose_workers: int = _opt(2, "threads for robust pose estimation (never the model thread)")
     pose_method: str = _opt("poselib", "default /pose estimator: magsac, ransac or poselib")
@@ -81,8 +84,9 @@ class Settings:
 
     @property
     def deadline_cap_s(self) -> float:
-        """Longest deadline a request gets: one admitted before SIGTERM is answered within the drain."""
-        return self.drain_timeout_s if self.drain_timeout_s > 0 else math.inf
+        """Longest deadline a request gets: one admitted before SIGTERM is answered within the drain. 80 % of
+        the budget, so a capped request's 504 is written before uvicorn cancels whatever is still open."""
+        return DEADLINE_SHARE_OF_DRAIN * self.drain_timeout_s if self.drain_timeout_s > 0 else math.inf
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None, **overrides) -> Settings:

@@ -410,10 +410,10 @@ def test_drain_reports_shutting_down_at_once_and_fits_one_budget(predictor):
         srv.thread.join(30)
         elapsed = time.monotonic() - t0
         t.join(30)
-        # The deadline was capped at the drain window: every admitted request got its answer (504) in it,
+        # The deadline was capped inside the drain window: every admitted request got its answer (504) in it,
         # and uvicorn's wait plus the batcher's drain together stayed within the one budget.
         assert [r.status_code for r in box["rs"]] == [504] * 3
-        assert "deadline of 1500 ms" in box["rs"][0].json()["detail"]
+        assert f"deadline of {s.deadline_cap_s * 1000:.0f} ms" in box["rs"][0].json()["detail"]  # 80 % of 1.5 s
         assert not srv.thread.is_alive() and elapsed < s.drain_timeout_s + 1.0, elapsed
     finally:
         rec.open.set()

@@ -218,7 +218,7 @@ class NormAct(nn.Module):
         self.out_dtype = torch.float32  # bf16 when the layers it feeds run in bf16 (set by set_compute_dtype)
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        ext = None if self.training else fused_ops(x)
+        ext = None if self.training or self.bn.weight.dtype != torch.float32 else fused_ops(x)
         if ext is not None:
             if lengths is None:
                 lengths = lengths_of(m)
@@ -390,16 +390,17 @@ class LGPL(nn.Module):
         anchor_w = (self.w_anchor + self.w_diff).sum(0)  # Σ_p (W_a,p + W_b,p)
         fw = cast(f, w)
         anchor = F.linear(fw, anchor_w, self.b1)
-        # W_b,p f_j for every point j and position p, in one GEMM: (B, N, p·C).
-        q = F.linear(fw, self.w_diff.reshape(self.p * C, C))
         ext = fused_ops(anchor)
         if ext is not None:
-            h = ext.lgpl_edges(anchor.contiguous(), q.contiguous(), grouped.contiguous())
-        else:
+            # W_b,p f_j for every point j and position p in one GEMM, (B, N, p·C); the kernel sums the rows.
+            q = F.linear(fw, self.w_diff.reshape(self.p * C, C))
+            h = ext.lgpl_edges(anchor.contiguous(), q, grouped.contiguous())
+        else:  # the plain twin (training): gathers of each position's projection
             out = anchor[:, :, None, :].expand(B, N, self.g, C)
             for p in range(self.p):
+                q = F.linear(fw, self.w_diff[p])  # W_b,p f_j for every j
                 idx = grouped[..., p].reshape(B, N * self.g, 1).expand(-1, -1, C)
-                out = out - torch.gather(q[..., p * C:(p + 1) * C], 1, idx).view(B, N, self.g, C)
+                out = out - torch.gather(q, 1, idx).view(B, N, self.g, C)
             h = F.relu(out).reshape(B, N, self.g * C)
         return self.norm(self.conv2(h), m, lengths)
 
@@ -482,6 +483,13 @@ class CAMF(nn.Module):
 # --------------------------------------------------------------------------- order-aware block
 
 
+def masked_softmax(logits: torch.Tensor, m: torch.Tensor | None, dim: int) -> torch.Tensor:
+    logits = logits.float()
+    if m is not None:
+        logits = logits.masked_fill(m <= 0, float("-inf"))
+    return torch.softmax(logits, dim=dim)
+
+
 class OAFilter(nn.Module):
     """OANet's order-aware filter on the k clusters: point-wise, cluster-wise ("spatial") and point-wise."""
 
@@ -515,27 +523,24 @@ class OrderAwareBlock(nn.Module):
         self.fuse = Linear(2 * c, c)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        ext = fused_ops(f)
+        if ext is None:  # the plain twin (training, reference)
+            S = masked_softmax(self.pool(self.pool_norm(f, m)), m, dim=1)  # (B, N, k), over points
+            pooled = self.filter(S.transpose(1, 2) @ f.float())  # (B, k, C)
+            S2 = torch.softmax(self.unpool(self.unpool_norm(f, m)).float(), dim=2)  # (B, N, k), over clusters
+            up = S2 @ pooled.float()  # (B, N, C)
+            return f + self.fuse(torch.cat([f.float(), up], dim=-1).to(f.dtype))
         w = self.fuse.weight.dtype
         B, N, C = f.shape
         h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
         fw = cast(f, w)
-        # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows.
-        # The pool bias is constant along each softmax row and cancels (the fused path skips it).
+        # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows;
+        # the pool bias is constant along each of those rows and cancels.
         St = torch.bmm(self.pool.weight.expand(B, -1, -1), h.transpose(1, 2))
-        hu = self.unpool(self.unpool_norm(f, m, lengths))  # (B, N, k) logits over clusters
-        ext = fused_ops(St)
-        if ext is not None:
-            lowp = w == torch.bfloat16
-            St = ext.softmax_rows(St.contiguous(), lengths, lowp)
-            pooled = self.filter(torch.bmm(St, fw))  # (B, k, C)
-            S2 = ext.softmax_rows(hu.contiguous(), None, lowp)
-        else:
-            acc = torch.float64 if f.dtype == torch.float64 else torch.float32  # softmax statistics: never bf16
-            St = St.to(acc) + self.pool.bias.to(acc)[:, None]  # cancels in the softmax; kept so training sees it
-            if m is not None:
-                St = St.masked_fill(m.transpose(1, 2) <= 0, float("-inf"))
-            pooled = self.filter(torch.matmul(torch.softmax(St, dim=2).to(w), fw))  # (B, k, C)
-            S2 = torch.softmax(hu.to(acc), dim=2).to(w)
+        lowp = w == torch.bfloat16
+        St = ext.softmax_rows(St.contiguous(), lengths, lowp)
+        pooled = self.filter(torch.bmm(St, fw))  # (B, k, C)
+        S2 = ext.softmax_rows(self.unpool(self.unpool_norm(f, m, lengths)).contiguous(), None, lowp)  # over clusters
         up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
         # fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), then the residual.
         wf = self.fuse.weight

@@ -41,17 +41,31 @@ def geometric_loss(E_hat: torch.Tensor, E_gt: torch.Tensor, virtual: torch.Tenso
     return d.clamp(max=clamp).mean(1).to(torch.float32)
 
 
+def _usable(E_hat: torch.Tensor) -> torch.Tensor:
+    """(B,) True where Ê can enter the geometric loss: finite and not (numerically) zero."""
+    E = E_hat.detach()
+    return torch.isfinite(E).all(-1).all(-1) & (E.flatten(-2).abs().amax(-1) > 1e-20)
+
+
 def corrmamba_loss(out: dict, labels: torch.Tensor, E_gt: torch.Tensor, mask: torch.Tensor | None,
                    beta: float, alpha: float = 1.0) -> tuple[torch.Tensor, dict]:
-    """Total loss over all layers and its parts (for logging). Non-finite geometric terms (degenerate
-    weighted eight-point solves) are skipped rather than poisoning the step."""
+    """Total loss over all layers and its parts (for logging). Unusable Ê (degenerate weighted eight-point
+    solves) are skipped rather than poisoning the step: they are replaced by a constant before the loss is
+    computed, so neither the value nor the gradient sees them (masking the output alone would still
+    back-propagate NaN·0 = NaN through the loss). A non-finite gradient that still arises upstream (inside
+    the network's solve) is caught by ``model.training.train_step``, which then skips the update."""
     cls = torch.stack([classification_loss(lg, labels, mask) for lg in out["logits"]]).sum()
     total = alpha * cls
     geo = torch.zeros((), dtype=torch.float32)
     if beta > 0:
         virtual = virtual_correspondences(E_gt.to(torch.float64))
-        per = torch.stack([geometric_loss(E, E_gt, virtual) for E in out["essentials"]])  # (L, B)
-        ok = torch.isfinite(per)
-        geo = torch.where(ok, per, torch.zeros_like(per)).sum(0).mean()
+        terms = []
+        for E in out["essentials"]:
+            ok = _usable(E)
+            safe = torch.where(ok[:, None, None], E, torch.eye(3, dtype=E.dtype, device=E.device).expand_as(E))
+            per = geometric_loss(safe, E_gt, virtual)
+            ok = ok & torch.isfinite(per.detach())
+            terms.append(torch.where(ok, per, torch.zeros_like(per)))
+        geo = torch.stack(terms).sum(0).mean()
         total = total + beta * geo
     return total, {"loss": float(total.detach()), "cls": float(cls.detach()), "geo": float(geo.detach())}

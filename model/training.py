@@ -4,34 +4,47 @@ schedule scaled to a step budget, side-channel drop-out, data loading and valida
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
 from torch.utils.data import ConcatDataset
 
-from model.geometry import NORMALIZED_POSE_THRESHOLD, pose_auc, pose_error_deg
+from model.geometry import pose_auc, pose_error_deg
 from model.network import CorrMamba
 from model.pipeline import filter_then_pose, precision_recall
 
-# The paper: 500k steps, constant lr for the first 80k, then ×0.999996 per step; geometric loss from 20k.
-PAPER_STEPS, PAPER_DECAY_AFTER, PAPER_DECAY, PAPER_GEO_AFTER = 500_000, 80_000, 0.999996, 20_000
+# The paper: 500k steps, geometric loss from 20k; its share of the run is kept when a run is scaled down.
+PAPER_STEPS, PAPER_GEO_AFTER = 500_000, 20_000
 
 
-def schedule(steps: int, decay_after: int | None = None, decay: float | None = None,
-             geo_after: int | None = None) -> tuple[int, float, int]:
-    """(decay_after, per-step decay, geo_after) for a run of ``steps``: the paper's fractions of the run
-    and its total decay (×0.186 over 420k steps) spread over the decaying steps, unless given."""
-    if decay_after is None:
-        decay_after = int(PAPER_DECAY_AFTER / PAPER_STEPS * steps)
-    if decay is None:
-        decay = math.exp(math.log(PAPER_DECAY) * (PAPER_STEPS - PAPER_DECAY_AFTER) / max(steps - decay_after, 1))
-    if geo_after is None:
-        geo_after = int(PAPER_GEO_AFTER / PAPER_STEPS * steps)
-    return decay_after, decay, geo_after
+@dataclass(frozen=True)
+class Plan:
+    """The learning-rate plan of one run segment: linear warm-up from ``start`` over ``warmup`` steps to
+    ``peak``, then cosine decay that reaches ``final`` exactly at the last step (``end`` - 1). A resumed run that changes the
+    step budget (or starts from weights with a fresh optimizer) plans its own segment from where it is,
+    so every run ends annealed whatever its length."""
+
+    start: int
+    end: int
+    peak: float
+    final: float = 1e-5
+    warmup: int = 0
+
+    def lr(self, step: int) -> float:
+        if step < self.start + self.warmup:
+            return self.peak * (step - self.start + 1) / (self.warmup + 1)
+        span = max(self.end - 1 - self.start - self.warmup, 1)
+        frac = min(max((step - self.start - self.warmup) / span, 0.0), 1.0)
+        return self.final + 0.5 * (self.peak - self.final) * (1.0 + math.cos(math.pi * frac))
+
+    def as_dict(self) -> dict:
+        return asdict(self)
 
 
-def lr_at(step: int, base: float, decay_after: int, decay: float) -> float:
-    return base if step < decay_after else base * decay ** (step - decay_after)
+def geo_after_default(steps: int) -> int:
+    """Steps before the geometric loss is switched on: the paper's share (4 %) of the run."""
+    return int(PAPER_GEO_AFTER / PAPER_STEPS * steps)
 
 
 def drop_side(side: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tensor:
@@ -44,26 +57,38 @@ def drop_side(side: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tenso
 def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: torch.Tensor, beta: float,
                bf16: bool, clip: float = 5.0) -> tuple[torch.Tensor, dict]:
     """One optimizer step: forward (bf16 autocast if asked), loss, backward, gradient clipping, Adam.
-    A non-finite loss skips the update. Returns the loss and its parts."""
+    A non-finite loss or a non-finite gradient norm skips the update (``parts["skipped"]`` = 1), so one
+    degenerate set cannot poison the weights or Adam's moments. Returns the loss and its parts."""
     from model.loss import corrmamba_loss
 
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         out = model(batch["x"], side, batch["mask"])
     loss, parts = corrmamba_loss(out, batch["labels"], batch["E"], batch["mask"], beta)
     opt.zero_grad(set_to_none=True)
+    parts["skipped"] = 1.0
     if torch.isfinite(loss):
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
-        opt.step()
+        norm = torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+        if torch.isfinite(norm):
+            opt.step()
+            parts["skipped"] = 0.0
     return loss, parts
 
 
-def datasets(paths: str, max_n: int, seed: int) -> ConcatDataset:
-    """Comma-separated OANet HDF5 files as one dataset (a file listed twice is sampled twice as often)."""
+def datasets(paths: str, max_n: int, seed: int, augment: bool = True) -> ConcatDataset:
+    """Comma-separated OANet HDF5 files as one dataset (a file listed twice is sampled twice as often; each
+    copy draws its own subsamples and augmentations)."""
     from model.data.dataset import CorrespondenceDataset
 
     files = [s for s in paths.split(",") if s]
-    return ConcatDataset([CorrespondenceDataset(f, max_n=max_n, side_channels=True, seed=seed) for f in files])
+    return ConcatDataset([CorrespondenceDataset(f, max_n=max_n, side_channels=True, seed=seed, stream=k,
+                                                augment=augment) for k, f in enumerate(files)])
+
+
+def set_epoch(ds: ConcatDataset, epoch: int) -> None:
+    """New draws for a new pass (also after a resume, where the per-item draw counters restart at 0)."""
+    for d in ds.datasets:
+        d.set_epoch(epoch)
 
 
 def lengths(ds: ConcatDataset, max_n: int) -> list[int]:
@@ -71,30 +96,60 @@ def lengths(ds: ConcatDataset, max_n: int) -> list[int]:
     return [min(n, max_n) for d in ds.datasets for n in d.lengths]
 
 
+def validation_pairs(paths: str, max_pairs: int | None = None, max_n: int = 2000) -> list:
+    """The fixed validation set: every pair of the listed dumps (or the first ``max_pairs``, taken evenly
+    over the sorted list), larger sets cut to ``max_n`` by a fixed subsample, each with the estimator
+    threshold of the reports (1 px / mean focal when the dump has focal lengths)."""
+    from model.evaluation import load_h5
+
+    pairs = []
+    for path in [s for s in paths.split(",") if s]:
+        pairs += load_h5(path)
+    if max_pairs is not None and max_pairs < len(pairs):
+        pairs = [pairs[i] for i in np.linspace(0, len(pairs) - 1, max_pairs).round().astype(int)]
+    out = []
+    for k, p in enumerate(pairs):
+        if len(p.x) > max_n:
+            keep = np.sort(np.random.default_rng(k).choice(len(p.x), max_n, replace=False))
+            p = replace(p, x=p.x[keep], ratios=None if p.ratios is None else p.ratios[keep],
+                        mutual=None if p.mutual is None else p.mutual[keep],
+                        labels=None if p.labels is None else p.labels[keep])
+        out.append(p)
+    return out
+
+
 @torch.no_grad()
-def validate(model: CorrMamba, loader, max_pairs: int, bf16: bool) -> dict:
-    """Pose AUC of ``model.pipeline.filter_then_pose`` on logit > 0 with MAGSAC++ at the normalized
-    threshold (the sets carry no focal length), plus the mean per-pair precision/recall of logit > 0
-    (fractions)."""
+def validate(model: CorrMamba, pairs: list, bf16: bool, threshold: float = 0.0, method: str = "poselib",
+             batch: int = 8) -> dict:
+    """Pose AUC of ``model.pipeline.filter_then_pose`` (logit > ``threshold``, ``method`` at each pair's
+    threshold: what `corrmamba eval`'s ``corrmamba_poselib`` reports) on the fixed ``pairs``, with side
+    information, plus the mean per-pair precision/recall of the filter's selection (fractions)."""
+    from model.data.dataset import collate_padded
+
     model.eval()
     errors, precisions, recalls = [], [], []
-    for batch in loader:
+    order = sorted(range(len(pairs)), key=lambda i: len(pairs[i].x))  # similar N per batch: little padding
+    for b in range(0, len(order), batch):
+        chunk = [pairs[i] for i in order[b:b + batch]]
+        items = []
+        for p in chunk:
+            side = np.zeros((len(p.x), 3), np.float32)
+            if p.ratios is not None and p.mutual is not None:
+                side[:, 0], side[:, 1], side[:, 2] = p.ratios, p.mutual, 1.0
+            items.append({"x": torch.from_numpy(p.x.astype(np.float32)), "side": torch.from_numpy(side),
+                          "labels": torch.zeros(len(p.x)), "ys": torch.zeros(len(p.x))})
+        data = collate_padded(items)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = model(batch["x"], batch["side"], batch["mask"])
+            out = model(data["x"], data["side"], data["mask"])
         logits = out["logits"][-1].float()
-        for i in range(len(logits)):
-            n = int(batch["mask"][i].sum())
-            x = batch["x"][i, :n].double().numpy()
-            scores = logits[i, :n].numpy()
-            p, r = precision_recall(scores > 0, batch["labels"][i, :n].numpy() > 0.5)
-            precisions.append(p)
-            recalls.append(r)
-            res = filter_then_pose(x, scores, 0.0, method="magsac", threshold=NORMALIZED_POSE_THRESHOLD)
-            errors.append(pose_error_deg(res.R, res.t, batch["R"][i].numpy(), batch["t"][i].numpy()))
-            if len(errors) >= max_pairs:
-                break
-        if len(errors) >= max_pairs:
-            break
+        for i, p in enumerate(chunk):
+            scores = logits[i, :len(p.x)].numpy()
+            if p.labels is not None:
+                pr, rc = precision_recall(scores > threshold, p.labels)
+                precisions.append(pr)
+                recalls.append(rc)
+            res = filter_then_pose(p.x, scores, threshold, method=method, threshold=p.threshold)
+            errors.append(pose_error_deg(res.R, res.t, p.R, p.t))
     model.train()
     auc = pose_auc(errors)
     return {"val_auc5": 100 * auc[0], "val_auc10": 100 * auc[1], "val_auc20": 100 * auc[2],

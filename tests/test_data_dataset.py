@@ -112,3 +112,27 @@ def test_bucket_sampler_and_loader(files):
         assert b["x"].shape[1] == int(b["mask"].sum(1).max())
         seen += b["index"].tolist()
     assert sorted(seen) == list(range(len(SIZES)))
+
+
+def test_every_draw_is_fresh_and_copies_differ(files):
+    ours, _, _ = files
+    a = CorrespondenceDataset(str(ours), max_n=8, seed=3, stream=0)
+    b = CorrespondenceDataset(str(ours), max_n=8, seed=3, stream=1)
+    first, again, copy = a[3]["x"], a[3]["x"], b[3]["x"]
+    assert not torch.equal(first, again) and not torch.equal(first, copy)
+    a.set_epoch(1)
+    a._draws[:] = 0  # a resumed run: counters restart, the epoch differs
+    assert not torch.equal(first, a[3]["x"])
+    c = CorrespondenceDataset(str(ours), max_n=8, seed=3, stream=0)
+    assert torch.equal(first, c[3]["x"])  # reproducible
+
+
+def test_roll_augmentation_keeps_the_labels_exact(files):
+    ours, _, recs = files
+    ds = CorrespondenceDataset(str(ours), augment=True, seed=1)
+    ds.ROLL_P = 1.0
+    it = ds[3]
+    assert not np.allclose(it["x"].numpy(), recs[3].x, atol=1e-3)  # turned
+    d = symmetric_epipolar_distance_np(it["x"].numpy().astype(np.float64), it["R"].numpy().astype(np.float64),
+                                       it["t"].numpy().astype(np.float64))
+    np.testing.assert_allclose(d, recs[3].ys, rtol=1e-3, atol=1e-6)

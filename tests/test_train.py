@@ -146,3 +146,80 @@ def test_model_card_commands_are_complete_and_parse():
         argv = shlex.split(ev["command"])
         assert argv[argv.index("--methods") + 1].split(",") == list(ev["methods"]), name
 
+
+
+def test_plan_warms_up_then_ends_at_final_lr_whatever_the_length():
+    from model.training import Plan
+
+    for start, end in ((0, 10), (2000, 2600), (5, 100_000)):
+        plan = Plan(start, end, 1e-3, 1e-5, warmup=min(50, (end - start) // 5))
+        lrs = [plan.lr(s) for s in range(start, end)]
+        assert lrs[0] < 1e-3 * 0.5 or plan.warmup == 0
+        assert max(lrs) == pytest.approx(1e-3, rel=1e-3)
+        assert lrs[-1] == pytest.approx(1e-5, rel=1e-9)
+        decay = lrs[plan.warmup:]
+        assert all(a >= b for a, b in zip(decay, decay[1:], strict=False))
+
+
+def test_resume_with_a_new_budget_replans_to_the_final_lr(tiny_h5, tmp_path):
+    tr.main(train_args(tiny_h5, tmp_path, 4, warmup=0, log_every=1))
+    tr.main(train_args(tiny_h5, tmp_path, 8, resume=True, warmup=1, log_every=1))
+    plan = ck.read_checkpoint(tmp_path / "last.pt")["plan"]
+    assert plan["start"] == 4 and plan["end"] == 8 and plan["warmup"] == 1
+    lrs = [float(r["lr"]) for r in csv.DictReader(open(tmp_path / "log.csv")) if r["loss"]]
+    assert lrs[-1] == pytest.approx(1e-5, rel=0.5)
+
+
+def test_resume_from_shipped_weights_warms_up_and_loss_falls(tiny_h5, tmp_path):
+    """--resume without last.pt starts from the shipped weights with a fresh Adam and a warm-up; training
+    continues (the loss falls on a tiny set)."""
+    if not ck.DEFAULT_WEIGHTS.exists():
+        pytest.skip("no shipped weights")
+    start = int(ck.read_checkpoint(ck.DEFAULT_WEIGHTS)["step"])
+    args = train_args(tiny_h5, tmp_path, start + 16, resume=True, lr=1e-3, warmup=3, geo_after=0,
+                      side_dropout=0.0, log_every=1)
+    args.init = str(ck.DEFAULT_WEIGHTS)
+    tr.main(args)
+    rows = [r for r in csv.DictReader(open(tmp_path / "log.csv")) if r["loss"]]
+    assert int(rows[0]["step"]) == start + 1 and len(rows) == 16
+    lrs = [float(r["lr"]) for r in rows]
+    assert lrs[0] < lrs[2] < lrs[3] and lrs[-1] == pytest.approx(1e-5, rel=0.5)
+    losses = [float(r["loss"]) for r in rows]
+    assert sum(losses[-4:]) / 4 < 0.9 * sum(losses[:4]) / 4, losses
+    assert ck.read_checkpoint(tmp_path / "last.pt")["plan"]["start"] == start
+
+
+def test_geometric_loss_gradient_is_finite_with_a_degenerate_essential():
+    R = torch.eye(3, dtype=torch.float64)[None]
+    E_gt = essential_from_pose(R, torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)).float()
+    E_gt = E_gt.expand(3, 3, 3).clone()
+    # set 0: NaN, set 1: all zeros (normalization would divide by 0), set 2: usable
+    E = torch.randn(3, 3, 3)
+    E[0], E[1] = float("nan"), 0.0
+    E.requires_grad_(True)
+    out = {"logits": [torch.zeros(3, 10, requires_grad=True)], "essentials": [E]}
+    total, parts = corrmamba_loss(out, torch.zeros(3, 10), E_gt, None, beta=0.5)
+    total.backward()
+    assert torch.isfinite(total) and parts["geo"] > 0
+    assert torch.isfinite(E.grad).all() and E.grad[2].abs().sum() > 0 and E.grad[:2].abs().sum() == 0
+
+
+def test_train_step_skips_a_non_finite_gradient():
+    from model.training import train_step
+
+    class Poisoned(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.ones(()))
+
+        def forward(self, x, side, mask):
+            # Finite forward, NaN gradient: sqrt at 0 (the kind of solve an SVD/eigh backward gives).
+            z = torch.sqrt(self.w * 0.0) + self.w
+            return {"logits": [x[..., 0] * z], "essentials": []}
+
+    m = Poisoned()
+    opt = torch.optim.Adam(m.parameters(), lr=0.1)
+    batch = {"x": torch.ones(1, 4, 4), "labels": torch.ones(1, 4), "E": torch.eye(3)[None],
+             "mask": torch.ones(1, 4, dtype=torch.bool)}
+    _, parts = train_step(m, opt, batch, torch.zeros(1, 4, 3), 0.0, False)
+    assert parts["skipped"] == 1.0 and float(m.w.detach()) == 1.0

@@ -21,16 +21,25 @@ class CorrespondenceDataset(Dataset):
     """One item per pair: ``x`` (N, 4), ``side`` (N, 3) = [ratio, mutual, available], ``ys`` (N,),
     ``labels`` (N,) = ys < 1e-4, ``R`` (3, 3), ``t`` (3,), ``E`` (3, 3) = [t]ₓR, ``index``.
 
-    ``max_n``: sets larger than this are randomly subsampled (different subset each epoch; seeded by
-    ``seed`` and the item's access count so a run is reproducible). ``side_channels=False`` or a file
-    without ratios/mutuals yields available = 0 and zeros. The HDF5 file is opened lazily in each
+    ``max_n``: sets larger than this are randomly subsampled, a different subset at every draw: the stream
+    is seeded by (``seed``, ``stream``, ``set_epoch``'s epoch, item, the item's draw count), so a run is
+    reproducible, two copies of one file (``stream`` 0 and 1) draw different subsets, and a resumed run
+    (draw counts back at 0, a new epoch) does not replay the first draws. ``augment``: each draw also
+    turns each image about its optical axis by its own random angle (probability ``ROLL_P``, up to
+    ±``ROLL_MAX``): R → Rz₂ R Rz₁ᵀ, t → Rz₂ t, which leaves every epipolar distance, hence every label,
+    unchanged, and shows the filter the in-plane rotations of handheld cameras. ``side_channels=False`` or a
+    file without ratios/mutuals yields available = 0 and zeros. The HDF5 file is opened lazily in each
     DataLoader worker (h5py handles must not cross fork).
     """
 
+    ROLL_P, ROLL_MAX = 0.5, math.pi / 6
+
     def __init__(
-        self, path: str, max_n: int | None = None, side_channels: bool = True, seed: int = 0
+        self, path: str, max_n: int | None = None, side_channels: bool = True, seed: int = 0, stream: int = 0,
+        augment: bool = False,
     ) -> None:
         self.path, self.max_n, self.side_channels, self.seed = str(path), max_n, side_channels, seed
+        self.stream, self.augment, self.epoch = stream, augment, 0
         self._file: h5py.File | None = None
         with h5py.File(self.path, "r") as f:
             for g in ("xs", "ys", "Rs", "ts"):
@@ -43,6 +52,9 @@ class CorrespondenceDataset(Dataset):
 
     def __len__(self) -> int:
         return len(self.keys)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
 
     def _h5(self) -> h5py.File:
         if self._file is None:
@@ -64,13 +76,21 @@ class CorrespondenceDataset(Dataset):
             side[:, 0] = np.asarray(f["ratios"][k], dtype=np.float32).reshape(-1)
             side[:, 1] = np.asarray(f["mutuals"][k], dtype=np.float32).reshape(-1)
             side[:, 2] = 1.0
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.stream, self.epoch, i,
+                                                            int(self._draws[i])]))
+        self._draws[i] += 1
         if self.max_n is not None and n > self.max_n:
-            rng = np.random.default_rng(np.random.SeedSequence([self.seed, i, int(self._draws[i])]))
-            self._draws[i] += 1
             keep = np.sort(rng.choice(n, self.max_n, replace=False))
             x, ys, side = x[keep], ys[keep], side[keep]
-        R = torch.from_numpy(np.asarray(f["Rs"][k], dtype=np.float32).reshape(3, 3))
-        t = torch.from_numpy(np.asarray(f["ts"][k], dtype=np.float32).reshape(3))
+        R = np.asarray(f["Rs"][k], dtype=np.float64).reshape(3, 3)
+        t = np.asarray(f["ts"][k], dtype=np.float64).reshape(3)
+        if self.augment and rng.random() < self.ROLL_P:
+            a1, a2 = rng.uniform(-self.ROLL_MAX, self.ROLL_MAX, 2)
+            Q1, Q2 = _roll(a1), _roll(a2)
+            x = np.concatenate([x[:, :2] @ Q1[:2, :2].T, x[:, 2:] @ Q2[:2, :2].T], 1).astype(np.float32)
+            R, t = Q2 @ R @ Q1.T, Q2 @ t
+        R = torch.from_numpy(R.astype(np.float32))
+        t = torch.from_numpy(t.astype(np.float32))
         return {
             "x": torch.from_numpy(x),
             "side": torch.from_numpy(side),
@@ -81,6 +101,12 @@ class CorrespondenceDataset(Dataset):
             "E": essential_from_pose(R, t),
             "index": torch.tensor(i),
         }
+
+
+def _roll(angle: float) -> np.ndarray:
+    """Rotation about the optical axis (z) by ``angle`` radians."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def collate_padded(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:

@@ -30,20 +30,36 @@ from model.matching import ratio_mutual_mask
 from model.pairs import read_pairs
 from model.pipeline import MIN_CORRESPONDENCES, filter_then_pose, precision_recall, select_for_pose
 
-# method -> (how the correspondences reaching the estimator are selected, estimator)
+# method -> (how the correspondences reaching the estimator are selected, estimator). An estimator
+# "poselib+prosac" is poselib sampling the selection best logit first (PROSAC).
 METHODS: dict[str, tuple[str, str]] = {
     "corrmamba": ("filter", "ransac"),
     "corrmamba_coords_only": ("filter_coords", "ransac"),
     "ransac": ("all", "ransac"),
     "magsac": ("all", "magsac"),
     "ratio_mutual_magsac": ("ratio_mutual", "magsac"),
+    "ratio_mutual_poselib": ("ratio_mutual", "poselib"),
     "ratio_mutual_corrmamba": ("ratio_mutual_filter", "ransac"),
     "poselib": ("all", "poselib"),
     "corrmamba_poselib": ("filter", "poselib"),
+    # Estimator variants after the filter: its ranking as PROSAC's sampling order, the filter's inliers
+    # that also pass ratio + mutual, and a top-k floor (at least the TOP_K best logits are kept).
+    "corrmamba_prosac_poselib": ("filter", "poselib+prosac"),
+    "corrmamba_and_ratio_mutual_poselib": ("filter_and_ratio_mutual", "poselib"),
+    "corrmamba_topk_poselib": ("filter_topk", "poselib"),
+    # Pose with the focal length unknown (pose and one shared focal, for clients that send image sizes
+    # only; use with `corrmamba eval --intrinsics pseudo`).
+    "corrmamba_poselib_focal": ("filter", "poselib_shared_focal"),
+    "ratio_mutual_poselib_focal": ("ratio_mutual", "poselib_shared_focal"),
 }
 # Selections that run the network, and those that need the ratio/mutual side information.
-NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter"}
-NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter"}
+NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter", "filter_and_ratio_mutual", "filter_topk"}
+NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter", "filter_and_ratio_mutual"}
+# The classical pipelines; the best of them (mean AUC@5/10/20) is marked in the table and the JSON.
+CLASSICAL = ("ratio_mutual_poselib", "poselib", "ratio_mutual_magsac")
+# corrmamba_topk_poselib keeps at least this many correspondences (the best logits) when the threshold
+# keeps fewer: enough for LO-RANSAC's refinement on hard pairs where the filter is unsure.
+TOP_K = 100
 
 
 @dataclass
@@ -133,9 +149,11 @@ def load_image_pairs(
     px_threshold: float = 1.0,
     progress: bool = True,
     every: int = 1,
+    intrinsics: str = "file",
 ) -> list[EvalPair]:
-    """Matches every listed pair (SIFT + NN), normalizes with the file's intrinsics and labels each match
-    from the GT pose."""
+    """Matches every listed pair (SIFT + NN), normalizes with the file's intrinsics (``intrinsics="file"``)
+    or, as for a client that sends only image sizes, with ``geometry.pseudo_intrinsics`` of each image's
+    size (``"pseudo"``), and labels each match from the GT pose and the file's intrinsics."""
     from tqdm import tqdm
 
     gt = read_pairs(pairs_file)[::every][:max_pairs]
@@ -144,10 +162,24 @@ def load_image_pairs(
     out: list[EvalPair] = []
     for p in tqdm(gt, desc="matching", file=sys.stderr, disable=not progress):
         ls = label_pair(root, p, max_keypoints, cache)
-        thr = px_threshold / geometry.mean_focal(p.K1, p.K2)
-        out.append(EvalPair(p.label, ls.x, p.R, p.t, thr, ls.ratios.astype(np.float32), ls.mutual.astype(bool),
+        K1, K2, x = p.K1, p.K2, ls.x
+        if intrinsics == "pseudo":
+            K1, K2 = (geometry.pseudo_intrinsics(*image_size(root / name)) for name in (p.name1, p.name2))
+            x = geometry.normalize_correspondences(ls.pixels, K1, K2) if len(ls.pixels) else ls.x
+        elif intrinsics != "file":
+            raise ValueError(f"intrinsics must be 'file' or 'pseudo', not {intrinsics!r}")
+        thr = px_threshold / geometry.mean_focal(K1, K2)
+        out.append(EvalPair(p.label, x, p.R, p.t, thr, ls.ratios.astype(np.float32), ls.mutual.astype(bool),
                             ls.ys < LABEL_THRESHOLD))
     return out
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file."""
+    from model.matching import read_image
+
+    h, w = read_image(path, gray=True).shape[:2]
+    return w, h
 
 
 # --------------------------------------------------------------------------- methods
@@ -188,6 +220,7 @@ class _Selection:
     keep: np.ndarray  # (N,) bool: what the selection accepts
     candidates: np.ndarray | None  # (N,) bool: what it chose from (None: all)
     ms: float  # its wall time
+    scores: np.ndarray | None = None  # (N,) the filter's logits (-inf off the pool), for a ranked estimator
 
 
 class _Selector:
@@ -221,7 +254,7 @@ class _Selector:
             logits[idx] = np.asarray(self.filt(p.x[idx], r, m))
             self.logits[kind] = logits, 1e3 * (time.perf_counter() - t0)
         logits, ms = self.logits[kind]
-        return _Selection(logits > thr, pool, ms)
+        return _Selection(logits > thr, pool, ms, logits)
 
     def _select(self, kind: str, thr: float) -> _Selection:
         p = self.pair
@@ -236,6 +269,18 @@ class _Selector:
             return self._filter(kind, every, True, thr)
         if kind == "filter_coords":
             return self._filter(kind, every, False, thr)
+        if kind == "filter_and_ratio_mutual":
+            # Both signals must agree; with fewer than 8 left, the fallback hands over the filter's set.
+            sel, rm = self("filter", thr), self("ratio_mutual")
+            pool, _ = select_for_pose(sel.keep)
+            return _Selection(sel.keep & rm.keep, pool, sel.ms + rm.ms, sel.scores)
+        if kind == "filter_topk":
+            sel = self("filter", thr)
+            keep = sel.keep.copy()
+            if sel.scores is not None and int(keep.sum()) < TOP_K:
+                keep[np.argsort(-sel.scores, kind="stable")[:TOP_K]] = True
+                keep &= np.isfinite(sel.scores)
+            return _Selection(keep, sel.candidates, sel.ms, sel.scores)
         if kind == "ratio_mutual_filter":
             prefilter = self("ratio_mutual")
             pool, _ = select_for_pose(prefilter.keep)  # what ratio_mutual_magsac hands to its estimator
@@ -264,9 +309,13 @@ def evaluate_pairs(
             base, thr = parsed[name]
             kind, estimator = METHODS[base]
             sel = select(kind, thr)
+            method, _, variant = estimator.partition("+")
+            progressive = variant == "prosac" and sel.scores is not None
+            # Ranked: the kept set as scores (-inf elsewhere), so the estimator can order it best first.
+            scores = np.where(sel.keep, sel.scores, -np.inf) if progressive else sel.keep
             t0 = time.perf_counter()
-            res = filter_then_pose(pair.x, sel.keep, method=estimator, threshold=pair.threshold,
-                                   candidates=sel.candidates)
+            res = filter_then_pose(pair.x, scores, -np.inf, method=method, threshold=pair.threshold,
+                                   candidates=sel.candidates, progressive=progressive)
             ms = sel.ms + 1e3 * (time.perf_counter() - t0)
             err = geometry.pose_error_deg(res.R, res.t, pair.R, pair.t)
             p, r = precision_recall(res.inliers, pair.labels) if pair.labels is not None else (None, None)
@@ -300,20 +349,29 @@ def summarize(rows: Sequence[PairResult], kind: str = "all") -> dict:
     return out
 
 
+def best_classical(summary: dict[str, dict]) -> str | None:
+    """The strongest classical pipeline evaluated (highest mean of AUC@5/10/20), or None."""
+    rows = [m for m in CLASSICAL if m in summary]
+    return max(rows, key=lambda m: float(np.mean(summary[m]["auc"]))) if rows else None
+
+
 def format_table(summary: dict[str, dict], pairs: int) -> str:
     w = max([24, *(len(n) + 2 for n in summary)])
     head = (
         f"{'method':<{w}}{'AUC@5':>8}{'@10':>8}{'@20':>8}{'mAP@5':>8}{'@10':>8}{'@20':>8}"
         f"{'prec':>8}{'rec':>8}{'ms':>9}"
     )
-    lines = [f"pose accuracy on {pairs} pairs (percent; ms = median per pair)", head, "-" * len(head)]
+    best = best_classical(summary)
+    lines = [f"pose accuracy on {pairs} pairs (percent; ms = median per pair; * = best classical)", head,
+             "-" * len(head)]
 
     def f(v, w=8):
         return f"{'-':>{w}}" if v is None else f"{v:>{w}.1f}"
 
     for name, s in summary.items():
         lines.append(
-            f"{name:<{w}}" + "".join(f(v) for v in s["auc"]) + "".join(f(v) for v in s["map"])
+            f"{name + (' *' if name == best else ''):<{w}}" + "".join(f(v) for v in s["auc"])
+            + "".join(f(v) for v in s["map"])
             + f(s["precision"]) + f(s["recall"]) + f(s["median_ms"], 9)
         )
     return "\n".join(lines)

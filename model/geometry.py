@@ -172,6 +172,10 @@ def symmetric_epipolar_distance_np(x: np.ndarray, R: np.ndarray, t: np.ndarray) 
 
 # The robust estimators every command and the service offer (magsac first: the default).
 POSE_METHODS = ("magsac", "ransac", "poselib")
+# For correspondences normalized with a guessed focal length (pseudo-intrinsics from the image size): the
+# pose and one focal length shared by both views, estimated together (poselib's 6-point shared-focal
+# solver + LO-RANSAC + refinement). Its threshold is in the guessed normalization's units too.
+UNKNOWN_FOCAL_METHODS = ("poselib_shared_focal",)
 
 
 @dataclass
@@ -180,6 +184,9 @@ class PoseEstimate:
     t: np.ndarray  # (3,), unit norm
     inliers: np.ndarray  # (N,) bool
     E: np.ndarray | None = None
+    # poselib_shared_focal: the estimated focal length in units of the normalization's focal (multiply
+    # by the guessed focal in pixels to get pixels); None for the calibrated estimators.
+    focal: float | None = None
 
 
 def estimate_relative_pose(
@@ -189,21 +196,28 @@ def estimate_relative_pose(
     confidence: float = 0.99999,
     max_iters: int = 10000,
     seed: int = 0,
+    progressive: bool = False,
 ) -> PoseEstimate | None:
     """Relative pose from normalized correspondences x (N, 4) with a robust estimator.
 
     ``threshold`` is in normalized units (pixels / mean focal). Returns None when no pose can be found.
     OpenCV may return several stacked E candidates: recoverPose runs on each and the one with most inliers
-    wins (peers' protocol).
+    wins (peers' protocol). ``confidence`` and ``max_iters`` are OpenCV's; poselib runs with its own
+    RANSAC defaults (they adapt the number of trials to the inlier ratio; capping them at OpenCV's values
+    cost 11 points of AUC@5 on unfiltered real matches). ``progressive``: the rows of ``x`` are ordered
+    best first (e.g. by a filter's score) and poselib samples them progressively (PROSAC); ignored by
+    OpenCV. ``method`` may also be one of ``UNKNOWN_FOCAL_METHODS``.
     """
     x = np.ascontiguousarray(np.asarray(x, dtype=np.float64))
-    if method not in POSE_METHODS:
-        raise ValueError(f"unknown pose method {method!r}; expected one of {POSE_METHODS}")
-    if len(x) < 5 or not np.all(np.isfinite(x)):
+    if method not in POSE_METHODS and method not in UNKNOWN_FOCAL_METHODS:
+        raise ValueError(f"unknown pose method {method!r}; expected one of {POSE_METHODS + UNKNOWN_FOCAL_METHODS}")
+    if len(x) < (6 if method in UNKNOWN_FOCAL_METHODS else 5) or not np.all(np.isfinite(x)):
         return None
     p1, p2 = x[:, :2], x[:, 2:]
     if method == "poselib":
-        return _poselib_pose(p1, p2, threshold, confidence, max_iters)
+        return _poselib_pose(p1, p2, threshold, progressive)
+    if method == "poselib_shared_focal":
+        return _poselib_shared_focal_pose(p1, p2, threshold, progressive)
     cv2.setRNGSeed(seed)
     flag = cv2.RANSAC if method == "ransac" else cv2.USAC_MAGSAC
     try:
@@ -224,12 +238,15 @@ def estimate_relative_pose(
     return best
 
 
-def _poselib_pose(p1: np.ndarray, p2: np.ndarray, threshold: float, confidence: float, max_iters: int):
+def _poselib_options(threshold: float, progressive: bool) -> dict:
+    return {"max_epipolar_error": threshold, "progressive_sampling": bool(progressive)}
+
+
+def _poselib_pose(p1: np.ndarray, p2: np.ndarray, threshold: float, progressive: bool = False):
     import poselib
 
     cam = {"model": "PINHOLE", "width": 2, "height": 2, "params": [1.0, 1.0, 0.0, 0.0]}
-    opts = {"max_epipolar_error": threshold, "success_prob": confidence, "max_iterations": max_iters}
-    pose, info = poselib.estimate_relative_pose(p1, p2, cam, cam, opts, {})
+    pose, info = poselib.estimate_relative_pose(p1, p2, cam, cam, _poselib_options(threshold, progressive), {})
     inl = np.asarray(info.get("inliers", []), dtype=bool)
     if inl.size != len(p1) or inl.sum() < 5:
         return None
@@ -237,6 +254,23 @@ def _poselib_pose(p1: np.ndarray, p2: np.ndarray, threshold: float, confidence: 
     t = np.asarray(pose.t, dtype=np.float64).reshape(3)
     t = t / max(np.linalg.norm(t), 1e-12)
     return PoseEstimate(R=R, t=t, inliers=inl, E=None)
+
+
+def _poselib_shared_focal_pose(p1: np.ndarray, p2: np.ndarray, threshold: float, progressive: bool = False):
+    """Pose and a shared focal length from coordinates centred on the principal point and divided by a
+    guessed focal f₀: the solved focal is then f/f₀ (1 when the guess was right)."""
+    import poselib
+
+    pair, info = poselib.estimate_shared_focal_relative_pose(
+        p1, p2, np.zeros(2), _poselib_options(threshold, progressive), {})
+    inl = np.asarray(info.get("inliers", []), dtype=bool)
+    focal = float(pair.camera1.focal())
+    if inl.size != len(p1) or inl.sum() < 6 or not np.isfinite(focal) or focal <= 0:
+        return None
+    R = np.asarray(pair.pose.R, dtype=np.float64)
+    t = np.asarray(pair.pose.t, dtype=np.float64).reshape(3)
+    t = t / max(np.linalg.norm(t), 1e-12)
+    return PoseEstimate(R=R, t=t, inliers=inl, E=None, focal=focal)
 
 
 # --------------------------------------------------------------------------- pose errors and metrics

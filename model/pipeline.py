@@ -48,6 +48,8 @@ class PoseResult:
     filtered: bool  # True: the estimator saw the filter's kept set; False: the fallback to all candidates
     method: str  # the estimator that ran
     reason: str | None = None  # why there is no pose; None on success
+    # poselib_shared_focal only: the estimated focal length in units of the normalization's focal
+    focal: float | None = None
 
     @property
     def ok(self) -> bool:
@@ -74,6 +76,7 @@ def filter_then_pose(
     threshold: float = NORMALIZED_POSE_THRESHOLD,
     confidence: float = 0.99999,
     candidates: np.ndarray | None = None,
+    progressive: bool = False,
 ) -> PoseResult:
     """Robust relative pose on the correspondences a filter keeps, with the one fallback rule.
 
@@ -87,6 +90,8 @@ def filter_then_pose(
         confidence: estimator success probability.
         candidates: optional (N,) bool mask of the correspondences the filter chose from (e.g. a
             ratio-test prefilter); only these can be kept, and the fallback hands over these, not all N.
+        progressive: hand the estimator its correspondences best score first and let it sample them in
+            that order (PROSAC; poselib only; needs numeric scores).
 
     Returns:
         A ``PoseResult``; on failure R, t and E are None, ``inliers`` is all False and ``reason`` says why.
@@ -98,7 +103,9 @@ def filter_then_pose(
         raise ValueError(f"{n} correspondences but {len(scores)} scores")
     kept, filtered = select_for_pose(scores if scores.dtype == bool else scores > score_threshold, candidates)
     idx = np.flatnonzero(kept)
-    est = estimate_relative_pose(x[idx], threshold, method=method, confidence=confidence)
+    if progressive and scores.dtype != bool:
+        idx = idx[np.argsort(-scores[idx], kind="stable")]
+    est = estimate_relative_pose(x[idx], threshold, method=method, confidence=confidence, progressive=progressive)
     inliers = np.zeros(n, dtype=bool)
     if est is None:
         return PoseResult(None, None, None, inliers, kept, filtered, method,
@@ -106,7 +113,7 @@ def filter_then_pose(
     inliers[idx[np.asarray(est.inliers, dtype=bool)]] = True
     return PoseResult(np.asarray(est.R, dtype=np.float64), np.asarray(est.t, dtype=np.float64).reshape(3),
                       None if est.E is None else np.asarray(est.E, dtype=np.float64), inliers, kept, filtered,
-                      method)
+                      method, focal=est.focal)
 
 
 def pose_document(result: PoseResult) -> dict:

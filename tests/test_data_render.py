@@ -12,7 +12,7 @@ from model.cli import main as cli_main
 from model.data.cameras import relative_pose
 from model.data.hdf5 import pair_rng
 from model.data.render import render_scene, scene_pairs, surface_points, true3d_flags
-from model.data.textures import TEST_TEXTURES, TRAIN_TEXTURES
+from model.data.textures import TEST_TEXTURES, TRAIN_TEXTURES, VAL_TEXTURES
 from model.geometry import symmetric_epipolar_distance_np
 from model.matching import match_images
 
@@ -78,6 +78,7 @@ def test_same_seed_same_pairs(pairs):
 
 def test_test_split_textures_are_held_out():
     assert not set(TEST_TEXTURES) & set(TRAIN_TEXTURES)
+    assert not set(VAL_TEXTURES) & (set(TRAIN_TEXTURES) | set(TEST_TEXTURES))
 
 
 def test_cli_render_writes_oanet_file(tmp_path, capsys):

@@ -161,7 +161,55 @@ def test_unknown_method_fails_with_reason(tmp_path, capsys):
 
 def test_method_registry_covers_the_contract():
     assert {"corrmamba", "ransac", "magsac", "ratio_mutual_magsac", "corrmamba_coords_only",
-            "ratio_mutual_corrmamba", "poselib", "corrmamba_poselib"} == set(METHODS)
+            "ratio_mutual_corrmamba", "poselib", "corrmamba_poselib"} <= set(METHODS)
+    assert {"ratio_mutual_poselib", "corrmamba_prosac_poselib", "corrmamba_and_ratio_mutual_poselib",
+            "corrmamba_topk_poselib"} <= set(METHODS)
+
+
+def test_ratio_mutual_poselib_selects_exactly_ratio_and_mutual(tmp_path, capsys):
+    """The selection is known: Lowe ratio < 0.8 and mutual NN, the same as ratio_mutual_magsac's; poselib
+    on it recovers the clean synthetic poses and is marked when it is the best classical row."""
+    import h5py
+
+    from model.matching import ratio_mutual_mask
+
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=3, n=200)
+    with h5py.File(path, "r") as f:
+        want = [ratio_mutual_mask(np.ravel(f["ratios"][k]), np.ravel(f["mutuals"][k])) for k in ("0", "1", "2")]
+        labels = [np.ravel(f["ys"][k]) < geometry.INLIER_THRESHOLD for k in ("0", "1", "2")]
+    doc = _run_json(["eval", "--h5", str(path), "--methods", "ratio_mutual_poselib,ratio_mutual_magsac,poselib",
+                     "--json", "--quiet"], capsys)
+    rm = doc["methods"]["ratio_mutual_poselib"]
+    assert rm["mean_selected"] == pytest.approx(np.mean([w.sum() for w in want]), abs=0.05)
+    precision = np.mean([(w & lab).sum() / w.sum() for w, lab in zip(want, labels, strict=True)])
+    assert rm["selection_precision"] == pytest.approx(100 * precision, abs=1e-3)
+    for key in ("mean_selected", "selection_precision", "selection_recall"):
+        assert rm[key] == doc["methods"]["ratio_mutual_magsac"][key]
+    assert rm["auc"][0] > 60.0 and rm["map"][0] == 100.0
+    assert doc["best_classical"] in ("ratio_mutual_poselib", "ratio_mutual_magsac", "poselib")
+    from model.evaluation import format_table
+
+    table = format_table(doc["methods"], doc["pairs"])
+    assert f"{doc['best_classical']} *" in table
+
+
+def test_estimator_variants_after_the_filter(tmp_path, capsys):
+    """At a threshold below every logit: the intersection keeps exactly ratio + mutual, PROSAC sees all
+    matches; above every logit the top-k floor keeps the TOP_K best."""
+    from model.evaluation import TOP_K
+
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=1, n=240)
+    methods = "corrmamba_and_ratio_mutual_poselib,corrmamba_prosac_poselib,corrmamba_topk_poselib,ratio_mutual_poselib"
+    low = _run_json(["eval", "--h5", str(path), "--methods", methods, "--threshold=-1e9", "--json", "--quiet",
+                     "--threads", "1"], capsys)["methods"]
+    assert low["corrmamba_and_ratio_mutual_poselib"]["mean_selected"] == low["ratio_mutual_poselib"]["mean_selected"]
+    assert low["corrmamba_prosac_poselib"]["mean_selected"] == 240.0
+    assert low["corrmamba_prosac_poselib"]["auc"][0] > 60.0
+    high = _run_json(["eval", "--h5", str(path), "--methods", methods, "--threshold=1e9", "--json", "--quiet",
+                      "--threads", "1"], capsys)["methods"]
+    assert high["corrmamba_topk_poselib"]["mean_selected"] == float(TOP_K)
 
 
 # --------------------------------------------------------------------------- real image pairs
@@ -223,3 +271,29 @@ def test_threshold_sweep_in_one_run(tmp_path, capsys):
     assert m["corrmamba@1e9"]["mean_selected"] == 120.0  # nothing kept: falls back to all
     for bad in ("ransac@1", "corrmamba@x", "bogus@1"):
         assert cli_main(["eval", "--h5", str(path), "--methods", bad, "--json"]) != 0
+
+
+def test_shared_focal_pose_recovers_a_wrong_focal_guess():
+    """Correspondences normalized with a guessed focal f0 = 639 (pseudo-intrinsics of 640×480) when the
+    camera has f = 520: the shared-focal estimator finds the pose and f / f0; the calibrated one, fed the
+    same wrong normalization, does worse."""
+    from conftest import two_view_set
+
+    from model.pipeline import filter_then_pose
+
+    rng = np.random.default_rng(3)
+    R = geometry.angle_axis_to_rotation(np.array([0.05, 0.25, -0.03]))
+    t = np.array([0.8, 0.1, 0.3])
+    t /= np.linalg.norm(t)
+    f, f0 = 520.0, 639.0
+    x, _, _, _ = two_view_set(rng, 400, (R, t), noise=0.5 / f, width=3.0, depth=(3.0, 8.0), outliers=0.3)
+    x_guess = x * (f / f0)
+    keep = np.ones(len(x), dtype=bool)
+    res = filter_then_pose(x_guess, keep, method="poselib_shared_focal", threshold=1.0 / f0)
+    assert res.ok and res.focal == pytest.approx(f / f0, rel=0.03)
+    err = geometry.pose_error_deg(res.R, res.t, R, t)
+    assert err < 2.0
+    calibrated = filter_then_pose(x_guess, keep, method="poselib", threshold=1.0 / f0)
+    assert geometry.pose_error_deg(calibrated.R, calibrated.t, R, t) > err
+    with pytest.raises(ValueError):
+        filter_then_pose(x_guess, keep, method="no_such_estimator")

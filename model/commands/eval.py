@@ -18,6 +18,7 @@ from model.evaluation import (
     METHODS,
     NEEDS_MODEL,
     NEEDS_SIDE,
+    best_classical,
     evaluate_pairs,
     format_table,
     load_h5,
@@ -36,6 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="take every K-th pair (an even subsample of a sorted list), before --max-pairs")
     parser.add_argument("--cache", type=Path, default=None, help="folder caching SIFT matches (.npz)")
     parser.add_argument("--max-keypoints", type=int, default=2000)
+    parser.add_argument("--intrinsics", choices=("file", "pseudo"), default="file",
+                        help="--pairs: normalize with the file's K, or with K guessed from each image's size "
+                        "(what /pose does for a client that sends only image sizes; compare the *_focal "
+                        "methods, which estimate the focal length with the pose)")
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
     parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
     parser.add_argument("--threads", type=int, default=2,
@@ -93,8 +98,8 @@ def main(args: argparse.Namespace) -> int:
     else:
         images = args.images if args.images is not None else args.pairs.parent
         pairs = load_image_pairs(args.pairs, images, args.max_pairs, args.cache, args.max_keypoints,
-                                 args.px_threshold, progress, args.every)
-        source = {"pairs": str(args.pairs), "images": str(images)}
+                                 args.px_threshold, progress, args.every, args.intrinsics)
+        source = {"pairs": str(args.pairs), "images": str(images), "intrinsics": args.intrinsics}
     if not pairs:
         raise ValueError("no pairs to evaluate")
     skipped = {}
@@ -119,6 +124,7 @@ def main(args: argparse.Namespace) -> int:
         doc = {
             "pairs": len(pairs),
             "methods": summary,
+            "best_classical": best_classical(summary),
             "every": args.every,
             "units": "auc, map, precision, recall in percent (0-100); median_ms per pair",
             "source": source,

@@ -1,6 +1,9 @@
 """Photographic textures from scikit-image's packaged images (installed with the wheel; nothing downloaded).
 
-Test splits use held-out photographs so that a test score is not a memorised-texture score.
+Validation and test splits use their own images, held out from training (and from each other), so that a
+validation or test score is not a memorised-texture score. scikit-image ships few photographs, so the
+validation set is the rest of them: a mosaic of face photographs, binary blobs, a low-contrast retina crop
+and a logo.
 """
 
 from __future__ import annotations
@@ -16,7 +19,8 @@ TRAIN_TEXTURES = (
     "immunohistochemistry", "moon", "page", "retina", "text", "clock", "cell",
 )
 TEST_TEXTURES = ("coffee", "rocket", "gravel", "stereo_motorcycle")
-SPLITS = {"train": TRAIN_TEXTURES, "val": TRAIN_TEXTURES, "test": TEST_TEXTURES}
+VAL_TEXTURES = ("lfw_subset", "binary_blobs", "microaneurysms", "logo")
+SPLITS = {"train": TRAIN_TEXTURES, "val": VAL_TEXTURES, "test": TEST_TEXTURES}
 
 
 @functools.cache
@@ -28,8 +32,12 @@ def load_texture(name: str) -> np.ndarray:
     if isinstance(img, tuple):  # stereo_motorcycle → (left, right, disparity)
         img = img[0]
     img = np.asarray(img)
+    if name == "lfw_subset":  # 200 grayscale 25×25 faces in [0, 1] → one 250×500 mosaic
+        img = img.reshape(10, 20, 25, 25).transpose(0, 2, 1, 3).reshape(250, 500)
     if img.dtype == bool:
         img = img.astype(np.uint8) * 255
+    elif img.dtype.kind == "f":
+        img = np.clip(img * 255.0, 0, 255)
     if img.ndim == 3:
         img = cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2GRAY)
     return np.ascontiguousarray(img.astype(np.uint8))

@@ -295,10 +295,13 @@ def evaluate_pairs(
     filt: Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray] | None = None,
     threshold: float = 0.0,
     progress: bool = True,
+    calibration: list | None = None,
 ) -> tuple[dict[str, dict], dict[str, list[float]]]:
     """Runs every method (names as ``parse_method`` reads them) on every pair. ``filt(x, ratios, mutual)
     -> logits (N,)`` is the learned filter, needed by the corrmamba methods, which keep logit >
-    ``threshold`` (or the method's own @threshold). Returns (summary per method, pose errors per method)."""
+    ``threshold`` (or the method's own @threshold). Returns (summary per method, pose errors per method).
+    ``calibration``: a list that receives (logits, labels) of the filter with side information for each
+    labelled pair it ran on (for ``calibration_summary``)."""
     from tqdm import tqdm
 
     parsed = {name: parse_method(name) for name in methods}
@@ -321,6 +324,8 @@ def evaluate_pairs(
             p, r = precision_recall(res.inliers, pair.labels) if pair.labels is not None else (None, None)
             sp, sr = precision_recall(res.kept, pair.labels) if pair.labels is not None else (None, None)
             results[name].append(PairResult(err, ms, p, r, sp, sr, int(res.kept.sum())))
+        if calibration is not None and pair.labels is not None and "filter" in select.logits:
+            calibration.append((select.logits["filter"][0], pair.labels))
     summary = {m: summarize(results[m], kind=METHODS[parsed[m][0]][0]) for m in methods}
     errors = {m: [r.error for r in results[m]] for m in methods}
     return summary, errors
@@ -347,6 +352,51 @@ def summarize(rows: Sequence[PairResult], kind: str = "all") -> dict:
         out["selection_recall"] = _mean_pct([r.sel_recall for r in rows])
         out["mean_selected"] = round(float(np.mean([r.kept for r in rows])), 1) if rows else None
     return out
+
+
+def calibration_summary(pairs: Sequence[tuple[np.ndarray, np.ndarray]], bins: int = 10) -> dict:
+    """Reliability of the filter's probabilities sigmoid(logit) against the labels, pooled over all
+    correspondences of all pairs: per equal-width probability bin its count, mean probability and inlier
+    fraction, and the expected calibration error ECE = Σ_b (n_b / n)·|frac_b − conf_b| (fractions)."""
+    logits = np.concatenate([np.asarray(lg, np.float64) for lg, _ in pairs]) if pairs else np.zeros(0)
+    labels = np.concatenate([np.asarray(lab, bool) for _, lab in pairs]) if pairs else np.zeros(0, bool)
+    ok = np.isfinite(logits)
+    prob, labels = 1.0 / (1.0 + np.exp(-logits[ok])), labels[ok]
+    which = np.minimum((prob * bins).astype(int), bins - 1)
+    rows, ece = [], 0.0
+    for b in range(bins):
+        m = which == b
+        n = int(m.sum())
+        conf = float(prob[m].mean()) if n else None
+        frac = float(labels[m].mean()) if n else None
+        if n:
+            ece += n / max(len(prob), 1) * abs(frac - conf)
+        rows.append({"lo": b / bins, "hi": (b + 1) / bins, "count": n, "mean_probability": conf,
+                     "inlier_fraction": frac})
+    return {"ece": ece, "correspondences": int(len(prob)), "bins": rows}
+
+
+def plot_reliability(calibrations: dict[str, dict], path: str | Path) -> None:
+    """Reliability diagram (inlier fraction against mean probability per bin), one curve per set."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 4.6), dpi=120)
+    ax.plot([0, 1], [0, 1], color="0.6", lw=1, ls="--", label="perfect calibration")
+    for name, cal in calibrations.items():
+        pts = [(b["mean_probability"], b["inlier_fraction"]) for b in cal["bins"] if b["count"]]
+        ax.plot(*zip(*pts, strict=True), marker="o", ms=3, label=f"{name} (ECE {100 * cal['ece']:.1f}%)")
+    ax.set_xlabel("filter probability sigmoid(logit), bin mean")
+    ax.set_ylabel("fraction of correct correspondences")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
 
 
 def best_classical(summary: dict[str, dict]) -> str | None:

@@ -21,9 +21,9 @@ PAPER_STEPS, PAPER_GEO_AFTER = 500_000, 20_000
 @dataclass(frozen=True)
 class Plan:
     """The learning-rate plan of one run segment: linear warm-up from ``start`` over ``warmup`` steps to
-    ``peak``, then cosine decay that reaches ``final`` exactly at the last step (``end`` - 1). A resumed run that changes the
-    step budget (or starts from weights with a fresh optimizer) plans its own segment from where it is,
-    so every run ends annealed whatever its length."""
+    ``peak``, then cosine decay that reaches ``final`` exactly at the last step (``end`` - 1). A resumed
+    run that changes the step budget (or starts from weights with a fresh optimizer) plans its own segment
+    from where it is, so every run ends annealed whatever its length."""
 
     start: int
     end: int
@@ -155,3 +155,56 @@ def validate(model: CorrMamba, pairs: list, bf16: bool, threshold: float = 0.0, 
     return {"val_auc5": 100 * auc[0], "val_auc10": 100 * auc[1], "val_auc20": 100 * auc[2],
             "val_precision": float(np.mean(precisions)) if precisions else 0.0,
             "val_recall": float(np.mean(recalls)) if recalls else 0.0, "val_pairs": len(errors)}
+
+
+def plot_log(log_csv: str, path: str, title: str = "") -> None:
+    """The learning curve of a run's ``log.csv`` (appended across resumes): training loss (mean of each
+    logged window) and learning rate against the step, validation AUC@5/10/20 on a second panel."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(log_csv)))
+    train = [(int(r["step"]), float(r["loss"]), float(r["lr"])) for r in rows if r["loss"]]
+    val = [(int(r["step"]), float(r["val_auc5"]), float(r["val_auc10"]), float(r["val_auc20"]))
+           for r in rows if r.get("val_auc10")]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
+    if train:
+        s, loss, lr = map(np.asarray, zip(*train, strict=True))
+        k = max(1, len(loss) // 40)  # a running mean over ~1/40 of the run: the curve, not the batch noise
+        smooth = np.convolve(loss, np.ones(k) / k, mode="valid")
+        ax.plot(s, loss, color="0.8", lw=0.6, label="loss")
+        ax.plot(s[k - 1:], smooth, color="C0", label=f"loss, mean of {k}")
+        ax2 = ax.twinx()
+        ax2.plot(s, lr, color="C3", lw=1, label="learning rate")
+        ax2.set_ylabel("learning rate", color="C3")
+        ax.legend(fontsize=7, loc="upper right")
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss")
+    if val:
+        s, a5, a10, a20 = map(np.asarray, zip(*val, strict=True))
+        for a, name in ((a5, "AUC@5"), (a10, "AUC@10"), (a20, "AUC@20")):
+            bx.plot(s, a, marker="o", label=name)
+        bx.legend(fontsize=7)
+    bx.set_xlabel("step")
+    bx.set_ylabel("validation pose AUC [%]")
+    bx.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m model.training", description="plot a run's log.csv")
+    parser.add_argument("log_csv")
+    parser.add_argument("png")
+    parser.add_argument("--title", default="")
+    a = parser.parse_args()
+    plot_log(a.log_csv, a.png, a.title)

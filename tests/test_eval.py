@@ -297,3 +297,16 @@ def test_shared_focal_pose_recovers_a_wrong_focal_guess():
     assert geometry.pose_error_deg(calibrated.R, calibrated.t, R, t) > err
     with pytest.raises(ValueError):
         filter_then_pose(x_guess, keep, method="no_such_estimator")
+
+
+def test_calibration_summary_hand_made():
+    from model.evaluation import calibration_summary
+
+    # logit 0 → p 0.5 (bin 5), half correct: calibrated; logit log(9) → p 0.9 (bin 9), all correct: off by 0.1
+    logits = np.array([0.0, 0.0, 0.0, 0.0, math.log(9.0), math.log(9.0), -np.inf])
+    labels = np.array([1, 0, 1, 0, 1, 1, 0], bool)
+    cal = calibration_summary([(logits[:3], labels[:3]), (logits[3:], labels[3:])])
+    assert cal["correspondences"] == 6  # -inf (not run through the filter) is left out
+    assert cal["bins"][5]["count"] == 4 and cal["bins"][5]["inlier_fraction"] == pytest.approx(0.5)
+    assert cal["bins"][9]["mean_probability"] == pytest.approx(0.9)
+    assert cal["ece"] == pytest.approx(2 / 6 * 0.1)

@@ -19,6 +19,7 @@ from model.evaluation import (
     NEEDS_MODEL,
     NEEDS_SIDE,
     best_classical,
+    calibration_summary,
     evaluate_pairs,
     format_table,
     load_h5,
@@ -112,7 +113,8 @@ def main(args: argparse.Namespace) -> int:
         filt, thr, model = _model_filter(args)
         warm = max(pairs, key=lambda p: len(p.x))
         filt(warm.x, warm.ratios, warm.mutual)  # warm-up: the first call builds caches / the kernel
-    summary, errors = evaluate_pairs(pairs, methods, filt, 0.0 if thr is None else thr, progress)
+    calib: list = []
+    summary, errors = evaluate_pairs(pairs, methods, filt, 0.0 if thr is None else thr, progress, calib)
     if args.plot is not None:
         from model.viz import plot_error_curves
 
@@ -125,6 +127,7 @@ def main(args: argparse.Namespace) -> int:
             "pairs": len(pairs),
             "methods": summary,
             "best_classical": best_classical(summary),
+            "calibration": calibration_summary(calib) if calib else None,
             "every": args.every,
             "units": "auc, map, precision, recall in percent (0-100); median_ms per pair",
             "source": source,

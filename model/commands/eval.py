@@ -18,6 +18,8 @@ from model.evaluation import (
     METHODS,
     NEEDS_MODEL,
     NEEDS_SIDE,
+    best_classical,
+    calibration_summary,
     evaluate_pairs,
     format_table,
     load_h5,
@@ -36,6 +38,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="take every K-th pair (an even subsample of a sorted list), before --max-pairs")
     parser.add_argument("--cache", type=Path, default=None, help="folder caching SIFT matches (.npz)")
     parser.add_argument("--max-keypoints", type=int, default=2000)
+    parser.add_argument("--intrinsics", choices=("file", "pseudo"), default="file",
+                        help="--pairs: normalize with the file's K, or with K guessed from each image's size "
+                        "(what /pose does for a client that sends only image sizes; compare the *_focal "
+                        "methods, which estimate the focal length with the pose)")
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
     parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
     parser.add_argument("--threads", type=int, default=2,
@@ -93,8 +99,8 @@ def main(args: argparse.Namespace) -> int:
     else:
         images = args.images if args.images is not None else args.pairs.parent
         pairs = load_image_pairs(args.pairs, images, args.max_pairs, args.cache, args.max_keypoints,
-                                 args.px_threshold, progress, args.every)
-        source = {"pairs": str(args.pairs), "images": str(images)}
+                                 args.px_threshold, progress, args.every, args.intrinsics)
+        source = {"pairs": str(args.pairs), "images": str(images), "intrinsics": args.intrinsics}
     if not pairs:
         raise ValueError("no pairs to evaluate")
     skipped = {}
@@ -107,7 +113,8 @@ def main(args: argparse.Namespace) -> int:
         filt, thr, model = _model_filter(args)
         warm = max(pairs, key=lambda p: len(p.x))
         filt(warm.x, warm.ratios, warm.mutual)  # warm-up: the first call builds caches / the kernel
-    summary, errors = evaluate_pairs(pairs, methods, filt, 0.0 if thr is None else thr, progress)
+    calib: list = []
+    summary, errors = evaluate_pairs(pairs, methods, filt, 0.0 if thr is None else thr, progress, calib)
     if args.plot is not None:
         from model.viz import plot_error_curves
 
@@ -119,6 +126,8 @@ def main(args: argparse.Namespace) -> int:
         doc = {
             "pairs": len(pairs),
             "methods": summary,
+            "best_classical": best_classical(summary),
+            "calibration": calibration_summary(calib) if calib else None,
             "every": args.every,
             "units": "auc, map, precision, recall in percent (0-100); median_ms per pair",
             "source": source,

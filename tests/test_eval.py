@@ -277,9 +277,9 @@ def test_shared_focal_pose_recovers_a_wrong_focal_guess():
     """Correspondences normalized with a guessed focal f0 = 639 (pseudo-intrinsics of 640×480) when the
     camera has f = 520: the shared-focal estimator finds the pose and f / f0; the calibrated one, fed the
     same wrong normalization, does worse."""
-    from conftest import two_view_set
-
     from model.pipeline import filter_then_pose
+
+    from conftest import two_view_set
 
     rng = np.random.default_rng(3)
     R = geometry.angle_axis_to_rotation(np.array([0.05, 0.25, -0.03]))

@@ -23,10 +23,10 @@ from model.predictor import MatchInput, Predictor
 
 FIXTURE = Path(__file__).parent / "fixtures" / "network_fp32.npz"
 # bf16 GEMMs carry ~3 significant digits through 4 layers: replaying the same choices, single probabilities
-# near 0.5 moved by up to 0.076 (mean 2.6e-3) on these sets, so bf16 stays opt-in (docs/model.md).
+# moved by up to 0.076 with the first weights and 0.047 with the shipped ones, so bf16 stays opt-in.
 TOL = {"fp32": 1e-4, "bf16": 0.1}
 # Fraction of inlier decisions that may flip when the implementation makes its own choices: fp32 flipped
-# at most 0.2 % (near-tie swaps); bf16 flipped 6 of 106 on the smallest set, so it is bounded as measured.
+# at most 0.2 % (near-tie swaps); bf16 flipped 6 of 106 on the smallest set with the first weights.
 FLIPS = {"fp32": 0.005, "bf16": 0.06}
 MIN_WELL_POSED = 16  # with ~8 points the eight-point solve is ill-posed and amplifies any rounding
 # Mean |Δp| a set may move by its own choices. One swap of near-tied entries moved single probabilities of

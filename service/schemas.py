@@ -136,6 +136,7 @@ class MatchSet:
     ratios: np.ndarray | None
     mutual: np.ndarray | None
     focal: float | None  # mean focal in pixels (None for normalized input)
+    focal_known: bool = True  # False: guessed from the image sizes, so /pose estimates it with the pose
 
 
 def _intrinsics(name: str, K) -> np.ndarray:
@@ -228,7 +229,7 @@ def to_match_set(
         if big.any():
             raise RequestError(f"correspondences[{_first_bad(big)}]",
                                f"normalized coordinate not finite or above {MAX_NORMALIZED:g} (check K1/K2)")
-    return MatchSet(x=x.astype(np.float32), ratios=r, mutual=m, focal=focal)
+    return MatchSet(x=x.astype(np.float32), ratios=r, mutual=m, focal=focal, focal_known=image_size1 is None)
 
 
 def pydantic_error(exc) -> RequestError:

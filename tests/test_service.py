@@ -511,3 +511,18 @@ def test_schemathesis_finds_no_5xx(live):
 
     run()
     assert not failures, failures
+
+
+def test_pose_with_image_sizes_only_estimates_the_focal_length(client):
+    # Image sizes alone guess f = 639 for both views; /pose then estimates one focal length with the pose
+    # (its accuracy on real pairs is in docs/model.md; on this synthetic motion it is poorly conditioned).
+    pix = scene(300, 5, outliers=0.2)
+    r = client.post("/pose", json={"correspondences": pix.tolist(), "image_size1": [640, 480],
+                                   "image_size2": [640, 480], "ransac": {"method": "poselib"}})
+    assert r.status_code == 200, r.text
+    pose = r.json()["pose"]
+    assert pose is not None and pose["method"] == "poselib_shared_focal"
+    assert np.isfinite(pose["focal_px"]) and pose["focal_px"] > 0, pose["focal_px"]
+    with_k = client.post("/pose", json={"correspondences": pix.tolist(), "K1": K1.tolist(), "K2": K2.tolist(),
+                                        "ransac": {"method": "poselib"}}).json()["pose"]
+    assert with_k["method"] == "poselib" and "focal_px" not in with_k  # known K: the calibrated estimator

@@ -112,11 +112,18 @@ def estimate_pose(state: AppState, ms: MatchSet, inliers: np.ndarray, opts: Rans
         thr = opts.threshold_normalized
     else:
         thr = opts.threshold_px / ms.focal if ms.focal else geometry.NORMALIZED_POSE_THRESHOLD
+    # Image sizes only: the pseudo-intrinsics' focal length is a guess (f = max(w, h) - 1, often 10-25 %
+    # off), which wrecks a calibrated pose; poselib then estimates one shared focal length with the pose.
+    if method == "poselib" and ms.focal and not ms.focal_known:
+        method = "poselib_shared_focal"
     t0 = time.perf_counter()
     result = filter_then_pose(ms.x, np.asarray(inliers, dtype=bool), method=method, threshold=thr,
                               confidence=opts.confidence)
     state.metrics.pose_duration.labels(method=method).observe(time.perf_counter() - t0)
-    return pose_document(result)
+    doc = pose_document(result)
+    if doc["pose"] is not None and result.focal is not None:
+        doc["pose"]["focal_px"] = float(result.focal * ms.focal)
+    return doc
 
 
 async def _read(request: Request, limit: int) -> bytes:

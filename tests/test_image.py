@@ -274,19 +274,23 @@ def test_sigterm_answers_requests_in_flight_and_exits_zero(box: Sandbox) -> None
 
     bodies = [_scene(1000, 0.5, seed=10 + k) for k in range(8)]
 
-    def in_flight() -> float:
+    def gauges() -> tuple[float, float]:
+        """(requests in flight, requests admitted and validated so far)."""
+        got = {}
         for line in httpx.get(box.url + "/metrics", timeout=10).text.splitlines():
-            if line.startswith("corrmamba_in_flight_requests "):
-                return float(line.split()[1])
-        return 0.0
+            name, _, value = line.partition(" ")
+            if name in ("corrmamba_in_flight_requests", "corrmamba_request_correspondences_count"):
+                got[name] = float(value)
+        return got.get("corrmamba_in_flight_requests", 0.0), got.get("corrmamba_request_correspondences_count", 0.0)
 
     async def load() -> list[Any]:
         async with httpx.AsyncClient(timeout=180, limits=httpx.Limits(max_connections=16)) as c:
             tasks = [asyncio.create_task(c.post(box.url + "/filter", json=b)) for b in bodies]
 
-            async def all_admitted() -> bool:  # every request sent and admitted, and several still open
-                n = await asyncio.to_thread(in_flight)
-                return n >= 2 and n + sum(t.done() for t in tasks) >= len(tasks)
+            async def all_admitted() -> bool:  # every request admitted and validated, several still open
+                # (in flight alone also counts requests not yet admitted, which SIGTERM rightly refuses)
+                n, validated = await asyncio.to_thread(gauges)
+                return n >= 2 and validated >= len(tasks)
 
             t_stop = time.monotonic() + 60
             while not await all_admitted() and time.monotonic() < t_stop:

@@ -20,6 +20,7 @@ log-scaled residual fed forward are our choices, documented here and in the mode
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import time
@@ -95,8 +96,15 @@ def fused_ops(x: torch.Tensor):
         return None
     if os.environ.get("CORRMAMBA_FUSED", "1") == "0":
         return None
+    return _avx512_ext()
+
+
+@functools.cache
+def _avx512_ext():
+    """The extension if this CPU runs its AVX-512 ops, looked up once: ``fused_ops`` runs ~300 times a
+    forward, and ``load_kernel`` takes a lock on every call."""
     ext = load_kernel()
-    return ext if ext is not None and ext.best_isa() == 2 else None  # the fused ops are AVX-512 code
+    return ext if ext is not None and ext.best_isa() == 2 else None
 
 
 def lengths_of(m: torch.Tensor | None) -> torch.Tensor | None:

@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.runtime import forward_threads
+
 log = logging.getLogger("corrmamba")
 
 
@@ -87,6 +89,7 @@ class Predictor:
         self.info = info
         self.threshold = float(threshold)
         self.dtype = info.dtype
+        self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
         from model.network import set_compute_dtype
 
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
@@ -127,6 +130,9 @@ class Predictor:
 
     def _forward(self, sets: list[MatchInput], trace=None) -> dict:
         x, side, mask = pad_batch(sets)
+        n = forward_threads(x.shape[0] * x.shape[1], self.max_threads)
+        if torch.get_num_threads() != n:
+            torch.set_num_threads(n)
         with torch.inference_mode():
             return self.model(x, side, mask, trace=trace)
 

@@ -11,23 +11,16 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import signal
 import sys
 
+from model.runtime import passive_omp
 from service.settings import Settings, settings_from_args
 
 # Connections and tasks beyond the admission bound that uvicorn still accepts, so /healthz, /readyz and
 # /metrics keep answering while /filter and /pose are refused with the app's own 503.
 PROBE_HEADROOM = 64
 _UVICORN_PAUSE_S = 0.1  # uvicorn sleeps this long between closing connections and waiting for them
-
-
-def passive_omp() -> None:
-    """OpenMP threads that spin at barriers collapse when anything else wants their core (the event loop,
-    pose threads, a neighbour): measured 3.1 s instead of 62 ms per N = 128 forward on 2 busy cores.
-    Sleeping waiters avoid that; must be set before torch loads libgomp."""
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def build_server(app, settings: Settings, **config):

@@ -57,6 +57,9 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser(argv).parse_args(argv)
+    from model.runtime import tune_allocator
+
+    tune_allocator()  # before any tensor exists (model/runtime.py: ~40% of a forward was page faults)
     try:
         return int(importlib.import_module(args._module).main(args) or 0)
     except KeyboardInterrupt:

@@ -39,8 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import os
 
+    from model.runtime import passive_omp
     from service import binary, loadtest
-    from service.server import passive_omp
 
     passive_omp()
     client_cpus, server_cpus = loadtest.parse_cpus(args.client_cpus), loadtest.parse_cpus(args.server_cpus)

@@ -132,11 +132,42 @@ def cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return x.to(dtype) if ext is None else ext.cast(x, dtype == torch.bfloat16)
 
 
+def _packable(w: torch.Tensor) -> bool:
+    return (w.dtype == torch.bfloat16 and w.device.type == "cpu" and not (torch.is_grad_enabled() and w.requires_grad)
+            and not w.is_inference() and torch.backends.mkldnn.is_available()
+            and os.environ.get("CORRMAMBA_FUSED", "1") != "0")
+
+
+def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...], make) -> torch.Tensor | None:
+    """oneDNN's pre-packed (AMX-blocked) copy of the bf16 GEMM weight ``make()``, built from ``sources``,
+    cached on ``owner`` until a source changes; None where the plain GEMM must run (training, fp32, no
+    oneDNN). F.linear re-packs an unpacked bf16 weight on every call: 25-30 % of each GEMM."""
+    if not all(_packable(t) for t in sources):
+        return None
+    key = tuple((t.data_ptr(), t._version) for t in sources)
+    cache = owner.__dict__.setdefault("_packed", {})
+    hit = cache.get(slot)
+    if hit is None or hit[0] != key:
+        with torch.no_grad():
+            hit = cache[slot] = (key, torch.ops.mkldnn._reorder_linear_weight(make().contiguous(), None))
+    return hit[1]
+
+
+def packed_linear(x: torch.Tensor, packed: torch.Tensor, bias: torch.Tensor | None,
+                  add: torch.Tensor | None = None) -> torch.Tensor:
+    """x·Wᵀ + bias (+ add, in the GEMM's epilogue) with a ``packed_weight``."""
+    if add is None:
+        return torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
+    return torch.ops.mkldnn._linear_pointwise(x, add, packed, bias, "add")
+
+
 class Linear(nn.Linear):
     """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.linear(cast(x, self.weight.dtype), self.weight, self.bias)
+        x = cast(x, self.weight.dtype)
+        packed = packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+        return F.linear(x, self.weight, self.bias) if packed is None else packed_linear(x, packed, self.bias)
 
 
 # --------------------------------------------------------------------------- masked normalization
@@ -391,17 +422,22 @@ class LGPL(nn.Module):
             rank = torch.sort(dist, dim=-1, stable=True).indices
             return torch.gather(nbr, 2, rank).view(B, N, self.g, self.p)
 
+    def anchor_weight(self) -> torch.Tensor:
+        return (self.w_anchor + self.w_diff).sum(0)  # Σ_p (W_a,p + W_b,p)
+
     def forward(self, f: torch.Tensor, grouped: torch.Tensor, m: torch.Tensor | None,
                 lengths: torch.Tensor | None = None) -> torch.Tensor:
         B, N, C = f.shape
         w = self.w_diff.dtype
-        anchor_w = (self.w_anchor + self.w_diff).sum(0)  # Σ_p (W_a,p + W_b,p)
         fw = cast(f, w)
-        anchor = F.linear(fw, anchor_w, self.b1)
+        pa = packed_weight(self, "anchor", (self.w_anchor, self.w_diff), self.anchor_weight)
+        anchor = F.linear(fw, self.anchor_weight(), self.b1) if pa is None else packed_linear(fw, pa, self.b1)
         ext = fused_ops(anchor)
         if ext is not None:
             # W_b,p f_j for every point j and position p in one GEMM, (B, N, p·C); the kernel sums the rows.
-            q = F.linear(fw, self.w_diff.reshape(self.p * C, C))
+            w_all = self.w_diff.reshape(self.p * C, C)
+            pq = packed_weight(self, "diff", (self.w_diff,), lambda: w_all)
+            q = F.linear(fw, w_all) if pq is None else packed_linear(fw, pq, None)
             h = ext.lgpl_edges(anchor.contiguous(), q, grouped.contiguous())
         else:  # the plain twin (training): gathers of each position's projection
             out = anchor[:, :, None, :].expand(B, N, self.g, C)
@@ -552,7 +588,12 @@ class OrderAwareBlock(nn.Module):
         up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
         # fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), then the residual.
         wf = self.fuse.weight
-        t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
+        p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
+        if p_up is None:
+            t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
+        else:
+            p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
+            t = packed_linear(fw, p_f, None, add=packed_linear(up, p_up, None))
         return residual_add(f, t, bias=self.fuse.bias)
 
 

@@ -107,6 +107,20 @@ def _avx512_ext():
     return ext if ext is not None and ext.best_isa() == 2 else None
 
 
+def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``x[b, idx[b, i]]`` for x (B, N, ...) and idx (B, M): one index per row (index_select), where
+    ``torch.gather`` with an expanded index reads an int64 per element (8× the data of an fp32 row)."""
+    B, N = x.shape[:2]
+    flat = idx if B == 1 else idx + torch.arange(0, B * N, N, device=idx.device)[:, None]
+    return x.reshape(B * N, *x.shape[2:]).index_select(0, flat.reshape(-1)).view(B, idx.shape[1], *x.shape[2:])
+
+
+def inverse_permutation(order: torch.Tensor) -> torch.Tensor:
+    """inv with inv[b, order[b, i]] = i: a scatter, O(N), instead of a second sort (argsort)."""
+    ar = torch.arange(order.shape[1], device=order.device).expand_as(order)
+    return torch.empty_like(order).scatter_(1, order, ar)
+
+
 def lengths_of(m: torch.Tensor | None) -> torch.Tensor | None:
     """(B,) int64 valid counts of a prefix mask (B, N, 1); the network only ever pads at the end."""
     return None if m is None else m.sum(1).view(-1).to(torch.int64)
@@ -324,7 +338,7 @@ class CSLB(nn.Module):
             key = s if m is None else torch.where(m[..., 0] > 0, s, torch.full_like(s, -1.0))
             # Stable sort: equal scores (identical inputs) keep input order, so eval is deterministic.
             order = torch.sort(key, dim=1, descending=True, stable=True).indices  # (B, N)
-        f_sorted = torch.gather(f, 1, order[..., None].expand(-1, -1, f.shape[-1]))
+        f_sorted = take_rows(f, order)
         if self.training:
             logit = torch.log(s.clamp_min(1e-12))
             u = torch.rand_like(logit).clamp(1e-10, 1.0 - 1e-7)
@@ -646,11 +660,11 @@ class CorrMambaLayer(nn.Module):
             B, N, C = f.shape
             f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None,
                                                 lengths)
-            inv = torch.argsort(order, dim=1)
+            inv = inverse_permutation(order)
             # Neighbour indices in sequence positions: nbr_sorted[p] = inv[nbr_orig[order[p]]].
-            nbr = torch.gather(nbr_orig, 1, order[..., None].expand(-1, -1, nbr_orig.shape[-1]))
+            nbr = take_rows(nbr_orig, order)
             nbr = torch.gather(inv, 1, nbr.reshape(B, -1)).view_as(nbr)
-            m_sorted = None if m is None else torch.gather(m, 1, order[..., None])
+            m_sorted = None if m is None else take_rows(m, order)
         with stage("lgpl"):
             grouped = trace.replayed("groups") if trace is not None else None
             if grouped is None:
@@ -660,7 +674,7 @@ class CorrMambaLayer(nn.Module):
             h = self.lgpl(f_sorted, grouped, m_sorted, lengths)
         with stage("camf"):
             h = self.camf(h, m_sorted, lengths, residual=f_sorted)
-            f = torch.gather(h, 1, inv[..., None].expand(-1, -1, C))  # back to input order
+            f = take_rows(h, inv)  # back to input order
         with stage("pointcn"):
             for blk in self.pre:
                 f = blk(f, m, lengths)

@@ -135,3 +135,47 @@ def test_whole_network_fused_equals_plain_with_the_same_choices(plain):
         d = (a - b)[mask].abs().max().item()
         assert d < 1e-3, d
     assert np.isfinite(out["essentials"][-1].numpy()).all()
+
+
+def test_packed_bf16_gemms_match_plain_and_follow_parameter_changes(plain):
+    """oneDNN pre-packed weights: same products as F.linear in bf16, and re-packed after the weights
+    change in place (load_state_dict, a training step), never served stale."""
+    torch.manual_seed(0)
+    lin = network.Linear(128, 64).to(torch.bfloat16).requires_grad_(False)
+    x = torch.randn(3, 200, 128).bfloat16()
+    with torch.inference_mode():
+        ref = plain(lin, x).float()
+        out = lin(x).float()
+    assert "weight" in lin.__dict__.get("_packed", {}), "the bf16 inference GEMM did not take the packed path"
+    assert torch.allclose(out, ref, atol=0.1, rtol=1e-2)  # the two differ only in bf16 output rounding
+    with torch.no_grad():
+        lin.weight.mul_(-2.0)
+    with torch.inference_mode():
+        again = lin(x).float()
+        ref2 = plain(lin, x).float()
+    assert not torch.allclose(ref2, ref, atol=0.5)
+    assert torch.allclose(again, ref2, atol=0.2, rtol=1e-2)
+    # With gradients wanted the plain GEMM runs (oneDNN's packed op has no backward here).
+    lin.requires_grad_(True)
+    y = lin(x)
+    assert y.requires_grad
+
+
+def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
+    torch.manual_seed(0)  # parameters made outside inference mode: inference tensors are never packed
+    model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50))).requires_grad_(False)
+    network.set_compute_dtype(model, torch.bfloat16)
+    lg, oa = model.layers[0].lgpl, model.layers[0].oa
+    f, m, lengths = _padded(n=120)
+    valid = m[..., 0] > 0
+    nbr = torch.randint(0, 37, (3, 120, 9))
+    with torch.inference_mode():
+        grouped = lg.group(f, nbr)
+        ref = plain(lg, f, grouped, m, lengths)
+        out = lg(f, grouped, m, lengths)
+        ref_oa = plain(oa, f, m, lengths)
+        out_oa = oa(f, m, lengths)
+    assert torch.allclose(out.float()[valid], ref.float()[valid], atol=0.05, rtol=0.02)
+    assert {"anchor", "diff"} <= set(lg.__dict__["_packed"])
+    assert torch.allclose(out_oa.float()[valid], ref_oa.float()[valid], atol=0.1, rtol=0.02)
+    assert {"fuse_up", "fuse_f"} <= set(oa.__dict__["_packed"])

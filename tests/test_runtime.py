@@ -1,0 +1,43 @@
+"""Process-wide runtime choices (model/runtime.py): the allocator setting and threads per forward."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model import runtime
+from model.predictor import MatchInput, Predictor
+
+
+def test_tune_allocator_applies_on_glibc():
+    import platform
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt is glibc's")
+    assert runtime.tune_allocator() is True
+
+
+@pytest.mark.parametrize("policy, points, want", [("PASSIVE", 64, 1), ("PASSIVE", 2999, 1), ("PASSIVE", 3000, 2),
+                                                  ("passive", 100, 1), ("", 64, 2), ("ACTIVE", 64, 2)])
+def test_forward_threads_rule(monkeypatch, policy, points, want):
+    monkeypatch.setenv("OMP_WAIT_POLICY", policy)
+    assert runtime.forward_threads(points, 2) == want
+    assert runtime.forward_threads(points, 1) == 1
+
+
+def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
+    monkeypatch.setenv("OMP_WAIT_POLICY", "PASSIVE")
+    before = torch.get_num_threads()
+    p = Predictor.load(dtype="fp32")
+    p.max_threads = 2
+    rng = np.random.default_rng(0)
+    try:
+        small = p.predict([MatchInput(rng.uniform(-0.5, 0.5, (64, 4)).astype(np.float32))])[0]
+        assert torch.get_num_threads() == 1
+        # The padded batch counts: two sets of 1600 are 3200 points.
+        big = p.predict([MatchInput(rng.uniform(-0.5, 0.5, (1600, 4)).astype(np.float32)) for _ in range(2)])
+        assert torch.get_num_threads() == 2
+        assert len(big) == 2 and np.isfinite(small.probabilities).all()
+    finally:
+        torch.set_num_threads(before)

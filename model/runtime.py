@@ -8,8 +8,10 @@ Measured on 2 cores, N = 2000, bf16 (docs/model.md, Speed):
   pose threads, a neighbour): 3.1 s instead of 62 ms per N = 128 forward on 2 busy cores. The service
   therefore makes them sleep (``passive_omp``), and then every parallel region pays two futex wake-ups:
   ~80 µs on this VM, ~300 regions a forward. One thread has no regions to wake, so under the passive
-  policy small forwards run on one thread (``forward_threads``): 82 ms instead of 109 at N = 2000,
-  20 instead of 31 at N = 64; two threads win from about 3000 points (140 vs 165 ms at N = 4000).
+  policy small forwards run on one thread (``forward_threads``). bf16: 82 ms instead of 109 at N = 2000,
+  20 instead of 31 at N = 64, and two threads win from about 3000 points (140 vs 165 ms at N = 4000).
+  fp32 has more GEMM work per region, so two threads win earlier: 1500 points (1 thread 145 ms against
+  132 at N = 2000, 79 against 109 at N = 1000).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ _M_MMAP_THRESHOLD = -3
 _HEAP_BLOCKS = 1 << 30  # blocks up to 1 GiB come from the heap; the heap keeps up to 1 GiB free at its top
 
 # Points per forward from which two or more threads beat one under the passive wait policy (see above).
-PARALLEL_MIN_POINTS = 3000
+PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": 3000}
 
 
 @functools.cache
@@ -53,9 +55,9 @@ def omp_passive() -> bool:
     return os.environ.get("OMP_WAIT_POLICY", "").strip().upper() == "PASSIVE"
 
 
-def forward_threads(points: int, limit: int) -> int:
-    """Threads for one forward over ``points`` correspondences (all sets of the batch) with ``limit``
-    available: one below ``PARALLEL_MIN_POINTS`` when waiters sleep, else ``limit``."""
-    if limit > 1 and omp_passive() and points < PARALLEL_MIN_POINTS:
+def forward_threads(points: int, limit: int, dtype: str = "fp32") -> int:
+    """Threads for one forward over ``points`` correspondences (all sets of the padded batch) in ``dtype``
+    with ``limit`` available: one below ``PARALLEL_MIN_POINTS`` when waiters sleep, else ``limit``."""
+    if limit > 1 and omp_passive() and points < PARALLEL_MIN_POINTS[dtype]:
         return 1
     return limit

@@ -18,12 +18,14 @@ def test_tune_allocator_applies_on_glibc():
     assert runtime.tune_allocator() is True
 
 
-@pytest.mark.parametrize("policy, points, want", [("PASSIVE", 64, 1), ("PASSIVE", 2999, 1), ("PASSIVE", 3000, 2),
-                                                  ("passive", 100, 1), ("", 64, 2), ("ACTIVE", 64, 2)])
-def test_forward_threads_rule(monkeypatch, policy, points, want):
+@pytest.mark.parametrize("policy, dtype, points, want", [
+    ("PASSIVE", "bf16", 64, 1), ("PASSIVE", "bf16", 2999, 1), ("PASSIVE", "bf16", 3000, 2),
+    ("PASSIVE", "fp32", 1499, 1), ("PASSIVE", "fp32", 1500, 2), ("passive", "fp32", 100, 1),
+    ("", "fp32", 64, 2), ("ACTIVE", "bf16", 64, 2)])
+def test_forward_threads_rule(monkeypatch, policy, dtype, points, want):
     monkeypatch.setenv("OMP_WAIT_POLICY", policy)
-    assert runtime.forward_threads(points, 2) == want
-    assert runtime.forward_threads(points, 1) == 1
+    assert runtime.forward_threads(points, 2, dtype) == want
+    assert runtime.forward_threads(points, 1, dtype) == 1
 
 
 def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
@@ -35,8 +37,8 @@ def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
     try:
         small = p.predict([MatchInput(rng.uniform(-0.5, 0.5, (64, 4)).astype(np.float32))])[0]
         assert torch.get_num_threads() == 1
-        # The padded batch counts: two sets of 1600 are 3200 points.
-        big = p.predict([MatchInput(rng.uniform(-0.5, 0.5, (1600, 4)).astype(np.float32)) for _ in range(2)])
+        # The padded batch counts: two sets of 800 are 1600 points.
+        big = p.predict([MatchInput(rng.uniform(-0.5, 0.5, (800, 4)).astype(np.float32)) for _ in range(2)])
         assert torch.get_num_threads() == 2
         assert len(big) == 2 and np.isfinite(small.probabilities).all()
     finally:

@@ -5,8 +5,8 @@ shared and noisy). Comma lists (``--n 1000,2000 --batch 1,8 --dtype fp32,bf16``)
 ``--profile`` adds per-stage medians (kNN, CSLB, LGPL, CAMF, PointCN, order-aware, eight-point) and the top
 ops. The OpenMP wait policy is fixed at process start: compare ``OMP_WAIT_POLICY=PASSIVE`` (what
 ``corrmamba serve`` sets) with the default by running the command under each; the JSON records it, and
-``threads_used``: under the passive policy a forward of fewer than 3000 points runs on one thread, as in
-the service (``model.runtime.forward_threads``).
+``threads_used``: under the passive policy a forward of fewer than 1500 (fp32) or 3000 (bf16) points runs on
+one thread, as in the service (``model.runtime.forward_threads``).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ def bench_model(predictor, n: int, batch: int, repeats: int, profile: bool = Fal
     out = {"n": n, "batch": batch, "dtype": predictor.info.dtype, "median_ms": round(1000 * med, 3),
            "pairs_per_s": round(batch / med, 3), "params": predictor.info.params,
            "scan_impl": predictor.info.scan_impl, "threads": predictor.max_threads,
-           "threads_used": forward_threads(n * batch, predictor.max_threads),
+           "threads_used": forward_threads(n * batch, predictor.max_threads, predictor.info.dtype),
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")}
     if profile:
         from model.profiling import profile_stages

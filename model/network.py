@@ -256,6 +256,55 @@ class MaskedBatchNorm(nn.BatchNorm1d):
         return x * scale + shift
 
 
+class _NormActTrain(torch.autograd.Function):
+    """Training forward and backward of ``NormAct`` in two memory passes each (model/csrc/ops.cpp), where
+    autograd of the plain twin makes ~10: forward = per-set moments, then relu(a x + s); backward = per-set
+    sums of g and g·x, then dx = g·a + [valid]·(α + β·x) with the paths through the set's mean and variance
+    and through BN's batch variance (a function of every set's variance) folded into α, β."""
+
+    @staticmethod
+    def forward(ctx, x, lengths, gamma, beta, eps_bn):
+        ext = _avx512_ext()
+        mean, var = ext.masked_moments(x, lengths)  # (B, 1, C) fp32
+        cnt = lengths.to(torch.float32).clamp_min(1.0).view(-1, 1, 1)
+        inv = torch.rsqrt(var + CN_EPS)
+        w = cnt / cnt.sum()
+        var_bn = (var * inv * inv * w).sum(0, keepdim=True)  # (1, 1, C), as the twin
+        r_bn = torch.rsqrt(var_bn + eps_bn)
+        a = inv * (gamma * r_bn)
+        s = beta - mean * a
+        y = ext.affine_relu(x, a.contiguous(), s.contiguous())
+        ctx.save_for_backward(x, y, lengths, mean, var, inv, a, gamma, r_bn, w, cnt)
+        ctx.mark_non_differentiable(var_bn)
+        return y, var_bn
+
+    @staticmethod
+    def backward(ctx, gy, _):
+        x, y, lengths, mean, var, inv, a, gamma, r_bn, w, cnt = ctx.saved_tensors
+        ext = _avx512_ext()
+        B, _, C = mean.shape
+        G1, G2 = (t.view(B, 1, C) for t in ext.affine_relu_grad_sums(gy.contiguous(), y, x))
+        da = G2 - mean * G1  # y = relu(a (x − mean) + beta)
+        d_mean = -a * G1
+        d_inv = da * gamma * r_bn
+        d_scale = (da * inv).sum(0, keepdim=True)  # bn_scale = gamma · r_bn
+        d_gamma = d_scale * r_bn
+        d_var_bn = d_scale * gamma * (-0.5) * r_bn**3
+        # var_bn = Σ_b w_b v_b/(v_b + ε): d/dv = ε/(v + ε)² = ε·inv⁴; inv = (v + ε)^-1/2: d/dv = −inv³/2
+        d_var = d_var_bn * w * CN_EPS * inv**4 - 0.5 * d_inv * inv**3
+        d_var = torch.where(var > 0, d_var, torch.zeros_like(d_var))  # the moments' clamp at 0
+        d_mean = d_mean - 2.0 * mean * d_var  # var = E[x²] − mean²
+        alpha, beta_x = d_mean / cnt, 2.0 * d_var / cnt
+        dx = ext.affine_relu_grad_x(gy.contiguous(), y, x, a.contiguous(), alpha.contiguous(),
+                                    beta_x.contiguous(), lengths)
+        return dx.to(x.dtype), None, d_gamma.view(C), G1.sum(0).view(C), None
+
+
+def _fused_training(x: torch.Tensor) -> bool:
+    return (x.device.type == "cpu" and x.dtype in _FUSED_DTYPES and torch.is_grad_enabled()
+            and os.environ.get("CORRMAMBA_FUSED", "1") != "0" and _avx512_ext() is not None)
+
+
 class NormAct(nn.Module):
     """ReLU(BN(CN(x))): the context-norm unit of the OANet family.
 
@@ -277,6 +326,13 @@ class NormAct(nn.Module):
                 lengths = lengths_of(m)
             scale, shift = self.bn.eval_affine()
             return ext.norm_act(x.contiguous(), lengths, scale, shift, CN_EPS, self.out_dtype == torch.bfloat16)
+        if self.training and _fused_training(x):
+            if lengths is None:
+                lengths = lengths_of(m) if m is not None else torch.full((x.shape[0],), x.shape[1])
+            y, var_bn = _NormActTrain.apply(x.contiguous(), lengths.to(torch.int64).contiguous(),
+                                            self.bn.weight, self.bn.bias, self.bn.eps)
+            self.bn.update_running(torch.zeros_like(var_bn), var_bn, float(lengths.sum()))
+            return y
         x = x.float()
         mean, var = _masked_moments(x, m, (1,))  # (B, 1, C)
         inv = torch.rsqrt(var + CN_EPS)

@@ -179,3 +179,59 @@ def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
     assert {"anchor", "diff"} <= set(lg.__dict__["_packed"])
     assert torch.allclose(out_oa.float()[valid], ref_oa.float()[valid], atol=0.1, rtol=0.02)
     assert {"fuse_up", "fuse_f"} <= set(oa.__dict__["_packed"])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_norm_act_training_fused_gradients_match_plain_autograd(plain, dtype, monkeypatch):
+    """The fused training forward/backward of the norm unit against autograd of its plain twin: outputs,
+    dx (padded rows included), dγ, dβ and the running statistics."""
+    calls = {"n": 0}
+    apply = network._NormActTrain.apply
+
+    def counted(*args):
+        calls["n"] += 1
+        return apply(*args)
+
+    monkeypatch.setattr(network._NormActTrain, "apply", counted)
+    g = torch.Generator().manual_seed(1)
+    x0, m, lengths = _padded(b=3, n=300, c=48)
+    x0 = x0.to(dtype)
+    gy = torch.randn(3, 300, 48, generator=g)
+    results = []
+    for use_plain in (True, False):
+        unit = _trained_bn(NormAct(48)).train()
+        x = x0.clone().requires_grad_(True)
+        y = plain(unit, x, m, lengths) if use_plain else unit(x, m, lengths)
+        (y * gy).sum().backward()
+        results.append((y.detach(), x.grad.float(), unit.bn.weight.grad, unit.bn.bias.grad,
+                        unit.bn.running_var.clone(), unit.bn.running_mean.clone()))
+    assert calls["n"] == 1, "the fused training path did not run"
+    ref, got = results
+    tol = {"atol": 2e-4, "rtol": 1e-3} if dtype == torch.float32 else {"atol": 2e-3, "rtol": 1e-2}
+    assert torch.allclose(got[0], ref[0], **tol)
+    for a, b in zip(got[1:], ref[1:], strict=True):
+        assert torch.allclose(a, b, **tol), (a - b).abs().max()
+    assert ref[1][m[..., 0] == 0].abs().sum() > 0, "padded rows should carry the direct gradient"
+
+
+def test_training_step_fused_matches_plain(plain):
+    """One whole training forward + backward with the fused norm units equals the plain twins' gradients."""
+    torch.manual_seed(0)
+    model = CorrMamba(network.CorrMambaConfig(layers=2, clusters=50)).train()
+    g = torch.Generator().manual_seed(2)
+    x = torch.rand(2, 200, 4, generator=g) - 0.5
+    mask = torch.ones(2, 200, dtype=torch.bool)
+    mask[1, 150:] = False
+
+    def grads():
+        torch.manual_seed(5)  # the same Gumbel noise in both runs
+        model.zero_grad(set_to_none=True)
+        out = model(x, None, mask)
+        sum(lg[mask].square().mean() for lg in out["logits"]).backward()
+        return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+    ref = plain(grads)
+    got = grads()
+    assert ref.keys() == got.keys()
+    for n in ref:
+        assert torch.allclose(got[n], ref[n], atol=1e-4, rtol=1e-3), (n, (got[n] - ref[n]).abs().max())

@@ -1,4 +1,4 @@
-// Fused inference ops of the network, channel-last (B, N, C): one memory pass where PyTorch needs several.
+// Fused ops of the network, channel-last (B, N, C): one memory pass where PyTorch needs several.
 // Each has a plain PyTorch twin at its call site in model/network.py; the tests compare the two.
 //
 // AVX-512 only: the Python side calls these when best_isa() == 2 and uses the twins otherwise.
@@ -145,6 +145,76 @@ void affine_relu_impl(const T* x, const float* a, const float* s, int64_t B, int
         const __mmask16 m = tail(C - c0);
         __m512 v = _mm512_fmadd_ps(ld(x + r * C + c0, m), ld(ab + c0, m), ld(sb + c0, m));
         st(y + r * C + c0, _mm512_max_ps(v, zero), m);
+      }
+    }
+  });
+}
+
+// Backward of y = relu(a x + s), per-set sums over ALL rows of one chunk: G1 = sum g, G2 = sum g x, where
+// g = gy * [y > 0] (padded rows count: their y depends on a and s like any other row).
+template <typename T>
+void grad_chunk_sums(const float* gy, const float* y, const T* x, int64_t r0, int64_t r1, int64_t C, double* s1,
+                     double* s2) {
+  const __m512 zero = _mm512_setzero_ps();
+  for (int64_t c0 = 0; c0 < C; c0 += 16) {
+    const __mmask16 m = tail(C - c0);
+    __m512 a = zero, q = zero;
+    for (int64_t r = r0; r < r1; ++r) {
+      const __mmask16 on = _mm512_mask_cmp_ps_mask(m, ld(y + r * C + c0, m), zero, _CMP_GT_OQ);
+      const __m512 g = _mm512_maskz_loadu_ps(on, gy + r * C + c0);
+      a = _mm512_add_ps(a, g);
+      q = _mm512_fmadd_ps(g, ld(x + r * C + c0, m), q);
+    }
+    alignas(64) float fa[16], fq[16];
+    _mm512_store_ps(fa, a);
+    _mm512_store_ps(fq, q);
+    for (int64_t i = 0; i < 16 && c0 + i < C; ++i) {
+      s1[c0 + i] = fa[i];
+      s2[c0 + i] = fq[i];
+    }
+  }
+}
+
+template <typename T>
+void grad_sums_impl(const float* gy, const float* y, const T* x, int64_t B, int64_t N, int64_t C, double* part,
+                    float* G1, float* G2) {
+  const int64_t nchunk = (N + kChunk - 1) / kChunk;
+  at::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t w = lo; w < hi; ++w) {
+      const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
+      const int64_t r1 = r0 + kChunk < N ? r0 + kChunk : N;
+      const int64_t off = b * N * C;
+      grad_chunk_sums(gy + off, y + off, x + off, r0, r1, C, part + w * 2 * C, part + w * 2 * C + C);
+    }
+  });
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t c = 0; c < C; ++c) {
+      double a = 0.0, q = 0.0;
+      for (int64_t ch = 0; ch < nchunk; ++ch) {
+        a += part[(b * nchunk + ch) * 2 * C + c];
+        q += part[(b * nchunk + ch) * 2 * C + C + c];
+      }
+      G1[b * C + c] = static_cast<float>(a);
+      G2[b * C + c] = static_cast<float>(q);
+    }
+}
+
+// dx = g a[b] + [row valid] (alpha[b] + beta[b] x): the direct path plus the paths through the set's moments.
+template <typename T>
+void grad_x_impl(const float* gy, const float* y, const T* x, const float* a, const float* al, const float* be,
+                 const int64_t* len, int64_t B, int64_t N, int64_t C, float* dx) {
+  at::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int64_t r = lo; r < hi; ++r) {
+      const int64_t b = r / N;
+      const bool valid = r % N < len[b];
+      for (int64_t c0 = 0; c0 < C; c0 += 16) {
+        const __mmask16 m = tail(C - c0);
+        const __mmask16 on = _mm512_mask_cmp_ps_mask(m, ld(y + r * C + c0, m), zero, _CMP_GT_OQ);
+        __m512 v = _mm512_mul_ps(_mm512_maskz_loadu_ps(on, gy + r * C + c0), ld(a + b * C + c0, m));
+        if (valid) v = _mm512_add_ps(v, _mm512_fmadd_ps(ld(be + b * C + c0, m), ld(x + r * C + c0, m),
+                                                        ld(al + b * C + c0, m)));
+        st(dx + r * C + c0, v, m);
       }
     }
   });
@@ -358,6 +428,64 @@ at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& 
   return y;
 }
 
+// y = relu(x a[b] + s[b]) with per-set, per-channel a and s (B, C) fp32: the training forward of NormAct,
+// whose statistics (batch norm from the context-norm moments) are computed by the caller.
+at::Tensor affine_relu(const at::Tensor& x, const at::Tensor& a, const at::Tensor& s) {
+  check_bnc(x, "x");
+  const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
+  TORCH_CHECK(a.scalar_type() == at::kFloat && s.scalar_type() == at::kFloat && a.is_contiguous() &&
+                  s.is_contiguous() && a.numel() == B * C && s.numel() == B * C,
+              "a and s must be contiguous float32 with B*C elements");
+  auto y = at::empty({B, N, C}, x.options().dtype(at::kFloat));
+  if (is_bf16(x))
+    affine_relu_impl(cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, mptr<float>(y));
+  else
+    affine_relu_impl(cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, mptr<float>(y));
+  return y;
+}
+
+void check_grad_args(const at::Tensor& gy, const at::Tensor& y, const at::Tensor& x) {
+  check_bnc(x, "x");
+  TORCH_CHECK(gy.scalar_type() == at::kFloat && y.scalar_type() == at::kFloat && gy.is_contiguous() &&
+                  y.is_contiguous() && gy.sizes() == x.sizes() && y.sizes() == x.sizes(),
+              "gy and y must be contiguous float32 of x's shape");
+}
+
+// Backward of affine_relu, first pass: per-set sums G1 = sum g and G2 = sum g x over all rows (B, C).
+std::vector<at::Tensor> affine_relu_grad_sums(const at::Tensor& gy, const at::Tensor& y, const at::Tensor& x) {
+  check_grad_args(gy, y, x);
+  const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
+  auto G1 = at::empty({B, C}, x.options().dtype(at::kFloat));
+  auto G2 = at::empty({B, C}, x.options().dtype(at::kFloat));
+  std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 1), 0.0);
+  if (is_bf16(x))
+    grad_sums_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<uint16_t>(x), B, N, C, part.data(),
+                   mptr<float>(G1), mptr<float>(G2));
+  else
+    grad_sums_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<float>(x), B, N, C, part.data(),
+                   mptr<float>(G1), mptr<float>(G2));
+  return {G1, G2};
+}
+
+// Backward of affine_relu, second pass: dx = g a[b] + [valid] (alpha[b] + beta[b] x), fp32.
+at::Tensor affine_relu_grad_x(const at::Tensor& gy, const at::Tensor& y, const at::Tensor& x, const at::Tensor& a,
+                              const at::Tensor& alpha, const at::Tensor& beta, const OptT& lengths) {
+  check_grad_args(gy, y, x);
+  const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
+  for (const at::Tensor* t : {&a, &alpha, &beta})
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->is_contiguous() && t->numel() == B * C,
+                "a, alpha and beta must be contiguous float32 with B*C elements");
+  auto len = valid_lengths(lengths, B, N);
+  auto dx = at::empty({B, N, C}, x.options().dtype(at::kFloat));
+  if (is_bf16(x))
+    grad_x_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<uint16_t>(x), a.data_ptr<float>(),
+                alpha.data_ptr<float>(), beta.data_ptr<float>(), len.data(), B, N, C, mptr<float>(dx));
+  else
+    grad_x_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<float>(x), a.data_ptr<float>(),
+                alpha.data_ptr<float>(), beta.data_ptr<float>(), len.data(), B, N, C, mptr<float>(dx));
+  return dx;
+}
+
 // LGPL grouping: the k neighbours of each anchor sorted by squared feature distance (stable: ties keep
 // the kNN order), returned as (B, N, groups, k / groups).
 at::Tensor lgpl_group(const at::Tensor& f, const at::Tensor& nbr, int64_t groups) {
@@ -482,6 +610,9 @@ void register_ops(pybind11::module& m) {
   m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
   m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments");
+  m.def("affine_relu", &affine_relu, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
+  m.def("affine_relu_grad_sums", &affine_relu_grad_sums, "backward of affine_relu: per-set sum g, sum g x");
+  m.def("affine_relu_grad_x", &affine_relu_grad_x, "backward of affine_relu: dx with the moment paths");
   m.def("lgpl_group", &lgpl_group, "LGPL: neighbours sorted by feature distance, grouped");
   m.def("lgpl_edges", &lgpl_edges, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
   m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");

@@ -20,6 +20,8 @@ import torch
 INLIER_THRESHOLD = 1e-4
 # The paper's robust-estimator threshold in normalized units, for inputs without a focal length.
 NORMALIZED_POSE_THRESHOLD = 1e-3
+# Correspondences the eight-point solve needs: with fewer the null space of XᵀWX has two or more dimensions.
+EIGHT_POINT_MIN = 8
 
 # --------------------------------------------------------------------------- intrinsics / coordinates
 
@@ -120,6 +122,11 @@ def weighted_eight_point(
     XwX = X.transpose(-1, -2) @ (w[..., None] * X)
     # A tiny ridge makes degenerate inputs (all points identical, zero weights) well defined.
     XwX = XwX + 1e-12 * torch.eye(9, dtype=torch.float64, device=x.device)
+    if XwX.requires_grad:
+        # Fewer than eight weighted points: the smallest eigenvalues repeat and eigh's gradient, 1/(λi − λj),
+        # is infinite. Such solves keep their value but take no gradient (where blocks it; a product would not).
+        few = (w > 0).sum(-1) < EIGHT_POINT_MIN
+        XwX = torch.where(few[..., None, None], XwX.detach(), XwX)
     _, v = torch.linalg.eigh(XwX)
     E = v[..., 0].reshape(*x.shape[:-2], 3, 3)
     if rank2:

@@ -33,7 +33,7 @@ __all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "MatchResult", "PoseResult", "
 
 # The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
 # Also the smallest set a client may send (service request validation).
-MIN_CORRESPONDENCES = 8
+MIN_CORRESPONDENCES = geometry.EIGHT_POINT_MIN
 
 
 @dataclass(frozen=True)

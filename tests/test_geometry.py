@@ -116,3 +116,19 @@ def test_estimate_relative_pose_rejects_bad_input():
     assert G.estimate_relative_pose(np.zeros((3, 4)), 1e-3) is None
     with pytest.raises(ValueError):
         G.estimate_relative_pose(np.zeros((10, 4)), 1e-3, method="nope")
+
+
+def test_weighted_eight_point_gradient_is_finite_when_underdetermined():
+    """Fewer than eight weighted points: the value is what it was, the gradient is zero, not NaN (eigh's
+    gradient is infinite on repeated eigenvalues); a well-posed set in the same batch keeps its gradient."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 30, 4, generator=g, dtype=torch.float64) - 0.5
+    w = torch.rand(2, 30, generator=g, dtype=torch.float64)
+    w[0, 5:] = 0.0  # five weighted points
+    w.requires_grad_(True)
+    E = G.weighted_eight_point(x, w)
+    (E * torch.randn(2, 3, 3, generator=g, dtype=torch.float64)).sum().backward()
+    assert torch.isfinite(w.grad).all()
+    assert w.grad[0].abs().sum() == 0 and w.grad[1].abs().sum() > 0
+    with torch.no_grad():
+        assert torch.equal(G.weighted_eight_point(x, w), E.detach())

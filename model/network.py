@@ -522,6 +522,23 @@ class LGPL(nn.Module):
 # --------------------------------------------------------------------------- CAMF
 
 
+class _ConvSiluTrain(torch.autograd.Function):
+    """SiLU(causal depthwise conv) for training: the fused kernel forward, and a backward of two passes
+    (model/csrc/ops.cpp) where autograd of the twin's K shifted products makes ~3K."""
+
+    @staticmethod
+    def forward(ctx, x, w, b):
+        w, b = w.float().contiguous(), b.float().contiguous()
+        ctx.save_for_backward(x, w, b)
+        return _avx512_ext().conv_silu(x, w, b)
+
+    @staticmethod
+    def backward(ctx, gy):
+        x, w, b = ctx.saved_tensors
+        dx, dw, db = _avx512_ext().conv_silu_grad(gy.float().contiguous(), x, w, b)
+        return dx.to(x.dtype), dw, db
+
+
 class MambaBlock(nn.Module):
     """F_M = F + M1(SSM(CNN(M2(F))) ⊙ SiLU(M3(F))) with a causal depthwise conv and the selective scan."""
 
@@ -562,6 +579,8 @@ class MambaBlock(nn.Module):
         if ext is not None:
             x = ext.conv_silu(x, self.conv_w.float().contiguous(), self.conv_b.float().contiguous())
             z = ext.cast(z, False)  # the scan reads fp32 rows
+        elif self.training and _fused_training(x):
+            x = _ConvSiluTrain.apply(x, self.conv_w, self.conv_b)
         else:
             x = F.silu(self.causal_conv(x))
         dbc = self.x_proj(x)

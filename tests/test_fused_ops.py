@@ -235,3 +235,33 @@ def test_training_step_fused_matches_plain(plain):
     assert ref.keys() == got.keys()
     for n in ref:
         assert torch.allclose(got[n], ref[n], atol=1e-4, rtol=1e-3), (n, (got[n] - ref[n]).abs().max())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_conv_silu_training_gradients_match_plain_autograd(plain, dtype):
+    """The fused causal conv + SiLU backward against autograd of the twin, on a strided input (the half of
+    the input projection it reads in the network)."""
+    torch.manual_seed(0)
+    cfg = network.CorrMambaConfig()
+    blk = MambaBlock(64, cfg).train()
+    g = torch.Generator().manual_seed(4)
+    xz0 = (torch.randn(2, 70, 2 * blk.di, generator=g)).to(dtype)
+    gy = torch.randn(2, 70, blk.di, generator=g)
+    results = []
+    for use_plain in (True, False):
+        blk.zero_grad(set_to_none=True)
+        xz = xz0.clone().requires_grad_(True)
+
+        def run(xz=xz):
+            x = xz[..., : blk.di]
+            if use_plain:
+                return torch.nn.functional.silu(blk.causal_conv(x.float()))
+            return network._ConvSiluTrain.apply(x, blk.conv_w, blk.conv_b)
+
+        y = plain(run) if use_plain else run()
+        (y * gy).sum().backward()
+        results.append((y.detach(), xz.grad.float(), blk.conv_w.grad.clone(), blk.conv_b.grad.clone()))
+    tol = {"atol": 1e-4, "rtol": 1e-4} if dtype == torch.float32 else {"atol": 1e-3, "rtol": 1e-2}
+    for a, b in zip(results[1], results[0], strict=True):
+        assert torch.allclose(a, b, **tol), (a - b).abs().max()
+    assert results[1][1][..., blk.di :].abs().sum() == 0  # the other half of the projection gets nothing

@@ -294,6 +294,57 @@ void conv_silu_impl(const T* x, int64_t sb, int64_t sl, const float* w, const fl
   });
 }
 
+// Backward of conv_silu. Pass 1 (per row): dpre = gy * silu'(pre), pre recomputed. Pass 2 (fixed chunks of
+// rows, so the weight gradients do not depend on the thread count): dx_s = sum_j w_j dpre_{s+K-1-j} within the
+// set, and per-chunk partials of dw_j = sum_t x_{t-K+1+j} dpre_t and db = sum_t dpre_t.
+template <typename T>
+void conv_silu_grad_impl(const float* gy, const T* x, int64_t sb, int64_t sl, const float* w, const float* bias,
+                         int64_t B, int64_t L, int64_t D, int64_t K, float* dpre, float* dx, float* part) {
+  at::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
+    const __m512 one = _mm512_set1_ps(1.f);
+    for (int64_t r = lo; r < hi; ++r) {
+      const int64_t b = r / L, t = r % L;
+      for (int64_t c0 = 0; c0 < D; c0 += 16) {
+        const __mmask16 m = tail(D - c0);
+        __m512 acc = ld(bias + c0, m);
+        for (int64_t j = 0; j < K; ++j) {
+          const int64_t src = t - (K - 1) + j;
+          if (src >= 0) acc = _mm512_fmadd_ps(ld(x + b * sb + src * sl + c0, m), ld(w + j * D + c0, m), acc);
+        }
+        const __m512 sig = _mm512_div_ps(one, _mm512_add_ps(one, exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), acc))));
+        // silu'(p) = s (1 + p (1 - s))
+        const __m512 d = _mm512_mul_ps(sig, _mm512_fmadd_ps(acc, _mm512_sub_ps(one, sig), one));
+        st(dpre + r * D + c0, _mm512_mul_ps(ld(gy + r * D + c0, m), d), m);
+      }
+    }
+  });
+  const int64_t nchunk = (B * L + kChunk - 1) / kChunk;
+  at::parallel_for(0, nchunk, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t ch = lo; ch < hi; ++ch) {
+      float* pw = part + ch * (K + 1) * D;  // (K + 1, D): dw rows, then db
+      for (int64_t i = 0; i < (K + 1) * D; ++i) pw[i] = 0.f;
+      const int64_t r1 = (ch + 1) * kChunk < B * L ? (ch + 1) * kChunk : B * L;
+      for (int64_t r = ch * kChunk; r < r1; ++r) {
+        const int64_t b = r / L, t = r % L;
+        for (int64_t c0 = 0; c0 < D; c0 += 16) {
+          const __mmask16 m = tail(D - c0);
+          const __m512 g = ld(dpre + r * D + c0, m);
+          __m512 acc = _mm512_setzero_ps();
+          for (int64_t j = 0; j < K; ++j) {
+            const int64_t src = t - (K - 1) + j;  // input feeding output t through tap j
+            if (src >= 0)
+              st(pw + j * D + c0, _mm512_fmadd_ps(ld(x + b * sb + src * sl + c0, m), g, ld(pw + j * D + c0, m)), m);
+            const int64_t dst = t + (K - 1) - j;  // output that input t feeds through tap j
+            if (dst < L) acc = _mm512_fmadd_ps(ld(w + j * D + c0, m), ld(dpre + (b * L + dst) * D + c0, m), acc);
+          }
+          st(pw + K * D + c0, _mm512_add_ps(ld(pw + K * D + c0, m), g), m);
+          st(dx + r * D + c0, acc, m);
+        }
+      }
+    }
+  });
+}
+
 // Softmax over the last axis of each row (fp32 statistics); columns >= len[b] are masked out (0).
 template <typename T, typename U>
 void softmax_impl(const T* x, const int64_t* len, int64_t B, int64_t R, int64_t L, U* y) {
@@ -548,6 +599,33 @@ at::Tensor conv_silu(const at::Tensor& x, const at::Tensor& w, const at::Tensor&
   return y;
 }
 
+// Backward of conv_silu: (dx (B, L, D) fp32, dw (K, D), dbias (D,)).
+std::vector<at::Tensor> conv_silu_grad(const at::Tensor& gy, const at::Tensor& x, const at::Tensor& w,
+                                       const at::Tensor& bias) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.stride(2) == 1, "x must be (B, L, D) with unit stride");
+  TORCH_CHECK(x.scalar_type() == at::kFloat || is_bf16(x), "x must be float32 or bfloat16");
+  TORCH_CHECK(w.scalar_type() == at::kFloat && w.dim() == 2 && w.is_contiguous(), "w must be float32 (K, D)");
+  TORCH_CHECK(bias.scalar_type() == at::kFloat && bias.is_contiguous(), "bias must be float32 (D,)");
+  const int64_t B = x.size(0), L = x.size(1), D = x.size(2), K = w.size(0);
+  TORCH_CHECK(w.size(1) == D && bias.numel() == D, "conv weight/bias shapes must match D");
+  TORCH_CHECK(gy.scalar_type() == at::kFloat && gy.is_contiguous() && gy.sizes() == x.sizes(),
+              "gy must be contiguous float32 of x's shape");
+  auto dpre = at::empty({B, L, D}, x.options().dtype(at::kFloat));
+  auto dx = at::empty({B, L, D}, x.options().dtype(at::kFloat));
+  const int64_t nchunk = (B * L + kChunk - 1) / kChunk;
+  auto part = at::empty({std::max<int64_t>(nchunk, 1), K + 1, D}, x.options().dtype(at::kFloat));
+  if (is_bf16(x))
+    conv_silu_grad_impl(gy.data_ptr<float>(), cptr<uint16_t>(x), x.stride(0), x.stride(1), w.data_ptr<float>(),
+                        bias.data_ptr<float>(), B, L, D, K, dpre.data_ptr<float>(), dx.data_ptr<float>(),
+                        part.data_ptr<float>());
+  else
+    conv_silu_grad_impl(gy.data_ptr<float>(), cptr<float>(x), x.stride(0), x.stride(1), w.data_ptr<float>(),
+                        bias.data_ptr<float>(), B, L, D, K, dpre.data_ptr<float>(), dx.data_ptr<float>(),
+                        part.data_ptr<float>());
+  auto sums = nchunk > 0 ? part.narrow(0, 0, nchunk).to(at::kDouble).sum(0).to(at::kFloat) : part[0].zero_();
+  return {dx, sums.narrow(0, 0, K).contiguous(), sums[K].contiguous()};
+}
+
 // Row softmax of x (B, R, L) over L; with lengths, columns >= lengths[b] get probability 0.
 at::Tensor softmax_rows(const at::Tensor& x, const OptT& lengths, bool out_bf16) {
   check_bnc(x, "x");
@@ -616,6 +694,7 @@ void register_ops(pybind11::module& m) {
   m.def("lgpl_group", &lgpl_group, "LGPL: neighbours sorted by feature distance, grouped");
   m.def("lgpl_edges", &lgpl_edges, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
   m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");
+  m.def("conv_silu_grad", &conv_silu_grad, "backward of conv_silu: dx, dw, dbias");
 }
 
 }  // namespace corrmamba

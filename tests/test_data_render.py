@@ -1,20 +1,56 @@
-"""`corrmamba data render`: exact geometry of the renders, SIFT on them, labels, CLI and HDF5 output."""
+"""`corrmamba data render`: exact geometry of the renders, SIFT on them, labels, CLI and HDF5 output, and
+the render profiles (the default one pinned to its original output)."""
 
 from __future__ import annotations
 
+import hashlib
+import itertools
 import json
 
+import cv2
 import h5py
 import numpy as np
 import pytest
 
 from model.cli import main as cli_main
-from model.data.cameras import relative_pose
-from model.data.hdf5 import pair_rng
-from model.data.render import render_scene, scene_pairs, surface_points, true3d_flags
-from model.data.textures import TEST_TEXTURES, TRAIN_TEXTURES, VAL_TEXTURES
+from model.commands import build_parser
+from model.data.cameras import relative_pose, rotation_angle_deg, sample_intrinsics, sample_wide_baseline
+from model.data.hdf5 import GROUPS, pair_rng
+from model.data.render import (
+    MIXED,
+    PROFILE_NAMES,
+    PROFILES,
+    WIDE_SIZES,
+    motion_blur,
+    render_scene,
+    resolve_profile,
+    scene_pairs,
+    surface_points,
+    true3d_flags,
+)
+from model.data.textures import (
+    TEST_TEXTURES,
+    TRAIN_TEXTURES,
+    VAL_TEXTURES,
+    facade_texture,
+    load_texture,
+    plain_texture,
+    random_texture,
+)
 from model.geometry import symmetric_epipolar_distance_np
 from model.matching import match_images
+
+# Fingerprints of the default profile, recorded with the code before render profiles existed. SAMPLING
+# covers every random draw (scene, cameras, rng state afterwards) and is machine-independent; the full
+# outputs also go through OpenCV's float kernels and SIFT, so they are pinned for the OpenCV build they
+# were recorded with.
+SAMPLING_PIN = {
+    (1234, 1, 3): "1c778c0f330c9d0b4976490cd0b7936052ad88c4a05c21027f09cbb6191d1b71",
+    (5, 0, 5): "4606e701ce34de208334a8a0caf7df4dadd62a144994d0b718e435c02c441b78",
+}
+OUTPUT_PIN_CV2 = "5.1.0"
+RECORDS_PIN = "ed7de32f19a40fd88737eefaf123e234a08889c5e9e2461139932dcb63cc05da"  # scene_pairs(77, 3, train, 3)
+CLI_PIN = "94e674f1ae2ddb239746fed664e962a48e8bc8b48106cc0fffbf3fa09fd1bb15"  # the CLI test's file
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +104,57 @@ def test_pairs_gt_inliers_satisfy_epipolar_constraint_outliers_do_not(pairs):
         assert rec.mutual[t3].mean() > rec.mutual[~t3].mean()
 
 
+def _records_sha(recs) -> str:
+    h = hashlib.sha256()
+    for r in recs:
+        for a in (r.x, r.ys, r.R, r.t, r.ratios, r.mutual, r.true3d, r.K1, r.K2):
+            h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def _h5_sha(path) -> str:
+    h = hashlib.sha256()
+    with h5py.File(path, "r") as f:
+        for g in sorted(f.keys()):
+            for k in sorted(f[g].keys(), key=int):
+                h.update(f"{g}/{k}".encode())
+                h.update(np.ascontiguousarray(f[g][k][()]).tobytes())
+    return h.hexdigest()
+
+
+def _skip_unless_pinned_opencv() -> None:
+    if cv2.__version__ != OUTPUT_PIN_CV2:
+        pytest.skip(f"full-output pins were recorded with OpenCV {OUTPUT_PIN_CV2}, this is {cv2.__version__} "
+                    "(the machine-independent sampling pin still runs)")
+
+
+def _r6(a) -> bytes:
+    return (np.round(np.asarray(a, np.float64), 6) + 0.0).tobytes()  # + 0.0: no −0.0
+
+
+@pytest.mark.parametrize("seed,index,views", list(SAMPLING_PIN))
+def test_default_profile_samples_as_before(seed, index, views):
+    rng = pair_rng(seed, index)
+    sc = render_scene(rng, "train", views)  # no profile given: the default
+    h = hashlib.sha256()
+    for pl in sc.planes:
+        h.update(_r6(np.concatenate([pl.P0, pl.U, pl.V, [pl.texel]])))
+        h.update(repr(pl.tex.shape).encode())
+    for v in sc.views:
+        h.update(_r6(v.cam.K))
+        h.update(_r6(v.cam.R))
+        h.update(_r6(v.cam.t))
+        h.update(repr((v.cam.width, v.cam.height)).encode())
+    h.update(json.dumps(rng.bit_generator.state, sort_keys=True).encode())  # every draw, photometric too
+    assert sc.profile == "default"
+    assert h.hexdigest() == SAMPLING_PIN[(seed, index, views)]
+
+
+def test_default_profile_first_pairs_unchanged(pairs):
+    _skip_unless_pinned_opencv()
+    assert _records_sha(pairs) == RECORDS_PIN
+
+
 def test_same_seed_same_pairs(pairs):
     again = scene_pairs(77, 3, "train", 3, min_true=15)
     assert len(again) == len(pairs)
@@ -81,16 +168,11 @@ def test_test_split_textures_are_held_out():
     assert not set(VAL_TEXTURES) & (set(TRAIN_TEXTURES) | set(TEST_TEXTURES))
 
 
-def test_cli_render_writes_oanet_file(tmp_path, capsys):
-    out = tmp_path / "r.h5"
-    argv = ["data", "render", "--out", str(out), "--pairs", "3", "--seed", "5", "--views", "3",
-            "--workers", "1", "--split", "test", "--json"]
-    assert cli_main(argv) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert summary["pairs"] == 3 and summary["split"] == "test" and 0 < summary["mean_inlier_ratio"] < 1
+def _check_oanet_file(out, n: int) -> None:
     with h5py.File(out, "r") as f:
-        for g in ("xs", "ys", "Rs", "ts", "ratios", "mutuals", "true3d", "cx1s", "cy1s", "f1s", "f2s"):
-            assert sorted(f[g].keys()) == ["0", "1", "2"]
+        assert set(f.keys()) == {*GROUPS, "true3d"}
+        for g in f:
+            assert sorted(f[g].keys(), key=int) == [str(i) for i in range(n)]
         for k in f["xs"]:
             x, ys = f["xs"][k][()][0], f["ys"][k][()][:, 0]
             assert 8 <= len(x) <= 2000
@@ -98,3 +180,164 @@ def test_cli_render_writes_oanet_file(tmp_path, capsys):
                 symmetric_epipolar_distance_np(x, f["Rs"][k][()], f["ts"][k][()]), ys, rtol=1e-9)
             r = f["ratios"][k][()]
             assert np.all((r > 0) & (r <= 1))
+
+
+def test_cli_render_writes_oanet_file(tmp_path, capsys):
+    out = tmp_path / "r.h5"
+    argv = ["data", "render", "--out", str(out), "--pairs", "3", "--seed", "5", "--views", "3",
+            "--workers", "1", "--split", "test", "--json"]
+    assert cli_main(argv) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["pairs"] == 3 and summary["split"] == "test" and 0 < summary["mean_inlier_ratio"] < 1
+    assert summary["profile"] == "default"
+    _check_oanet_file(out, 3)
+    _skip_unless_pinned_opencv()
+    assert _h5_sha(out) == CLI_PIN  # the same file as before profiles existed
+
+
+def test_cli_mixed_profile_writes_the_same_layout(tmp_path, capsys):
+    out = tmp_path / "m.h5"
+    argv = ["data", "render", "--out", str(out), "--pairs", "2", "--seed", "3", "--views", "2",
+            "--workers", "1", "--profile", "mixed", "--json"]
+    assert cli_main(argv) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["pairs"] == 2 and summary["profile"] == "mixed"
+    _check_oanet_file(out, 2)
+
+
+def test_profile_option_is_validated(capsys):
+    args = build_parser(["data", "render"]).parse_args(["data", "render", "--out", "x.h5", "--pairs", "1"])
+    assert args.profile == "default"
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["data", "render", "--out", "x.h5", "--pairs", "1", "--profile", "kitchen"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "--profile" in err and "invalid choice: 'kitchen'" in err
+    with pytest.raises(ValueError, match="unknown render profile 'kitchen'"):
+        resolve_profile(np.random.default_rng(0), "kitchen")
+
+
+# --------------------------------------------------------------------------- profiles
+
+
+@pytest.mark.parametrize("profile", [p for p in PROFILE_NAMES if p != "default"])
+def test_profile_renders_valid_labelled_pairs(profile):
+    recs = []
+    for index in range(4):  # a scene may have no overlapping pair; a few scenes give a couple of pairs
+        recs += scene_pairs(21, index, "train", 3, min_true=15, profile=profile)
+        if len(recs) >= 2:
+            break
+    assert len(recs) >= 2
+    for rec in recs:
+        assert 8 <= len(rec.x) <= 2000
+        np.testing.assert_allclose(symmetric_epipolar_distance_np(rec.x, rec.R, rec.t), rec.ys, rtol=1e-9)
+        t3 = rec.true3d
+        assert t3.sum() >= 15
+        assert np.mean(rec.ys[t3] < 1e-4) > 0.95  # same 3D point ⇒ on the epipolar line
+        assert np.mean(rec.ys[~t3] >= 1e-4) > 0.8
+        assert np.median(rec.ratios[t3]) < np.median(rec.ratios[~t3])
+
+
+def test_mixed_draws_every_profile_per_scene():
+    drawn = {resolve_profile(pair_rng(3, i), "mixed") for i in range(60)}
+    assert drawn == set(MIXED) == set(PROFILES)
+    sc = render_scene(pair_rng(3, 0), "train", 2, "mixed")
+    assert sc.profile == resolve_profile(pair_rng(3, 0), "mixed")
+
+
+def _camera_sets(profile: str, n_sets: int, n_views: int = 5):
+    """Cameras of ``n_sets`` scenes of a profile, without textures or rendering."""
+    pr = PROFILES[profile]
+    rng = np.random.default_rng(7)
+    for _ in range(n_sets):
+        K, w, h = sample_intrinsics(rng, pr.sizes, pr.f_range, pr.fov_deg)
+        yield pr.cameras(rng, K, w, h, float(rng.uniform(1.0, 6.0)), n_views)
+
+
+def _pair_rotations(cams):
+    for a, b in itertools.combinations(cams, 2):
+        yield relative_pose(a, b)[0]
+
+
+def test_indoor_views_differ_by_strong_roll():
+    rolls = np.array([abs(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+                      for cams in _camera_sets("indoor", 60) for R in _pair_rotations(cams)])
+    assert np.mean(rolls > 20) > 0.1 and rolls.max() > 30  # handheld: often strongly turned
+    assert rolls.max() < 50  # two views ±20° about a common tilt, plus the gaze change
+    default = np.array([abs(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+                        for cams in _camera_sets("default", 60) for R in _pair_rotations(cams)])
+    assert np.mean(default > 20) < 0.05
+
+
+def test_object_views_orbit_within_30_degrees():
+    rot = np.array([rotation_angle_deg(R) for cams in _camera_sets("object", 60) for R in _pair_rotations(cams)])
+    assert rot.max() <= 30.0 + 1e-9
+    assert np.median(rot) > 8  # a real viewpoint change, not a jitter
+    pr, rng = PROFILES["object"], np.random.default_rng(8)
+    for depth in (0.5, 1.0, 1.5):  # every view looks at the object, centred on (0, 0, depth)
+        K, w, h = sample_intrinsics(rng, pr.sizes, pr.f_range, pr.fov_deg)
+        for c in pr.cameras(rng, K, w, h, depth, 5):
+            ray = np.array([0.0, 0.0, depth]) - c.center()
+            assert c.R[2] @ ray > np.cos(np.radians(10)) * np.linalg.norm(ray)
+
+
+def test_facade_textures_are_periodic():
+    def corr(t: np.ndarray, shift: int, axis: int) -> float:
+        a, b = (t[:, :-shift], t[:, shift:]) if axis else (t[:-shift], t[shift:])
+        return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+
+    at_period, photo = [], []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        tex = facade_texture(rng, "train", (400, 640), grid=(5, 8))  # bays 80 × 80 texels
+        for axis in (0, 1):
+            at_period.append(corr(tex, 80, axis))
+            assert at_period[-1] - corr(tex, 40, axis) > 0.3  # windows line up at the bay, not between
+        photo.append(corr(random_texture(rng, "train", (400, 640)), 80, 1))
+    assert np.mean(at_period) > 0.8 and min(at_period) > 0.6
+    assert np.mean(photo) < np.mean(at_period) - 0.2
+
+
+def test_facade_cameras_have_wide_baselines_at_eye_height():
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        R, t = sample_wide_baseline(rng, 20.0)
+        c = -R.T @ t
+        assert np.linalg.norm(c) >= 0.15 * 20.0 and abs(c[1]) <= 1.0
+        assert rotation_angle_deg(R) <= 40.0
+
+
+def test_plain_textures_are_weakly_textured():
+    def grad(t: np.ndarray) -> float:
+        return float(np.mean(np.hypot(cv2.Sobel(t, cv2.CV_32F, 1, 0), cv2.Sobel(t, cv2.CV_32F, 0, 1))))
+
+    rng = np.random.default_rng(2)
+    plain = sum(grad(plain_texture(rng, "train", (480, 640))) for _ in range(6))
+    photo = sum(grad(random_texture(rng, "train", (480, 640))) for _ in range(6))
+    assert plain < 0.25 * photo
+
+
+def test_motion_blur_spreads_along_its_direction():
+    img = np.zeros((31, 31), np.float32)
+    img[15, 15] = 1.0
+    horizontal, vertical = motion_blur(img, 9, 0.0), motion_blur(img, 9, 90.0)
+    assert np.isclose(horizontal.sum(), 1.0, atol=1e-4)
+    assert np.count_nonzero(horizontal[15] > 1e-3) == 9 and np.count_nonzero(horizontal[:, 15] > 1e-3) == 1
+    assert np.count_nonzero(vertical[:, 15] > 1e-3) == 9 and np.count_nonzero(vertical[15] > 1e-3) == 1
+
+
+def test_wide_profile_spans_focal_lengths_and_shapes():
+    pr = PROFILES["wide"]
+    rng = np.random.default_rng(4)
+    draws = [sample_intrinsics(rng, pr.sizes, pr.f_range, pr.fov_deg) for _ in range(400)]
+    fov = np.array([np.degrees(2 * np.arctan(w / 2 / K[0, 0])) for K, w, _ in draws])
+    assert fov.min() < 35 and fov.max() > 95
+    assert any(h > w for _, w, h in draws) and any(w / h > 1.7 for _, w, h in draws)
+    assert max(w * h for w, h in WIDE_SIZES) <= 0.6e6  # SIFT time stays near the default profile's
+
+
+def test_val_textures_are_fixed_images():
+    load_texture.cache_clear()
+    a = load_texture("binary_blobs")
+    load_texture.cache_clear()
+    assert np.array_equal(a, load_texture("binary_blobs"))  # generated at random unless seeded

@@ -6,7 +6,7 @@ import argparse
 import math
 
 from model.data.hdf5 import add_common_arguments, generate_file, print_summary
-from model.data.render import RenderJob
+from model.data.render import PROFILE_NAMES, RenderJob
 from model.data.textures import textures_for
 
 
@@ -17,6 +17,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--views", type=int, default=5, help="views per scene (all pairs are used)")
     parser.add_argument("--min-true", type=int, default=15,
                         help="drop pairs with fewer same-surface-point matches (no overlap)")
+    parser.add_argument("--profile", choices=PROFILE_NAMES, default="default",
+                        help="scene / camera sampling: default (the original renders), indoor (plain rooms, "
+                             "roll, motion blur), object (textured objects on a plain table, orbit ≤ 30°), "
+                             "facade (window grids, wide baseline), wide (more sizes and focal lengths), "
+                             "mixed (one of the five per scene)")
     parser.add_argument("--part", type=int, default=0,
                         help="piece K of a large set: scenes K*1e6... of the same seed (files can be merged)")
 
@@ -30,8 +35,9 @@ def main(args: argparse.Namespace) -> int:
     jobs = int(math.ceil(args.pairs / per_scene * 1.6)) + 4
     # Split offsets the seed space so val/test scenes differ from train scenes for equal seeds.
     seed = args.seed * 10 + {"train": 0, "val": 1, "test": 2}[args.split]
-    job = RenderJob(args.split, args.views, args.min_true, offset=args.part * 1_000_000)
-    summary = generate_file(args.out, args.pairs, seed, args.workers, job, jobs, f"render[{args.split}]")
-    summary.update(split=args.split, part=args.part)
+    job = RenderJob(args.split, args.views, args.min_true, offset=args.part * 1_000_000, profile=args.profile)
+    summary = generate_file(args.out, args.pairs, seed, args.workers, job, jobs,
+                            f"render[{args.split}, {args.profile}]")
+    summary.update(split=args.split, part=args.part, profile=args.profile)
     print_summary(summary, args.json)
     return 0

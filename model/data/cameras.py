@@ -42,11 +42,11 @@ def relative_pose(c1: Camera, c2: Camera) -> tuple[np.ndarray, np.ndarray]:
     return R, c2.t - R @ c1.t
 
 
-def sample_intrinsics(rng: np.random.Generator, sizes=IMAGE_SIZES, f_range=(400.0, 2000.0)):
-    """Image size and K: horizontal field of view 35°–95° (clipped to the focal range), principal point
-    near the centre, near-square pixels."""
+def sample_intrinsics(rng: np.random.Generator, sizes=IMAGE_SIZES, f_range=(400.0, 2000.0), fov_deg=(35.0, 95.0)):
+    """Image size and K: horizontal field of view in ``fov_deg`` (clipped to the focal range), principal
+    point near the centre, near-square pixels."""
     w, h = sizes[rng.integers(len(sizes))]
-    fov = np.deg2rad(rng.uniform(35.0, 95.0))
+    fov = np.deg2rad(rng.uniform(*fov_deg))
     f = float(np.clip(0.5 * w / np.tan(fov / 2.0), *f_range))
     cx = (w - 1) / 2.0 + rng.normal(0.0, 0.01 * w)
     cy = (h - 1) / 2.0 + rng.normal(0.0, 0.01 * h)
@@ -113,3 +113,60 @@ def sample_motion(
     if rotation_angle_deg(R) > max_rot_deg:  # keep within the requested range
         return sample_motion(rng, depth, motion, max_rot_deg)
     return R, t, motion
+
+
+Pose = tuple[np.ndarray, np.ndarray]
+
+
+def sample_wide_baseline(
+    rng: np.random.Generator, depth: float, min_baseline: float = 0.15, max_rot_deg: float = 40.0,
+    max_rise_m: float = 1.0,
+) -> Pose:
+    """An orbit or sideways second camera (``sample_motion``) whose centre is at least ``min_baseline``·depth
+    from camera 1 and within ``max_rise_m`` of its height: photos of a building taken from along the
+    street, at eye height (a wide baseline in metres would otherwise lift cameras or sink them below the
+    ground)."""
+    while True:
+        R, t, _ = sample_motion(rng, depth, ("orbit", "sideways")[int(rng.integers(2))], max_rot_deg)
+        c = -R.T @ t
+        if np.linalg.norm(c) >= min_baseline * depth and abs(c[1]) <= max_rise_m:
+            return R, t
+
+
+def sample_handheld(rng: np.random.Generator, depth: float, n: int, max_roll_deg: float = 20.0) -> list[Pose]:
+    """Poses of ``n`` handheld views of a room: camera 1 at the origin, the others within 3–20 % of the
+    depth of it, each aiming near (0, 0, depth), and each turned about its optical axis by its own angle
+    in ±``max_roll_deg`` around a common tilt, so that two views differ by up to 2·max_roll_deg in roll."""
+    target = np.array([0.0, 0.0, depth])
+    tilt = rng.normal(0.0, 8.0)
+    poses = []
+    for i in range(n):
+        c, look = np.zeros(3), target
+        if i:
+            d = rng.normal(size=3) * [1.0, 0.4, 0.6]  # mostly sideways, little up and down
+            c = d / np.linalg.norm(d) * depth * rng.uniform(0.03, 0.2)
+            look = target + rng.normal(0.0, 1.0, 3) * np.array([0.15, 0.08, 0.1]) * depth
+        poses.append(look_at(c, look, tilt + rng.uniform(-max_roll_deg, max_roll_deg)))
+    return poses
+
+
+def sample_object_orbit(
+    rng: np.random.Generator, depth: float, n: int, max_rel_deg: float = 30.0, elevation_deg=(10.0, 45.0)
+) -> list[Pose]:
+    """Poses of ``n`` views circling a point at (0, 0, depth) from above (a phone moved around an object
+    on a table), every two views at most ``max_rel_deg`` apart in rotation. Azimuths span up to
+    max_rel_deg; a draw that breaks the bound is redrawn with a narrower span."""
+    target = np.array([0.0, 0.0, depth])
+    el0 = rng.uniform(*elevation_deg)
+    span = float(max_rel_deg)
+    while True:
+        poses = []
+        for _ in range(n):
+            az, el = np.deg2rad(rng.uniform(-0.5, 0.5) * span), np.deg2rad(el0 + rng.uniform(-6.0, 6.0))
+            c = target + depth * rng.uniform(0.85, 1.15) * np.array(
+                [np.sin(az) * np.cos(el), -np.sin(el), -np.cos(az) * np.cos(el)])
+            poses.append(look_at(c, target + rng.normal(0.0, 0.03 * depth, 3), rng.normal(0.0, 3.0)))
+        if all(rotation_angle_deg(b[0] @ a[0].T) <= max_rel_deg
+               for i, a in enumerate(poses) for b in poses[i + 1 :]):
+            return poses
+        span *= 0.9

@@ -10,20 +10,35 @@ mutual flags). Labels are epipolar (``geometry.INLIER_THRESHOLD``); ``true3d`` r
 the same visible surface point (reprojection < 3 px), so descriptor-correct matches can be told from lucky
 epipolar ones.
 SIFT runs once per view and serves all pairs of that view, which is what makes ≥ 5.6 pairs/s possible.
+
+A profile (``PROFILES``, `--profile`) chooses how scenes, cameras and camera effects are drawn; geometry,
+labels, matching and the file layout are the same for all. ``default`` is the original sampling (its output
+for a seed is unchanged); ``indoor``, ``object``, ``facade`` and ``wide`` aim at the real cases where the
+filter loses (docs/model.md, "Render profiles"); ``mixed`` draws one of the five per scene.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
-import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from model.data.cameras import Camera, relative_pose, sample_intrinsics, sample_motion
+from model.data.cameras import (
+    Camera,
+    Pose,
+    relative_pose,
+    sample_handheld,
+    sample_intrinsics,
+    sample_motion,
+    sample_object_orbit,
+    sample_wide_baseline,
+)
 from model.data.hdf5 import PairRecord, pair_rng
-from model.data.textures import random_texture
+from model.data.scenes import Plane, Scene, facade_scene, indoor_scene, make_scene, object_scene
 from model.geometry import INLIER_THRESHOLD, normalize_correspondences, symmetric_epipolar_distance_np
 from model.matching import detect_sift, nn_match
 from model.pipeline import MIN_CORRESPONDENCES
@@ -31,25 +46,15 @@ from model.pipeline import MIN_CORRESPONDENCES
 # Real SIFT sets come from 0.3–0.5 Mpx images (KITTI 1241×376, TUM/SUN3D 640×480); SIFT time grows with
 # pixels, so the common VGA size is listed twice.
 RENDER_SIZES = ((640, 480), (640, 480), (720, 540), (800, 600), (1241, 376), (960, 540))
+# Handheld Kinect / phone captures: VGA landscape and portrait, phone video downscaled to 960×540.
+INDOOR_SIZES = ((640, 480), (640, 480), (480, 640))
+PHONE_SIZES = ((640, 480), (480, 640), (960, 540), (540, 960))
+# Wider spread of shapes: portrait, 16:9 (1080p downscaled by 2 and 1.875, 360p) and KITTI; all ≤ 0.6 Mpx so
+# that SIFT time stays near the default profile's.
+WIDE_SIZES = ((640, 480), (480, 640), (640, 360), (360, 640), (960, 540), (540, 960), (1024, 576), (800, 600),
+              (1241, 376))
 NEAR = 0.05  # metres: polygons are clipped here before projection
 TRUE3D_PX = 3.0
-
-
-@dataclass
-class Plane:
-    P0: np.ndarray  # a corner (3,)
-    U: np.ndarray  # edge vectors (3,): the quad is P0 + a·U + b·V, a, b ∈ [0, 1]
-    V: np.ndarray
-    tex: np.ndarray  # (hT, wT) float32, shading baked in
-    texel: float  # metres per texel (the texture repeats by reflection beyond its size)
-
-    @property
-    def normal(self) -> np.ndarray:
-        n = np.cross(self.U, self.V)
-        return n / np.linalg.norm(n)
-
-    def corners(self) -> np.ndarray:
-        return np.stack([self.P0, self.P0 + self.U, self.P0 + self.U + self.V, self.P0 + self.V])
 
 
 @dataclass
@@ -57,106 +62,6 @@ class View:
     cam: Camera
     image: np.ndarray  # uint8 (h, w)
     label: np.ndarray  # int16 (h, w): visible plane, −1 = background
-
-
-# --------------------------------------------------------------------------- scenes
-
-
-def _plane(rng, split, P0, U, V, f_px, dist, light, tile_m=None) -> Plane:
-    P0, U, V = (np.asarray(a, np.float64) for a in (P0, U, V))
-    lu, lv = np.linalg.norm(U), np.linalg.norm(V)
-    # Texel density near what the camera resolves at the plane's distance (sharp but not aliased).
-    texel = max(dist, 0.5) / f_px * rng.uniform(0.6, 1.6)
-    tile = tile_m if tile_m is not None else rng.uniform(1.5, 6.0) * max(dist, 1.0) / 3.0
-    wT = int(np.clip(min(lu, tile) / texel, 32, 1400))
-    hT = int(np.clip(min(lv, tile) / texel, 32, 1400))
-    # Anisotropic texel cap: keep the texture's aspect when one side hits the limit.
-    texel = max(texel, min(lu, tile) / wT, min(lv, tile) / hT)
-    tex = random_texture(rng, split, (hT, wT))
-    n = np.cross(U, V)
-    n /= np.linalg.norm(n)
-    shade = 0.35 + 0.65 * abs(float(n @ light))
-    return Plane(P0, U, V, tex * shade, texel)
-
-
-def _box(rng, split, center_floor, size, yaw, f_px, light) -> list[Plane]:
-    """Five visible faces of a box standing on the floor (y down: the top face is at y − height)."""
-    sx, sy, sz = size
-    c, s = math.cos(yaw), math.sin(yaw)
-    ex, ez = np.array([c, 0, -s]) * sx, np.array([s, 0, c]) * sz
-    ey = np.array([0, -sy, 0.0])
-    base = np.asarray(center_floor, np.float64) - ex / 2 - ez / 2
-    dist = float(np.linalg.norm(center_floor))
-    faces = [
-        (base, ex, ey), (base + ez, ex, ey), (base, ez, ey), (base + ex, ez, ey), (base + ey, ex, ez),
-    ]
-    return [_plane(rng, split, p, u, v, f_px, dist, light, tile_m=max(sx, sy, sz)) for p, u, v in faces]
-
-
-def make_scene(rng: np.random.Generator, split: str, f_px: float) -> tuple[list[Plane], float, float]:
-    """Planes, the typical scene depth (for camera motion) and the background level (sky / darkness)."""
-    light = rng.normal(size=3)
-    light /= np.linalg.norm(light)
-    kind = rng.choice(["room", "street", "facade"], p=[0.4, 0.3, 0.3])
-    planes: list[Plane] = []
-    if kind == "room":
-        D, W, h, Hr = rng.uniform(3, 9), rng.uniform(3, 9), rng.uniform(1.0, 1.7), rng.uniform(2.4, 3.4)
-        ox = rng.uniform(-0.3, 0.3) * W
-        x0, top = ox - W / 2, h - Hr
-        P = lambda *a: _plane(rng, split, *a, f_px=f_px, dist=D * 0.7, light=light)  # noqa: E731
-        planes.append(P((x0, top, D), (W, 0, 0), (0, Hr, 0)))  # back wall
-        planes.append(P((x0, h, -3), (W, 0, 0), (0, 0, D + 3)))  # floor
-        if rng.random() < 0.6:
-            planes.append(P((x0, top, -3), (W, 0, 0), (0, 0, D + 3)))  # ceiling
-        for xw in (x0, x0 + W):
-            if rng.random() < 0.8:
-                planes.append(P((xw, top, -3), (0, 0, D + 3), (0, Hr, 0)))  # side walls
-        for _ in range(int(rng.integers(1, 5))):
-            size = rng.uniform([0.3, 0.3, 0.3], [1.6, 1.5, 1.2])
-            cf = (rng.uniform(x0 + 0.5, x0 + W - 0.5), h, rng.uniform(1.5, max(D - 0.5, 1.6)))
-            planes += _box(rng, split, cf, size, rng.uniform(-0.8, 0.8), f_px, light)
-        for _ in range(int(rng.integers(0, 3))):  # posters / pictures just in front of the back wall
-            pw, ph = rng.uniform(0.4, 1.5), rng.uniform(0.3, 1.2)
-            px, py = rng.uniform(x0, x0 + W - pw), rng.uniform(top, h - ph)
-            planes.append(_plane(rng, split, (px, py, D - 0.02), (pw, 0, 0), (0, ph, 0), f_px, D, light, pw))
-        depth, background = D * rng.uniform(0.5, 0.9), rng.uniform(0.05, 0.3)
-    elif kind == "street":
-        h, far = rng.uniform(1.3, 1.9), rng.uniform(60, 120)
-        planes.append(_plane(rng, split, (-40, h, -5), (80, 0, 0), (0, 0, far + 5), f_px, 6.0, light))
-        for side in (-1, 1):
-            if rng.random() < 0.85:
-                xs = side * rng.uniform(4, 12)
-                z = -5.0
-                while z < far:
-                    seg, hgt = rng.uniform(8, 30), rng.uniform(6, 25)
-                    x = xs + rng.uniform(-0.5, 0.5)
-                    planes.append(_plane(rng, split, (x, h - hgt, z), (0, 0, seg), (0, hgt, 0), f_px,
-                                         max(abs(x), z + seg / 2), light))
-                    z += seg
-        if rng.random() < 0.5:
-            zf, hgt = rng.uniform(30, 100), rng.uniform(8, 30)
-            planes.append(_plane(rng, split, (-15, h - hgt, zf), (30, 0, 0), (0, hgt, 0), f_px, zf, light))
-        for _ in range(int(rng.integers(1, 5))):
-            size = rng.uniform([1.5, 1.2, 1.5], [2.2, 2.5, 5.0])
-            cf = (rng.uniform(-5, 5), h, rng.uniform(5, 40))
-            planes += _box(rng, split, cf, size, rng.uniform(-0.3, 0.3), f_px, light)
-        depth, background = rng.uniform(8, 30), rng.uniform(0.6, 0.95)
-    else:
-        D, h = float(np.exp(rng.uniform(np.log(8), np.log(40)))), rng.uniform(1.4, 1.8)
-        W, H = D * rng.uniform(1.2, 2.5), D * rng.uniform(0.6, 1.2)
-        ang = rng.uniform(-0.5, 0.5)
-        u = np.array([math.cos(ang), 0, -math.sin(ang)]) * W
-        p0 = np.array([0, h - H, D]) - u / 2
-        planes.append(_plane(rng, split, p0, u, (0, H, 0), f_px, D, light))
-        planes.append(_plane(rng, split, (-3 * D, h, -5), (6 * D, 0, 0), (0, 0, 2 * D), f_px, D / 3, light))
-        for _ in range(int(rng.integers(1, 5))):  # protrusions: porches, columns, kiosks
-            size = rng.uniform([0.05, 0.1, 0.05], [0.3, 0.5, 0.2]) * D
-            a = rng.uniform(0.1, 0.9)
-            cf = p0 + u * a + np.array([0, H, 0]) - np.array([-math.sin(ang), 0, -math.cos(ang)]) * size[2]
-            cf[1] = h
-            planes += _box(rng, split, cf, size, ang, f_px, light)
-        depth, background = D, rng.uniform(0.6, 0.95)
-    return planes, float(depth), float(background)
 
 
 # --------------------------------------------------------------------------- rendering
@@ -176,7 +81,25 @@ def _clip_near(Xc: np.ndarray) -> np.ndarray:
     return np.array(out)
 
 
-def render_view(planes: list[Plane], cam: Camera, background: float, rng: np.random.Generator) -> View:
+@dataclass(frozen=True)
+class Photometric:
+    """Per-view camera effects of a profile; the defaults are the original renders'."""
+
+    blur_cdf: tuple[float, float] = (0.55, 0.7)  # u < [0]: defocus blur, u < [1]: motion blur, else sharp
+    motion_len: tuple[int, int] = (3, 8)  # motion blur length in pixels, [low, high)
+    noise: tuple[float, float] = (0.5, 4.0)  # sensor noise σ range, grey levels
+    # Odd blur lengths only: an even line kernel shifts the image by half a pixel. Off in the default
+    # profile, whose output for a seed is kept as it was.
+    centred_blur: bool = False
+
+
+ORIGINAL_PHOTOMETRIC = Photometric()
+
+
+def render_view(
+    planes: list[Plane], cam: Camera, background: float, rng: np.random.Generator,
+    photometric: Photometric = ORIGINAL_PHOTOMETRIC,
+) -> View:
     w, h = cam.width, cam.height
     img = np.full((h, w), background, np.float32)
     if background > 0.5:  # sky: brighter towards the top
@@ -220,10 +143,19 @@ def render_view(planes: list[Plane], cam: Camera, background: float, rng: np.ran
         zbuf[roi] = np.where(upd, invz, zbuf[roi])
         img[roi] = np.where(upd, warped, img[roi])
         label[roi] = np.where(upd, np.int16(k), label[roi])
-    return View(cam, _photometric(img, rng), label)
+    return View(cam, _photometric(img, rng, photometric), label)
 
 
-def _photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def motion_blur(img: np.ndarray, length: int, angle_deg: float) -> np.ndarray:
+    """Linear motion blur: a line kernel of ``length`` pixels turned to ``angle_deg`` (cv2.filter2D)."""
+    kern = np.zeros((length, length), np.float32)
+    kern[length // 2, :] = 1.0 / length
+    rot = cv2.getRotationMatrix2D(((length - 1) / 2, (length - 1) / 2), angle_deg, 1.0)
+    kern = cv2.warpAffine(kern, rot, (length, length))
+    return cv2.filter2D(img, -1, kern / max(kern.sum(), 1e-6))
+
+
+def _photometric(img: np.ndarray, rng: np.random.Generator, p: Photometric) -> np.ndarray:
     """Per-view camera effects: exposure, gamma, vignetting, defocus / motion blur, noise, JPEG."""
     h, w = img.shape
     img = img * rng.uniform(0.7, 1.3)
@@ -233,16 +165,12 @@ def _photometric(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         img = img * (1.0 - rng.uniform(0.0, 0.35) * r2)
     img = np.clip(img, 0.0, 1.0) ** rng.uniform(0.8, 1.25)
     u = rng.random()
-    if u < 0.55:
+    if u < p.blur_cdf[0]:
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.3))
-    elif u < 0.7:  # motion blur along a random direction
-        L = int(rng.integers(3, 8))
-        kern = np.zeros((L, L), np.float32)
-        kern[L // 2, :] = 1.0 / L
-        rot = cv2.getRotationMatrix2D(((L - 1) / 2, (L - 1) / 2), rng.uniform(0, 180), 1.0)
-        kern = cv2.warpAffine(kern, rot, (L, L))
-        img = cv2.filter2D(img, -1, kern / max(kern.sum(), 1e-6))
-    img = img * 255.0 + rng.normal(0.0, rng.uniform(0.5, 4.0), img.shape).astype(np.float32)
+    elif u < p.blur_cdf[1]:  # motion blur along a random direction
+        L = int(rng.integers(*p.motion_len))
+        img = motion_blur(img, L | 1 if p.centred_blur else L, rng.uniform(0, 180))
+    img = img * 255.0 + rng.normal(0.0, rng.uniform(*p.noise), img.shape).astype(np.float32)
     out = np.clip(img, 0, 255).astype(np.uint8)
     ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(55, 96))])
     return cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE) if ok else out
@@ -291,27 +219,107 @@ def true3d_flags(planes: list[Plane], v1: View, v2: View, pix: np.ndarray) -> np
 class SceneRender:
     planes: list[Plane]
     views: list[View]
+    profile: str = "default"  # the profile that drew the scene (one of the five under ``mixed``)
 
 
-def render_scene(rng: np.random.Generator, split: str, n_views: int) -> SceneRender:
-    K, w, h = sample_intrinsics(rng, RENDER_SIZES)
-    planes, depth, background = make_scene(rng, split, float(K[0, 0]))
+def _relative_cameras(
+    rng: np.random.Generator, K: np.ndarray, w: int, h: int, depth: float, n_views: int,
+    motion: Callable[[np.random.Generator, float], Pose], zoom_p: float = 0.3, zoom=(0.8, 1.25),
+) -> list[Camera]:
+    """Camera 1 at the origin; each other view from its own ``motion`` relative to it, sometimes zoomed."""
     cams = [Camera(K, w, h, np.eye(3), np.zeros(3))]
     for _ in range(n_views - 1):
         K2 = K
-        if rng.random() < 0.3:  # zoom / another camera
+        if rng.random() < zoom_p:  # zoom / another camera
             K2 = K.copy()
-            K2[0, 0] *= rng.uniform(0.8, 1.25)
+            K2[0, 0] *= rng.uniform(*zoom)
             K2[1, 1] = K2[0, 0] * K[1, 1] / K[0, 0]
-        R, t, _ = sample_motion(rng, depth, max_rot_deg=35.0)
+        R, t = motion(rng, depth)
         cams.append(Camera(K2, w, h, R, t))
-    return SceneRender(planes, [render_view(planes, c, background, rng) for c in cams])
+    return cams
 
 
-def scene_pairs(seed: int, index: int, split: str, n_views: int, min_true: int) -> list[PairRecord]:
+def _joint_cameras(
+    rng: np.random.Generator, K: np.ndarray, w: int, h: int, depth: float, n_views: int,
+    poses: Callable[[np.random.Generator, float, int], list[Pose]],
+) -> list[Camera]:
+    """All views of one camera (same K), posed together by ``poses``."""
+    return [Camera(K, w, h, R, t) for R, t in poses(rng, depth, n_views)]
+
+
+def _free_motion(rng: np.random.Generator, depth: float) -> Pose:
+    R, t, _ = sample_motion(rng, depth, max_rot_deg=35.0)
+    return R, t
+
+
+@dataclass(frozen=True)
+class Profile:
+    """How a profile draws a scene: image sizes, field of view and focal range, the scene, the cameras,
+    the camera effects."""
+
+    sizes: tuple[tuple[int, int], ...]
+    fov_deg: tuple[float, float]
+    f_range: tuple[float, float]
+    scene: Callable[[np.random.Generator, str, float], Scene]
+    cameras: Callable[..., list[Camera]]
+    photometric: Photometric
+
+
+PROFILES: dict[str, Profile] = {
+    # The original renders: rooms, streets, facades; free motions up to 35°.
+    "default": Profile(RENDER_SIZES, (35.0, 95.0), (400.0, 2000.0), make_scene,
+                       functools.partial(_relative_cameras, motion=_free_motion), ORIGINAL_PHOTOMETRIC),
+    # Handheld indoor (Kinect-like field of view): plain walls, strong roll between views, motion blur on
+    # most views, more sensor noise.
+    "indoor": Profile(INDOOR_SIZES, (50.0, 75.0), (250.0, 2500.0), indoor_scene,
+                      functools.partial(_joint_cameras, poses=sample_handheld),
+                      Photometric(blur_cdf=(0.2, 0.85), motion_len=(3, 16), noise=(1.0, 6.0), centred_blur=True)),
+    # A phone circling textured objects on a plain table, views ≤ 30° apart.
+    "object": Profile(PHONE_SIZES, (50.0, 75.0), (250.0, 2500.0), object_scene,
+                      functools.partial(_joint_cameras, poses=sample_object_orbit),
+                      Photometric(blur_cdf=(0.5, 0.7), motion_len=(3, 12), centred_blur=True)),
+    # Window-grid facades seen from wide baselines.
+    "facade": Profile(RENDER_SIZES, (40.0, 90.0), (400.0, 2000.0), facade_scene,
+                      functools.partial(_relative_cameras, motion=sample_wide_baseline), ORIGINAL_PHOTOMETRIC),
+    # The default scenes and motions with more image shapes, fields of view 30–100° and stronger zooms.
+    "wide": Profile(WIDE_SIZES, (30.0, 100.0), (150.0, 3000.0), make_scene,
+                    functools.partial(_relative_cameras, motion=_free_motion, zoom_p=0.5, zoom=(0.7, 1.4)),
+                    ORIGINAL_PHOTOMETRIC),
+}
+MIXED = tuple(PROFILES)  # ``mixed``: each scene draws one of these, equally often
+PROFILE_NAMES = (*PROFILES, "mixed")
+
+
+def resolve_profile(rng: np.random.Generator, profile: str) -> str:
+    """``profile`` itself, or for ``mixed`` the scene's own draw among ``MIXED`` (the scene's first draw)."""
+    if profile not in PROFILE_NAMES:
+        raise ValueError(f"unknown render profile {profile!r}; expected one of {PROFILE_NAMES}")
+    return MIXED[int(rng.integers(len(MIXED)))] if profile == "mixed" else profile
+
+
+def sample_scene(
+    rng: np.random.Generator, split: str, n_views: int, profile: str = "default"
+) -> tuple[str, list[Plane], list[Camera], float]:
+    """The profile actually used (``mixed`` resolved), the planes, the cameras and the background level."""
+    profile = resolve_profile(rng, profile)
+    pr = PROFILES[profile]
+    K, w, h = sample_intrinsics(rng, pr.sizes, pr.f_range, pr.fov_deg)
+    planes, depth, background = pr.scene(rng, split, float(K[0, 0]))
+    return profile, planes, pr.cameras(rng, K, w, h, depth, n_views), background
+
+
+def render_scene(rng: np.random.Generator, split: str, n_views: int, profile: str = "default") -> SceneRender:
+    name, planes, cams, background = sample_scene(rng, split, n_views, profile)
+    photometric = PROFILES[name].photometric
+    return SceneRender(planes, [render_view(planes, c, background, rng, photometric) for c in cams], name)
+
+
+def scene_pairs(
+    seed: int, index: int, split: str, n_views: int, min_true: int, profile: str = "default"
+) -> list[PairRecord]:
     """All pairs of views of scene ``index``: SIFT once per view, NN matching per ordered pair."""
     rng = pair_rng(seed, index)
-    sc = render_scene(rng, split, n_views)
+    sc = render_scene(rng, split, n_views, profile)
     feats = [detect_sift(v.image) for v in sc.views]
     recs = []
     for i, j in itertools.combinations(range(n_views), 2):
@@ -339,8 +347,9 @@ def scene_pairs(seed: int, index: int, split: str, n_views: int, min_true: int) 
 class RenderJob:
     """Picklable per-scene job for the spawned pool."""
 
-    def __init__(self, split: str, n_views: int, min_true: int, offset: int = 0) -> None:
+    def __init__(self, split: str, n_views: int, min_true: int, offset: int = 0, profile: str = "default") -> None:
         self.split, self.n_views, self.min_true, self.offset = split, n_views, min_true, offset
+        self.profile = profile
 
     def __call__(self, seed: int, index: int) -> list[PairRecord]:
-        return scene_pairs(seed, self.offset + index, self.split, self.n_views, self.min_true)
+        return scene_pairs(seed, self.offset + index, self.split, self.n_views, self.min_true, self.profile)

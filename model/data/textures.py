@@ -28,7 +28,8 @@ def load_texture(name: str) -> np.ndarray:
     """Grayscale uint8 photograph by skimage.data name."""
     import skimage.data
 
-    img = getattr(skimage.data, name)()
+    # binary_blobs is drawn at random on each call: fix its generator so that val renders reproduce.
+    img = getattr(skimage.data, name)(**({"rng": 0} if name == "binary_blobs" else {}))
     if isinstance(img, tuple):  # stereo_motorcycle → (left, right, disparity)
         img = img[0]
     img = np.asarray(img)
@@ -49,10 +50,13 @@ def textures_for(split: str) -> tuple[str, ...]:
     return SPLITS[split]
 
 
-def random_texture(rng: np.random.Generator, split: str, size: tuple[int, int]) -> np.ndarray:
+def random_texture(
+    rng: np.random.Generator, split: str, size: tuple[int, int], low_contrast_p: float = 0.3
+) -> np.ndarray:
     """A (h, w) float32 texture in [0, 1]: a random crop of one photograph, or a 2×2 mosaic of crops of
     several (more variety than 14 photographs), flipped/rotated, contrast-varied, with baked-in soft
-    shading so both views see the same illumination."""
+    shading so both views see the same illumination. ``low_contrast_p``: share of weakly textured surfaces
+    (0 for a well-textured object)."""
     names = textures_for(split)
     h, w = size
     if rng.random() < 0.35:
@@ -64,8 +68,70 @@ def random_texture(rng: np.random.Generator, split: str, size: tuple[int, int]) 
         tex = _crop(rng, load_texture(names[rng.integers(len(names))]), (h, w))
     tex = tex.astype(np.float32) / 255.0
     # Contrast / gamma per surface: some surfaces are weakly textured, as walls and floors are.
-    contrast = rng.choice([rng.uniform(0.15, 0.5), rng.uniform(0.5, 1.2)], p=[0.3, 0.7])
+    contrast = rng.choice([rng.uniform(0.15, 0.5), rng.uniform(0.5, 1.2)], p=[low_contrast_p, 1.0 - low_contrast_p])
     tex = np.clip((tex - tex.mean()) * contrast + rng.uniform(0.3, 0.7), 0.0, 1.0) ** rng.uniform(0.7, 1.4)
+    return (tex * _shading(rng, h, w)).astype(np.float32)
+
+
+def plain_texture(rng: np.random.Generator, split: str, size: tuple[int, int]) -> np.ndarray:
+    """A weakly textured surface (painted wall, cupboard door, floor): a photograph squeezed to a few
+    pixels and enlarged again (smooth large-scale variation, no corners), a faint trace of fine detail,
+    and soft shading; SIFT finds little on it, as on the plain parts of real rooms."""
+    names = textures_for(split)
+    h, w = size
+    small = max(2, int(rng.integers(3, 12)))
+    base = _crop(rng, load_texture(names[rng.integers(len(names))]), (small, small)).astype(np.float32)
+    base = cv2.resize(base / 255.0, (w, h), interpolation=cv2.INTER_CUBIC)
+    detail = _crop(rng, load_texture(names[rng.integers(len(names))]), (h, w)).astype(np.float32) / 255.0
+    tex = (base - base.mean()) * rng.uniform(0.1, 0.4) + (detail - detail.mean()) * rng.uniform(0.01, 0.05)
+    tex = np.clip(tex + rng.uniform(0.35, 0.8), 0.0, 1.0)
+    return (tex * _shading(rng, h, w)).astype(np.float32)
+
+
+def facade_texture(
+    rng: np.random.Generator, split: str, size: tuple[int, int], grid: tuple[int, int] | None = None
+) -> np.ndarray:
+    """A building front: one bay (a wall crop with a framed window, glazing bars and a reflecting pane)
+    repeated over ``grid`` = (floors, bays), each copy with small variations (pane brightness, a lowered
+    blind, a gain), as on real facades, where descriptors of different windows look alike. Without
+    ``grid``, 3–10 floors and near-square bays. The texture is exactly periodic in the bay size up to the
+    variations and the baked-in shading."""
+    names = textures_for(split)
+    h, w = size
+    if grid is None:
+        rows = int(rng.integers(3, 11))
+        grid = (rows, max(2, int(round(rows * w / h * rng.uniform(0.8, 1.25)))))
+    rows, cols = max(1, min(grid[0], h // 8)), max(1, min(grid[1], w // 8))
+    th, tw = h // rows, w // cols
+    wall = _crop(rng, load_texture(names[rng.integers(len(names))]), (th, tw)).astype(np.float32) / 255.0
+    wall = np.clip((wall - wall.mean()) * rng.uniform(0.2, 0.6) + rng.uniform(0.4, 0.8), 0.0, 1.0)
+    ww, wh = max(int(tw * rng.uniform(0.35, 0.7)), 3), max(int(th * rng.uniform(0.35, 0.7)), 3)
+    x0, y0 = (tw - ww) // 2, int((th - wh) * rng.uniform(0.3, 0.7))
+    pane = _crop(rng, load_texture(names[rng.integers(len(names))]), (wh, ww)).astype(np.float32) / 255.0
+    pane = np.clip((pane - pane.mean()) * rng.uniform(0.3, 0.8) + rng.uniform(0.1, 0.4), 0.0, 1.0)
+    frame = float(rng.choice([rng.uniform(0.75, 0.95), rng.uniform(0.05, 0.2)]))
+    thick = max(1, int(round(0.08 * min(ww, wh))))
+    bars = rng.random() < 0.6
+    tile = wall.copy()
+    tile[y0 : y0 + wh, x0 : x0 + ww] = pane
+    cv2.rectangle(tile, (x0, y0), (x0 + ww - 1, y0 + wh - 1), frame, thick)
+    if bars:
+        cv2.line(tile, (x0 + ww // 2, y0), (x0 + ww // 2, y0 + wh - 1), frame, max(1, thick // 2))
+        cv2.line(tile, (x0, y0 + wh // 2), (x0 + ww - 1, y0 + wh // 2), frame, max(1, thick // 2))
+    pane_box = (slice(y0 + thick, y0 + wh - thick), slice(x0 + thick, x0 + ww - thick))
+    gains = rng.uniform(0.85, 1.15, (rows, cols))
+    blinds = (rng.random((rows, cols)) < 0.15) * rng.uniform(0.2, 0.8, (rows, cols))
+    blind_level = rng.uniform(0.5, 0.9)
+    tex = np.empty((rows * th, cols * tw), np.float32)
+    for r in range(rows):
+        for c in range(cols):
+            t = tile.copy()
+            p = t[pane_box]
+            p *= gains[r, c]
+            p[: int(blinds[r, c] * p.shape[0])] = blind_level
+            tex[r * th : (r + 1) * th, c * tw : (c + 1) * tw] = t
+    tex = np.pad(tex, ((0, h - rows * th), (0, w - cols * tw)), mode="wrap")  # wrap keeps the period
+    tex = np.clip(tex * rng.uniform(0.9, 1.1), 0.0, 1.0)
     return (tex * _shading(rng, h, w)).astype(np.float32)
 
 

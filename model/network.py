@@ -89,8 +89,10 @@ _FUSED_DTYPES = (torch.float32, torch.bfloat16)
 def fused_ops(x: torch.Tensor):
     """The C++ extension when ``x`` may take the fused inference ops (model/csrc/ops.cpp), else None.
 
-    The fused ops are AVX-512 code and have no backward: they run only where no gradient is needed. Their
-    plain PyTorch twins (the other branch at each call site) serve training and are what the tests compare
+    These fused ops are AVX-512 code without a backward: they run only where no gradient is needed. The
+    norm unit, the causal conv and the LGPL edges also have training versions with their own backward
+    (``_NormActTrain``, ``_ConvSiluTrain``, ``_LgplEdgesTrain``, chosen by ``_fused_training``). The plain
+    PyTorch twins (the other branch at each call site) serve everything else and are what the tests compare
     them with; ``CORRMAMBA_FUSED=0`` forces the twins."""
     if x.device.type != "cpu" or x.dtype not in _FUSED_DTYPES or (torch.is_grad_enabled() and x.requires_grad):
         return None
@@ -457,6 +459,32 @@ def spatial_knn(x: torch.Tensor, mask: torch.Tensor | None, k: int) -> torch.Ten
     return ext.knn(x.float().contiguous(), lengths, k, isa)
 
 
+class _LgplEdgesTrain(torch.autograd.Function):
+    """relu(A_i − Σ_p Q_p[j_p]) over the grouped neighbours for training: the fused kernel forward and a
+    backward of one masked product plus one row-indexed ``index_add_`` per position, where autograd of the
+    twin scatters through an int64 index per element for each of the k/g gathers."""
+
+    @staticmethod
+    def forward(ctx, anchor, q, grouped):
+        h = _avx512_ext().lgpl_edges(anchor.contiguous(), q.contiguous(), grouped)
+        ctx.save_for_backward(h, grouped)
+        ctx.q_dtype = q.dtype
+        return h
+
+    @staticmethod
+    def backward(ctx, gh):
+        h, grouped = ctx.saved_tensors
+        B, N, G, P = grouped.shape
+        C = h.shape[-1] // G
+        g = (gh.float() * (h > 0)).view(B, N, G, C)
+        flat = grouped + torch.arange(0, B * N, N, device=grouped.device).view(B, 1, 1, 1)
+        dq = torch.zeros(B * N, P, C)
+        src = g.reshape(B * N * G, C)
+        for p in range(P):
+            dq[:, p].index_add_(0, flat[..., p].reshape(-1), src, alpha=-1.0)
+        return g.sum(2).to(gh.dtype), dq.view(B, N, P * C).to(ctx.q_dtype), None
+
+
 class LGPL(nn.Module):
     """Local Graph Pattern Learning with group-wise graph convolution.
 
@@ -509,7 +537,10 @@ class LGPL(nn.Module):
             pq = packed_weight(self, "diff", (self.w_diff,), lambda: w_all)
             q = F.linear(fw, w_all) if pq is None else packed_linear(fw, pq, None)
             h = ext.lgpl_edges(anchor.contiguous(), q, grouped.contiguous())
-        else:  # the plain twin (training): gathers of each position's projection
+        elif self.training and _fused_training(anchor):
+            h = _LgplEdgesTrain.apply(anchor, F.linear(fw, self.w_diff.reshape(self.p * C, C)),
+                                      grouped.contiguous())
+        else:  # the plain twin: gathers of each position's projection
             out = anchor[:, :, None, :].expand(B, N, self.g, C)
             for p in range(self.p):
                 q = F.linear(fw, self.w_diff[p])  # W_b,p f_j for every j

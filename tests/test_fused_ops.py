@@ -252,7 +252,7 @@ def test_conv_silu_training_gradients_match_plain_autograd(plain, dtype):
         blk.zero_grad(set_to_none=True)
         xz = xz0.clone().requires_grad_(True)
 
-        def run(xz=xz):
+        def run(xz=xz, use_plain=use_plain):
             x = xz[..., : blk.di]
             if use_plain:
                 return torch.nn.functional.silu(blk.causal_conv(x.float()))
@@ -265,3 +265,39 @@ def test_conv_silu_training_gradients_match_plain_autograd(plain, dtype):
     for a, b in zip(results[1], results[0], strict=True):
         assert torch.allclose(a, b, **tol), (a - b).abs().max()
     assert results[1][1][..., blk.di :].abs().sum() == 0  # the other half of the projection gets nothing
+
+
+def test_lgpl_training_gradients_match_plain_autograd(plain):
+    """LGPL in training mode, fused edges (one GEMM, kernel forward, index_add backward) against autograd of
+    the twin (a GEMM and a gather per position): output and every gradient. fp32: equal. bf16 autocast:
+    the twin rounds after each bf16 subtraction and the kernel once, so a few ReLU gates flip; the fused
+    result must be at least as close to fp32 as the twin's."""
+    torch.manual_seed(0)
+    lg = LGPL(32, 9, 3).train()
+    g = torch.Generator().manual_seed(6)
+    f0 = torch.randn(2, 90, 32, generator=g)
+    nbr = torch.randint(0, 60, (2, 90, 9), generator=g)
+    grouped = lg.group(f0, nbr)
+    m = torch.ones(2, 90, 1)
+    m[1, 60:] = 0
+    lengths = torch.tensor([90, 60])
+    gy = torch.randn(2, 90, 32, generator=g)
+
+    def run(use_plain: bool, bf16: bool) -> list[torch.Tensor]:
+        lg.zero_grad(set_to_none=True)
+        f = f0.clone().requires_grad_(True)
+
+        def fwd():
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                return lg(f, grouped, m, lengths)
+
+        y = plain(fwd) if use_plain else fwd()
+        (y.float() * gy).sum().backward()
+        return [y.detach().float(), f.grad] + [p.grad.clone() for p in lg.parameters()]
+
+    ref = run(True, False)
+    for a, b in zip(run(False, False), ref, strict=True):
+        assert torch.allclose(a, b, atol=1e-4, rtol=1e-4), (a - b).abs().max()
+    rel = lambda a, b: ((a - b).norm() / b.norm()).item()  # noqa: E731
+    for fused, twin, exact in zip(run(False, True), run(True, True), ref, strict=True):
+        assert rel(fused, exact) <= 1.5 * rel(twin, exact) + 1e-3, (rel(fused, exact), rel(twin, exact))

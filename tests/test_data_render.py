@@ -182,12 +182,16 @@ def _check_oanet_file(out, n: int) -> None:
             assert np.all((r > 0) & (r <= 1))
 
 
+def _render_cli(out, capsys, pairs: int, seed: int, views: int, *extra: str) -> dict:
+    argv = ["data", "render", "--out", str(out), "--pairs", str(pairs), "--seed", str(seed), "--views", str(views),
+            "--workers", "1", *extra, "--json"]
+    assert cli_main(argv) == 0
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
 def test_cli_render_writes_oanet_file(tmp_path, capsys):
     out = tmp_path / "r.h5"
-    argv = ["data", "render", "--out", str(out), "--pairs", "3", "--seed", "5", "--views", "3",
-            "--workers", "1", "--split", "test", "--json"]
-    assert cli_main(argv) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    summary = _render_cli(out, capsys, 3, 5, 3, "--split", "test")
     assert summary["pairs"] == 3 and summary["split"] == "test" and 0 < summary["mean_inlier_ratio"] < 1
     assert summary["profile"] == "default"
     _check_oanet_file(out, 3)
@@ -197,10 +201,7 @@ def test_cli_render_writes_oanet_file(tmp_path, capsys):
 
 def test_cli_mixed_profile_writes_the_same_layout(tmp_path, capsys):
     out = tmp_path / "m.h5"
-    argv = ["data", "render", "--out", str(out), "--pairs", "2", "--seed", "3", "--views", "2",
-            "--workers", "1", "--profile", "mixed", "--json"]
-    assert cli_main(argv) == 0
-    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    summary = _render_cli(out, capsys, 2, 3, 2, "--profile", "mixed")
     assert summary["pairs"] == 2 and summary["profile"] == "mixed"
     _check_oanet_file(out, 2)
 

@@ -85,6 +85,31 @@ inline __m512 exp_ps(__m512 x) {
   return _mm512_mul_ps(p, _mm512_castsi512_ps(e));
 }
 
+// Lanes c0.. of two fp32 partial sums into double arrays (the chunk partials summed in a fixed order later).
+inline void store_pair(__m512 a, __m512 q, int64_t c0, int64_t C, double* s1, double* s2) {
+  alignas(64) float fa[16], fq[16];
+  _mm512_store_ps(fa, a);
+  _mm512_store_ps(fq, q);
+  for (int64_t i = 0; i < 16 && c0 + i < C; ++i) {
+    s1[c0 + i] = fa[i];
+    s2[c0 + i] = fq[i];
+  }
+}
+
+// Per-set totals of the chunk partials part (B * nchunk, 2, C), chunks summed in order: (B, C) each.
+inline void sum_chunks(const double* part, int64_t B, int64_t nchunk, int64_t C, double* t1, double* t2) {
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t c = 0; c < C; ++c) {
+      double a = 0.0, q = 0.0;
+      for (int64_t ch = 0; ch < nchunk; ++ch) {
+        a += part[(b * nchunk + ch) * 2 * C + c];
+        q += part[(b * nchunk + ch) * 2 * C + C + c];
+      }
+      t1[b * C + c] = a;
+      t2[b * C + c] = q;
+    }
+}
+
 // Per-set, per-channel sums of x and x^2 over rows [r0, r1) of one set, in fp32 lanes, into double.
 template <typename T>
 void chunk_sums(const T* x, int64_t r0, int64_t r1, int64_t C, double* s1, double* s2) {
@@ -96,13 +121,7 @@ void chunk_sums(const T* x, int64_t r0, int64_t r1, int64_t C, double* s1, doubl
       a = _mm512_add_ps(a, v);
       q = _mm512_fmadd_ps(v, v, q);
     }
-    alignas(64) float fa[16], fq[16];
-    _mm512_store_ps(fa, a);
-    _mm512_store_ps(fq, q);
-    for (int64_t i = 0; i < 16 && c0 + i < C; ++i) {
-      s1[c0 + i] = fa[i];
-      s2[c0 + i] = fq[i];
-    }
+    store_pair(a, q, c0, C, s1, s2);
   }
 }
 
@@ -117,16 +136,14 @@ void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t 
       chunk_sums(x + b * N * C, r0, r1 > r0 ? r1 : r0, C, part + w * 2 * C, part + w * 2 * C + C);
     }
   });
+  // The per-set totals go after the partials (the callers allocate 2 * B * C doubles more).
+  double* tot = part + B * nchunk * 2 * C;
+  sum_chunks(part, B, nchunk, C, tot, tot + B * C);
   for (int64_t b = 0; b < B; ++b) {
     const double cnt = len[b] > 1 ? static_cast<double>(len[b]) : 1.0;
     for (int64_t c = 0; c < C; ++c) {
-      double a = 0.0, q = 0.0;
-      for (int64_t ch = 0; ch < nchunk; ++ch) {
-        a += part[(b * nchunk + ch) * 2 * C + c];
-        q += part[(b * nchunk + ch) * 2 * C + C + c];
-      }
-      const double mu = a / cnt;
-      const double v = q / cnt - mu * mu;
+      const double mu = tot[b * C + c] / cnt;
+      const double v = tot[B * C + b * C + c] / cnt - mu * mu;
       mean[b * C + c] = static_cast<float>(mu);
       var[b * C + c] = static_cast<float>(v > 0.0 ? v : 0.0);
     }
@@ -165,13 +182,7 @@ void grad_chunk_sums(const float* gy, const float* y, const T* x, int64_t r0, in
       a = _mm512_add_ps(a, g);
       q = _mm512_fmadd_ps(g, ld(x + r * C + c0, m), q);
     }
-    alignas(64) float fa[16], fq[16];
-    _mm512_store_ps(fa, a);
-    _mm512_store_ps(fq, q);
-    for (int64_t i = 0; i < 16 && c0 + i < C; ++i) {
-      s1[c0 + i] = fa[i];
-      s2[c0 + i] = fq[i];
-    }
+    store_pair(a, q, c0, C, s1, s2);
   }
 }
 
@@ -187,16 +198,12 @@ void grad_sums_impl(const float* gy, const float* y, const T* x, int64_t B, int6
       grad_chunk_sums(gy + off, y + off, x + off, r0, r1, C, part + w * 2 * C, part + w * 2 * C + C);
     }
   });
-  for (int64_t b = 0; b < B; ++b)
-    for (int64_t c = 0; c < C; ++c) {
-      double a = 0.0, q = 0.0;
-      for (int64_t ch = 0; ch < nchunk; ++ch) {
-        a += part[(b * nchunk + ch) * 2 * C + c];
-        q += part[(b * nchunk + ch) * 2 * C + C + c];
-      }
-      G1[b * C + c] = static_cast<float>(a);
-      G2[b * C + c] = static_cast<float>(q);
-    }
+  double* tot = part + B * nchunk * 2 * C;
+  sum_chunks(part, B, nchunk, C, tot, tot + B * C);
+  for (int64_t i = 0; i < B * C; ++i) {
+    G1[i] = static_cast<float>(tot[i]);
+    G2[i] = static_cast<float>(tot[B * C + i]);
+  }
 }
 
 // dx = g a[b] + [row valid] (alpha[b] + beta[b] x): the direct path plus the paths through the set's moments.
@@ -435,7 +442,7 @@ std::vector<at::Tensor> masked_moments(const at::Tensor& x, const OptT& lengths)
   auto len = valid_lengths(lengths, B, N);
   auto mean = at::empty({B, 1, C}, x.options().dtype(at::kFloat));
   auto var = at::empty({B, 1, C}, x.options().dtype(at::kFloat));
-  std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 1), 0.0);
+  std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 2 * B * C + 1), 0.0);
   if (is_bf16(x))
     moments_impl(cptr<uint16_t>(x), len.data(), B, N, C, part.data(), mptr<float>(mean), mptr<float>(var));
   else
@@ -508,7 +515,7 @@ std::vector<at::Tensor> affine_relu_grad_sums(const at::Tensor& gy, const at::Te
   const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
   auto G1 = at::empty({B, C}, x.options().dtype(at::kFloat));
   auto G2 = at::empty({B, C}, x.options().dtype(at::kFloat));
-  std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 1), 0.0);
+  std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 2 * B * C + 1), 0.0);
   if (is_bf16(x))
     grad_sums_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<uint16_t>(x), B, N, C, part.data(),
                    mptr<float>(G1), mptr<float>(G2));

@@ -280,22 +280,33 @@ void edges_impl(const T* A, const T* Q, const int64_t* gi, int64_t B, int64_t N,
   });
 }
 
+inline __m512 sigmoid_ps(__m512 v) {
+  const __m512 one = _mm512_set1_ps(1.f);
+  return _mm512_div_ps(one, _mm512_add_ps(one, exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), v))));
+}
+
+// Causal depthwise conv at step t of one set (rows sl apart), channels c0..c0+15: bias + sum_j w_j x_{t-K+1+j}.
+template <typename T>
+inline __m512 conv_pre(const T* xs, int64_t sl, const float* w, const float* bias, int64_t t, int64_t K,
+                       int64_t D, int64_t c0, __mmask16 m) {
+  __m512 acc = ld(bias + c0, m);
+  for (int64_t j = 0; j < K; ++j) {
+    const int64_t src = t - (K - 1) + j;
+    if (src >= 0) acc = _mm512_fmadd_ps(ld(xs + src * sl + c0, m), ld(w + j * D + c0, m), acc);
+  }
+  return acc;
+}
+
 template <typename T>
 void conv_silu_impl(const T* x, int64_t sb, int64_t sl, const float* w, const float* bias, int64_t B, int64_t L,
                     int64_t D, int64_t K, float* y) {
   at::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
-    const __m512 one = _mm512_set1_ps(1.f);
     for (int64_t r = lo; r < hi; ++r) {
       const int64_t b = r / L, t = r % L;
       for (int64_t c0 = 0; c0 < D; c0 += 16) {
         const __mmask16 m = tail(D - c0);
-        __m512 acc = ld(bias + c0, m);
-        for (int64_t j = 0; j < K; ++j) {
-          const int64_t src = t - (K - 1) + j;
-          if (src >= 0) acc = _mm512_fmadd_ps(ld(x + b * sb + src * sl + c0, m), ld(w + j * D + c0, m), acc);
-        }
-        __m512 sig = _mm512_div_ps(one, _mm512_add_ps(one, exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), acc))));
-        st(y + r * D + c0, _mm512_mul_ps(acc, sig), m);
+        const __m512 acc = conv_pre(x + b * sb, sl, w, bias, t, K, D, c0, m);
+        st(y + r * D + c0, _mm512_mul_ps(acc, sigmoid_ps(acc)), m);
       }
     }
   });
@@ -313,12 +324,8 @@ void conv_silu_grad_impl(const float* gy, const T* x, int64_t sb, int64_t sl, co
       const int64_t b = r / L, t = r % L;
       for (int64_t c0 = 0; c0 < D; c0 += 16) {
         const __mmask16 m = tail(D - c0);
-        __m512 acc = ld(bias + c0, m);
-        for (int64_t j = 0; j < K; ++j) {
-          const int64_t src = t - (K - 1) + j;
-          if (src >= 0) acc = _mm512_fmadd_ps(ld(x + b * sb + src * sl + c0, m), ld(w + j * D + c0, m), acc);
-        }
-        const __m512 sig = _mm512_div_ps(one, _mm512_add_ps(one, exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), acc))));
+        const __m512 acc = conv_pre(x + b * sb, sl, w, bias, t, K, D, c0, m);
+        const __m512 sig = sigmoid_ps(acc);
         // silu'(p) = s (1 + p (1 - s))
         const __m512 d = _mm512_mul_ps(sig, _mm512_fmadd_ps(acc, _mm512_sub_ps(one, sig), one));
         st(dpre + r * D + c0, _mm512_mul_ps(ld(gy + r * D + c0, m), d), m);
@@ -587,15 +594,19 @@ at::Tensor lgpl_edges(const at::Tensor& A, const at::Tensor& Q, const at::Tensor
   return out;
 }
 
-// Depthwise causal conv along the sequence + SiLU, channel-last; x may be a column slice of a wider
-// row (stride(1) >= D), as the Mamba block's in_proj output is. Returns a contiguous float32 (B, L, D).
-at::Tensor conv_silu(const at::Tensor& x, const at::Tensor& w, const at::Tensor& bias) {
+void check_conv_args(const at::Tensor& x, const at::Tensor& w, const at::Tensor& bias) {
   TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.stride(2) == 1, "x must be (B, L, D) with unit stride");
   TORCH_CHECK(x.scalar_type() == at::kFloat || is_bf16(x), "x must be float32 or bfloat16");
   TORCH_CHECK(w.scalar_type() == at::kFloat && w.dim() == 2 && w.is_contiguous(), "w must be float32 (K, D)");
   TORCH_CHECK(bias.scalar_type() == at::kFloat && bias.is_contiguous(), "bias must be float32 (D,)");
+  TORCH_CHECK(w.size(1) == x.size(2) && bias.numel() == x.size(2), "conv weight/bias shapes must match D");
+}
+
+// Depthwise causal conv along the sequence + SiLU, channel-last; x may be a column slice of a wider
+// row (stride(1) >= D), as the Mamba block's in_proj output is. Returns a contiguous float32 (B, L, D).
+at::Tensor conv_silu(const at::Tensor& x, const at::Tensor& w, const at::Tensor& bias) {
+  check_conv_args(x, w, bias);
   const int64_t B = x.size(0), L = x.size(1), D = x.size(2), K = w.size(0);
-  TORCH_CHECK(w.size(1) == D && bias.numel() == D, "conv weight/bias shapes must match D");
   auto y = at::empty({B, L, D}, x.options().dtype(at::kFloat));
   if (is_bf16(x))
     conv_silu_impl(cptr<uint16_t>(x), x.stride(0), x.stride(1), w.data_ptr<float>(), bias.data_ptr<float>(), B, L,
@@ -609,12 +620,8 @@ at::Tensor conv_silu(const at::Tensor& x, const at::Tensor& w, const at::Tensor&
 // Backward of conv_silu: (dx (B, L, D) fp32, dw (K, D), dbias (D,)).
 std::vector<at::Tensor> conv_silu_grad(const at::Tensor& gy, const at::Tensor& x, const at::Tensor& w,
                                        const at::Tensor& bias) {
-  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.stride(2) == 1, "x must be (B, L, D) with unit stride");
-  TORCH_CHECK(x.scalar_type() == at::kFloat || is_bf16(x), "x must be float32 or bfloat16");
-  TORCH_CHECK(w.scalar_type() == at::kFloat && w.dim() == 2 && w.is_contiguous(), "w must be float32 (K, D)");
-  TORCH_CHECK(bias.scalar_type() == at::kFloat && bias.is_contiguous(), "bias must be float32 (D,)");
+  check_conv_args(x, w, bias);
   const int64_t B = x.size(0), L = x.size(1), D = x.size(2), K = w.size(0);
-  TORCH_CHECK(w.size(1) == D && bias.numel() == D, "conv weight/bias shapes must match D");
   TORCH_CHECK(gy.scalar_type() == at::kFloat && gy.is_contiguous() && gy.sizes() == x.sizes(),
               "gy must be contiguous float32 of x's shape");
   auto dpre = at::empty({B, L, D}, x.options().dtype(at::kFloat));

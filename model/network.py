@@ -302,9 +302,12 @@ class _NormActTrain(torch.autograd.Function):
         return dx.to(x.dtype), None, d_gamma.view(C), G1.sum(0).view(C), None
 
 
-def _fused_training(x: torch.Tensor) -> bool:
-    return (x.device.type == "cpu" and x.dtype in _FUSED_DTYPES and torch.is_grad_enabled()
-            and os.environ.get("CORRMAMBA_FUSED", "1") != "0" and _avx512_ext() is not None)
+def _fused_training(x: torch.Tensor, param: torch.Tensor) -> bool:
+    """The training versions take fp32/bf16 activations and fp32 parameters (a float64 model, as the
+    gradient checks build, runs the twins)."""
+    return (x.device.type == "cpu" and x.dtype in _FUSED_DTYPES and param.dtype == torch.float32
+            and torch.is_grad_enabled() and os.environ.get("CORRMAMBA_FUSED", "1") != "0"
+            and _avx512_ext() is not None)
 
 
 class NormAct(nn.Module):
@@ -328,7 +331,7 @@ class NormAct(nn.Module):
                 lengths = lengths_of(m)
             scale, shift = self.bn.eval_affine()
             return ext.norm_act(x.contiguous(), lengths, scale, shift, CN_EPS, self.out_dtype == torch.bfloat16)
-        if self.training and _fused_training(x):
+        if self.training and _fused_training(x, self.bn.weight):
             if lengths is None:
                 lengths = lengths_of(m) if m is not None else torch.full((x.shape[0],), x.shape[1])
             y, var_bn = _NormActTrain.apply(x.contiguous(), lengths.to(torch.int64).contiguous(),
@@ -537,7 +540,7 @@ class LGPL(nn.Module):
             pq = packed_weight(self, "diff", (self.w_diff,), lambda: w_all)
             q = F.linear(fw, w_all) if pq is None else packed_linear(fw, pq, None)
             h = ext.lgpl_edges(anchor.contiguous(), q, grouped.contiguous())
-        elif self.training and _fused_training(anchor):
+        elif self.training and _fused_training(anchor, self.w_diff):
             h = _LgplEdgesTrain.apply(anchor, F.linear(fw, self.w_diff.reshape(self.p * C, C)),
                                       grouped.contiguous())
         else:  # the plain twin: gathers of each position's projection
@@ -610,7 +613,7 @@ class MambaBlock(nn.Module):
         if ext is not None:
             x = ext.conv_silu(x, self.conv_w.float().contiguous(), self.conv_b.float().contiguous())
             z = ext.cast(z, False)  # the scan reads fp32 rows
-        elif self.training and _fused_training(x):
+        elif self.training and _fused_training(x, self.conv_w):
             x = _ConvSiluTrain.apply(x, self.conv_w, self.conv_b)
         else:
             x = F.silu(self.causal_conv(x))

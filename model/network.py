@@ -94,11 +94,15 @@ def fused_ops(x: torch.Tensor):
     (``_NormActTrain``, ``_ConvSiluTrain``, ``_LgplEdgesTrain``, chosen by ``_fused_training``). The plain
     PyTorch twins (the other branch at each call site) serve everything else and are what the tests compare
     them with; ``CORRMAMBA_FUSED=0`` forces the twins."""
-    if x.device.type != "cpu" or x.dtype not in _FUSED_DTYPES or (torch.is_grad_enabled() and x.requires_grad):
+    # ~400 checks a forward: the cheap tensor flags first (``is_cpu``, not a ``torch.device``).
+    if not x.is_cpu or x.dtype not in _FUSED_DTYPES or (x.requires_grad and torch.is_grad_enabled()):
         return None
-    if os.environ.get("CORRMAMBA_FUSED", "1") == "0":
-        return None
-    return _avx512_ext()
+    return _avx512_ext() if _fused_enabled() else None
+
+
+def _fused_enabled() -> bool:
+    """``CORRMAMBA_FUSED=0`` forces the plain twins (read on every check: tests switch it at run time)."""
+    return os.environ.get("CORRMAMBA_FUSED", "1") != "0"
 
 
 @functools.cache
@@ -148,10 +152,14 @@ def cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     return x.to(dtype) if ext is None else ext.cast(x, dtype == torch.bfloat16)
 
 
+@functools.cache
+def _mkldnn() -> bool:
+    return torch.backends.mkldnn.is_available()
+
+
 def _packable(w: torch.Tensor) -> bool:
-    return (w.dtype == torch.bfloat16 and w.device.type == "cpu" and not (torch.is_grad_enabled() and w.requires_grad)
-            and not w.is_inference() and torch.backends.mkldnn.is_available()
-            and os.environ.get("CORRMAMBA_FUSED", "1") != "0")
+    return (w.dtype == torch.bfloat16 and w.is_cpu and not (w.requires_grad and torch.is_grad_enabled())
+            and not w.is_inference() and _mkldnn() and _fused_enabled())
 
 
 def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...], make) -> torch.Tensor | None:
@@ -305,9 +313,8 @@ class _NormActTrain(torch.autograd.Function):
 def _fused_training(x: torch.Tensor, param: torch.Tensor) -> bool:
     """The training versions take fp32/bf16 activations and fp32 parameters (a float64 model, as the
     gradient checks build, runs the twins)."""
-    return (x.device.type == "cpu" and x.dtype in _FUSED_DTYPES and param.dtype == torch.float32
-            and torch.is_grad_enabled() and os.environ.get("CORRMAMBA_FUSED", "1") != "0"
-            and _avx512_ext() is not None)
+    return (x.is_cpu and x.dtype in _FUSED_DTYPES and param.dtype == torch.float32 and torch.is_grad_enabled()
+            and _fused_enabled() and _avx512_ext() is not None)
 
 
 class NormAct(nn.Module):

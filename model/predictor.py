@@ -131,6 +131,7 @@ class Predictor:
     def _forward(self, sets: list[MatchInput], trace=None) -> dict:
         x, side, mask = pad_batch(sets)
         n = forward_threads(x.shape[0] * x.shape[1], self.max_threads, self.dtype)
+        # Process-wide setting: fine, the predictor is used from one thread at a time (see the module doc).
         if torch.get_num_threads() != n:
             torch.set_num_threads(n)
         with torch.inference_mode():

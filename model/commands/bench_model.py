@@ -5,8 +5,8 @@ shared and noisy). Comma lists (``--n 1000,2000 --batch 1,8 --dtype fp32,bf16``)
 ``--profile`` adds per-stage medians (kNN, CSLB, LGPL, CAMF, PointCN, order-aware, eight-point) and the top
 ops. The OpenMP wait policy is fixed at process start: compare ``OMP_WAIT_POLICY=PASSIVE`` (what
 ``corrmamba serve`` sets) with the default by running the command under each; the JSON records it, and
-``threads_used``: under the passive policy a forward of fewer than 1500 (fp32) or 3000 (bf16) points runs on
-one thread, as in the service (``model.runtime.forward_threads``).
+``threads_used``: under the passive policy a forward of fewer than ``model.runtime.PARALLEL_MIN_POINTS``
+points (per dtype) runs on one thread, as in the service (``model.runtime.forward_threads``).
 """
 
 from __future__ import annotations

@@ -61,11 +61,11 @@ def random_texture(
     h, w = size
     if rng.random() < 0.35:
         hh, hw = max(h // 2, 8), max(w // 2, 8)
-        tiles = [_crop(rng, load_texture(names[rng.integers(len(names))]), (hh, hw)) for _ in range(4)]
+        tiles = [_random_crop(rng, names, (hh, hw)) for _ in range(4)]
         tex = np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])])
         tex = cv2.resize(tex, (w, h), interpolation=cv2.INTER_LINEAR)
     else:
-        tex = _crop(rng, load_texture(names[rng.integers(len(names))]), (h, w))
+        tex = _random_crop(rng, names, (h, w))
     tex = tex.astype(np.float32) / 255.0
     # Contrast / gamma per surface: some surfaces are weakly textured, as walls and floors are.
     contrast = rng.choice([rng.uniform(0.15, 0.5), rng.uniform(0.5, 1.2)], p=[low_contrast_p, 1.0 - low_contrast_p])
@@ -80,9 +80,9 @@ def plain_texture(rng: np.random.Generator, split: str, size: tuple[int, int]) -
     names = textures_for(split)
     h, w = size
     small = max(2, int(rng.integers(3, 12)))
-    base = _crop(rng, load_texture(names[rng.integers(len(names))]), (small, small)).astype(np.float32)
+    base = _random_crop(rng, names, (small, small)).astype(np.float32)
     base = cv2.resize(base / 255.0, (w, h), interpolation=cv2.INTER_CUBIC)
-    detail = _crop(rng, load_texture(names[rng.integers(len(names))]), (h, w)).astype(np.float32) / 255.0
+    detail = _random_crop(rng, names, (h, w)).astype(np.float32) / 255.0
     tex = (base - base.mean()) * rng.uniform(0.1, 0.4) + (detail - detail.mean()) * rng.uniform(0.01, 0.05)
     tex = np.clip(tex + rng.uniform(0.35, 0.8), 0.0, 1.0)
     return (tex * _shading(rng, h, w)).astype(np.float32)
@@ -103,11 +103,11 @@ def facade_texture(
         grid = (rows, max(2, int(round(rows * w / h * rng.uniform(0.8, 1.25)))))
     rows, cols = max(1, min(grid[0], h // 8)), max(1, min(grid[1], w // 8))
     th, tw = h // rows, w // cols
-    wall = _crop(rng, load_texture(names[rng.integers(len(names))]), (th, tw)).astype(np.float32) / 255.0
+    wall = _random_crop(rng, names, (th, tw)).astype(np.float32) / 255.0
     wall = np.clip((wall - wall.mean()) * rng.uniform(0.2, 0.6) + rng.uniform(0.4, 0.8), 0.0, 1.0)
     ww, wh = max(int(tw * rng.uniform(0.35, 0.7)), 3), max(int(th * rng.uniform(0.35, 0.7)), 3)
     x0, y0 = (tw - ww) // 2, int((th - wh) * rng.uniform(0.3, 0.7))
-    pane = _crop(rng, load_texture(names[rng.integers(len(names))]), (wh, ww)).astype(np.float32) / 255.0
+    pane = _random_crop(rng, names, (wh, ww)).astype(np.float32) / 255.0
     pane = np.clip((pane - pane.mean()) * rng.uniform(0.3, 0.8) + rng.uniform(0.1, 0.4), 0.0, 1.0)
     frame = float(rng.choice([rng.uniform(0.75, 0.95), rng.uniform(0.05, 0.2)]))
     thick = max(1, int(round(0.08 * min(ww, wh))))
@@ -133,6 +133,11 @@ def facade_texture(
     tex = np.pad(tex, ((0, h - rows * th), (0, w - cols * tw)), mode="wrap")  # wrap keeps the period
     tex = np.clip(tex * rng.uniform(0.9, 1.1), 0.0, 1.0)
     return (tex * _shading(rng, h, w)).astype(np.float32)
+
+
+def _random_crop(rng: np.random.Generator, names: tuple[str, ...], size: tuple[int, int]) -> np.ndarray:
+    """``_crop`` of one of ``names``, drawn at random (uint8)."""
+    return _crop(rng, load_texture(names[rng.integers(len(names))]), size)
 
 
 def _crop(rng: np.random.Generator, img: np.ndarray, size: tuple[int, int]) -> np.ndarray:

@@ -4,7 +4,9 @@ schedule scaled to a step budget, side-channel drop-out, data loading and valida
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -157,20 +159,36 @@ def validate(model: CorrMamba, pairs: list, bf16: bool, threshold: float = 0.0, 
             "val_recall": float(np.mean(recalls)) if recalls else 0.0, "val_pairs": len(errors)}
 
 
-def plot_log(log_csv: str, path: str, title: str = "") -> None:
-    """The learning curve of a run's ``log.csv`` (appended across resumes): training loss (mean of each
-    logged window) and learning rate against the step, validation AUC@5/10/20 on a second panel."""
+def read_logs(log_csvs: Sequence[str]) -> list[tuple[str, list[dict[str, str]]]]:
+    """The rows of one training history kept in several run directories' ``log.csv``, oldest first: a run
+    that continued from another's weights at step s replaces that one's rows from step s on (an abandoned
+    continuation in the older directory drops out). Returns (file, rows) per segment, empty ones left out."""
     import csv
 
+    segments: list[tuple[str, list[dict[str, str]]]] = []
+    for path in log_csvs:
+        with open(path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        if not rows:
+            continue
+        first = min(int(r["step"]) for r in rows)
+        segments = [(f, kept) for f, old in segments if (kept := [r for r in old if int(r["step"]) < first])]
+        segments.append((str(path), rows))
+    return segments
+
+
+def plot_log(log_csvs: str | Sequence[str], path: str, title: str = "") -> None:
+    """The learning curve of a training history (``read_logs``: one or more ``log.csv``, each appended
+    across resumes): training loss (mean of each logged window) and learning rate against the step,
+    validation AUC@5/10/20 on a second panel, one marker per segment (their --val sets may differ)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = list(csv.DictReader(open(log_csv)))
+    segments = read_logs([log_csvs] if isinstance(log_csvs, str) else log_csvs)
+    rows = [r for _, seg in segments for r in seg]
     train = [(int(r["step"]), float(r["loss"]), float(r["lr"])) for r in rows if r["loss"]]
-    val = [(int(r["step"]), float(r["val_auc5"]), float(r["val_auc10"]), float(r["val_auc20"]))
-           for r in rows if r.get("val_auc10")]
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.8), dpi=120)
     if train:
         s, loss, lr = map(np.asarray, zip(*train, strict=True))
@@ -182,12 +200,22 @@ def plot_log(log_csv: str, path: str, title: str = "") -> None:
         ax2.plot(s, lr, color="C3", lw=1, label="learning rate")
         ax2.set_ylabel("learning rate", color="C3")
         ax.legend(fontsize=7, loc="upper right")
+    for _, seg in segments[1:]:
+        for a in (ax, bx):
+            a.axvline(int(seg[0]["step"]), color="0.5", lw=0.8, ls=":")
     ax.set_xlabel("step")
     ax.set_ylabel("training loss")
-    if val:
+    for i, (name, seg) in enumerate(segments):
+        val = [(int(r["step"]), float(r["val_auc5"]), float(r["val_auc10"]), float(r["val_auc20"]))
+               for r in seg if r.get("val_auc10")]
+        if not val:
+            continue
         s, a5, a10, a20 = map(np.asarray, zip(*val, strict=True))
-        for a, name in ((a5, "AUC@5"), (a10, "AUC@10"), (a20, "AUC@20")):
-            bx.plot(s, a, marker="o", label=name)
+        tag = f" ({Path(name).parent.name})" if len(segments) > 1 else ""
+        for j, (a, metric) in enumerate(((a5, "AUC@5"), (a10, "AUC@10"), (a20, "AUC@20"))):
+            bx.plot(s, a, marker="os^v"[i % 4], color=f"C{j}", ls="-" if i % 2 == 0 else "--",
+                    label=metric + tag)
+    if bx.lines:
         bx.legend(fontsize=7)
     bx.set_xlabel("step")
     bx.set_ylabel("validation pose AUC [%]")
@@ -202,8 +230,9 @@ def plot_log(log_csv: str, path: str, title: str = "") -> None:
 if __name__ == "__main__":
     import argparse
 
-    parser = argparse.ArgumentParser(prog="python -m model.training", description="plot a run's log.csv")
-    parser.add_argument("log_csv")
+    parser = argparse.ArgumentParser(prog="python -m model.training",
+                                     description="plot a training history: one or more log.csv, oldest first")
+    parser.add_argument("log_csv", nargs="+")
     parser.add_argument("png")
     parser.add_argument("--title", default="")
     a = parser.parse_args()

@@ -223,3 +223,31 @@ def test_train_step_skips_a_non_finite_gradient():
              "mask": torch.ones(1, 4, dtype=torch.bool)}
     _, parts = train_step(m, opt, batch, torch.zeros(1, 4, 3), 0.0, False)
     assert parts["skipped"] == 1.0 and float(m.w.detach()) == 1.0
+
+
+def test_training_history_across_run_directories(tmp_path):
+    """A run continued from another's weights at step s replaces that one's rows from s on; the plot takes
+    the whole history."""
+    from model.training import plot_log, read_logs
+
+    head = ["step", "loss", "lr", "val_auc5", "val_auc10", "val_auc20"]
+
+    def log(name, rows):
+        p = tmp_path / name / "log.csv"
+        p.parent.mkdir()
+        with open(p, "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(head)
+            w.writerows(rows)
+        return str(p)
+
+    a = log("a", [[s, 1.0, 1e-3, "", "", ""] for s in (10, 20, 30, 40)] + [[30, "", 1e-3, 50, 60, 70]])
+    b = log("b", [[s, 0.5, 1e-4, "", "", ""] for s in (30, 50)] + [[50, "", 1e-4, 55, 65, 75]])
+    segs = read_logs([a, b])
+    assert [f for f, _ in segs] == [a, b]
+    assert [int(r["step"]) for r in segs[0][1]] == [10, 20]  # a's abandoned 30, 40 (and its val) drop out
+    assert [int(r["step"]) for r in segs[1][1]] == [30, 50, 50]
+    assert [f for f, _ in read_logs([b, a])] == [a]  # a later log starting earlier supersedes all of b
+    png = tmp_path / "curve.png"
+    plot_log([a, b], str(png), "history")
+    assert png.stat().st_size > 10_000

@@ -678,10 +678,22 @@ class OAFilter(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, k, C)
         h = self.l1(self.n1(x, None))
-        ht = h.float().transpose(1, 2)  # clusters as channels: (B, C, k)
-        ht = ht + self.l2(F.relu(self.bn2(ht, None)))
-        h = ht.transpose(1, 2)
+        if fused_ops(h) is None:  # the plain twin (training, reference): clusters as channels, (B, C, k)
+            ht = h.float().transpose(1, 2)
+            ht = ht + self.l2(F.relu(self.bn2(ht, None)))
+            h = ht.transpose(1, 2)
+        else:
+            h = self.mix_clusters(h)
         return x + self.l3(self.n3(h, None))
+
+    def mix_clusters(self, h: torch.Tensor) -> torch.Tensor:
+        """The twin's cluster-wise step, h + W₂·ReLU(BN(h)) + b₂ over the k clusters, in the (B, k, C) layout
+        as one batched GEMM: the twin's transposed (B, C, k) map costs three strided copies per layer."""
+        scale, shift = self.bn2.eval_affine()
+        h = h.float()
+        g = torch.relu(torch.addcmul(shift[:, None], h, scale[:, None])).to(self.l2.weight.dtype)
+        w = self.l2.weight.expand(h.shape[0], -1, -1)
+        return residual_add(h, torch.baddbmm(self.l2.bias[:, None], w, g))
 
 
 class OrderAwareBlock(nn.Module):

@@ -177,6 +177,18 @@ def read_logs(log_csvs: Sequence[str]) -> list[tuple[str, list[dict[str, str]]]]
     return segments
 
 
+def write_log(segments: Sequence[tuple[str, list[dict[str, str]]]], path: str) -> None:
+    """The rows of ``read_logs`` as one CSV (the columns of the first segment), e.g. to keep a history whose
+    run directories will not survive the machine."""
+    import csv
+
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(segments[0][1][0]), extrasaction="ignore")
+        w.writeheader()
+        for _, rows in segments:
+            w.writerows(rows)
+
+
 def plot_log(log_csvs: str | Sequence[str], path: str, title: str = "") -> None:
     """The learning curve of a training history (``read_logs``: one or more ``log.csv``, each appended
     across resumes): training loss (mean of each logged window) and learning rate against the step,
@@ -235,5 +247,8 @@ if __name__ == "__main__":
     parser.add_argument("log_csv", nargs="+")
     parser.add_argument("png")
     parser.add_argument("--title", default="")
+    parser.add_argument("--merged", default=None, help="also write the history's rows as one CSV")
     a = parser.parse_args()
     plot_log(a.log_csv, a.png, a.title)
+    if a.merged:
+        write_log(read_logs(a.log_csv), a.merged)

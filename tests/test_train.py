@@ -90,9 +90,13 @@ def test_resume_restores_model_optimizer_and_step(tiny_h5, tmp_path):
     model, _ = ck.load_model(tmp_path / "last.pt")
     opt_state = a["optimizer"]["state"]
     assert len(opt_state) == len(list(model.parameters()))
-    tr.main(train_args(tiny_h5, tmp_path, 6, resume=True))
+    with open(tmp_path / "log.csv", "a", newline="") as fh:  # rows of steps after last.pt (a crash)
+        csv.writer(fh).writerow([5, 1.0] + [""] * 12)
+    tr.main(train_args(tiny_h5, tmp_path, 6, resume=True, log_every=1))
     b = ck.read_checkpoint(tmp_path / "last.pt")
     assert b["step"] == 6
+    steps = [int(r["step"]) for r in csv.DictReader(open(tmp_path / "log.csv")) if r["loss"]]
+    assert steps[-2:] == [5, 6] and steps.count(5) == 1, steps
     # Resumed run continued from step 4's state: Adam's step counters advanced by exactly 2.
     sa, sb = a["optimizer"]["state"][0]["step"], b["optimizer"]["state"][0]["step"]
     assert float(sb) == float(sa) + 2
@@ -228,7 +232,7 @@ def test_train_step_skips_a_non_finite_gradient():
 def test_training_history_across_run_directories(tmp_path):
     """A run continued from another's weights at step s replaces that one's rows from s on; the plot takes
     the whole history."""
-    from model.training import plot_log, read_logs
+    from model.training import plot_log, read_logs, write_log
 
     head = ["step", "loss", "lr", "val_auc5", "val_auc10", "val_auc20"]
 
@@ -251,3 +255,6 @@ def test_training_history_across_run_directories(tmp_path):
     png = tmp_path / "curve.png"
     plot_log([a, b], str(png), "history")
     assert png.stat().st_size > 10_000
+    merged = tmp_path / "history.csv"
+    write_log(segs, str(merged))
+    assert [r["step"] for r in csv.DictReader(open(merged))] == ["10", "20", "30", "50", "50"]

@@ -78,6 +78,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true")
 
 
+def drop_rows_after(log_path: Path, step: int) -> None:
+    """A resumed run redoes the steps after its checkpoint: the interrupted run's rows for them go, so
+    that the log holds each step once."""
+    with open(log_path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    kept = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= step]
+    if len(kept) < len(rows):
+        with open(log_path, "w", newline="") as fh:
+            csv.writer(fh).writerows(kept)
+
+
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -158,6 +169,8 @@ def main(args: argparse.Namespace) -> int:
 
     log_path = out_dir / "log.csv"
     new_log = not log_path.exists()
+    if not new_log:
+        drop_rows_after(log_path, step)
     logf = open(log_path, "a", newline="")
     writer = csv.writer(logf)
     if new_log:

@@ -217,17 +217,19 @@ def plot_log(log_csvs: str | Sequence[str], path: str, title: str = "") -> None:
             a.axvline(int(seg[0]["step"]), color="0.5", lw=0.8, ls=":")
     ax.set_xlabel("step")
     ax.set_ylabel("training loss")
+    has_val = False
     for i, (name, seg) in enumerate(segments):
         val = [(int(r["step"]), float(r["val_auc5"]), float(r["val_auc10"]), float(r["val_auc20"]))
                for r in seg if r.get("val_auc10")]
         if not val:
             continue
+        has_val = True
         s, a5, a10, a20 = map(np.asarray, zip(*val, strict=True))
         tag = f" ({Path(name).parent.name})" if len(segments) > 1 else ""
         for j, (a, metric) in enumerate(((a5, "AUC@5"), (a10, "AUC@10"), (a20, "AUC@20"))):
             bx.plot(s, a, marker="os^v"[i % 4], color=f"C{j}", ls="-" if i % 2 == 0 else "--",
                     label=metric + tag)
-    if bx.lines:
+    if has_val:
         bx.legend(fontsize=7)
     bx.set_xlabel("step")
     bx.set_ylabel("validation pose AUC [%]")

@@ -3,6 +3,7 @@ schedule scaled to a step budget, side-channel drop-out, data loading and valida
 
 from __future__ import annotations
 
+import csv
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
@@ -159,34 +160,47 @@ def validate(model: CorrMamba, pairs: list, bf16: bool, threshold: float = 0.0, 
             "val_recall": float(np.mean(recalls)) if recalls else 0.0, "val_pairs": len(errors)}
 
 
+# Columns of a run's ``log.csv``: one row per logged step (loss, cls, geo empty on a validation row, the
+# val_* columns empty on a training row).
+LOG_COLUMNS = ("step", "loss", "cls", "geo", "lr", "steps_per_s", "wall_s", "val_auc5", "val_auc10", "val_auc20",
+               "val_precision", "val_recall", "sets_seen", "skipped")
+
+
+def read_log(path: str | Path) -> list[dict[str, str]]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def write_log(rows: Sequence[dict[str, str]], path: str | Path, columns: Sequence[str] | None = None) -> None:
+    """``rows`` as one CSV, with ``columns`` (default: those of the first row)."""
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(columns or rows[0]), extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+
+
+def truncate_log(path: str | Path, step: int) -> None:
+    """Keeps the rows up to ``step``: a resumed run redoes the steps after its checkpoint, and the
+    interrupted run's rows for them go, so that the log holds each step once."""
+    rows = read_log(path)
+    kept = [r for r in rows if int(r["step"]) <= step]
+    if len(kept) < len(rows):
+        write_log(kept, path, LOG_COLUMNS)
+
+
 def read_logs(log_csvs: Sequence[str]) -> list[tuple[str, list[dict[str, str]]]]:
     """The rows of one training history kept in several run directories' ``log.csv``, oldest first: a run
     that continued from another's weights at step s replaces that one's rows from step s on (an abandoned
     continuation in the older directory drops out). Returns (file, rows) per segment, empty ones left out."""
-    import csv
-
     segments: list[tuple[str, list[dict[str, str]]]] = []
     for path in log_csvs:
-        with open(path, newline="") as fh:
-            rows = list(csv.DictReader(fh))
+        rows = read_log(path)
         if not rows:
             continue
         first = min(int(r["step"]) for r in rows)
         segments = [(f, kept) for f, old in segments if (kept := [r for r in old if int(r["step"]) < first])]
         segments.append((str(path), rows))
     return segments
-
-
-def write_log(segments: Sequence[tuple[str, list[dict[str, str]]]], path: str) -> None:
-    """The rows of ``read_logs`` as one CSV (the columns of the first segment), e.g. to keep a history whose
-    run directories will not survive the machine."""
-    import csv
-
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(segments[0][1][0]), extrasaction="ignore")
-        w.writeheader()
-        for _, rows in segments:
-            w.writerows(rows)
 
 
 def plot_log(log_csvs: str | Sequence[str], path: str, title: str = "") -> None:
@@ -253,4 +267,4 @@ if __name__ == "__main__":
     a = parser.parse_args()
     plot_log(a.log_csv, a.png, a.title)
     if a.merged:
-        write_log(read_logs(a.log_csv), a.merged)
+        write_log([r for _, rows in read_logs(a.log_csv) for r in rows], a.merged)

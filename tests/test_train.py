@@ -256,5 +256,5 @@ def test_training_history_across_run_directories(tmp_path):
     plot_log([a, b], str(png), "history")
     assert png.stat().st_size > 10_000
     merged = tmp_path / "history.csv"
-    write_log(segs, str(merged))
+    write_log([r for _, rows in segs for r in rows], str(merged))
     assert [r["step"] for r in csv.DictReader(open(merged))] == ["10", "20", "30", "50", "50"]

@@ -30,6 +30,7 @@ from torch.utils.data import DataLoader
 from model import checkpoint as ck
 from model.network import CorrMamba, CorrMambaConfig, count_parameters
 from model.training import (
+    LOG_COLUMNS,
     Plan,
     datasets,
     drop_side,
@@ -37,6 +38,7 @@ from model.training import (
     lengths,
     set_epoch,
     train_step,
+    truncate_log,
     validate,
     validation_pairs,
 )
@@ -76,17 +78,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-every", type=int, default=25)
     p.add_argument("--json", action="store_true")
-
-
-def drop_rows_after(log_path: Path, step: int) -> None:
-    """A resumed run redoes the steps after its checkpoint: the interrupted run's rows for them go, so
-    that the log holds each step once."""
-    with open(log_path, newline="") as fh:
-        rows = list(csv.reader(fh))
-    kept = rows[:1] + [r for r in rows[1:] if r and int(r[0]) <= step]
-    if len(kept) < len(rows):
-        with open(log_path, "w", newline="") as fh:
-            csv.writer(fh).writerows(kept)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -170,12 +161,11 @@ def main(args: argparse.Namespace) -> int:
     log_path = out_dir / "log.csv"
     new_log = not log_path.exists()
     if not new_log:
-        drop_rows_after(log_path, step)
+        truncate_log(log_path, step)
     logf = open(log_path, "a", newline="")
     writer = csv.writer(logf)
     if new_log:
-        writer.writerow(["step", "loss", "cls", "geo", "lr", "steps_per_s", "wall_s", "val_auc5", "val_auc10",
-                         "val_auc20", "val_precision", "val_recall", "sets_seen", "skipped"])
+        writer.writerow(LOG_COLUMNS)
     t0 = time.time()
     last_save, tick, tick_step = t0, t0, step
     metrics: dict = {}

@@ -97,6 +97,9 @@ def test_resume_restores_model_optimizer_and_step(tiny_h5, tmp_path):
     assert b["step"] == 6
     steps = [int(r["step"]) for r in csv.DictReader(open(tmp_path / "log.csv")) if r["loss"]]
     assert steps[-2:] == [5, 6] and steps.count(5) == 1, steps
+    starts = [int(r["step"]) for r in csv.DictReader(open(tmp_path / "log.csv"))
+              if not r["loss"] and not r["val_auc10"]]
+    assert starts == [0, 4], starts  # each run's start row
     # Resumed run continued from step 4's state: Adam's step counters advanced by exactly 2.
     sa, sb = a["optimizer"]["state"][0]["step"], b["optimizer"]["state"][0]["step"]
     assert float(sb) == float(sa) + 2

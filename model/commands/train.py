@@ -166,6 +166,9 @@ def main(args: argparse.Namespace) -> int:
     writer = csv.writer(logf)
     if new_log:
         writer.writerow(LOG_COLUMNS)
+    # A start row (no loss, no validation) marks where this run took over: the exact boundary for
+    # ``model.training.read_logs`` when another run directory holds the steps before.
+    writer.writerow([step, "", "", "", plan.lr(step), "", wall_before] + [""] * 5 + [seen, 0])
     t0 = time.time()
     last_save, tick, tick_step = t0, t0, step
     metrics: dict = {}

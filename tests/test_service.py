@@ -4,6 +4,7 @@ overload/deadline behaviour, metrics, clients, OpenAPI fuzzing. Small N keeps it
 from __future__ import annotations
 
 import asyncio
+import inspect
 import json
 import socket
 import subprocess
@@ -39,19 +40,36 @@ METRIC_NAMES = [
 
 
 class Recorder:
-    """The real predictor, plus a record of the batches it ran and an optional delay (overload tests)."""
+    """The real predictor, plus a record of the batches it ran. With ``hold``, every call waits until the test
+    sets ``open``, so the order in which requests reach the batcher is fixed by the test, not by timing."""
 
-    def __init__(self, p: Predictor, delay: float = 0.0) -> None:
-        self.p, self.info, self.delay, self.batches = p, p.info, delay, []
+    def __init__(self, p: Predictor, hold: bool = False) -> None:
+        self.p, self.info, self.batches = p, p.info, []
+        self.entered, self.open = threading.Event(), threading.Event()
+        if not hold:
+            self.open.set()
+
+    def wait_open(self) -> None:
+        self.entered.set()
+        if not self.open.wait(60):
+            raise TimeoutError("the test never opened the gate")
 
     def predict(self, sets):
+        self.wait_open()
         self.batches.append([len(s) for s in sets])
-        if self.delay:
-            time.sleep(self.delay)
         return self.p.predict(sets)
 
     def warmup(self) -> None:  # the real warmup runs N up to 2000; the tests only need one call
         self.p.predict([MatchInput(np.zeros((8, 4), np.float32))])
+
+
+async def until(cond, what: str, timeout: float = 30.0) -> None:
+    """Poll an async condition without blocking the event loop the requests run on."""
+    t_end = time.monotonic() + timeout
+    while not (await r if inspect.isawaitable(r := cond()) else r):
+        if time.monotonic() > t_end:
+            raise TimeoutError(what)
+        await asyncio.sleep(0.01)
 
 
 def direct(p: Predictor, pix: np.ndarray, **kw):
@@ -331,7 +349,7 @@ def test_200_concurrent_clients_each_get_their_own_answer(live, predictor):
 
 
 def test_large_sets_run_alone_and_buckets_do_not_mix(predictor):
-    rec = Recorder(predictor, delay=0.5)  # the first batch holds the model while the rest queue up
+    rec = Recorder(predictor, hold=True)  # the first batch holds the model until all the rest are queued
     s = Settings(max_batch_requests=8, max_batch_correspondences=1024, solo_correspondences=200)
     sizes = [40, 100, 120, 250, 300, 110, 60, 64, 128]
     with LiveServer(create_app(s, predictor=rec)) as srv:
@@ -339,12 +357,20 @@ def test_large_sets_run_alone_and_buckets_do_not_mix(predictor):
 
         async def go():
             async with httpx.AsyncClient(timeout=60) as c:
-                async def one(i, n):
-                    await asyncio.sleep(0.1 * (i > 0))  # the 40 goes first and occupies the model
-                    return await c.post(srv.url + "/filter", json={"correspondences": scene(n, n).tolist(),
-                                                                     "K1": K1.tolist(), "K2": K2.tolist()})
+                def post(n):
+                    return asyncio.create_task(c.post(srv.url + "/filter", json={
+                        "correspondences": scene(n, n).tolist(), "K1": K1.tolist(), "K2": K2.tolist()}))
 
-                return await asyncio.gather(*(one(i, n) for i, n in enumerate(sizes)))
+                async def queued():
+                    return metric((await c.get(srv.url + "/metrics")).text,
+                                  "corrmamba_queue_depth_requests") == len(sizes) - 1
+
+                first = post(sizes[0])
+                await until(rec.entered.is_set, "the first batch never started")
+                rest = [post(n) for n in sizes[1:]]
+                await until(queued, "the other requests never queued")
+                rec.open.set()
+                return [await t for t in (first, *rest)]
 
         rs = asyncio.run(go())
         assert all(r.status_code == 200 for r in rs)
@@ -358,25 +384,32 @@ def test_large_sets_run_alone_and_buckets_do_not_mix(predictor):
 
 
 def test_overload_fast_503_then_recovery(predictor):
-    rec = Recorder(predictor, delay=0.3)
+    rec = Recorder(predictor, hold=True)
     s = Settings(max_batch_requests=1, queue_max_requests=3, retry_after_s=2)
     with LiveServer(create_app(s, predictor=rec)) as srv:
         async def go():
             limits = httpx.Limits(max_connections=40)
             async with httpx.AsyncClient(limits=limits, timeout=60) as c:
-                async def one():
-                    t0 = time.perf_counter()
-                    r = await c.post(srv.url + "/filter", json={"correspondences": GOOD})
-                    return r, time.perf_counter() - t0
+                def post():
+                    return asyncio.create_task(c.post(srv.url + "/filter", json={"correspondences": GOOD}))
 
-                return await asyncio.gather(*(one() for _ in range(24)))
+                async def queued():
+                    return metric((await c.get(srv.url + "/metrics")).text, "corrmamba_queue_depth_requests") == 2
 
-        rs = asyncio.run(go())
-        rejected = [(r, dt) for r, dt in rs if r.status_code == 503]
-        ok = [r for r, _ in rs if r.status_code == 200]
-        assert len(rejected) >= 10 and len(ok) >= 3 and len(ok) + len(rejected) == 24
-        assert all(r.headers["retry-after"] == "2" for r, _ in rejected)
-        assert np.median([dt for _, dt in rejected]) < 0.25  # rejected at once, not after queueing
+                # queue_max_requests counts requests in progress: the one on the model and two queued.
+                admitted = [post()]  # holds the model until the gate opens
+                await until(rec.entered.is_set, "the first batch never started")
+                admitted += [post() for _ in range(2)]
+                await until(queued, "the queue never filled")
+                # Rejected at once, while the model is still held: nothing waits for a slot.
+                rejected = await asyncio.wait_for(asyncio.gather(*(post() for _ in range(20))), 10)
+                rec.open.set()
+                return [await t for t in admitted], rejected
+
+        ok, rejected = asyncio.run(go())
+        assert [r.status_code for r in ok] == [200] * 3
+        assert [r.status_code for r in rejected] == [503] * 20
+        assert all(r.headers["retry-after"] == "2" for r in rejected)
         text = httpx.get(srv.url + "/metrics").text
         assert metric(text, "corrmamba_rejections_total", reason="queue_full") == len(rejected)
         # Recovery: once the queue drained, requests are served again.
@@ -384,24 +417,28 @@ def test_overload_fast_503_then_recovery(predictor):
 
 
 def test_deadline_passes_while_queued_gives_504(predictor):
-    rec = Recorder(predictor, delay=0.5)
+    rec = Recorder(predictor, hold=True)
     with LiveServer(create_app(Settings(max_batch_requests=1), predictor=rec)) as srv:
         async def go():
             async with httpx.AsyncClient(timeout=30) as c:
-                async def one(i):
-                    await asyncio.sleep(0.05 * i)
-                    short = {"X-Deadline-Ms": "150"} if i else {}  # the first one holds the model 0.5 s
+                async def one(headers):
                     t0 = time.perf_counter()
-                    r = await c.post(srv.url + "/filter", json={"correspondences": GOOD}, headers=short)
+                    r = await c.post(srv.url + "/filter", json={"correspondences": GOOD}, headers=headers)
                     return r, time.perf_counter() - t0
-                return await asyncio.gather(*(one(i) for i in range(3)))
+
+                first = asyncio.create_task(one({}))  # holds the model until the gate opens
+                await until(rec.entered.is_set, "the first batch never started")
+                # Answered at their deadline while the batch ahead of them still holds the model.
+                short = await asyncio.wait_for(
+                    asyncio.gather(*(one({"X-Deadline-Ms": "150"}) for _ in range(2))), 10)
+                rec.open.set()
+                return [await first, *short]
 
         rs = asyncio.run(go())
         codes = [r.status_code for r, _ in rs]
         assert codes == [200, 504, 504], codes
         assert "deadline" in rs[1][0].json()["detail"]
-        # Answered at the deadline, not when the batch ahead of them ends.
-        assert all(dt < 0.45 for _, dt in rs[1:]), rs
+        assert all(0.15 <= dt < 1.0 for _, dt in rs[1:]), rs
         text = httpx.get(srv.url + "/metrics").text
         assert metric(text, "corrmamba_rejections_total", reason="deadline") == 2
         assert rec.batches == [[16]]  # the expired ones never ran

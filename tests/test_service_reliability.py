@@ -30,20 +30,15 @@ POISON = 0.123456  # a first coordinate that makes the fault-injecting predictor
 
 
 class Gated(Recorder):
-    """The real predictor behind a gate: while ``hold`` is set, every call waits for ``release``; sets whose
-    first coordinate is POISON make the call raise (as a NaN-producing input would)."""
+    """The recorder, where sets whose first coordinate is POISON make the call raise (as a NaN-producing input
+    would) and ``fail_next`` injects transient faults into calls of more than one set."""
 
     def __init__(self, p, hold: bool = False) -> None:
-        super().__init__(p)
-        self.open = threading.Event()
-        if not hold:
-            self.open.set()
-        self.entered = threading.Event()
-        self.fail_next = 0  # transient faults: the next k calls of more than one set raise
+        super().__init__(p, hold)
+        self.fail_next = 0
 
     def predict(self, sets):
-        self.entered.set()
-        self.open.wait(60)
+        self.wait_open()
         if self.fail_next > 0 and len(sets) > 1:
             self.fail_next -= 1
             raise RuntimeError("injected transient fault")

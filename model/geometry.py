@@ -103,6 +103,42 @@ def _eight_point_rows(x: torch.Tensor) -> torch.Tensor:
     return torch.stack([x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, one], dim=-1)
 
 
+def eight_point_normal_matrix(x: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor | None = None
+                              ) -> torch.Tensor:
+    """Xᵀ diag(w) X (B, 9, 9) in float64, weights normalized to sum 1 (they are scale-free for the
+    eigenvector, and this keeps the matrix well scaled); padded points (mask False) get weight 0. The
+    network's inference path computes the same matrix in one pass (``eight_point_normal`` in
+    model/csrc/ops.cpp)."""
+    w = weights.to(torch.float64)
+    if mask is not None:
+        w = w * mask.to(torch.float64)
+    w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
+    X = _eight_point_rows(x.to(torch.float64))
+    return X.transpose(-1, -2) @ (w[..., None] * X)
+
+
+def solve_eight_point(XwX: torch.Tensor, weights: torch.Tensor | None = None, rank2: bool = False,
+                      out_dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """E (B, 3, 3), unit Frobenius norm: the eigenvector of the smallest eigenvalue of the normal matrix.
+
+    ``weights`` (after masking) tell which solves have fewer than eight weighted points: those keep their
+    value but take no gradient (see below)."""
+    # A tiny ridge makes degenerate inputs (all points identical, zero weights) well defined.
+    XwX = XwX + 1e-12 * torch.eye(9, dtype=torch.float64, device=XwX.device)
+    if XwX.requires_grad and weights is not None:
+        # Fewer than eight weighted points: the smallest eigenvalues repeat and eigh's gradient, 1/(λi − λj),
+        # is infinite. Such solves keep their value but take no gradient (where blocks it; a product would not).
+        few = (weights > 0).sum(-1) < EIGHT_POINT_MIN
+        XwX = torch.where(few[..., None, None], XwX.detach(), XwX)
+    _, v = torch.linalg.eigh(XwX)
+    E = v[..., 0].reshape(*XwX.shape[:-2], 3, 3)
+    if rank2:
+        U, _, Vh = torch.linalg.svd(E)
+        S = torch.diag(torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64, device=XwX.device))
+        E = U @ S @ Vh
+    return normalize_essential(E).to(out_dtype)
+
+
 def weighted_eight_point(
     x: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor | None = None, rank2: bool = False
 ) -> torch.Tensor:
@@ -113,27 +149,8 @@ def weighted_eight_point(
     projects onto rank-2 matrices with equal singular values (not differentiated in training).
     """
     out_dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
-    w = weights.to(torch.float64)
-    if mask is not None:
-        w = w * mask.to(torch.float64)
-    # Weights are scale-free for the eigenvector; normalizing keeps XᵀWX well scaled.
-    w = w / w.sum(-1, keepdim=True).clamp_min(1e-12)
-    X = _eight_point_rows(x.to(torch.float64))
-    XwX = X.transpose(-1, -2) @ (w[..., None] * X)
-    # A tiny ridge makes degenerate inputs (all points identical, zero weights) well defined.
-    XwX = XwX + 1e-12 * torch.eye(9, dtype=torch.float64, device=x.device)
-    if XwX.requires_grad:
-        # Fewer than eight weighted points: the smallest eigenvalues repeat and eigh's gradient, 1/(λi − λj),
-        # is infinite. Such solves keep their value but take no gradient (where blocks it; a product would not).
-        few = (w > 0).sum(-1) < EIGHT_POINT_MIN
-        XwX = torch.where(few[..., None, None], XwX.detach(), XwX)
-    _, v = torch.linalg.eigh(XwX)
-    E = v[..., 0].reshape(*x.shape[:-2], 3, 3)
-    if rank2:
-        U, _, Vh = torch.linalg.svd(E)
-        S = torch.diag(torch.tensor([1.0, 1.0, 0.0], dtype=torch.float64, device=x.device))
-        E = U @ S @ Vh
-    return normalize_essential(E).to(out_dtype)
+    w = weights if mask is None else weights * mask.to(weights.dtype)
+    return solve_eight_point(eight_point_normal_matrix(x, weights, mask), w, rank2, out_dtype)
 
 
 # --------------------------------------------------------------------------- distances

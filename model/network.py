@@ -23,6 +23,7 @@ import contextlib
 import functools
 import math
 import os
+import threading
 import time
 from dataclasses import asdict, dataclass
 
@@ -30,7 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model.geometry import symmetric_epipolar_distance, weighted_eight_point
+from model.geometry import solve_eight_point, symmetric_epipolar_distance, weighted_eight_point
 from model.scan import kernel_isa, load_kernel, selective_scan_channels_last
 
 # Stage labels for `corrmamba bench model --profile`: profiler ranges, plus wall-clock sums while
@@ -42,6 +43,9 @@ stage_clock: dict[str, float] | None = None
 @contextlib.contextmanager
 def stage(name: str):
     if stage_clock is None:
+        if not torch.autograd.profiler._is_profiler_enabled:  # a profiler range costs ~20 µs even unobserved
+            yield
+            return
         with torch.profiler.record_function(f"stage:{name}"):
             yield
         return
@@ -100,9 +104,24 @@ def fused_ops(x: torch.Tensor):
     return _avx512_ext() if _fused_enabled() else None
 
 
+_pinned = threading.local()  # .fused: the switch as read at the start of this thread's current forward
+
+
 def _fused_enabled() -> bool:
-    """``CORRMAMBA_FUSED=0`` forces the plain twins (read on every check: tests switch it at run time)."""
-    return os.environ.get("CORRMAMBA_FUSED", "1") != "0"
+    """``CORRMAMBA_FUSED=0`` forces the plain twins. Tests switch it at run time, so it is read at the start of
+    every forward (``fused_switch_pinned``) and on every check outside one, not ~400 times a forward."""
+    pinned = getattr(_pinned, "fused", None)
+    return pinned if pinned is not None else os.environ.get("CORRMAMBA_FUSED", "1") != "0"
+
+
+@contextlib.contextmanager
+def fused_switch_pinned():
+    outer = getattr(_pinned, "fused", None)
+    _pinned.fused = os.environ.get("CORRMAMBA_FUSED", "1") != "0"
+    try:
+        yield
+    finally:
+        _pinned.fused = outer
 
 
 @functools.cache
@@ -815,6 +834,25 @@ class CorrMambaLayer(nn.Module):
         return f, logits, order, scores
 
 
+def layer_geometry(x: torch.Tensor, logits: torch.Tensor, mask: torch.Tensor | None,
+                   lengths: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """A layer's weighted eight-point E (B, 3, 3) from its weights w = ReLU(tanh(logits)), and what it feeds
+    the next layer (B, N, 2): the epipolar residual under E, log-scaled (raw values span 1e-8 … 1e2), and w,
+    both detached as in OANet and zero at padded points."""
+    x = x.float()
+    w = F.relu(torch.tanh(logits.float()))
+    ext = fused_ops(w)
+    if ext is not None:
+        w = w.contiguous()
+        XwX = ext.eight_point_normal(x.contiguous(), w, lengths)
+        E = solve_eight_point(XwX)
+        return E, ext.epipolar_features(x.contiguous(), E, w, lengths)
+    E = weighted_eight_point(x, w, mask)
+    r = torch.log1p(symmetric_epipolar_distance(x, E).detach() * 1e4).clamp(max=20.0) / 5.0
+    extra = torch.stack([r, w.detach()], dim=-1)
+    return E, extra if mask is None else extra * mask[..., None]
+
+
 class CorrMamba(nn.Module):
     """Inputs: x (B, N, 4) normalized coordinates, side (B, N, 3) or None, mask (B, N) bool or None.
 
@@ -833,6 +871,10 @@ class CorrMamba(nn.Module):
 
     def forward(self, x: torch.Tensor, side: torch.Tensor | None = None, mask: torch.Tensor | None = None,
                 trace: DecisionTrace | None = None):
+        with fused_switch_pinned():
+            return self._forward(x, side, mask, trace)
+
+    def _forward(self, x, side, mask, trace):
         B, N, _ = x.shape
         cfg = self.config
         if cfg.side_channels:
@@ -863,18 +905,11 @@ class CorrMamba(nn.Module):
             if first_order is None:
                 first_order, first_scores = order, scores
             with stage("eight_point"):
-                w = F.relu(torch.tanh(logits))
-                E = weighted_eight_point(x.float(), w, mask)
-                residual = symmetric_epipolar_distance(x.float(), E)
+                E, extra = layer_geometry(x, logits, mask, lengths)
             if mask is not None:
                 logits = logits.masked_fill(~mask, -1e4)
             logits_all.append(logits)
             essentials.append(E)
-            # Residual fed forward, log-scaled (raw values span 1e-8 … 1e2); detached as in OANet.
-            r = torch.log1p(residual.detach() * 1e4).clamp(max=20.0) / 5.0
-            extra = torch.stack([r, w.detach()], dim=-1)
-            if mask is not None:
-                extra = extra * m
             inputs = torch.cat([inputs0, extra.to(inputs0.dtype)], dim=-1)
         return {"logits": logits_all, "essentials": essentials, "order": first_order, "scores": first_scores}
 

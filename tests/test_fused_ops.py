@@ -121,6 +121,35 @@ def test_softmax_rows_and_residual_add_match_torch():
 
 
 @torch.inference_mode()
+def test_layer_geometry_matches_plain_on_padded_sets(plain):
+    """The eight-point normal matrix and the fed-forward residual: padded sets, zero weights, a set whose
+    weights are all zero, and exact inliers (residual near 0, where the log scale is steepest)."""
+    g = torch.Generator().manual_seed(3)
+    B, N = 3, 400
+    x = torch.rand(B, N, 4, generator=g) * 2 - 1
+    E_true = torch.linalg.qr(torch.randn(3, 3, generator=g))[0]
+    p1 = torch.cat([x[0, :200, :2], torch.ones(200, 1)], 1)
+    line = p1 @ E_true.T  # x2 on the epipolar line of x1: x2ᵀ E x1 = 0
+    x[0, :200, 2] = torch.rand(200, generator=g) - 0.5
+    x[0, :200, 3] = -(line[:, 0] * x[0, :200, 2] + line[:, 2]) / line[:, 1]
+    logits = torch.randn(B, N, generator=g) * 2
+    logits[0, :200], logits[0, 200:] = 3.0, -3.0  # set 0 weights only its inliers: E = E_true
+    logits[1] = -5.0  # no weight anywhere: the ridge decides
+    lengths = torch.tensor([N, 250, 31])
+    mask = torch.arange(N)[None] < lengths[:, None]
+    E_ref, f_ref = plain(network.layer_geometry, x, logits, mask, lengths)
+    E, f = network.layer_geometry(x, logits, mask, lengths)
+    sign = torch.sign((E * E_ref).sum((1, 2)))[:, None, None]  # E is defined up to sign
+    assert torch.allclose(E * sign, E_ref, atol=1e-5)
+    assert torch.allclose(f, f_ref, atol=1e-5, rtol=1e-5) and bool((f[~mask] == 0).all())
+    assert float(f[0, :200, 0].max()) < 1e-3  # the inliers' residuals were exercised near 0
+    w = torch.relu(torch.tanh(logits))
+    XwX = ext.eight_point_normal(x, w, lengths)
+    from model.geometry import eight_point_normal_matrix
+    assert torch.allclose(XwX, eight_point_normal_matrix(x, w, mask), rtol=1e-10, atol=1e-13)
+
+
+@torch.inference_mode()
 def test_whole_network_fused_equals_plain_with_the_same_choices(plain):
     torch.manual_seed(0)
     model = _trained_bn(CorrMamba())

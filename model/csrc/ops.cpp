@@ -9,6 +9,7 @@
 #include <torch/extension.h>
 #include <immintrin.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -113,15 +114,26 @@ inline void sum_chunks(const double* part, int64_t B, int64_t nchunk, int64_t C,
 // Per-set, per-channel sums of x and x^2 over rows [r0, r1) of one set, in fp32 lanes, into double.
 template <typename T>
 void chunk_sums(const T* x, int64_t r0, int64_t r1, int64_t C, double* s1, double* s2) {
-  for (int64_t c0 = 0; c0 < C; c0 += 16) {
-    const __mmask16 m = tail(C - c0);
-    __m512 a = _mm512_setzero_ps(), q = _mm512_setzero_ps();
-    for (int64_t r = r0; r < r1; ++r) {
-      __m512 v = ld(x + r * C + c0, m);
-      a = _mm512_add_ps(a, v);
-      q = _mm512_fmadd_ps(v, v, q);
+  // Rows outer, up to 8 vectors (128 channels) of accumulators inner: independent add chains and sequential
+  // reads. Each lane still sums its rows in row order, so the partials do not change.
+  constexpr int64_t kV = 8;
+  for (int64_t cb = 0; cb < C; cb += 16 * kV) {
+    const int64_t nv = std::min<int64_t>(kV, (C - cb + 15) / 16);
+    __m512 a[kV], q[kV];
+    __mmask16 m[kV];
+    for (int64_t v = 0; v < kV; ++v) {
+      a[v] = q[v] = _mm512_setzero_ps();
+      m[v] = v < nv ? tail(C - cb - 16 * v) : (__mmask16)0;
     }
-    store_pair(a, q, c0, C, s1, s2);
+    for (int64_t r = r0; r < r1; ++r) {
+      const T* row = x + r * C + cb;
+      for (int64_t v = 0; v < nv; ++v) {
+        const __m512 e = ld(row + 16 * v, m[v]);
+        a[v] = _mm512_add_ps(a[v], e);
+        q[v] = _mm512_fmadd_ps(e, e, q[v]);
+      }
+    }
+    for (int64_t v = 0; v < nv; ++v) store_pair(a[v], q[v], cb + 16 * v, C, s1, s2);
   }
 }
 
@@ -235,17 +247,29 @@ void group_impl(const T* f, const int64_t* nb, int64_t B, int64_t N, int64_t C, 
     for (int64_t r = lo; r < hi; ++r) {
       const T* anchor = f + r * C;
       const T* set = f + (r / N) * N * C;
+      // All distances first (independent, so the CPU overlaps them), then the sort.
+      float dall[kMaxK];
+      for (int64_t j = 0; j < k; ++j) {
+        const T* other = set + nb[r * k + j] * C;
+        __m512 acc0 = _mm512_setzero_ps(), acc1 = _mm512_setzero_ps();
+        int64_t c0 = 0;
+        for (; c0 + 32 <= C; c0 += 32) {
+          const __m512 d0 = _mm512_sub_ps(ld(other + c0, 0xFFFF), ld(anchor + c0, 0xFFFF));
+          const __m512 d1 = _mm512_sub_ps(ld(other + c0 + 16, 0xFFFF), ld(anchor + c0 + 16, 0xFFFF));
+          acc0 = _mm512_fmadd_ps(d0, d0, acc0);
+          acc1 = _mm512_fmadd_ps(d1, d1, acc1);
+        }
+        for (; c0 < C; c0 += 16) {
+          const __mmask16 m = tail(C - c0);
+          const __m512 d = _mm512_sub_ps(ld(other + c0, m), ld(anchor + c0, m));
+          acc0 = _mm512_fmadd_ps(d, d, acc0);
+        }
+        dall[j] = _mm512_reduce_add_ps(_mm512_add_ps(acc0, acc1));
+      }
       for (int64_t j = 0; j < k; ++j) {
         const int64_t n = nb[r * k + j];
-        const T* other = set + n * C;
-        __m512 acc = _mm512_setzero_ps();
-        for (int64_t c0 = 0; c0 < C; c0 += 16) {
-          const __mmask16 m = tail(C - c0);
-          __m512 d = _mm512_sub_ps(ld(other + c0, m), ld(anchor + c0, m));
-          acc = _mm512_fmadd_ps(d, d, acc);
-        }
         // Stable insertion by distance: ties keep the kNN order.
-        const float dj = _mm512_reduce_add_ps(acc);
+        const float dj = dall[j];
         int64_t p = j;
         while (p > 0 && dist[p - 1] > dj) {
           dist[p] = dist[p - 1];
@@ -696,6 +720,86 @@ at::Tensor cast(const at::Tensor& x, bool to_bf16) {
   return y;
 }
 
+// The weighted eight-point normal matrix (model/geometry.py, eight_point_normal_matrix): per set,
+// M = sum_i w_i r_i r_i^T / max(sum_i w_i, 1e-12) over its first lengths[b] points, with r_i the rows
+// [x2x1, x2y1, x2, y2x1, y2y1, y2, x1, y1, 1], in double and in point order (batch-invariant). One pass where
+// the twin builds the (N, 9) float64 rows and their weighted copy.
+at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const OptT& lengths) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.size(2) == 4 && x.is_contiguous() &&
+                  x.scalar_type() == at::kFloat, "x must be contiguous float32 (B, N, 4)");
+  const int64_t B = x.size(0), N = x.size(1);
+  TORCH_CHECK(w.scalar_type() == at::kFloat && w.is_contiguous() && w.dim() == 2 && w.size(0) == B &&
+                  w.size(1) == N, "w must be contiguous float32 (B, N)");
+  auto len = valid_lengths(lengths, B, N);
+  auto out = at::empty({B, 9, 9}, x.options().dtype(at::kDouble));
+  const float* xp = x.data_ptr<float>();
+  const float* wp = w.data_ptr<float>();
+  double* op = out.data_ptr<double>();
+  at::parallel_for(0, B, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t b = lo; b < hi; ++b) {
+      double acc[45] = {0.0};
+      double sw = 0.0;
+      for (int64_t i = 0; i < len[b]; ++i) {
+        const double wi = wp[b * N + i];
+        if (wi == 0.0) continue;  // the twin's term is 0 too (finite rows)
+        const float* q = xp + (b * N + i) * 4;
+        const double x1 = q[0], y1 = q[1], x2 = q[2], y2 = q[3];
+        const double r[9] = {x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, 1.0};
+        sw += wi;
+        for (int a = 0, k = 0; a < 9; ++a) {
+          const double wa = wi * r[a];
+          for (int c = 0; c <= a; ++c, ++k) acc[k] += wa * r[c];
+        }
+      }
+      const double inv = 1.0 / std::max(sw, 1e-12);
+      double* M = op + b * 81;
+      for (int a = 0, k = 0; a < 9; ++a)
+        for (int c = 0; c <= a; ++c, ++k) M[a * 9 + c] = M[c * 9 + a] = acc[k] * inv;
+    }
+  });
+  return out;
+}
+
+// What each layer feeds the next (CorrMamba in model/network.py): per point [log1p(1e4 d) clamped at 20, / 5,
+// w], d the squared symmetric epipolar distance under E (fp32, as geometry.symmetric_epipolar_distance);
+// zeros past lengths[b]. One pass where the twin makes about fifteen.
+at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at::Tensor& w, const OptT& lengths) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.size(2) == 4 && x.is_contiguous() &&
+                  x.scalar_type() == at::kFloat, "x must be contiguous float32 (B, N, 4)");
+  const int64_t B = x.size(0), N = x.size(1);
+  TORCH_CHECK(E.scalar_type() == at::kFloat && E.is_contiguous() && E.dim() == 3 && E.size(0) == B &&
+                  E.size(1) == 3 && E.size(2) == 3, "E must be contiguous float32 (B, 3, 3)");
+  TORCH_CHECK(w.scalar_type() == at::kFloat && w.is_contiguous() && w.dim() == 2 && w.size(0) == B &&
+                  w.size(1) == N, "w must be contiguous float32 (B, N)");
+  auto len = valid_lengths(lengths, B, N);
+  auto out = at::zeros({B, N, 2}, x.options());
+  const float* xp = x.data_ptr<float>();
+  const float* wp = w.data_ptr<float>();
+  const float* ep = E.data_ptr<float>();
+  float* op = out.data_ptr<float>();
+  at::parallel_for(0, B * N, 1024, [&](int64_t lo, int64_t hi) {
+    for (int64_t r = lo; r < hi; ++r) {
+      const int64_t b = r / N;
+      if (r % N >= len[b]) continue;
+      const float* e = ep + b * 9;
+      const float* q = xp + r * 4;
+      const float x1 = q[0], y1 = q[1], x2 = q[2], y2 = q[3];
+      float ex[3], etx[3];
+      for (int k = 0; k < 3; ++k) {
+        ex[k] = e[k * 3] * x1 + e[k * 3 + 1] * y1 + e[k * 3 + 2];
+        etx[k] = e[k] * x2 + e[3 + k] * y2 + e[6 + k];
+      }
+      const float x2ex1 = x2 * ex[0] + y2 * ex[1] + ex[2];
+      const float d1 = ex[0] * ex[0] + ex[1] * ex[1], d2 = etx[0] * etx[0] + etx[1] * etx[1];
+      const float d = x2ex1 * x2ex1 * (1.f / (d1 + 1e-15f) + 1.f / (d2 + 1e-15f));
+      const float lg = std::log1p(d * 1e4f);
+      op[r * 2] = (lg > 20.f ? 20.f : lg) / 5.f;  // NaN stays NaN, as the twin's clamp
+      op[r * 2 + 1] = wp[r];
+    }
+  });
+  return out;
+}
+
 void register_ops(pybind11::module& m) {
   m.def("cast", &cast, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
   m.def("softmax_rows", &softmax_rows, "row softmax with a per-set column count, fp32 statistics");
@@ -709,6 +813,8 @@ void register_ops(pybind11::module& m) {
   m.def("lgpl_edges", &lgpl_edges, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
   m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");
   m.def("conv_silu_grad", &conv_silu_grad, "backward of conv_silu: dx, dw, dbias");
+  m.def("eight_point_normal", &eight_point_normal, "weighted eight-point normal matrix per set, float64");
+  m.def("epipolar_features", &epipolar_features, "per point [log-scaled symmetric epipolar distance, w]");
 }
 
 }  // namespace corrmamba

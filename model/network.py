@@ -204,12 +204,18 @@ def packed_linear(x: torch.Tensor, packed: torch.Tensor, bias: torch.Tensor | No
     return torch.ops.mkldnn._linear_pointwise(x, add, packed, bias, "add")
 
 
+_FEW_ROWS = 16
+
+
 class Linear(nn.Linear):
     """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = cast(x, self.weight.dtype)
-        packed = packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+        # A few rows (the channel attention's pooled vectors): the packed GEMM's fixed ~20-60 µs per call
+        # is most of its time, the plain one takes ~3 µs.
+        small = x.numel() <= _FEW_ROWS * x.shape[-1]
+        packed = None if small else packed_weight(self, "weight", (self.weight,), lambda: self.weight)
         return F.linear(x, self.weight, self.bias) if packed is None else packed_linear(x, packed, self.bias)
 
 

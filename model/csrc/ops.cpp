@@ -48,9 +48,16 @@ std::vector<int64_t> valid_lengths(const OptT& lengths, int64_t B, int64_t N) {
 // Everything below runs only on AVX-512 CPUs (checked by the caller) and uses no std containers, so no
 // AVX-512 instantiation of a shared template can leak into code run elsewhere.
 #pragma GCC push_options
-#pragma GCC target("avx512f,avx512bw,avx512dq,avx512vl,fma,avx2")
+#pragma GCC target("avx512f,avx512bw,avx512dq,avx512vl,avx512bf16,fma,avx2")
 
 namespace {
+
+// AVX512-BF16 (Cooper Lake, Sapphire Rapids and later) rounds fp32 to bf16 in one instruction; older
+// AVX-512 CPUs take the integer rounding below. Only intrinsics emit these instructions, never the compiler.
+const bool kNativeBf16 = [] {
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512bf16");
+}();
 
 inline __mmask16 tail(int64_t cnt) { return cnt >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << cnt) - 1u); }
 
@@ -62,6 +69,10 @@ inline __m512 ld(const uint16_t* p, __mmask16 m) {
 }
 inline void st(float* p, __m512 v, __mmask16 m) { _mm512_mask_storeu_ps(p, m, v); }
 inline void st(uint16_t* p, __m512 v, __mmask16 m) {  // round to nearest even (values here are finite)
+  if (kNativeBf16) {  // the same rounding, except that it flushes subnormals to zero
+    _mm256_mask_storeu_epi16(p, m, (__m256i)_mm512_cvtneps_pbh(v));
+    return;
+  }
   __m512i u = _mm512_castps_si512(v);
   __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(u, 16), _mm512_set1_epi32(1));
   u = _mm512_add_epi32(u, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF)));
@@ -82,8 +93,7 @@ inline __m512 exp_ps(__m512 x) {
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
-  __m512i e = _mm512_slli_epi32(_mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127)), 23);
-  return _mm512_mul_ps(p, _mm512_castsi512_ps(e));
+  return _mm512_scalef_ps(p, n);  // p * 2^n, exact
 }
 
 // Lanes c0.. of two fp32 partial sums into double arrays (the chunk partials summed in a fixed order later).

@@ -771,8 +771,10 @@ at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const Op
 }
 
 // What each layer feeds the next (CorrMamba in model/network.py): per point [log1p(1e4 d) clamped at 20, / 5,
-// w], d the squared symmetric epipolar distance under E (fp32, as geometry.symmetric_epipolar_distance);
-// zeros past lengths[b]. One pass where the twin makes about fifteen.
+// w], d the squared symmetric epipolar distance under E (geometry.symmetric_epipolar_distance); zeros past
+// lengths[b]. One pass where the twin makes about fifteen. In double: at an inlier x2^T E x1 is a difference
+// of nearly equal terms: on the reference fixture, the largest bf16 probability change was 0.096 with fp32
+// here and 0.039 with double (fp32 mode: 8.7e-5 and 5.8e-5).
 at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at::Tensor& w, const OptT& lengths) {
   TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.size(2) == 4 && x.is_contiguous() &&
                   x.scalar_type() == at::kFloat, "x must be contiguous float32 (B, N, 4)");
@@ -793,16 +795,16 @@ at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at:
       if (r % N >= len[b]) continue;
       const float* e = ep + b * 9;
       const float* q = xp + r * 4;
-      const float x1 = q[0], y1 = q[1], x2 = q[2], y2 = q[3];
-      float ex[3], etx[3];
+      const double x1 = q[0], y1 = q[1], x2 = q[2], y2 = q[3];
+      double ex[3], etx[3];
       for (int k = 0; k < 3; ++k) {
         ex[k] = e[k * 3] * x1 + e[k * 3 + 1] * y1 + e[k * 3 + 2];
         etx[k] = e[k] * x2 + e[3 + k] * y2 + e[6 + k];
       }
-      const float x2ex1 = x2 * ex[0] + y2 * ex[1] + ex[2];
-      const float d1 = ex[0] * ex[0] + ex[1] * ex[1], d2 = etx[0] * etx[0] + etx[1] * etx[1];
-      const float d = x2ex1 * x2ex1 * (1.f / (d1 + 1e-15f) + 1.f / (d2 + 1e-15f));
-      const float lg = std::log1p(d * 1e4f);
+      const double x2ex1 = x2 * ex[0] + y2 * ex[1] + ex[2];
+      const double d1 = ex[0] * ex[0] + ex[1] * ex[1], d2 = etx[0] * etx[0] + etx[1] * etx[1];
+      const double d = x2ex1 * x2ex1 * (1.0 / (d1 + 1e-15) + 1.0 / (d2 + 1e-15));
+      const float lg = static_cast<float>(std::log1p(d * 1e4));
       op[r * 2] = (lg > 20.f ? 20.f : lg) / 5.f;  // NaN stays NaN, as the twin's clamp
       op[r * 2 + 1] = wp[r];
     }

@@ -715,8 +715,8 @@ class OAFilter(nn.Module):
         """The twin's cluster-wise step, h + W₂·ReLU(BN(h)) + b₂ over the k clusters, in the (B, k, C) layout
         as one batched GEMM: the twin's transposed (B, C, k) map costs three strided copies per layer."""
         scale, shift = self.bn2.eval_affine()
-        h = h.float()
-        g = torch.relu(torch.addcmul(shift[:, None], h, scale[:, None])).to(self.l2.weight.dtype)
+        h = h.float().contiguous()
+        g = fused_ops(h).row_affine_relu(h, scale.float(), shift.float(), self.l2.weight.dtype == torch.bfloat16)
         w = self.l2.weight.expand(h.shape[0], -1, -1)
         return residual_add(h, torch.baddbmm(self.l2.bias[:, None], w, g))
 

@@ -189,6 +189,20 @@ void affine_relu_impl(const T* x, const float* a, const float* s, int64_t B, int
   });
 }
 
+template <typename T, typename U>
+void row_affine_relu_impl(const T* x, const float* sc, const float* sh, int64_t B, int64_t R, int64_t C, U* y) {
+  at::parallel_for(0, B * R, 64, [&](int64_t lo, int64_t hi) {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int64_t r = lo; r < hi; ++r) {
+      const __m512 a = _mm512_set1_ps(sc[r % R]), b = _mm512_set1_ps(sh[r % R]);
+      for (int64_t c0 = 0; c0 < C; c0 += 16) {
+        const __mmask16 m = tail(C - c0);
+        st(y + r * C + c0, _mm512_max_ps(_mm512_fmadd_ps(ld(x + r * C + c0, m), a, b), zero), m);
+      }
+    }
+  });
+}
+
 // Backward of y = relu(a x + s), per-set sums over ALL rows of one chunk: G1 = sum g, G2 = sum g x, where
 // g = gy * [y > 0] (padded rows count: their y depends on a and s like any other row).
 template <typename T>
@@ -543,6 +557,27 @@ at::Tensor affine_relu(const at::Tensor& x, const at::Tensor& a, const at::Tenso
   return y;
 }
 
+// y = relu(x * scale[r] + shift[r]) with one (scale, shift) per row r of each set, x (B, R, C): the
+// order-aware filter's BatchNorm over its clusters (eval mode) and ReLU, emitting the next GEMM's dtype.
+at::Tensor row_affine_relu(const at::Tensor& x, const at::Tensor& scale, const at::Tensor& shift, bool out_bf16) {
+  check_bnc(x, "x");
+  const int64_t B = x.size(0), R = x.size(1), C = x.size(2);
+  TORCH_CHECK(scale.scalar_type() == at::kFloat && shift.scalar_type() == at::kFloat && scale.is_contiguous() &&
+                  shift.is_contiguous() && scale.numel() == R && shift.numel() == R,
+              "scale and shift must be contiguous float32 with R elements");
+  auto y = at::empty({B, R, C}, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
+  const float* sc = scale.data_ptr<float>();
+  const float* sh = shift.data_ptr<float>();
+  if (is_bf16(x)) {
+    if (out_bf16) row_affine_relu_impl(cptr<uint16_t>(x), sc, sh, B, R, C, mptr<uint16_t>(y));
+    else row_affine_relu_impl(cptr<uint16_t>(x), sc, sh, B, R, C, mptr<float>(y));
+  } else {
+    if (out_bf16) row_affine_relu_impl(cptr<float>(x), sc, sh, B, R, C, mptr<uint16_t>(y));
+    else row_affine_relu_impl(cptr<float>(x), sc, sh, B, R, C, mptr<float>(y));
+  }
+  return y;
+}
+
 void check_grad_args(const at::Tensor& gy, const at::Tensor& y, const at::Tensor& x) {
   check_bnc(x, "x");
   TORCH_CHECK(gy.scalar_type() == at::kFloat && y.scalar_type() == at::kFloat && gy.is_contiguous() &&
@@ -818,6 +853,7 @@ void register_ops(pybind11::module& m) {
   m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
   m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments");
+  m.def("row_affine_relu", &row_affine_relu, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
   m.def("affine_relu", &affine_relu, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
   m.def("affine_relu_grad_sums", &affine_relu_grad_sums, "backward of affine_relu: per-set sum g, sum g x");
   m.def("affine_relu_grad_x", &affine_relu_grad_x, "backward of affine_relu: dx with the moment paths");

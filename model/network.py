@@ -26,6 +26,7 @@ import os
 import threading
 import time
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -181,10 +182,28 @@ def _packable(w: torch.Tensor) -> bool:
             and not w.is_inference() and _mkldnn() and _fused_enabled())
 
 
-def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...], make) -> torch.Tensor | None:
-    """oneDNN's pre-packed (AMX-blocked) copy of the bf16 GEMM weight ``make()``, built from ``sources``,
-    cached on ``owner`` until a source changes; None where the plain GEMM must run (training, fp32, no
-    oneDNN). F.linear re-packs an unpacked bf16 weight on every call: 25-30 % of each GEMM."""
+@functools.cache
+def _amx_ext():
+    """The extension when this process runs its own AMX GEMMs (model/csrc/amx.cpp), else None."""
+    ext = _avx512_ext()
+    return ext if ext is not None and ext.amx_available() else None
+
+
+class AmxWeight(NamedTuple):
+    """A bf16 weight packed into AMX tiles (``amx_pack``), with its output width."""
+
+    tiles: torch.Tensor
+    n_out: int
+
+
+def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...], make
+                  ) -> torch.Tensor | AmxWeight | None:
+    """The pre-packed copy of the bf16 GEMM weight ``make()``, built from ``sources`` and cached on ``owner``
+    until a source changes; None where the plain GEMM must run (training, fp32, no oneDNN).
+
+    On AMX CPUs with K % 32 == 0, the project's AMX tiles (one call costs ~2 µs of set-up against oneDNN's
+    ~20, and the residual add is fused); else oneDNN's blocked layout (F.linear re-packs an unpacked bf16
+    weight on every call: 25-30 % of each GEMM)."""
     if not all(_packable(t) for t in sources):
         return None
     key = tuple((t.data_ptr(), t._version) for t in sources)
@@ -192,31 +211,42 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
     hit = cache.get(slot)
     if hit is None or hit[0] != key:
         with torch.no_grad():
-            hit = cache[slot] = (key, torch.ops.mkldnn._reorder_linear_weight(make().contiguous(), None))
+            w = make().contiguous()
+            amx = _amx_ext()
+            packed = (AmxWeight(amx.amx_pack(w), w.shape[0]) if amx is not None and w.shape[1] % 32 == 0
+                      else torch.ops.mkldnn._reorder_linear_weight(w, None))
+            hit = cache[slot] = (key, packed)
     return hit[1]
 
 
-def packed_linear(x: torch.Tensor, packed: torch.Tensor, bias: torch.Tensor | None,
-                  add: torch.Tensor | None = None) -> torch.Tensor:
-    """x·Wᵀ + bias (+ add, in the GEMM's epilogue) with a ``packed_weight``."""
-    if add is None:
-        return torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
-    return torch.ops.mkldnn._linear_pointwise(x, add, packed, bias, "add")
+def packed_linear(x: torch.Tensor, packed: torch.Tensor | AmxWeight, bias: torch.Tensor | None,
+                  residual: torch.Tensor | None = None) -> torch.Tensor:
+    """x·Wᵀ + bias with a ``packed_weight``, in bf16; with an fp32 ``residual``, residual + x·Wᵀ + bias in fp32
+    (fused into the AMX epilogue, before any rounding)."""
+    if isinstance(packed, AmxWeight):
+        add = None if residual is None else residual.contiguous()
+        return _amx_ext().amx_linear(x.contiguous(), packed.tiles, packed.n_out, bias, add, residual is None)
+    y = torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
+    return y if residual is None else residual_add(residual, y)
 
 
 _FEW_ROWS = 16
 
 
 class Linear(nn.Linear):
-    """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's."""
+    """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's.
+    ``residual``: returns residual + linear(x) (fp32 when the residual is), fused where the GEMM allows."""
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         x = cast(x, self.weight.dtype)
-        # A few rows (the channel attention's pooled vectors): the packed GEMM's fixed ~20-60 µs per call
-        # is most of its time, the plain one takes ~3 µs.
-        small = x.numel() <= _FEW_ROWS * x.shape[-1]
+        # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
+        # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs).
+        small = x.numel() <= _FEW_ROWS * x.shape[-1] and _amx_ext() is None
         packed = None if small else packed_weight(self, "weight", (self.weight,), lambda: self.weight)
-        return F.linear(x, self.weight, self.bias) if packed is None else packed_linear(x, packed, self.bias)
+        if packed is not None and (residual is None or residual.dtype == torch.float32):
+            return packed_linear(x, packed, self.bias, residual)
+        y = F.linear(x, self.weight, self.bias) if packed is None else packed_linear(x, packed, self.bias)
+        return y if residual is None else residual_add(residual, y)
 
 
 # --------------------------------------------------------------------------- masked normalization
@@ -394,7 +424,7 @@ class PointCN(nn.Module):
         self.l1, self.l2 = Linear(c, c), Linear(c, c)
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        return residual_add(x, self.l2(self.n2(self.l1(self.n1(x, m, lengths)), m, lengths)))
+        return self.l2(self.n2(self.l1(self.n1(x, m, lengths)), m, lengths), residual=x)
 
 
 def masked_mean(x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
@@ -658,7 +688,7 @@ class MambaBlock(nn.Module):
             x.contiguous(), dt.contiguous(), A, Bm.contiguous(), Cm.contiguous(), self.D.float(),
             z=z.contiguous(), delta_bias=self.dt_bias.float(), delta_softplus=True, lengths=lengths,
         )
-        return residual_add(f, self.out_proj(y))
+        return self.out_proj(y, residual=f)
 
 
 class CAMF(nn.Module):
@@ -709,7 +739,7 @@ class OAFilter(nn.Module):
             h = ht.transpose(1, 2)
         else:
             h = self.mix_clusters(h)
-        return x + self.l3(self.n3(h, None))
+        return self.l3(self.n3(h, None), residual=x)
 
     def mix_clusters(self, h: torch.Tensor) -> torch.Tensor:
         """The twin's cluster-wise step, h + W₂·ReLU(BN(h)) + b₂ over the k clusters, in the (B, k, C) layout
@@ -753,15 +783,15 @@ class OrderAwareBlock(nn.Module):
         pooled = self.filter(torch.bmm(St, fw))  # (B, k, C)
         S2 = ext.softmax_rows(self.unpool(self.unpool_norm(f, m, lengths)).contiguous(), None, lowp)  # over clusters
         up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
-        # fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), then the residual.
+        # fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), each adding into the
+        # fp32 residual: f + b + W_up·up, then + W_f·f.
         wf = self.fuse.weight
         p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
         if p_up is None:
             t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
-        else:
-            p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
-            t = packed_linear(fw, p_f, None, add=packed_linear(up, p_up, None))
-        return residual_add(f, t, bias=self.fuse.bias)
+            return residual_add(f, t, bias=self.fuse.bias)
+        p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
+        return packed_linear(fw, p_f, None, residual=packed_linear(up, p_up, self.fuse.bias, residual=f))
 
 
 # --------------------------------------------------------------------------- the network

@@ -167,8 +167,8 @@ def test_whole_network_fused_equals_plain_with_the_same_choices(plain):
 
 
 def test_packed_bf16_gemms_match_plain_and_follow_parameter_changes(plain):
-    """oneDNN pre-packed weights: same products as F.linear in bf16, and re-packed after the weights
-    change in place (load_state_dict, a training step), never served stale."""
+    """Pre-packed weights (AMX tiles, or oneDNN's layout): same products as F.linear in bf16, re-packed after
+    the weights change in place (load_state_dict, a training step), never served stale."""
     torch.manual_seed(0)
     lin = network.Linear(128, 64).to(torch.bfloat16).requires_grad_(False)
     x = torch.randn(3, 200, 128).bfloat16()
@@ -188,6 +188,43 @@ def test_packed_bf16_gemms_match_plain_and_follow_parameter_changes(plain):
     lin.requires_grad_(True)
     y = lin(x)
     assert y.requires_grad
+
+
+@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.parametrize("rows,k,n_out", [(1, 32, 32), (37, 128, 1), (64, 128, 128), (203, 384, 128),
+                                          (2000, 128, 500), (45, 256, 40)])
+def test_amx_linear_matches_float_products_with_tails_bias_and_residual(rows, k, n_out):
+    """The project's AMX GEMM (model/csrc/amx.cpp): exact fp32 sums of the bf16 products, for row counts and
+    widths off the 32 x 32 tile grid, with and without bias, with an fp32 or bf16 addend, fp32 or bf16 out."""
+    g = torch.Generator().manual_seed(rows + k + n_out)
+    x = torch.randn(1, rows, k, generator=g).bfloat16()
+    w = torch.randn(n_out, k, generator=g)
+    b = torch.randn(n_out, generator=g)
+    tiles = ext.amx_pack(w)
+    ref = x.float() @ w.bfloat16().float().T  # the products of what the tiles hold
+    scale = ref.abs().max().item()
+    assert (ext.amx_linear(x, tiles, n_out, None, None, False) - ref).abs().max().item() < 1e-5 * scale
+    for add in (torch.randn(1, rows, n_out, generator=g), torch.randn(1, rows, n_out, generator=g).bfloat16()):
+        y = ext.amx_linear(x, tiles, n_out, b, add, False)
+        assert y.dtype == torch.float32 and y.shape == (1, rows, n_out)
+        assert (y - (ref + b + add.float())).abs().max().item() < 1e-5 * scale + 1e-5
+    low = ext.amx_linear(x, tiles, n_out, b, None, True)
+    assert low.dtype == torch.bfloat16
+    assert torch.allclose(low.float(), ref + b, atol=1e-2 * scale, rtol=1e-2)
+    with pytest.raises(RuntimeError, match="K must be"):
+        ext.amx_pack(torch.randn(8, 33))
+
+
+def test_linear_with_a_residual_adds_it_in_fp32(plain):
+    """Linear(x, residual=r) = r + Linear(x), fp32 out, on every path (fused AMX epilogue, plain twin)."""
+    torch.manual_seed(0)
+    lin = network.Linear(128, 96).to(torch.bfloat16).requires_grad_(False)
+    x, r = torch.randn(2, 150, 128).bfloat16(), torch.randn(2, 150, 96)
+    with torch.inference_mode():
+        out = lin(x, residual=r)
+        ref = plain(lambda: r + lin(x).float())
+    assert out.dtype == torch.float32
+    assert torch.allclose(out, ref, atol=0.05, rtol=1e-2)  # the plain twin rounds the branch to bf16 first
 
 
 def test_packed_lgpl_and_fuse_gemms_match_plain(plain):

@@ -6,6 +6,7 @@
 #include <atomic>
 #include <vector>
 
+#include "amx.h"
 #include "knn.h"
 #include "ops.h"
 #include "scan_params.h"
@@ -191,4 +192,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         pybind11::arg("x"), pybind11::arg("lengths"), pybind11::arg("k"), pybind11::arg("isa") = -1);
   m.def("best_isa", &best_isa, "2 = AVX-512, 1 = AVX2, 0 = no supported vector ISA");
   corrmamba::register_ops(m);
+  corrmamba::register_amx(m);
 }

@@ -310,3 +310,49 @@ def test_calibration_summary_hand_made():
     assert cal["bins"][5]["count"] == 4 and cal["bins"][5]["inlier_fraction"] == pytest.approx(0.5)
     assert cal["bins"][9]["mean_probability"] == pytest.approx(0.9)
     assert cal["ece"] == pytest.approx(2 / 6 * 0.1)
+
+
+def test_match_cache_survives_two_writers_of_the_same_pair(tmp_path, monkeypatch):
+    """Two evaluations matching the same uncached pair at once (two streams of `corrmamba eval`) both get
+    the matches, and the cache holds one complete entry (a shared temporary name made one rename fail)."""
+    import threading
+
+    from model.data import realpairs
+    from model.matching import PutativeMatches
+
+    img1, img2 = tmp_path / "a.png", tmp_path / "b.png"
+    img1.write_bytes(b"1")
+    img2.write_bytes(b"2")
+    want = PutativeMatches(np.arange(20, dtype=np.float64).reshape(5, 4), np.full(5, 0.5), np.ones(5, bool))
+    both_matching, both_written = threading.Barrier(2), threading.Barrier(2)
+    savez = np.savez
+
+    def slow_match(*_args):
+        both_matching.wait(10)  # both writers are past the cache lookup before either writes
+        return want
+
+    def savez_then_wait(*args, **kwargs):
+        savez(*args, **kwargs)
+        both_written.wait(10)  # both temporaries written before either is renamed into place
+
+    monkeypatch.setattr(realpairs, "read_image", lambda *a, **k: None)
+    monkeypatch.setattr(realpairs, "match_images", slow_match)
+    monkeypatch.setattr(np, "savez", savez_then_wait)
+    cache, results, errors = tmp_path / "cache", [], []
+
+    def run():
+        try:
+            results.append(realpairs.cached_matches(img1, img2, cache))
+        except Exception as exc:  # noqa: BLE001 - the test reports any failure of either writer
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert not errors, errors
+    assert len(results) == 2 and all(np.array_equal(r[0], want.matches) for r in results)
+    entries = list(cache.iterdir())
+    assert len(entries) == 1 and not entries[0].name.endswith(".tmp.npz")
+    assert np.array_equal(realpairs.cached_matches(img1, img2, cache)[0], want.matches)  # served from cache

@@ -7,6 +7,8 @@ figures (generated vs real distributions) both use ``label_pair``.
 from __future__ import annotations
 
 import hashlib
+import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -46,9 +48,11 @@ def cached_matches(
     m = match_images(read_image(path1, gray=True), read_image(path2, gray=True), max_keypoints)
     if cache_file is not None:
         cache_file.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache_file.with_suffix(".tmp.npz")
+        # Atomic: a killed run never leaves a truncated entry. The temporary name is the writer's own, so two
+        # evaluations matching the same pair at once both succeed (the last rename wins; both are equal).
+        tmp = cache_file.with_name(f"{cache_file.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
         np.savez(tmp, matches=m.matches, ratios=m.ratios, mutual=m.mutual)
-        tmp.replace(cache_file)  # atomic: a killed run never leaves a truncated cache entry
+        tmp.replace(cache_file)
     return m.matches, m.ratios, m.mutual
 
 

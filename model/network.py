@@ -206,16 +206,26 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
     weight on every call: 25-30 % of each GEMM)."""
     if not all(_packable(t) for t in sources):
         return None
+
+    def pack():
+        w = make().contiguous()
+        amx = _amx_ext()
+        if amx is not None and w.shape[1] % 32 == 0:
+            return AmxWeight(amx.amx_pack(w), w.shape[0])
+        return torch.ops.mkldnn._reorder_linear_weight(w, None)
+
+    return derived(owner, slot, sources, pack)
+
+
+def derived(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...], make):
+    """``make()`` (a tensor derived from parameters: a packed or padded weight), cached on ``owner`` until
+    one of ``sources`` changes (in-place updates bump a tensor's version, ``.to()`` replaces its storage)."""
     key = tuple((t.data_ptr(), t._version) for t in sources)
     cache = owner.__dict__.setdefault("_packed", {})
     hit = cache.get(slot)
     if hit is None or hit[0] != key:
         with torch.no_grad():
-            w = make().contiguous()
-            amx = _amx_ext()
-            packed = (AmxWeight(amx.amx_pack(w), w.shape[0]) if amx is not None and w.shape[1] % 32 == 0
-                      else torch.ops.mkldnn._reorder_linear_weight(w, None))
-            hit = cache[slot] = (key, packed)
+            hit = cache[slot] = (key, make())
     return hit[1]
 
 
@@ -747,6 +757,13 @@ class OAFilter(nn.Module):
         scale, shift = self.bn2.eval_affine()
         h = h.float().contiguous()
         g = fused_ops(h).row_affine_relu(h, scale.float(), shift.float(), self.l2.weight.dtype == torch.bfloat16)
+        amx = _amx_ext() if _packable(self.l2.weight) else None
+        if amx is not None:  # W₂ (k × k, columns padded to 32) times g on AMX, h + b₂ added in its epilogue
+            B, k, C = h.shape
+            kp = -(-k // 32) * 32
+            w2 = derived(self, "l2_padded", (self.l2.weight,), lambda: F.pad(self.l2.weight, (0, kp - k)).contiguous())
+            return amx.amx_linear(w2.expand(B, k, kp).contiguous(), amx.amx_pack_t(g, kp), C, None,
+                                  torch.add(h, self.l2.bias.float()[:, None]), False)
         w = self.l2.weight.expand(h.shape[0], -1, -1)
         return residual_add(h, torch.baddbmm(self.l2.bias[:, None], w, g))
 
@@ -775,6 +792,9 @@ class OrderAwareBlock(nn.Module):
         B, N, C = f.shape
         h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
         fw = cast(f, w)
+        amx = _amx_ext() if _packable(self.pool.weight) else None
+        if amx is not None:
+            return self._forward_amx(amx, ext, f, fw, h, m, lengths)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows;
         # the pool bias is constant along each of those rows and cancels.
         St = torch.bmm(self.pool.weight.expand(B, -1, -1), h.transpose(1, 2))
@@ -790,6 +810,32 @@ class OrderAwareBlock(nn.Module):
         if p_up is None:
             t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
             return residual_add(f, t, bias=self.fuse.bias)
+        p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
+        return packed_linear(fw, p_f, None, residual=packed_linear(up, p_up, self.fuse.bias, residual=f))
+
+    def _forward_amx(self, amx, ext, f, fw, h, m, lengths):
+        """The same block with all five of its products on AMX tiles: the per-set matrices (h, f, the pooled
+        clusters, the ReLU'd map) are packed on the fly, and the point and cluster axes are padded to
+        multiples of 32 with zeros that the softmaxes mask."""
+        B, N, C = f.shape
+        k = self.pool.out_features
+        n_pad, k_pad = -(-N // 32) * 32, -(-k // 32) * 32
+        valid_points = lengths if lengths is not None else torch.full((B,), N, dtype=torch.int64)
+        # DiffPool logits transposed, (B, k, N_pad) = W_pool·hᵀ: the softmax over points then runs on rows, and
+        # the pool bias, constant along each row, cancels.
+        w_pool = self.pool.weight.expand(B, k, C).contiguous()
+        St = ext.softmax_rows(amx.amx_linear(w_pool, amx.amx_pack(h), n_pad, None, None, True), valid_points, True)
+        pooled = self.filter(amx.amx_linear(St, amx.amx_pack_t(fw, n_pad), C, None, None, False))  # (B, k, C)
+        # DiffUnpool: logits over k_pad clusters (zero weight rows past k, masked by the softmax).
+        pu = derived(self, "unpool_padded", (self.unpool.weight,),
+                     lambda: AmxWeight(amx.amx_pack(F.pad(self.unpool.weight, (0, 0, 0, k_pad - k))), k_pad))
+        bu = derived(self, "unpool_bias_padded", (self.unpool.bias,), lambda: F.pad(self.unpool.bias.float(),
+                                                                                      (0, k_pad - k)))
+        logits = packed_linear(cast(self.unpool_norm(f, m, lengths), torch.bfloat16), pu, bu)
+        S2 = ext.softmax_rows(logits, torch.full((B,), k, dtype=torch.int64), True)  # (B, N, k_pad)
+        up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True)
+        wf = self.fuse.weight
+        p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
         p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
         return packed_linear(fw, p_f, None, residual=packed_linear(up, p_up, self.fuse.bias, residual=f))
 

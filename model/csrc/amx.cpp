@@ -35,38 +35,11 @@ bool request_amx() {
   return syscall(SYS_arch_prctl, kArchReqXcompPerm, kXfeatureXtiledata) == 0;
 }
 
-uint16_t to_bf16(float f) {  // round to nearest even (packing only; weights are finite)
-  uint32_t u;
-  std::memcpy(&u, &f, 4);
-  return static_cast<uint16_t>((u + 0x7FFFu + ((u >> 16) & 1u)) >> 16);
-}
-
 }  // namespace
 
 bool amx_available() {
   static const bool ok = request_amx();
   return ok;
-}
-
-at::Tensor amx_pack(const at::Tensor& w) {
-  TORCH_CHECK(w.dim() == 2 && w.device().is_cpu(), "w must be a CPU matrix (n_out, K)");
-  const int64_t N = w.size(0), K = w.size(1);
-  TORCH_CHECK(K % 32 == 0 && K > 0 && N > 0, "amx_pack: K must be a positive multiple of 32, got ", K);
-  const int64_t Np = (N + 31) / 32 * 32, NB = Np / 16, KB = K / 32;
-  auto wf = w.to(at::kFloat).contiguous();
-  const float* src = wf.data_ptr<float>();
-  auto out = at::zeros({KB, NB, 16, 32}, w.options().dtype(at::kBFloat16));
-  auto* dst = reinterpret_cast<uint16_t*>(out.data_ptr());
-  for (int64_t kb = 0; kb < KB; ++kb)
-    for (int64_t nb = 0; nb < NB; ++nb)
-      for (int64_t i = 0; i < 16; ++i)
-        for (int64_t c = 0; c < 16; ++c) {
-          const int64_t n = nb * 16 + c;
-          if (n >= N) continue;
-          for (int64_t j = 0; j < 2; ++j)
-            dst[((kb * NB + nb) * 16 + i) * 32 + c * 2 + j] = to_bf16(src[n * K + kb * 32 + 2 * i + j]);
-        }
-  return out;
 }
 
 }  // namespace corrmamba
@@ -94,6 +67,70 @@ inline __m512 load16(const uint16_t* p, __mmask16 m) {
 inline void store16(float* p, __m512 v, __mmask16 m) { _mm512_mask_storeu_ps(p, m, v); }
 inline void store16(uint16_t* p, __m512 v, __mmask16 m) {
   _mm256_mask_storeu_epi16(p, m, (__m256i)_mm512_cvtneps_pbh(v));
+}
+
+// In-register transpose of a 16 x 16 block of 32-bit elements (r[i] = row i in, column i out).
+inline void transpose16(__m512i r[16]) {
+  __m512i t[16];
+  for (int i = 0; i < 16; i += 2) {
+    t[i] = _mm512_unpacklo_epi32(r[i], r[i + 1]);
+    t[i + 1] = _mm512_unpackhi_epi32(r[i], r[i + 1]);
+  }
+  for (int i = 0; i < 16; i += 4) {
+    r[i] = _mm512_unpacklo_epi64(t[i], t[i + 2]);
+    r[i + 1] = _mm512_unpackhi_epi64(t[i], t[i + 2]);
+    r[i + 2] = _mm512_unpacklo_epi64(t[i + 1], t[i + 3]);
+    r[i + 3] = _mm512_unpackhi_epi64(t[i + 1], t[i + 3]);
+  }
+  for (int i = 0; i < 16; i += 8)
+    for (int j = 0; j < 4; ++j) {
+      t[i + j] = _mm512_shuffle_i32x4(r[i + j], r[i + j + 4], 0x88);
+      t[i + j + 4] = _mm512_shuffle_i32x4(r[i + j], r[i + j + 4], 0xdd);
+    }
+  for (int j = 0; j < 8; ++j) {
+    r[j] = _mm512_shuffle_i32x4(t[j], t[j + 8], 0x88);
+    r[j + 8] = _mm512_shuffle_i32x4(t[j], t[j + 8], 0xdd);
+  }
+}
+
+// W = src (n_out = R rows, K columns, bf16): a tile row i holds the K pair i of 16 output columns, so each
+// 16 x 16 block of 32-bit K pairs is transposed. Rows past R are zero.
+void pack_rows(const uint16_t* src, int64_t R, int64_t K, uint16_t* dst) {
+  const int64_t NB = (R + 31) / 32 * 2, KB = K / 32;
+  at::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
+    for (int64_t t = lo; t < hi; ++t) {
+      const int64_t kb = t / NB, nb = t % NB;
+      __m512i r[16];
+      for (int c = 0; c < 16; ++c) {
+        const int64_t n = nb * 16 + c;
+        r[c] = n < R ? _mm512_loadu_si512(src + n * K + kb * 32) : _mm512_setzero_si512();
+      }
+      transpose16(r);
+      uint16_t* out = dst + t * 16 * 32;
+      for (int i = 0; i < 16; ++i) _mm512_storeu_si512(out + i * 32, r[i]);
+    }
+  });
+}
+
+// W = srcᵀ (n_out = D columns of src, K rows, the first R of them from src (R, D), the rest zero): a tile row
+// is two consecutive src rows interleaved, no transpose.
+void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* dst) {
+  const int64_t NB = (D + 31) / 32 * 2, KB = K / 32;
+  at::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
+    for (int64_t t = lo; t < hi; ++t) {
+      const int64_t kb = t / NB, nb = t % NB, c0 = nb * 16;
+      const __mmask16 m = c0 < D ? tail16(D - c0) : (__mmask16)0;
+      uint16_t* out = dst + t * 16 * 32;
+      for (int i = 0; i < 16; ++i) {
+        const int64_t k = kb * 32 + 2 * i;
+        const __m512i a = k < R ? _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(m, src + k * D + c0))
+                                : _mm512_setzero_si512();
+        const __m512i b = k + 1 < R ? _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(m, src + (k + 1) * D + c0))
+                                    : _mm512_setzero_si512();
+        _mm512_storeu_si512(out + i * 32, _mm512_or_si512(a, _mm512_slli_epi32(b, 16)));
+      }
+    }
+  });
 }
 
 // One thread's row blocks [b0, b1): A tiles 4/5 (rows 0-15 / 16-31), B tiles 6/7, accumulators 0-3.
@@ -167,7 +204,43 @@ void amx_gemm(const uint16_t* x, const uint16_t* wp, const float* bias, const Ad
   });
 }
 
+at::Tensor check_bf16(const at::Tensor& t, const char* name) {
+  TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == at::kBFloat16 && (t.dim() == 2 || t.dim() == 3), name,
+              " must be a bf16 CPU matrix or batch of matrices");
+  return t.contiguous();
+}
+
 }  // namespace
+
+at::Tensor amx_pack(const at::Tensor& w) {
+  TORCH_CHECK(amx_available(), "amx_pack: this CPU (or kernel) does not run AMX-BF16");
+  auto src = check_bf16(w.to(at::kBFloat16), "w");  // weights of any float dtype, rounded to nearest even
+  const int64_t B = src.dim() == 3 ? src.size(0) : 1, R = src.size(-2), K = src.size(-1);
+  TORCH_CHECK(K % 32 == 0 && K > 0 && R > 0, "amx_pack: K must be a positive multiple of 32, got ", K);
+  const int64_t NB = (R + 31) / 32 * 2, KB = K / 32;
+  std::vector<int64_t> shape = {KB, NB, 16, 32};
+  if (src.dim() == 3) shape.insert(shape.begin(), B);
+  auto out = at::empty(shape, src.options());
+  for (int64_t b = 0; b < B; ++b)
+    pack_rows(reinterpret_cast<const uint16_t*>(src.data_ptr()) + b * R * K, R, K,
+              reinterpret_cast<uint16_t*>(out.data_ptr()) + b * KB * NB * 16 * 32);
+  return out;
+}
+
+at::Tensor amx_pack_t(const at::Tensor& src_in, int64_t K) {
+  TORCH_CHECK(amx_available(), "amx_pack_t: this CPU (or kernel) does not run AMX-BF16");
+  auto src = check_bf16(src_in, "src");
+  const int64_t B = src.dim() == 3 ? src.size(0) : 1, R = src.size(-2), D = src.size(-1);
+  TORCH_CHECK(K % 32 == 0 && K >= R && D > 0, "amx_pack_t: K must be a multiple of 32 and >= the rows of src");
+  const int64_t NB = (D + 31) / 32 * 2, KB = K / 32;
+  std::vector<int64_t> shape = {KB, NB, 16, 32};
+  if (src.dim() == 3) shape.insert(shape.begin(), B);
+  auto out = at::empty(shape, src.options());
+  for (int64_t b = 0; b < B; ++b)
+    pack_cols(reinterpret_cast<const uint16_t*>(src.data_ptr()) + b * R * D, R, D, K,
+              reinterpret_cast<uint16_t*>(out.data_ptr()) + b * KB * NB * 16 * 32);
+  return out;
+}
 
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const c10::optional<at::Tensor>& bias,
                       const c10::optional<at::Tensor>& add, bool out_bf16) {
@@ -176,9 +249,13 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
               "x must be a contiguous bf16 CPU tensor (..., K)");
   const int64_t K = x.size(-1), R = x.numel() / std::max<int64_t>(K, 1);
   const int64_t Np = (n_out + 31) / 32 * 32;
-  TORCH_CHECK(packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && packed.dim() == 4 &&
-                  packed.size(0) * 32 == K && packed.size(1) * 16 == Np && packed.size(2) == 16 && packed.size(3) == 32,
-              "packed must come from amx_pack of a (", n_out, ", ", K, ") weight");
+  // One weight for all rows (packed (K/32, Np/16, 16, 32)), or one per set (B, ...) for x (B, M, K).
+  const bool per_set = packed.dim() == 5;
+  const int64_t sets = per_set ? packed.size(0) : 1;
+  TORCH_CHECK(packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && (packed.dim() == 4 || per_set) &&
+                  packed.size(-4) * 32 == K && packed.size(-3) * 16 == Np && packed.size(-2) == 16 &&
+                  packed.size(-1) == 32 && (!per_set || (x.dim() == 3 && x.size(0) == sets)),
+              "packed must come from amx_pack of a (", n_out, ", ", K, ") weight (one per set when 5-d)");
   const float* bp = nullptr;
   at::Tensor bias_f;
   if (bias.has_value() && bias->defined()) {
@@ -186,28 +263,33 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
     bias_f = bias->to(at::kFloat).contiguous();
     bp = bias_f.data_ptr<float>();
   }
+  const bool has_add = add.has_value() && add->defined();
+  if (has_add)
+    TORCH_CHECK(add->is_contiguous() && add->numel() == R * n_out &&
+                    (add->scalar_type() == at::kFloat || add->scalar_type() == at::kBFloat16),
+                "add must be a contiguous fp32 or bf16 tensor of the output's shape");
   std::vector<int64_t> shape(x.sizes().begin(), x.sizes().end());
   shape.back() = n_out;
   auto y = at::empty(shape, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
+  const int64_t rows = R / sets, wsize = K * Np;
   const auto* xp = reinterpret_cast<const uint16_t*>(x.data_ptr());
   const auto* wp = reinterpret_cast<const uint16_t*>(packed.data_ptr());
-  auto run = [&](auto* out) {
-    if (add.has_value() && add->defined()) {
-      TORCH_CHECK(add->is_contiguous() && add->numel() == R * n_out &&
-                      (add->scalar_type() == at::kFloat || add->scalar_type() == at::kBFloat16),
-                  "add must be a contiguous fp32 or bf16 tensor of the output's shape");
-      if (add->scalar_type() == at::kFloat)
-        amx_gemm(xp, wp, bp, add->data_ptr<float>(), out, R, K, n_out);
+  for (int64_t b = 0; b < sets; ++b) {
+    const int64_t xo = b * rows * K, yo = b * rows * n_out;
+    auto run = [&](auto* out) {
+      if (has_add && add->scalar_type() == at::kFloat)
+        amx_gemm(xp + xo, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out);
+      else if (has_add)
+        amx_gemm(xp + xo, wp + b * wsize, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()) + yo, out + yo,
+                 rows, K, n_out);
       else
-        amx_gemm(xp, wp, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()), out, R, K, n_out);
-    } else {
-      amx_gemm(xp, wp, bp, static_cast<const float*>(nullptr), out, R, K, n_out);
-    }
-  };
-  if (out_bf16)
-    run(reinterpret_cast<uint16_t*>(y.data_ptr()));
-  else
-    run(y.data_ptr<float>());
+        amx_gemm(xp + xo, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out);
+    };
+    if (out_bf16)
+      run(reinterpret_cast<uint16_t*>(y.data_ptr()));
+    else
+      run(y.data_ptr<float>());
+  }
   return y;
 }
 
@@ -219,7 +301,8 @@ namespace corrmamba {
 
 void register_amx(pybind11::module& m) {
   m.def("amx_available", &amx_available, "AMX-BF16 tiles usable by this process");
-  m.def("amx_pack", &amx_pack, "pack a (n_out, K) weight into AMX B tiles (bf16, K % 32 == 0)");
+  m.def("amx_pack", &amx_pack, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0)");
+  m.def("amx_pack_t", &amx_pack_t, "pack W = src^T for src (R, D) or (B, R, D), K >= R rows (zero past R)");
   m.def("amx_linear", &amx_linear, "x W^T + bias (+ add) on AMX tiles, bf16 or fp32 out",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true);

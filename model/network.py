@@ -794,7 +794,7 @@ class OrderAwareBlock(nn.Module):
         fw = cast(f, w)
         amx = _amx_ext() if _packable(self.pool.weight) else None
         if amx is not None:
-            return self._forward_amx(amx, ext, f, fw, h, m, lengths)
+            return self._forward_amx(amx, f, fw, h, m, lengths)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows;
         # the pool bias is constant along each of those rows and cancels.
         St = torch.bmm(self.pool.weight.expand(B, -1, -1), h.transpose(1, 2))
@@ -813,10 +813,11 @@ class OrderAwareBlock(nn.Module):
         p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
         return packed_linear(fw, p_f, None, residual=packed_linear(up, p_up, self.fuse.bias, residual=f))
 
-    def _forward_amx(self, amx, ext, f, fw, h, m, lengths):
-        """The same block with all five of its products on AMX tiles: the per-set matrices (h, f, the pooled
-        clusters, the ReLU'd map) are packed on the fly, and the point and cluster axes are padded to
-        multiples of 32 with zeros that the softmaxes mask."""
+    def _forward_amx(self, amx, f, fw, h, m, lengths):
+        """The same block with all its products on AMX tiles: the per-set matrices (h, f, the pooled clusters)
+        are packed on the fly, the point and cluster axes are padded to multiples of 32 with zeros that the
+        softmaxes mask, and both softmaxes run in their GEMM's epilogue on the fp32 accumulators (no logits
+        tensor is written or read back)."""
         B, N, C = f.shape
         k = self.pool.out_features
         n_pad, k_pad = -(-N // 32) * 32, -(-k // 32) * 32
@@ -824,15 +825,15 @@ class OrderAwareBlock(nn.Module):
         # DiffPool logits transposed, (B, k, N_pad) = W_pool·hᵀ: the softmax over points then runs on rows, and
         # the pool bias, constant along each row, cancels.
         w_pool = self.pool.weight.expand(B, k, C).contiguous()
-        St = ext.softmax_rows(amx.amx_linear(w_pool, amx.amx_pack(h), n_pad, None, None, True), valid_points, True)
+        St = amx.amx_linear(w_pool, amx.amx_pack(h), n_pad, None, None, True, valid_points)
         pooled = self.filter(amx.amx_linear(St, amx.amx_pack_t(fw, n_pad), C, None, None, False))  # (B, k, C)
         # DiffUnpool: logits over k_pad clusters (zero weight rows past k, masked by the softmax).
         pu = derived(self, "unpool_padded", (self.unpool.weight,),
                      lambda: AmxWeight(amx.amx_pack(F.pad(self.unpool.weight, (0, 0, 0, k_pad - k))), k_pad))
         bu = derived(self, "unpool_bias_padded", (self.unpool.bias,), lambda: F.pad(self.unpool.bias.float(),
                                                                                       (0, k_pad - k)))
-        logits = packed_linear(cast(self.unpool_norm(f, m, lengths), torch.bfloat16), pu, bu)
-        S2 = ext.softmax_rows(logits, torch.full((B,), k, dtype=torch.int64), True)  # (B, N, k_pad)
+        u = cast(self.unpool_norm(f, m, lengths), torch.bfloat16)
+        S2 = amx.amx_linear(u, pu.tiles, k_pad, bu, None, True, torch.full((B,), k, dtype=torch.int64))
         up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True)
         wf = self.fuse.weight
         p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])

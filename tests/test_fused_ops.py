@@ -213,6 +213,27 @@ def test_amx_linear_matches_float_products_with_tails_bias_and_residual(rows, k,
     assert torch.allclose(low.float(), ref + b, atol=1e-2 * scale, rtol=1e-2)
     with pytest.raises(RuntimeError, match="K must be"):
         ext.amx_pack(torch.randn(8, 33))
+    # The softmax epilogue: rows of x Wᵀ + b over their first n columns, zeros after.
+    n = max(1, n_out - 7)
+    sm = ext.amx_linear(x, tiles, n_out, b, None, False, torch.tensor([n]))
+    want = torch.zeros_like(ref)
+    want[..., :n] = torch.softmax(ref[..., :n] + b[:n], dim=-1)
+    assert torch.allclose(sm, want, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+def test_amx_per_set_operands_packed_on_the_fly():
+    """Per-set weights (B, ...) from amx_pack (W = src) and amx_pack_t (W = srcᵀ, K padded with zeros), as the
+    order-aware block packs its point features and clusters."""
+    g = torch.Generator().manual_seed(5)
+    src = torch.randn(2, 45, 70, generator=g).bfloat16()  # (B, R, D)
+    w = src[..., :64].contiguous()  # W = src: n_out = 45, K = 64
+    x = torch.randn(2, 19, 64, generator=g).bfloat16()
+    out = ext.amx_linear(x, ext.amx_pack(w), 45, None, None, False)
+    assert torch.allclose(out, x.float() @ w.float().transpose(1, 2), atol=1e-4, rtol=1e-5)
+    x_k = torch.randn(2, 19, 64, generator=g).bfloat16()  # K = 64 >= R = 45: rows 45.. of W ᵀ are zero
+    out_t = ext.amx_linear(x_k, ext.amx_pack_t(src, 64), 70, None, None, False)
+    assert torch.allclose(out_t, x_k[..., :45].float() @ src.float(), atol=1e-4, rtol=1e-5)
 
 
 def test_linear_with_a_residual_adds_it_in_fp32(plain):

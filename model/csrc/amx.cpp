@@ -7,7 +7,9 @@
 // Layout: W (n_out, K) is packed once (amx_pack) into B tiles of 16 K-pairs x 16 columns x 2 bf16
 // ((K/32, Np/16, 16, 32), Np = n_out rounded up to 32, zero columns past n_out). x is (B, M, K) bf16 with
 // K % 32 == 0, its rows taken in blocks of 32 (two A tiles); each block computes 32 x 32 outputs at a time
-// in four accumulator tiles. Results are exact fp32 sums of bf16 products, as oneDNN's.
+// in four accumulator tiles. Results are exact fp32 sums of bf16 products, as oneDNN's. Operands that change
+// per call (the order-aware block's point features and clusters) are packed on the fly, W = src (amx_pack) or
+// W = srcᵀ (amx_pack_t), and a row softmax can replace the plain epilogue (the DiffPool/unpool maps).
 #include <ATen/Parallel.h>
 #include <torch/extension.h>
 #include <immintrin.h>
@@ -21,6 +23,7 @@
 #include <vector>
 
 #include "amx.h"
+#include "simd.h"
 
 namespace corrmamba {
 
@@ -58,16 +61,7 @@ struct alignas(64) TileConfig {
   uint8_t rows[16] = {};
 };
 
-inline __mmask16 tail16(int64_t cnt) { return cnt >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << cnt) - 1u); }
-
-inline __m512 load16(const float* p, __mmask16 m) { return _mm512_maskz_loadu_ps(m, p); }
-inline __m512 load16(const uint16_t* p, __mmask16 m) {
-  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(m, p)), 16));
-}
-inline void store16(float* p, __m512 v, __mmask16 m) { _mm512_mask_storeu_ps(p, m, v); }
-inline void store16(uint16_t* p, __m512 v, __mmask16 m) {
-  _mm256_mask_storeu_epi16(p, m, (__m256i)_mm512_cvtneps_pbh(v));
-}
+using namespace simd;  // tail, ld, st, softmax_row (simd.h)
 
 // In-register transpose of a 16 x 16 block of 32-bit elements (r[i] = row i in, column i out).
 inline void transpose16(__m512i r[16]) {
@@ -119,7 +113,7 @@ void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* d
   at::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
     for (int64_t t = lo; t < hi; ++t) {
       const int64_t kb = t / NB, nb = t % NB, c0 = nb * 16;
-      const __mmask16 m = c0 < D ? tail16(D - c0) : (__mmask16)0;
+      const __mmask16 m = c0 < D ? tail(D - c0) : (__mmask16)0;
       uint16_t* out = dst + t * 16 * 32;
       for (int i = 0; i < 16; ++i) {
         const int64_t k = kb * 32 + 2 * i;
@@ -134,9 +128,11 @@ void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* d
 }
 
 // One thread's row blocks [b0, b1): A tiles 4/5 (rows 0-15 / 16-31), B tiles 6/7, accumulators 0-3.
+// softmax_n >= 0: each output row is the softmax of (x Wᵀ + bias) over its first softmax_n columns (the rest
+// 0), taken from the fp32 accumulators of a whole row block (32 x Np floats of scratch); add is unused.
 template <typename AddT, typename OutT>
 void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const AddT* add, OutT* y, int64_t R,
-                 int64_t K, int64_t N, int64_t b0, int64_t b1) {
+                 int64_t K, int64_t N, int64_t b0, int64_t b1, int64_t softmax_n) {
   TileConfig cfg;
   for (int t = 0; t < 8; ++t) {
     cfg.rows[t] = 16;
@@ -146,6 +142,7 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const
   const int64_t Np = (N + 31) / 32 * 32, NB = Np / 16, KB = K / 32;
   alignas(64) float acc[32 * 32];
   uint16_t* stage = nullptr;  // a last block of fewer than 32 rows, zero-padded
+  float* rowbuf = softmax_n >= 0 ? static_cast<float*>(std::aligned_alloc(64, 32 * Np * 4)) : nullptr;
   for (int64_t blk = b0; blk < b1; ++blk) {
     const int64_t r0 = blk * 32, rows = R - r0 < 32 ? R - r0 : 32;
     const uint16_t* a = x + r0 * K;
@@ -171,6 +168,13 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const
         _tile_dpbf16ps(2, 5, 6);
         _tile_dpbf16ps(3, 5, 7);
       }
+      if (rowbuf != nullptr) {
+        _tile_stored(0, rowbuf + n0, Np * 4);
+        _tile_stored(1, rowbuf + n0 + 16, Np * 4);
+        _tile_stored(2, rowbuf + 16 * Np + n0, Np * 4);
+        _tile_stored(3, rowbuf + 16 * Np + n0 + 16, Np * 4);
+        continue;
+      }
       _tile_stored(0, acc, 128);
       _tile_stored(1, acc + 16, 128);
       _tile_stored(2, acc + 16 * 32, 128);
@@ -178,29 +182,40 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const
       for (int64_t h = 0; h < 2; ++h) {
         const int64_t c0 = n0 + 16 * h;
         if (c0 >= N) break;
-        const __mmask16 m = tail16(N - c0);
-        const __m512 bv = bias ? load16(bias + c0, m) : _mm512_setzero_ps();
+        const __mmask16 m = tail(N - c0);
+        const __m512 bv = bias ? ld(bias + c0, m) : _mm512_setzero_ps();
         for (int64_t r = 0; r < rows; ++r) {
           __m512 v = _mm512_add_ps(_mm512_load_ps(acc + r * 32 + 16 * h), bv);
           const int64_t o = (r0 + r) * N + c0;
-          if (add) v = _mm512_add_ps(v, load16(add + o, m));
-          store16(y + o, v, m);
+          if (add) v = _mm512_add_ps(v, ld(add + o, m));
+          st(y + o, v, m);
         }
       }
     }
+    if (rowbuf != nullptr)
+      for (int64_t r = 0; r < rows; ++r) {
+        float* row = rowbuf + r * Np;
+        if (bias)
+          for (int64_t c0 = 0; c0 < N; c0 += 16) {
+            const __mmask16 m = tail(N - c0);
+            st(row + c0, _mm512_add_ps(ld(row + c0, m), ld(bias + c0, m)), m);
+          }
+        softmax_row(row, softmax_n < N ? softmax_n : N, N, y + (r0 + r) * N);
+      }
   }
   std::free(stage);
+  std::free(rowbuf);
   _tile_release();
 }
 
 template <typename AddT, typename OutT>
 void amx_gemm(const uint16_t* x, const uint16_t* wp, const float* bias, const AddT* add, OutT* y, int64_t R,
-              int64_t K, int64_t N) {
+              int64_t K, int64_t N, int64_t softmax_n = -1) {
   const int64_t blocks = (R + 31) / 32;
   // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake).
   const int64_t grain = std::max<int64_t>(1, (2 * 64 * 128 * 128) / std::max<int64_t>(1, 32 * K * N));
   at::parallel_for(0, blocks, grain, [&](int64_t b0, int64_t b1) {
-    gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1);
+    gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1, softmax_n);
   });
 }
 
@@ -243,7 +258,8 @@ at::Tensor amx_pack_t(const at::Tensor& src_in, int64_t K) {
 }
 
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const c10::optional<at::Tensor>& bias,
-                      const c10::optional<at::Tensor>& add, bool out_bf16) {
+                      const c10::optional<at::Tensor>& add, bool out_bf16,
+                      const c10::optional<at::Tensor>& softmax_lengths) {
   TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
   TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kBFloat16 && x.is_contiguous() && x.dim() >= 2,
               "x must be a contiguous bf16 CPU tensor (..., K)");
@@ -251,7 +267,9 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
   const int64_t Np = (n_out + 31) / 32 * 32;
   // One weight for all rows (packed (K/32, Np/16, 16, 32)), or one per set (B, ...) for x (B, M, K).
   const bool per_set = packed.dim() == 5;
-  const int64_t sets = per_set ? packed.size(0) : 1;
+  // Per-set loop: one weight per set, or a softmax whose length is per set (a shared weight then repeats).
+  const bool sm_per_set = softmax_lengths.has_value() && softmax_lengths->defined() && x.dim() == 3;
+  const int64_t sets = per_set ? packed.size(0) : (sm_per_set ? x.size(0) : 1);
   TORCH_CHECK(packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && (packed.dim() == 4 || per_set) &&
                   packed.size(-4) * 32 == K && packed.size(-3) * 16 == Np && packed.size(-2) == 16 &&
                   packed.size(-1) == 32 && (!per_set || (x.dim() == 3 && x.size(0) == sets)),
@@ -268,10 +286,19 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
     TORCH_CHECK(add->is_contiguous() && add->numel() == R * n_out &&
                     (add->scalar_type() == at::kFloat || add->scalar_type() == at::kBFloat16),
                 "add must be a contiguous fp32 or bf16 tensor of the output's shape");
+  const bool softmax = softmax_lengths.has_value() && softmax_lengths->defined();
+  std::vector<int64_t> sm_len;
+  if (softmax) {
+    TORCH_CHECK(!has_add, "amx_linear: softmax_lengths and add are exclusive");
+    TORCH_CHECK(softmax_lengths->scalar_type() == at::kLong && softmax_lengths->numel() == sets &&
+                    softmax_lengths->is_contiguous(), "softmax_lengths must be int64 with one count per set");
+    const int64_t* lp = softmax_lengths->data_ptr<int64_t>();
+    sm_len.assign(lp, lp + sets);
+  }
   std::vector<int64_t> shape(x.sizes().begin(), x.sizes().end());
   shape.back() = n_out;
   auto y = at::empty(shape, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
-  const int64_t rows = R / sets, wsize = K * Np;
+  const int64_t rows = R / sets, wsize = per_set ? K * Np : 0;
   const auto* xp = reinterpret_cast<const uint16_t*>(x.data_ptr());
   const auto* wp = reinterpret_cast<const uint16_t*>(packed.data_ptr());
   for (int64_t b = 0; b < sets; ++b) {
@@ -283,7 +310,8 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
         amx_gemm(xp + xo, wp + b * wsize, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()) + yo, out + yo,
                  rows, K, n_out);
       else
-        amx_gemm(xp + xo, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out);
+        amx_gemm(xp + xo, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out,
+                 softmax ? std::max<int64_t>(sm_len[b], 0) : -1);
     };
     if (out_bf16)
       run(reinterpret_cast<uint16_t*>(y.data_ptr()));
@@ -303,9 +331,12 @@ void register_amx(pybind11::module& m) {
   m.def("amx_available", &amx_available, "AMX-BF16 tiles usable by this process");
   m.def("amx_pack", &amx_pack, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0)");
   m.def("amx_pack_t", &amx_pack_t, "pack W = src^T for src (R, D) or (B, R, D), K >= R rows (zero past R)");
-  m.def("amx_linear", &amx_linear, "x W^T + bias (+ add) on AMX tiles, bf16 or fp32 out",
+  m.def("amx_linear", &amx_linear,
+        "x W^T + bias (+ add) on AMX tiles, bf16 or fp32 out; with softmax_lengths (one per set), the row "
+        "softmax over the first softmax_lengths[b] columns instead",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias") = pybind11::none(),
-        pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true);
+        pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
+        pybind11::arg("softmax_lengths") = pybind11::none());
 }
 
 }  // namespace corrmamba

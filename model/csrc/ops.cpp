@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "ops.h"
+#include "simd.h"
 
 namespace {
 
@@ -52,49 +53,7 @@ std::vector<int64_t> valid_lengths(const OptT& lengths, int64_t B, int64_t N) {
 
 namespace {
 
-// AVX512-BF16 (Cooper Lake, Sapphire Rapids and later) rounds fp32 to bf16 in one instruction; older
-// AVX-512 CPUs take the integer rounding below. Only intrinsics emit these instructions, never the compiler.
-const bool kNativeBf16 = [] {
-  __builtin_cpu_init();
-  return __builtin_cpu_supports("avx512bf16");
-}();
-
-inline __mmask16 tail(int64_t cnt) { return cnt >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << cnt) - 1u); }
-
-// 16 lanes from fp32 or bf16 memory (masked tail), as fp32.
-inline __m512 ld(const float* p, __mmask16 m) { return _mm512_maskz_loadu_ps(m, p); }
-inline __m512 ld(const uint16_t* p, __mmask16 m) {
-  __m256i h = _mm256_maskz_loadu_epi16(m, p);
-  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
-}
-inline void st(float* p, __m512 v, __mmask16 m) { _mm512_mask_storeu_ps(p, m, v); }
-inline void st(uint16_t* p, __m512 v, __mmask16 m) {  // round to nearest even (values here are finite)
-  if (kNativeBf16) {  // the same rounding, except that it flushes subnormals to zero
-    _mm256_mask_storeu_epi16(p, m, (__m256i)_mm512_cvtneps_pbh(v));
-    return;
-  }
-  __m512i u = _mm512_castps_si512(v);
-  __m512i lsb = _mm512_and_si512(_mm512_srli_epi32(u, 16), _mm512_set1_epi32(1));
-  u = _mm512_add_epi32(u, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF)));
-  _mm256_mask_storeu_epi16(p, m, _mm512_cvtepi32_epi16(_mm512_srli_epi32(u, 16)));
-}
-
-// e^x, |error| ~2e-7 relative: range reduction to 2^n e^r, degree-6 polynomial.
-inline __m512 exp_ps(__m512 x) {
-  x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.f)), _mm512_set1_ps(87.f));
-  __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
-                                  _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), x);
-  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428606765330187e-06f), r);
-  __m512 p = _mm512_set1_ps(1.f / 720.f);
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 120.f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 24.f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 6.f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
-  return _mm512_scalef_ps(p, n);  // p * 2^n, exact
-}
+using namespace corrmamba::simd;  // tail, ld, st, exp_ps, softmax_row (simd.h)
 
 // Lanes c0.. of two fp32 partial sums into double arrays (the chunk partials summed in a fixed order later).
 inline void store_pair(__m512 a, __m512 q, int64_t c0, int64_t C, double* s1, double* s2) {
@@ -411,32 +370,7 @@ void conv_silu_grad_impl(const float* gy, const T* x, int64_t sb, int64_t sl, co
 template <typename T, typename U>
 void softmax_impl(const T* x, const int64_t* len, int64_t B, int64_t R, int64_t L, U* y) {
   at::parallel_for(0, B * R, 16, [&](int64_t lo, int64_t hi) {
-    for (int64_t r = lo; r < hi; ++r) {
-      const int64_t n = len[r / R];
-      const T* xr = x + r * L;
-      U* yr = y + r * L;
-      __m512 mx = _mm512_set1_ps(-INFINITY);
-      for (int64_t c0 = 0; c0 < n; c0 += 16) {
-        const __mmask16 m = tail(n - c0);
-        mx = _mm512_mask_max_ps(mx, m, mx, ld(xr + c0, m));
-      }
-      const __m512 vmax = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
-      __m512 sum = _mm512_setzero_ps();
-      // First pass writes e^(x - max) (rounded to U when U is bf16: the sum then matches what is stored).
-      for (int64_t c0 = 0; c0 < L; c0 += 16) {
-        const __mmask16 m = tail(L - c0);
-        const __mmask16 valid = c0 < n ? tail(n - c0) & m : (__mmask16)0;
-        __m512 e = _mm512_maskz_mov_ps(valid, exp_ps(_mm512_sub_ps(ld(xr + c0, m), vmax)));
-        st(yr + c0, e, m);
-        sum = _mm512_add_ps(sum, ld(yr + c0, m));
-      }
-      const float total = _mm512_reduce_add_ps(sum);
-      const __m512 inv = _mm512_set1_ps(total > 0.f ? 1.f / total : 0.f);
-      for (int64_t c0 = 0; c0 < L; c0 += 16) {
-        const __mmask16 m = tail(L - c0);
-        st(yr + c0, _mm512_mul_ps(ld(yr + c0, m), inv), m);
-      }
-    }
+    for (int64_t r = lo; r < hi; ++r) softmax_row(x + r * L, len[r / R], L, y + r * L);
   });
 }
 

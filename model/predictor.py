@@ -101,10 +101,10 @@ class Predictor:
         network with ``info.trained`` False — said loudly, never silently."""
         from model import checkpoint as ck
         from model.network import CorrMamba, count_parameters
+        from model.runtime import resolve_dtype
         from model.scan import load_kernel, scan_implementation
 
-        if dtype not in ("fp32", "bf16"):
-            raise ValueError(f"dtype must be fp32 or bf16, got {dtype!r}")
+        dtype = resolve_dtype(dtype)
         load_kernel()
         path = Path(weights) if weights is not None else ck.DEFAULT_WEIGHTS
         card: dict = {}

@@ -10,6 +10,8 @@ Measured on 2 cores, N = 2000, bf16 (docs/model.md, Speed):
   ~80 µs on this VM, ~300 regions a forward. One thread has no regions to wake, so under the passive
   policy small forwards run on one thread (``forward_threads``). bf16: 82 ms instead of 109 at N = 2000,
   20 instead of 31 at N = 64, and two threads win from about 3000 points (140 vs 165 ms at N = 4000).
+  With the AMX GEMMs (bf16 on AMX CPUs) one thread got faster still and the crossing moved to ~3500 points:
+  one thread 86 ms against 91-102 at N = 3000, 117-119 against 106-113 at N = 4000.
   fp32 has more GEMM work per region, so two threads win earlier: 1500 points (1 thread 145 ms against
   132 at N = 2000, 79 against 109 at N = 1000).
 """
@@ -27,7 +29,7 @@ _M_MMAP_THRESHOLD = -3
 _HEAP_BLOCKS = 1 << 30  # blocks up to 1 GiB come from the heap; the heap keeps up to 1 GiB free at its top
 
 # Points per forward from which two or more threads beat one under the passive wait policy (see above).
-PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": 3000}
+PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": 3500}
 
 
 @functools.cache
@@ -61,3 +63,21 @@ def forward_threads(points: int, limit: int, dtype: str = "fp32") -> int:
     if limit > 1 and omp_passive() and points < PARALLEL_MIN_POINTS[dtype]:
         return 1
     return limit
+
+
+DTYPES = ("auto", "fp32", "bf16")
+
+
+def resolve_dtype(dtype: str) -> str:
+    """The compute dtype a predictor runs: ``auto`` is bf16 where the extension runs its own AMX GEMMs (there
+    bf16 takes 0.5-0.6x of fp32's time, at the same pose accuracy: docs/model.md, Speed), else fp32 (bf16
+    through oneDNN without AMX pays conversions for little)."""
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
+    if dtype != "auto":
+        return dtype
+    from model.scan import load_kernel
+
+    ext = load_kernel()
+    return "bf16" if ext is not None and ext.best_isa() == 2 and ext.amx_available() else "fp32"
+

@@ -13,6 +13,7 @@ from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
 from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS
+from model.runtime import DTYPES
 
 # Requests admitted before SIGTERM get at most this share of the drain budget as their deadline.
 DEADLINE_SHARE_OF_DRAIN = 0.8
@@ -32,7 +33,7 @@ class Settings:
     host: str = _opt("0.0.0.0", "interface to bind (0.0.0.0 inside a container)")
     port: int = _opt(8000, "TCP port")
     weights: str | None = _opt(None, "checkpoint path; empty = the shipped default weights")
-    dtype: str = _opt("fp32", "model compute dtype: fp32 or bf16")
+    dtype: str = _opt("auto", "model compute dtype: auto (bf16 on CPUs with AMX, else fp32), fp32 or bf16")
     threshold: float | None = _opt(None, "inlier logit threshold; empty = the checkpoint's")
     threads: int = _opt(0, "torch intra-op threads; 0 = the CPU limit (cgroup quota / affinity)")
     max_batch_requests: int = _opt(
@@ -62,8 +63,8 @@ class Settings:
     log_level: str = _opt("info", "uvicorn log level")
 
     def __post_init__(self) -> None:
-        if self.dtype not in ("fp32", "bf16"):
-            raise ValueError(f"dtype must be fp32 or bf16, got {self.dtype!r}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {self.dtype!r}")
         if self.pose_method not in POSE_METHODS:
             raise ValueError(f"pose_method must be one of {POSE_METHODS}, got {self.pose_method!r}")
         for name in ("max_batch_requests", "max_batch_correspondences", "queue_max_requests",

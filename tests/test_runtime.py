@@ -19,7 +19,7 @@ def test_tune_allocator_applies_on_glibc():
 
 
 @pytest.mark.parametrize("policy, dtype, points, want", [
-    ("PASSIVE", "bf16", 64, 1), ("PASSIVE", "bf16", 2999, 1), ("PASSIVE", "bf16", 3000, 2),
+    ("PASSIVE", "bf16", 64, 1), ("PASSIVE", "bf16", 3499, 1), ("PASSIVE", "bf16", 3500, 2),
     ("PASSIVE", "fp32", 1499, 1), ("PASSIVE", "fp32", 1500, 2), ("passive", "fp32", 100, 1),
     ("", "fp32", 64, 2), ("ACTIVE", "bf16", 64, 2)])
 def test_forward_threads_rule(monkeypatch, policy, dtype, points, want):
@@ -43,3 +43,15 @@ def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
         assert len(big) == 2 and np.isfinite(small.probabilities).all()
     finally:
         torch.set_num_threads(before)
+
+
+def test_auto_dtype_is_bf16_exactly_where_the_amx_gemms_run():
+    from model.scan import load_kernel
+
+    ext = load_kernel()
+    amx = ext is not None and ext.best_isa() == 2 and ext.amx_available()
+    assert runtime.resolve_dtype("auto") == ("bf16" if amx else "fp32")
+    assert runtime.resolve_dtype("fp32") == "fp32" and runtime.resolve_dtype("bf16") == "bf16"
+    with pytest.raises(ValueError, match="dtype must be one of"):
+        runtime.resolve_dtype("fp16")
+    assert Predictor.load(dtype="auto").info.dtype == runtime.resolve_dtype("auto")

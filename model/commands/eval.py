@@ -26,6 +26,7 @@ from model.evaluation import (
     load_image_pairs,
     parse_method,
 )
+from model.runtime import DTYPES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(what /pose does for a client that sends only image sizes; compare the *_focal "
                         "methods, which estimate the focal length with the pose)")
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
-    parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
+    parser.add_argument("--dtype", default="fp32", choices=DTYPES,
+                        help="compute dtype (auto: bf16 on CPUs with AMX, else fp32)")
     parser.add_argument("--threads", type=int, default=2,
                         help="torch threads for the network (use 1 while another job holds a core: a "
                         "2-thread forward then stalls at every parallel region)")

@@ -16,6 +16,7 @@ import numpy as np
 
 from model import geometry
 from model.pipeline import POSE_METHODS, MatchResult, pose_document, precision_recall
+from model.runtime import DTYPES
 
 
 def parse_intrinsics(text: str) -> np.ndarray:
@@ -87,7 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", default="magsac", choices=POSE_METHODS)
     parser.add_argument("--px-threshold", type=float, default=1.0, help="estimator threshold in pixels")
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
-    parser.add_argument("--dtype", default="fp32", choices=("fp32", "bf16"))
+    parser.add_argument("--dtype", default="fp32", choices=DTYPES,
+                        help="compute dtype (auto: bf16 on CPUs with AMX, else fp32)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (1 on a busy machine)")
     parser.add_argument("--threshold", type=float, default=None, help="logit threshold (default: model card)")
     parser.add_argument("--max-keypoints", type=int, default=2000)

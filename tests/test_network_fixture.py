@@ -23,7 +23,8 @@ from model.predictor import MatchInput, Predictor
 
 FIXTURE = Path(__file__).parent / "fixtures" / "network_fp32.npz"
 # bf16 GEMMs carry ~3 significant digits through 4 layers: replaying the same choices, single probabilities
-# moved by up to 0.076 with the first weights and 0.047 with the shipped ones, so bf16 stays opt-in.
+# moved by up to 0.076 with the first weights and 0.047 with the shipped ones (0.045 on the AMX path, whose
+# residual adds are fused before rounding). bf16 is judged by pose accuracy instead (docs/model.md, Speed).
 TOL = {"fp32": 1e-4, "bf16": 0.1}
 # Fraction of inlier decisions that may flip when the implementation makes its own choices: fp32 flipped
 # at most 0.2 % (near-tie swaps); bf16 flipped 6 of 106 on the smallest set with the first weights.

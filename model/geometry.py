@@ -149,8 +149,8 @@ def weighted_eight_point(
     projects onto rank-2 matrices with equal singular values (not differentiated in training).
     """
     out_dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
-    w = weights if mask is None else weights * mask.to(weights.dtype)
-    return solve_eight_point(eight_point_normal_matrix(x, weights, mask), w, rank2, out_dtype)
+    w = weights if mask is None else weights * mask.to(weights.dtype)  # masked once, for both steps
+    return solve_eight_point(eight_point_normal_matrix(x, w), w, rank2, out_dtype)
 
 
 # --------------------------------------------------------------------------- distances

@@ -189,6 +189,11 @@ def _amx_ext():
     return ext if ext is not None and ext.amx_available() else None
 
 
+def tile_multiple(n: int) -> int:
+    """n rounded up to the AMX tiles' 32 (a K or output extent); the padding is zeros that callers mask."""
+    return -(-n // 32) * 32
+
+
 class AmxWeight(NamedTuple):
     """A bf16 weight packed into AMX tiles (``amx_pack``), with its output width."""
 
@@ -760,7 +765,7 @@ class OAFilter(nn.Module):
         amx = _amx_ext() if _packable(self.l2.weight) else None
         if amx is not None:  # W₂ (k × k, columns padded to 32) times g on AMX, h + b₂ added in its epilogue
             B, k, C = h.shape
-            kp = -(-k // 32) * 32
+            kp = tile_multiple(k)
             w2 = derived(self, "l2_padded", (self.l2.weight,), lambda: F.pad(self.l2.weight, (0, kp - k)).contiguous())
             return amx.amx_linear(w2.expand(B, k, kp).contiguous(), amx.amx_pack_t(g, kp), C, None,
                                   torch.add(h, self.l2.bias.float()[:, None]), False)
@@ -820,7 +825,7 @@ class OrderAwareBlock(nn.Module):
         tensor is written or read back)."""
         B, N, C = f.shape
         k = self.pool.out_features
-        n_pad, k_pad = -(-N // 32) * 32, -(-k // 32) * 32
+        n_pad, k_pad = tile_multiple(N), tile_multiple(k)
         valid_points = lengths if lengths is not None else torch.full((B,), N, dtype=torch.int64)
         # DiffPool logits transposed, (B, k, N_pad) = W_pool·hᵀ: the softmax over points then runs on rows, and
         # the pool bias, constant along each row, cancels.

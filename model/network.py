@@ -112,13 +112,17 @@ def _fused_enabled() -> bool:
     """``CORRMAMBA_FUSED=0`` forces the plain twins. Tests switch it at run time, so it is read at the start of
     every forward (``fused_switch_pinned``) and on every check outside one, not ~400 times a forward."""
     pinned = getattr(_pinned, "fused", None)
-    return pinned if pinned is not None else os.environ.get("CORRMAMBA_FUSED", "1") != "0"
+    return pinned if pinned is not None else _fused_env()
+
+
+def _fused_env() -> bool:
+    return os.environ.get("CORRMAMBA_FUSED", "1") != "0"
 
 
 @contextlib.contextmanager
 def fused_switch_pinned():
     outer = getattr(_pinned, "fused", None)
-    _pinned.fused = os.environ.get("CORRMAMBA_FUSED", "1") != "0"
+    _pinned.fused = _fused_env()
     try:
         yield
     finally:
@@ -183,7 +187,7 @@ def _packable(w: torch.Tensor) -> bool:
 
 
 @functools.cache
-def _amx_ext():
+def amx_ext():
     """The extension when this process runs its own AMX GEMMs (model/csrc/amx.cpp), else None."""
     ext = _avx512_ext()
     return ext if ext is not None and ext.amx_available() else None
@@ -214,7 +218,7 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
 
     def pack():
         w = make().contiguous()
-        amx = _amx_ext()
+        amx = amx_ext()
         if amx is not None and w.shape[1] % 32 == 0:
             return AmxWeight(amx.amx_pack(w), w.shape[0])
         return torch.ops.mkldnn._reorder_linear_weight(w, None)
@@ -240,7 +244,7 @@ def packed_linear(x: torch.Tensor, packed: torch.Tensor | AmxWeight, bias: torch
     (fused into the AMX epilogue, before any rounding)."""
     if isinstance(packed, AmxWeight):
         add = None if residual is None else residual.contiguous()
-        return _amx_ext().amx_linear(x.contiguous(), packed.tiles, packed.n_out, bias, add, residual is None)
+        return amx_ext().amx_linear(x.contiguous(), packed.tiles, packed.n_out, bias, add, residual is None)
     y = torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
     return y if residual is None else residual_add(residual, y)
 
@@ -256,7 +260,7 @@ class Linear(nn.Linear):
         x = cast(x, self.weight.dtype)
         # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
         # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs).
-        small = x.numel() <= _FEW_ROWS * x.shape[-1] and _amx_ext() is None
+        small = x.numel() <= _FEW_ROWS * x.shape[-1] and amx_ext() is None
         packed = None if small else packed_weight(self, "weight", (self.weight,), lambda: self.weight)
         if packed is not None and (residual is None or residual.dtype == torch.float32):
             return packed_linear(x, packed, self.bias, residual)
@@ -762,13 +766,13 @@ class OAFilter(nn.Module):
         scale, shift = self.bn2.eval_affine()
         h = h.float().contiguous()
         g = fused_ops(h).row_affine_relu(h, scale.float(), shift.float(), self.l2.weight.dtype == torch.bfloat16)
-        amx = _amx_ext() if _packable(self.l2.weight) else None
+        amx = amx_ext() if _packable(self.l2.weight) else None
         if amx is not None:  # W₂ (k × k, columns padded to 32) times g on AMX, h + b₂ added in its epilogue
             B, k, C = h.shape
             kp = tile_multiple(k)
             w2 = derived(self, "l2_padded", (self.l2.weight,), lambda: F.pad(self.l2.weight, (0, kp - k)).contiguous())
-            return amx.amx_linear(w2.expand(B, k, kp).contiguous(), amx.amx_pack_t(g, kp), C, None,
-                                  torch.add(h, self.l2.bias.float()[:, None]), False)
+            return amx.amx_linear(w2, amx.amx_pack_t(g, kp), C, None, torch.add(h, self.l2.bias.float()[:, None]),
+                                  False)
         w = self.l2.weight.expand(h.shape[0], -1, -1)
         return residual_add(h, torch.baddbmm(self.l2.bias[:, None], w, g))
 
@@ -797,7 +801,7 @@ class OrderAwareBlock(nn.Module):
         B, N, C = f.shape
         h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
         fw = cast(f, w)
-        amx = _amx_ext() if _packable(self.pool.weight) else None
+        amx = amx_ext() if _packable(self.pool.weight) else None
         if amx is not None:
             return self._forward_amx(amx, f, fw, h, m, lengths)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows;
@@ -808,8 +812,12 @@ class OrderAwareBlock(nn.Module):
         pooled = self.filter(torch.bmm(St, fw))  # (B, k, C)
         S2 = ext.softmax_rows(self.unpool(self.unpool_norm(f, m, lengths)).contiguous(), None, lowp)  # over clusters
         up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
-        # fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), each adding into the
-        # fp32 residual: f + b + W_up·up, then + W_f·f.
+        return self.fuse_with_input(f, fw, up)
+
+    def fuse_with_input(self, f: torch.Tensor, fw: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+        """f + fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), each adding into
+        the fp32 residual: f + b + W_up·up, then + W_f·f (``fw``: f in the GEMMs' dtype)."""
+        B, N, C = f.shape
         wf = self.fuse.weight
         p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
         if p_up is None:
@@ -829,8 +837,7 @@ class OrderAwareBlock(nn.Module):
         valid_points = lengths if lengths is not None else torch.full((B,), N, dtype=torch.int64)
         # DiffPool logits transposed, (B, k, N_pad) = W_pool·hᵀ: the softmax over points then runs on rows, and
         # the pool bias, constant along each row, cancels.
-        w_pool = self.pool.weight.expand(B, k, C).contiguous()
-        St = amx.amx_linear(w_pool, amx.amx_pack(h), n_pad, None, None, True, valid_points)
+        St = amx.amx_linear(self.pool.weight, amx.amx_pack(h), n_pad, None, None, True, valid_points)
         pooled = self.filter(amx.amx_linear(St, amx.amx_pack_t(fw, n_pad), C, None, None, False))  # (B, k, C)
         # DiffUnpool: logits over k_pad clusters (zero weight rows past k, masked by the softmax).
         pu = derived(self, "unpool_padded", (self.unpool.weight,),
@@ -840,10 +847,7 @@ class OrderAwareBlock(nn.Module):
         u = cast(self.unpool_norm(f, m, lengths), torch.bfloat16)
         S2 = amx.amx_linear(u, pu.tiles, k_pad, bu, None, True, torch.full((B,), k, dtype=torch.int64))
         up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True)
-        wf = self.fuse.weight
-        p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
-        p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
-        return packed_linear(fw, p_f, None, residual=packed_linear(up, p_up, self.fuse.bias, residual=f))
+        return self.fuse_with_input(f, fw, up)
 
 
 # --------------------------------------------------------------------------- the network

@@ -210,6 +210,10 @@ def test_amx_linear_matches_float_products_with_tails_bias_and_residual(rows, k,
         assert (y - (ref + b + add.float())).abs().max().item() < 1e-5 * scale + 1e-5
     low = ext.amx_linear(x, tiles, n_out, b, None, True)
     assert low.dtype == torch.bfloat16
+    # A bf16 bias (a bf16 layer's own) is read as it is, no conversion.
+    b16 = b.bfloat16()
+    assert torch.equal(ext.amx_linear(x, tiles, n_out, b16, None, False),
+                       ext.amx_linear(x, tiles, n_out, b16.float(), None, False))
     assert torch.allclose(low.float(), ref + b, atol=1e-2 * scale, rtol=1e-2)
     with pytest.raises(RuntimeError, match="K must be"):
         ext.amx_pack(torch.randn(8, 33))
@@ -231,6 +235,10 @@ def test_amx_per_set_operands_packed_on_the_fly():
     x = torch.randn(2, 19, 64, generator=g).bfloat16()
     out = ext.amx_linear(x, ext.amx_pack(w), 45, None, None, False)
     assert torch.allclose(out, x.float() @ w.float().transpose(1, 2), atol=1e-4, rtol=1e-5)
+    shared = ext.amx_linear(x[0].contiguous(), ext.amx_pack(w), 45, None, None, False)  # one x for every set
+    assert shared.shape == (2, 19, 45)
+    assert torch.equal(shared, ext.amx_linear(x[:1].expand(2, -1, -1).contiguous(), ext.amx_pack(w), 45, None,
+                                              None, False))
     x_k = torch.randn(2, 19, 64, generator=g).bfloat16()  # K = 64 >= R = 45: rows 45.. of W ᵀ are zero
     out_t = ext.amx_linear(x_k, ext.amx_pack_t(src, 64), 70, None, None, False)
     assert torch.allclose(out_t, x_k[..., :45].float() @ src.float(), atol=1e-4, rtol=1e-5)

@@ -29,6 +29,8 @@ namespace corrmamba {
 
 namespace {
 
+constexpr int64_t round32(int64_t n) { return (n + 31) / 32 * 32; }  // a padded K or output extent
+
 constexpr long kArchReqXcompPerm = 0x1023;  // arch_prctl: ask the kernel for an extended state component
 constexpr long kXfeatureXtiledata = 18;      // the AMX tile data
 
@@ -90,7 +92,7 @@ inline void transpose16(__m512i r[16]) {
 // W = src (n_out = R rows, K columns, bf16): a tile row i holds the K pair i of 16 output columns, so each
 // 16 x 16 block of 32-bit K pairs is transposed. Rows past R are zero.
 void pack_rows(const uint16_t* src, int64_t R, int64_t K, uint16_t* dst) {
-  const int64_t NB = (R + 31) / 32 * 2, KB = K / 32;
+  const int64_t NB = round32(R) / 16, KB = K / 32;
   at::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
     for (int64_t t = lo; t < hi; ++t) {
       const int64_t kb = t / NB, nb = t % NB;
@@ -109,7 +111,7 @@ void pack_rows(const uint16_t* src, int64_t R, int64_t K, uint16_t* dst) {
 // W = srcᵀ (n_out = D columns of src, K rows, the first R of them from src (R, D), the rest zero): a tile row
 // is two consecutive src rows interleaved, no transpose.
 void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* dst) {
-  const int64_t NB = (D + 31) / 32 * 2, KB = K / 32;
+  const int64_t NB = round32(D) / 16, KB = K / 32;
   at::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
     for (int64_t t = lo; t < hi; ++t) {
       const int64_t kb = t / NB, nb = t % NB, c0 = nb * 16;
@@ -130,8 +132,18 @@ void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* d
 // One thread's row blocks [b0, b1): A tiles 4/5 (rows 0-15 / 16-31), B tiles 6/7, accumulators 0-3.
 // softmax_n >= 0: each output row is the softmax of (x Wᵀ + bias) over its first softmax_n columns (the rest
 // 0), taken from the fp32 accumulators of a whole row block (32 x Np floats of scratch); add is unused.
+// The bias (fp32 or bf16, as the layer holds it), 16 lanes from column c0.
+struct Bias {
+  const void* p = nullptr;
+  bool bf16 = false;
+  __m512 at(int64_t c0, __mmask16 m) const {
+    if (p == nullptr) return _mm512_setzero_ps();
+    return bf16 ? ld(static_cast<const uint16_t*>(p) + c0, m) : ld(static_cast<const float*>(p) + c0, m);
+  }
+};
+
 template <typename AddT, typename OutT>
-void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const AddT* add, OutT* y, int64_t R,
+void gemm_blocks(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
                  int64_t K, int64_t N, int64_t b0, int64_t b1, int64_t softmax_n) {
   TileConfig cfg;
   for (int t = 0; t < 8; ++t) {
@@ -139,7 +151,7 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const
     cfg.colsb[t] = 64;
   }
   _tile_loadconfig(&cfg);
-  const int64_t Np = (N + 31) / 32 * 32, NB = Np / 16, KB = K / 32;
+  const int64_t Np = round32(N), NB = Np / 16, KB = K / 32;
   alignas(64) float acc[32 * 32];
   uint16_t* stage = nullptr;  // a last block of fewer than 32 rows, zero-padded
   float* rowbuf = softmax_n >= 0 ? static_cast<float*>(std::aligned_alloc(64, 32 * Np * 4)) : nullptr;
@@ -183,7 +195,7 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const
         const int64_t c0 = n0 + 16 * h;
         if (c0 >= N) break;
         const __mmask16 m = tail(N - c0);
-        const __m512 bv = bias ? ld(bias + c0, m) : _mm512_setzero_ps();
+        const __m512 bv = bias.at(c0, m);
         for (int64_t r = 0; r < rows; ++r) {
           __m512 v = _mm512_add_ps(_mm512_load_ps(acc + r * 32 + 16 * h), bv);
           const int64_t o = (r0 + r) * N + c0;
@@ -195,10 +207,10 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const
     if (rowbuf != nullptr)
       for (int64_t r = 0; r < rows; ++r) {
         float* row = rowbuf + r * Np;
-        if (bias)
+        if (bias.p != nullptr)
           for (int64_t c0 = 0; c0 < N; c0 += 16) {
             const __mmask16 m = tail(N - c0);
-            st(row + c0, _mm512_add_ps(ld(row + c0, m), ld(bias + c0, m)), m);
+            st(row + c0, _mm512_add_ps(ld(row + c0, m), bias.at(c0, m)), m);
           }
         softmax_row(row, softmax_n < N ? softmax_n : N, N, y + (r0 + r) * N);
       }
@@ -209,7 +221,7 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, const float* bias, const
 }
 
 template <typename AddT, typename OutT>
-void amx_gemm(const uint16_t* x, const uint16_t* wp, const float* bias, const AddT* add, OutT* y, int64_t R,
+void amx_gemm(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
               int64_t K, int64_t N, int64_t softmax_n = -1) {
   const int64_t blocks = (R + 31) / 32;
   // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake).
@@ -219,42 +231,38 @@ void amx_gemm(const uint16_t* x, const uint16_t* wp, const float* bias, const Ad
   });
 }
 
-at::Tensor check_bf16(const at::Tensor& t, const char* name) {
-  TORCH_CHECK(t.device().is_cpu() && t.scalar_type() == at::kBFloat16 && (t.dim() == 2 || t.dim() == 3), name,
-              " must be a bf16 CPU matrix or batch of matrices");
-  return t.contiguous();
+// Packs each matrix of src (R, D) or (B, R, D), bf16, into tiles of a weight with n_out outputs and K inputs,
+// one (KB, NB, 16, 32) block per matrix, by pack(matrix, out).
+template <typename Pack>
+at::Tensor pack_batched(const at::Tensor& src_in, int64_t n_out, int64_t K, Pack pack) {
+  TORCH_CHECK(amx_available(), "amx packing: this CPU (or kernel) does not run AMX-BF16");
+  TORCH_CHECK(src_in.device().is_cpu() && src_in.scalar_type() == at::kBFloat16 &&
+                  (src_in.dim() == 2 || src_in.dim() == 3), "src must be a bf16 CPU matrix or batch of matrices");
+  auto src = src_in.contiguous();
+  const int64_t B = src.dim() == 3 ? src.size(0) : 1, per = src.size(-2) * src.size(-1);
+  const int64_t tiles = K / 32 * (round32(n_out) / 16) * 16 * 32;
+  std::vector<int64_t> shape = {K / 32, round32(n_out) / 16, 16, 32};
+  if (src.dim() == 3) shape.insert(shape.begin(), B);
+  auto out = at::empty(shape, src.options());
+  for (int64_t b = 0; b < B; ++b)
+    pack(reinterpret_cast<const uint16_t*>(src.data_ptr()) + b * per, reinterpret_cast<uint16_t*>(out.data_ptr()) + b * tiles);
+  return out;
 }
 
 }  // namespace
 
 at::Tensor amx_pack(const at::Tensor& w) {
-  TORCH_CHECK(amx_available(), "amx_pack: this CPU (or kernel) does not run AMX-BF16");
-  auto src = check_bf16(w.to(at::kBFloat16), "w");  // weights of any float dtype, rounded to nearest even
-  const int64_t B = src.dim() == 3 ? src.size(0) : 1, R = src.size(-2), K = src.size(-1);
+  auto src = w.to(at::kBFloat16);  // weights of any float dtype, rounded to nearest even
+  const int64_t R = src.size(-2), K = src.size(-1);
   TORCH_CHECK(K % 32 == 0 && K > 0 && R > 0, "amx_pack: K must be a positive multiple of 32, got ", K);
-  const int64_t NB = (R + 31) / 32 * 2, KB = K / 32;
-  std::vector<int64_t> shape = {KB, NB, 16, 32};
-  if (src.dim() == 3) shape.insert(shape.begin(), B);
-  auto out = at::empty(shape, src.options());
-  for (int64_t b = 0; b < B; ++b)
-    pack_rows(reinterpret_cast<const uint16_t*>(src.data_ptr()) + b * R * K, R, K,
-              reinterpret_cast<uint16_t*>(out.data_ptr()) + b * KB * NB * 16 * 32);
-  return out;
+  return pack_batched(src, R, K, [&](const uint16_t* in, uint16_t* out) { pack_rows(in, R, K, out); });
 }
 
-at::Tensor amx_pack_t(const at::Tensor& src_in, int64_t K) {
-  TORCH_CHECK(amx_available(), "amx_pack_t: this CPU (or kernel) does not run AMX-BF16");
-  auto src = check_bf16(src_in, "src");
-  const int64_t B = src.dim() == 3 ? src.size(0) : 1, R = src.size(-2), D = src.size(-1);
+at::Tensor amx_pack_t(const at::Tensor& src, int64_t K) {
+  TORCH_CHECK(src.dim() >= 2, "amx_pack_t: src must be (R, D) or (B, R, D)");
+  const int64_t R = src.size(-2), D = src.size(-1);
   TORCH_CHECK(K % 32 == 0 && K >= R && D > 0, "amx_pack_t: K must be a multiple of 32 and >= the rows of src");
-  const int64_t NB = (D + 31) / 32 * 2, KB = K / 32;
-  std::vector<int64_t> shape = {KB, NB, 16, 32};
-  if (src.dim() == 3) shape.insert(shape.begin(), B);
-  auto out = at::empty(shape, src.options());
-  for (int64_t b = 0; b < B; ++b)
-    pack_cols(reinterpret_cast<const uint16_t*>(src.data_ptr()) + b * R * D, R, D, K,
-              reinterpret_cast<uint16_t*>(out.data_ptr()) + b * KB * NB * 16 * 32);
-  return out;
+  return pack_batched(src, D, K, [&](const uint16_t* in, uint16_t* out) { pack_cols(in, R, D, K, out); });
 }
 
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const c10::optional<at::Tensor>& bias,
@@ -263,30 +271,31 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
   TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
   TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kBFloat16 && x.is_contiguous() && x.dim() >= 2,
               "x must be a contiguous bf16 CPU tensor (..., K)");
-  const int64_t K = x.size(-1), R = x.numel() / std::max<int64_t>(K, 1);
-  const int64_t Np = (n_out + 31) / 32 * 32;
-  // One weight for all rows (packed (K/32, Np/16, 16, 32)), or one per set (B, ...) for x (B, M, K).
+  const int64_t K = x.size(-1), Np = round32(n_out);
+  // One weight for all rows (packed (K/32, Np/16, 16, 32)), or one per set (B, ...): then x is (B, M, K), or
+  // one (M, K) matrix shared by every set (a layer's weight times per-set operands), and y is (B, M, n_out).
   const bool per_set = packed.dim() == 5;
-  // Per-set loop: one weight per set, or a softmax whose length is per set (a shared weight then repeats).
-  const bool sm_per_set = softmax_lengths.has_value() && softmax_lengths->defined() && x.dim() == 3;
-  const int64_t sets = per_set ? packed.size(0) : (sm_per_set ? x.size(0) : 1);
+  const bool shared_x = per_set && x.dim() == 2;
+  const bool softmax = softmax_lengths.has_value() && softmax_lengths->defined();
+  // A per-set softmax length also splits a shared weight's rows by set.
+  const int64_t sets = per_set ? packed.size(0) : (softmax && x.dim() == 3 ? x.size(0) : 1);
   TORCH_CHECK(packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && (packed.dim() == 4 || per_set) &&
                   packed.size(-4) * 32 == K && packed.size(-3) * 16 == Np && packed.size(-2) == 16 &&
-                  packed.size(-1) == 32 && (!per_set || (x.dim() == 3 && x.size(0) == sets)),
+                  packed.size(-1) == 32 && (!per_set || shared_x || (x.dim() == 3 && x.size(0) == sets)),
               "packed must come from amx_pack of a (", n_out, ", ", K, ") weight (one per set when 5-d)");
-  const float* bp = nullptr;
-  at::Tensor bias_f;
+  const int64_t rows = shared_x ? x.size(0) : x.numel() / std::max<int64_t>(K, 1) / sets;
+  Bias bp;
   if (bias.has_value() && bias->defined()) {
-    TORCH_CHECK(bias->numel() == n_out, "bias must have n_out elements");
-    bias_f = bias->to(at::kFloat).contiguous();
-    bp = bias_f.data_ptr<float>();
+    TORCH_CHECK(bias->numel() == n_out && bias->is_contiguous() &&
+                    (bias->scalar_type() == at::kFloat || bias->scalar_type() == at::kBFloat16),
+                "bias must be contiguous fp32 or bf16 with n_out elements");
+    bp = Bias{bias->data_ptr(), bias->scalar_type() == at::kBFloat16};
   }
   const bool has_add = add.has_value() && add->defined();
   if (has_add)
-    TORCH_CHECK(add->is_contiguous() && add->numel() == R * n_out &&
+    TORCH_CHECK(add->is_contiguous() && add->numel() == sets * rows * n_out &&
                     (add->scalar_type() == at::kFloat || add->scalar_type() == at::kBFloat16),
                 "add must be a contiguous fp32 or bf16 tensor of the output's shape");
-  const bool softmax = softmax_lengths.has_value() && softmax_lengths->defined();
   std::vector<int64_t> sm_len;
   if (softmax) {
     TORCH_CHECK(!has_add, "amx_linear: softmax_lengths and add are exclusive");
@@ -296,13 +305,14 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
     sm_len.assign(lp, lp + sets);
   }
   std::vector<int64_t> shape(x.sizes().begin(), x.sizes().end());
+  if (shared_x) shape.insert(shape.begin(), sets);
   shape.back() = n_out;
   auto y = at::empty(shape, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
-  const int64_t rows = R / sets, wsize = per_set ? K * Np : 0;
+  const int64_t wsize = per_set ? K * Np : 0, xstep = shared_x ? 0 : rows * K;
   const auto* xp = reinterpret_cast<const uint16_t*>(x.data_ptr());
   const auto* wp = reinterpret_cast<const uint16_t*>(packed.data_ptr());
   for (int64_t b = 0; b < sets; ++b) {
-    const int64_t xo = b * rows * K, yo = b * rows * n_out;
+    const int64_t xo = b * xstep, yo = b * rows * n_out;
     auto run = [&](auto* out) {
       if (has_add && add->scalar_type() == at::kFloat)
         amx_gemm(xp + xo, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out);
@@ -333,7 +343,8 @@ void register_amx(pybind11::module& m) {
   m.def("amx_pack_t", &amx_pack_t, "pack W = src^T for src (R, D) or (B, R, D), K >= R rows (zero past R)");
   m.def("amx_linear", &amx_linear,
         "x W^T + bias (+ add) on AMX tiles, bf16 or fp32 out; with softmax_lengths (one per set), the row "
-        "softmax over the first softmax_lengths[b] columns instead",
+        "softmax over the first softmax_lengths[b] columns instead; per-set weights take x (B, M, K) or one "
+        "shared (M, K)",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
         pybind11::arg("softmax_lengths") = pybind11::none());

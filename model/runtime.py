@@ -76,8 +76,7 @@ def resolve_dtype(dtype: str) -> str:
         raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
     if dtype != "auto":
         return dtype
-    from model.scan import load_kernel
+    from model.network import amx_ext
 
-    ext = load_kernel()
-    return "bf16" if ext is not None and ext.best_isa() == 2 and ext.amx_available() else "fp32"
+    return "bf16" if amx_ext() is not None else "fp32"
 

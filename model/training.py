@@ -166,6 +166,14 @@ LOG_COLUMNS = ("step", "loss", "cls", "geo", "lr", "steps_per_s", "wall_s", "val
                "val_precision", "val_recall", "sets_seen", "skipped")
 
 
+def log_row(**fields) -> list:
+    """One ``log.csv`` row in ``LOG_COLUMNS`` order, from the fields it has (the others empty)."""
+    unknown = set(fields) - set(LOG_COLUMNS)
+    if unknown:
+        raise ValueError(f"not log columns: {sorted(unknown)}")
+    return [fields.get(c, "") for c in LOG_COLUMNS]
+
+
 def read_log(path: str | Path) -> list[dict[str, str]]:
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))

@@ -36,6 +36,7 @@ from model.training import (
     drop_side,
     geo_after_default,
     lengths,
+    log_row,
     set_epoch,
     train_step,
     truncate_log,
@@ -168,7 +169,7 @@ def main(args: argparse.Namespace) -> int:
         writer.writerow(LOG_COLUMNS)
     # A start row (no loss, no validation) marks where this run took over: the exact boundary for
     # ``model.training.read_logs`` when another run directory holds the steps before.
-    writer.writerow([step, "", "", "", plan.lr(step), "", wall_before] + [""] * 5 + [seen, 0])
+    writer.writerow(log_row(step=step, lr=plan.lr(step), wall_s=wall_before, sets_seen=seen, skipped=0))
     t0 = time.time()
     last_save, tick, tick_step = t0, t0, step
     metrics: dict = {}
@@ -195,14 +196,15 @@ def main(args: argparse.Namespace) -> int:
                 sps = (step - tick_step) / max(now - tick, 1e-9)
                 tick, tick_step = now, step
                 bar.set_postfix(loss=f"{parts['loss']:.3f}", cls=f"{parts['cls']:.3f}", sps=f"{sps:.2f}")
-                writer.writerow([step, parts["loss"], parts["cls"], parts["geo"], lr, sps,
-                                 wall_before + now - t0] + [""] * 5 + [seen, skipped])
+                writer.writerow(log_row(step=step, loss=parts["loss"], cls=parts["cls"], geo=parts["geo"], lr=lr,
+                                        steps_per_s=sps, wall_s=wall_before + now - t0, sets_seen=seen,
+                                        skipped=skipped))
                 logf.flush()
             if step % args.val_every == 0 or step == args.steps:
                 metrics = validate(model, val_pairs, args.bf16, args.val_threshold, args.val_method)
-                writer.writerow([step, "", "", "", lr, "", wall_before + time.time() - t0]
-                                + [metrics[k] for k in ("val_auc5", "val_auc10", "val_auc20", "val_precision",
-                                                        "val_recall")] + [seen, skipped])
+                writer.writerow(log_row(step=step, lr=lr, wall_s=wall_before + time.time() - t0, sets_seen=seen,
+                                        skipped=skipped, **{k: metrics[k] for k in (
+                                            "val_auc5", "val_auc10", "val_auc20", "val_precision", "val_recall")}))
                 logf.flush()
                 print(f"step {step}: " + json.dumps(metrics), file=sys.stderr)
                 if metrics["val_auc10"] > best:

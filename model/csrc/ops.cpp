@@ -699,16 +699,21 @@ at::Tensor cast(const at::Tensor& x, bool to_bf16) {
   return y;
 }
 
+// The layer geometry's inputs: correspondences x (B, N, 4) and their weights w (B, N), contiguous fp32.
+void check_points_and_weights(const at::Tensor& x, const at::Tensor& w) {
+  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.size(2) == 4 && x.is_contiguous() &&
+                  x.scalar_type() == at::kFloat, "x must be contiguous float32 (B, N, 4)");
+  TORCH_CHECK(w.scalar_type() == at::kFloat && w.is_contiguous() && w.dim() == 2 && w.size(0) == x.size(0) &&
+                  w.size(1) == x.size(1), "w must be contiguous float32 (B, N)");
+}
+
 // The weighted eight-point normal matrix (model/geometry.py, eight_point_normal_matrix): per set,
 // M = sum_i w_i r_i r_i^T / max(sum_i w_i, 1e-12) over its first lengths[b] points, with r_i the rows
 // [x2x1, x2y1, x2, y2x1, y2y1, y2, x1, y1, 1], in double and in point order (batch-invariant). One pass where
 // the twin builds the (N, 9) float64 rows and their weighted copy.
 at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const OptT& lengths) {
-  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.size(2) == 4 && x.is_contiguous() &&
-                  x.scalar_type() == at::kFloat, "x must be contiguous float32 (B, N, 4)");
+  check_points_and_weights(x, w);
   const int64_t B = x.size(0), N = x.size(1);
-  TORCH_CHECK(w.scalar_type() == at::kFloat && w.is_contiguous() && w.dim() == 2 && w.size(0) == B &&
-                  w.size(1) == N, "w must be contiguous float32 (B, N)");
   auto len = valid_lengths(lengths, B, N);
   auto out = at::empty({B, 9, 9}, x.options().dtype(at::kDouble));
   const float* xp = x.data_ptr<float>();
@@ -745,13 +750,10 @@ at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const Op
 // of nearly equal terms: on the reference fixture, the largest bf16 probability change was 0.096 with fp32
 // here and 0.039 with double (fp32 mode: 8.7e-5 and 5.8e-5).
 at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at::Tensor& w, const OptT& lengths) {
-  TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.size(2) == 4 && x.is_contiguous() &&
-                  x.scalar_type() == at::kFloat, "x must be contiguous float32 (B, N, 4)");
+  check_points_and_weights(x, w);
   const int64_t B = x.size(0), N = x.size(1);
   TORCH_CHECK(E.scalar_type() == at::kFloat && E.is_contiguous() && E.dim() == 3 && E.size(0) == B &&
                   E.size(1) == 3 && E.size(2) == 3, "E must be contiguous float32 (B, 3, 3)");
-  TORCH_CHECK(w.scalar_type() == at::kFloat && w.is_contiguous() && w.dim() == 2 && w.size(0) == B &&
-                  w.size(1) == N, "w must be contiguous float32 (B, N)");
   auto len = valid_lengths(lengths, B, N);
   auto out = at::zeros({B, N, 2}, x.options());
   const float* xp = x.data_ptr<float>();

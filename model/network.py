@@ -252,12 +252,34 @@ def packed_linear(x: torch.Tensor, packed: torch.Tensor | AmxWeight, bias: torch
 _FEW_ROWS = 16
 
 
+def _skinny(w: torch.Tensor) -> bool:
+    """A GEMM with few inputs or outputs (Δ's projections, the coordinate embedding): the extension's fp32
+    kernel beats BLAS there (N = 2000: 2000×8×256 in 0.88 ms through BLAS, most of it set-up and packing)."""
+    return w.shape[1] <= 16 or w.shape[0] <= 64
+
+
+def _padded_t(w: torch.Tensor) -> torch.Tensor:
+    """Wᵀ (K, n) zero-padded to a multiple of 16 columns, the layout of ``linear_f32``."""
+    n, K = w.shape
+    wt = torch.zeros(K, -(-n // 16) * 16, dtype=torch.float32)
+    wt[:, :n] = w.detach().t()
+    return wt
+
+
 class Linear(nn.Linear):
     """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's.
     ``residual``: returns residual + linear(x) (fp32 when the residual is), fused where the GEMM allows."""
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         x = cast(x, self.weight.dtype)
+        if self.weight.dtype == torch.float32 and _skinny(self.weight) and not self.weight.is_inference():
+            ext = fused_ops(x) if not (self.weight.requires_grad and torch.is_grad_enabled()) else None
+            if ext is not None:
+                wt = derived(self, "wt", (self.weight,), lambda: _padded_t(self.weight))
+                bias = None if self.bias is None else self.bias.contiguous()
+                y = ext.linear_f32(x.reshape(-1, x.shape[-1]), wt, self.out_features, bias)
+                y = y.view(*x.shape[:-1], self.out_features)
+                return y if residual is None else residual_add(residual, y)
         # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
         # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs).
         small = x.numel() <= _FEW_ROWS * x.shape[-1] and amx_ext() is None

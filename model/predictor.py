@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.runtime import forward_threads
+from model.runtime import forward_threads, team_threads
 
 log = logging.getLogger("corrmamba")
 
@@ -90,6 +90,9 @@ class Predictor:
         self.threshold = float(threshold)
         self.dtype = info.dtype
         self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
+        from model.scan import load_kernel
+
+        self._ext = load_kernel()
         from model.network import set_compute_dtype
 
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
@@ -134,8 +137,14 @@ class Predictor:
         # Process-wide setting: fine, the predictor is used from one thread at a time (see the module doc).
         if torch.get_num_threads() != n:
             torch.set_num_threads(n)
-        with torch.inference_mode():
-            return self.model(x, side, mask, trace=trace)
+        # The kernels' team serves this forward only: the process may train or evaluate with OpenMP next.
+        team = self._ext.set_threads(team_threads(self.max_threads)) if self._ext is not None else None
+        try:
+            with torch.inference_mode():
+                return self.model(x, side, mask, trace=trace)
+        finally:
+            if team is not None:
+                self._ext.set_threads(team)
 
     def predict(self, sets: list[MatchInput], trace=None) -> list[MatchOutput]:
         """Runs all sets as one padded batch; each output equals the set run alone. ``trace`` (a

@@ -7,13 +7,15 @@ Measured on 2 cores, N = 2000, bf16 (docs/model.md, Speed):
 - OpenMP threads that spin at barriers collapse when anything else wants their core (the event loop,
   pose threads, a neighbour): 3.1 s instead of 62 ms per N = 128 forward on 2 busy cores. The service
   therefore makes them sleep (``passive_omp``), and then every parallel region pays two futex wake-ups:
-  ~80 µs on this VM, ~300 regions a forward. One thread has no regions to wake, so under the passive
-  policy small forwards run on one thread (``forward_threads``). bf16: 82 ms instead of 109 at N = 2000,
-  20 instead of 31 at N = 64, and two threads win from about 3000 points (140 vs 165 ms at N = 4000).
-  With the AMX GEMMs (bf16 on AMX CPUs) one thread got faster still and the crossing moved to ~3500 points:
-  one thread 86 ms against 91-102 at N = 3000, 117-119 against 106-113 at N = 4000.
-  fp32 has more GEMM work per region, so two threads win earlier: 1500 points (1 thread 145 ms against
-  132 at N = 2000, 79 against 109 at N = 1000).
+  ~80 µs on this VM, ~350 regions a forward, and its barrier waits for the slowest thread to wake: two
+  passive OpenMP threads ran N = 2000 (bf16) in 62 ms, one thread in 61.
+- So the extension's kernels run on their own team (``team_threads``, ``model/csrc/pool.h``), whose caller
+  never waits for a worker that has not woken: bf16 N = 2000 in 44-48 ms on two threads. With the kernels on
+  the team, torch's own ops (small: copies, index ops, sorts) are faster on one OpenMP thread at every size
+  in bf16, whose GEMMs are the extension's (1 against 2 torch threads: N = 4000 92-94 ms against 103-107,
+  N = 8192 171-186 against 185-194). fp32 runs its GEMMs through torch, so there two torch threads win from
+  1500 points (``forward_threads``; with the team: N = 1000 72-77 ms on one against 74-80 on two, N = 2000
+  131 against 111-121, N = 4000 255-260 against 200-207).
 """
 
 from __future__ import annotations
@@ -28,8 +30,10 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 _HEAP_BLOCKS = 1 << 30  # blocks up to 1 GiB come from the heap; the heap keeps up to 1 GiB free at its top
 
-# Points per forward from which two or more threads beat one under the passive wait policy (see above).
-PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": 3500}
+# Points per forward from which two torch (OpenMP) threads beat one under the passive wait policy. bf16's
+# GEMMs run in the extension's team, so torch's ops stay on one thread (see above; without AMX, an explicit
+# bf16 runs oneDNN on that one thread too: the default there is fp32).
+PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": None}
 
 
 @functools.cache
@@ -58,11 +62,21 @@ def omp_passive() -> bool:
 
 
 def forward_threads(points: int, limit: int, dtype: str = "fp32") -> int:
-    """Threads for one forward over ``points`` correspondences (all sets of the padded batch) in ``dtype``
-    with ``limit`` available: one below ``PARALLEL_MIN_POINTS`` when waiters sleep, else ``limit``."""
-    if limit > 1 and omp_passive() and points < PARALLEL_MIN_POINTS[dtype]:
+    """Torch's threads for one forward over ``points`` correspondences (all sets of the padded batch) in
+    ``dtype`` with ``limit`` available: one below ``PARALLEL_MIN_POINTS`` when waiters sleep, else ``limit``."""
+    least = PARALLEL_MIN_POINTS[dtype]
+    if limit > 1 and omp_passive() and (least is None or points < least):
         return 1
     return limit
+
+
+def team_threads(limit: int) -> int:
+    """Threads of the extension's own team for its kernels (``model/csrc/pool.h``) in a forward with
+    ``limit`` available: all of them when OpenMP waiters sleep, else 0 (the kernels use OpenMP too).
+
+    Next to spinning OpenMP workers the team would fight them for the cores (bf16, N = 2000: 69 ms against
+    39 with OpenMP alone)."""
+    return limit if limit > 1 and omp_passive() else 0
 
 
 DTYPES = ("auto", "fp32", "bf16")

@@ -256,6 +256,27 @@ def test_linear_with_a_residual_adds_it_in_fp32(plain):
     assert torch.allclose(out, ref, atol=0.05, rtol=1e-2)  # the plain twin rounds the branch to bf16 first
 
 
+@pytest.mark.parametrize("k,n_out,bias", [(8, 256, False), (256, 40, False), (9, 128, True), (3, 5, True),
+                                          (17, 64, True)])
+def test_skinny_fp32_linear_matches_plain_on_strided_rows(plain, k, n_out, bias):
+    """Δ's projections and the embedding: the extension's fp32 GEMM, on a column slice as Δ's input is, with
+    row counts off the 4-row blocks, against F.linear (the plain twin)."""
+    torch.manual_seed(0)
+    lin = network.Linear(k, n_out, bias=bias).requires_grad_(False)
+    assert network._skinny(lin.weight)
+    for rows in (1, 7, 301):
+        x = torch.randn(2, rows, k + 5)[..., 2 : 2 + k]
+        with torch.inference_mode():
+            out = lin(x)
+            ref = plain(lin, x)
+        assert out.shape == ref.shape == (2, rows, n_out)
+        assert torch.allclose(out, ref, atol=1e-5, rtol=1e-5)
+    with torch.no_grad():
+        lin.weight.mul_(2.0)  # the cached Wᵀ follows an in-place update (an optimizer step)
+    with torch.inference_mode():
+        assert torch.allclose(lin(x), plain(lin, x), atol=1e-5, rtol=1e-5)
+
+
 def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
     torch.manual_seed(0)  # parameters made outside inference mode: inference tensors are never packed
     model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50))).requires_grad_(False)

@@ -19,7 +19,7 @@ def test_tune_allocator_applies_on_glibc():
 
 
 @pytest.mark.parametrize("policy, dtype, points, want", [
-    ("PASSIVE", "bf16", 64, 1), ("PASSIVE", "bf16", 3499, 1), ("PASSIVE", "bf16", 3500, 2),
+    ("PASSIVE", "bf16", 64, 1), ("PASSIVE", "bf16", 8192, 1), ("PASSIVE", "bf16", 65536, 1),
     ("PASSIVE", "fp32", 1499, 1), ("PASSIVE", "fp32", 1500, 2), ("passive", "fp32", 100, 1),
     ("", "fp32", 64, 2), ("ACTIVE", "bf16", 64, 2)])
 def test_forward_threads_rule(monkeypatch, policy, dtype, points, want):

@@ -5,8 +5,9 @@ shared and noisy). Comma lists (``--n 1000,2000 --batch 1,8 --dtype fp32,bf16``)
 ``--profile`` adds per-stage medians (kNN, CSLB, LGPL, CAMF, PointCN, order-aware, eight-point) and the top
 ops. The OpenMP wait policy is fixed at process start: compare ``OMP_WAIT_POLICY=PASSIVE`` (what
 ``corrmamba serve`` sets) with the default by running the command under each; the JSON records it, and
-``threads_used``: under the passive policy a forward of fewer than ``model.runtime.PARALLEL_MIN_POINTS``
-points (per dtype) runs on one thread, as in the service (``model.runtime.forward_threads``).
+``threads_used`` (torch's threads: under the passive policy one below ``model.runtime.PARALLEL_MIN_POINTS``
+points, as in the service, ``model.runtime.forward_threads``) and ``team_threads`` (the extension kernels'
+own team, all threads under the passive policy, else 0 = OpenMP: ``model.runtime.team_threads``).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def bench_model(predictor, n: int, batch: int, repeats: int, profile: bool = False) -> dict:
     from model.predictor import MatchInput
-    from model.runtime import forward_threads
+    from model.runtime import forward_threads, team_threads
 
     rng = np.random.default_rng(0)
     sets = [MatchInput(rng.uniform(-0.6, 0.6, (n, 4)).astype(np.float32), rng.uniform(0.3, 1.0, n),
@@ -51,6 +52,7 @@ def bench_model(predictor, n: int, batch: int, repeats: int, profile: bool = Fal
            "pairs_per_s": round(batch / med, 3), "params": predictor.info.params,
            "scan_impl": predictor.info.scan_impl, "threads": predictor.max_threads,
            "threads_used": forward_threads(n * batch, predictor.max_threads, predictor.info.dtype),
+           "team_threads": team_threads(predictor.max_threads),
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")}
     if profile:
         from model.profiling import profile_stages

@@ -10,7 +10,6 @@
 // in four accumulator tiles. Results are exact fp32 sums of bf16 products, as oneDNN's. Operands that change
 // per call (the order-aware block's point features and clusters) are packed on the fly, W = src (amx_pack) or
 // W = srcᵀ (amx_pack_t), and a row softmax can replace the plain epilogue (the DiffPool/unpool maps).
-#include <ATen/Parallel.h>
 #include <torch/extension.h>
 #include <immintrin.h>
 #include <sys/syscall.h>
@@ -23,6 +22,7 @@
 #include <vector>
 
 #include "amx.h"
+#include "pool.h"
 #include "simd.h"
 
 namespace corrmamba {
@@ -93,7 +93,7 @@ inline void transpose16(__m512i r[16]) {
 // 16 x 16 block of 32-bit K pairs is transposed. Rows past R are zero.
 void pack_rows(const uint16_t* src, int64_t R, int64_t K, uint16_t* dst) {
   const int64_t NB = round32(R) / 16, KB = K / 32;
-  at::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
     for (int64_t t = lo; t < hi; ++t) {
       const int64_t kb = t / NB, nb = t % NB;
       __m512i r[16];
@@ -112,7 +112,7 @@ void pack_rows(const uint16_t* src, int64_t R, int64_t K, uint16_t* dst) {
 // is two consecutive src rows interleaved, no transpose.
 void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* dst) {
   const int64_t NB = round32(D) / 16, KB = K / 32;
-  at::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
     for (int64_t t = lo; t < hi; ++t) {
       const int64_t kb = t / NB, nb = t % NB, c0 = nb * 16;
       const __mmask16 m = c0 < D ? tail(D - c0) : (__mmask16)0;
@@ -226,7 +226,7 @@ void amx_gemm(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* add,
   const int64_t blocks = (R + 31) / 32;
   // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake).
   const int64_t grain = std::max<int64_t>(1, (2 * 64 * 128 * 128) / std::max<int64_t>(1, 32 * K * N));
-  at::parallel_for(0, blocks, grain, [&](int64_t b0, int64_t b1) {
+  corrmamba::parallel_for(0, blocks, grain, [&](int64_t b0, int64_t b1) {
     gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1, softmax_n);
   });
 }

@@ -7,13 +7,14 @@
 // past an entry, so equal distances keep the lower index first, exactly like a stable sort of the row.
 #include "knn.h"
 
-#include <ATen/Parallel.h>
 #include <immintrin.h>
 
 #include <atomic>
 #include <cmath>
 #include <limits>
 #include <vector>
+
+#include "pool.h"
 
 // The distance must be the plain sum of rounded squares (the Python reference's arithmetic): never let the
 // compiler fuse a multiply into the following add.
@@ -207,10 +208,10 @@ at::Tensor knn(const at::Tensor& x, const c10::optional<at::Tensor>& lengths, in
   int64_t* op = out.data_ptr<int64_t>();
   const int64_t per_set = (N + kAnchorsPerItem - 1) / kAnchorsPerItem;
   const int64_t items = B * per_set;
-  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), items));
+  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(corrmamba::pool_threads(), items));
   // Dynamic hand-out, as in the scan: on a shared CPU a descheduled thread must not hold a fixed share.
   std::atomic<int64_t> next{0};
-  at::parallel_for(0, threads, 1, [&](int64_t, int64_t) {
+  corrmamba::parallel_for(0, threads, 1, [&](int64_t, int64_t) {
     std::vector<float> kd(static_cast<size_t>(kAnchorsPerItem * k));
     std::vector<int32_t> ki(static_cast<size_t>(kAnchorsPerItem * k));
     for (int64_t it = next.fetch_add(1); it < items; it = next.fetch_add(1)) {

@@ -5,7 +5,6 @@
 // Reductions over the N points run in fixed chunks summed in a fixed order (double accumulators), so a set's
 // statistics do not depend on the thread count or on the batch it is padded into. Valid points of a set are
 // its first lengths[b] rows (the callers' padding is always a suffix).
-#include <ATen/Parallel.h>
 #include <torch/extension.h>
 #include <immintrin.h>
 
@@ -16,6 +15,7 @@
 #include <vector>
 
 #include "ops.h"
+#include "pool.h"
 #include "simd.h"
 
 namespace {
@@ -110,7 +110,7 @@ template <typename T>
 void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t C, double* part, float* mean,
                   float* var) {
   const int64_t nchunk = (N + kChunk - 1) / kChunk;
-  at::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t w = lo; w < hi; ++w) {
       const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
       const int64_t r1 = r0 + kChunk < len[b] ? r0 + kChunk : len[b];
@@ -134,7 +134,7 @@ void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t 
 // y = relu(x * a[b] + s[b]) for every row (padded rows too: finite, masked downstream).
 template <typename T, typename U>
 void affine_relu_impl(const T* x, const float* a, const float* s, int64_t B, int64_t N, int64_t C, U* y) {
-  at::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
     const __m512 zero = _mm512_setzero_ps();
     for (int64_t r = lo; r < hi; ++r) {
       const float* ab = a + (r / N) * C;
@@ -150,7 +150,7 @@ void affine_relu_impl(const T* x, const float* a, const float* s, int64_t B, int
 
 template <typename T, typename U>
 void row_affine_relu_impl(const T* x, const float* sc, const float* sh, int64_t B, int64_t R, int64_t C, U* y) {
-  at::parallel_for(0, B * R, 64, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * R, 64, [&](int64_t lo, int64_t hi) {
     const __m512 zero = _mm512_setzero_ps();
     for (int64_t r = lo; r < hi; ++r) {
       const __m512 a = _mm512_set1_ps(sc[r % R]), b = _mm512_set1_ps(sh[r % R]);
@@ -185,7 +185,7 @@ template <typename T>
 void grad_sums_impl(const float* gy, const float* y, const T* x, int64_t B, int64_t N, int64_t C, double* part,
                     float* G1, float* G2) {
   const int64_t nchunk = (N + kChunk - 1) / kChunk;
-  at::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t w = lo; w < hi; ++w) {
       const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
       const int64_t r1 = r0 + kChunk < N ? r0 + kChunk : N;
@@ -205,7 +205,7 @@ void grad_sums_impl(const float* gy, const float* y, const T* x, int64_t B, int6
 template <typename T>
 void grad_x_impl(const float* gy, const float* y, const T* x, const float* a, const float* al, const float* be,
                  const int64_t* len, int64_t B, int64_t N, int64_t C, float* dx) {
-  at::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
     const __m512 zero = _mm512_setzero_ps();
     for (int64_t r = lo; r < hi; ++r) {
       const int64_t b = r / N;
@@ -224,7 +224,7 @@ void grad_x_impl(const float* gy, const float* y, const T* x, const float* a, co
 
 template <typename T>
 void group_impl(const T* f, const int64_t* nb, int64_t B, int64_t N, int64_t C, int64_t k, int64_t* out) {
-  at::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
     float dist[kMaxK];
     int64_t idx[kMaxK];
     for (int64_t r = lo; r < hi; ++r) {
@@ -270,7 +270,7 @@ void group_impl(const T* f, const int64_t* nb, int64_t B, int64_t N, int64_t C, 
 template <typename T>
 void edges_impl(const T* A, const T* Q, const int64_t* gi, int64_t B, int64_t N, int64_t C, int64_t G, int64_t P,
                 T* out) {
-  at::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
     const __m512 zero = _mm512_setzero_ps();
     for (int64_t r = lo; r < hi; ++r) {
       const T* qset = Q + (r / N) * N * P * C;
@@ -307,7 +307,7 @@ inline __m512 conv_pre(const T* xs, int64_t sl, const float* w, const float* bia
 template <typename T>
 void conv_silu_impl(const T* x, int64_t sb, int64_t sl, const float* w, const float* bias, int64_t B, int64_t L,
                     int64_t D, int64_t K, float* y) {
-  at::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
     for (int64_t r = lo; r < hi; ++r) {
       const int64_t b = r / L, t = r % L;
       for (int64_t c0 = 0; c0 < D; c0 += 16) {
@@ -325,7 +325,7 @@ void conv_silu_impl(const T* x, int64_t sb, int64_t sl, const float* w, const fl
 template <typename T>
 void conv_silu_grad_impl(const float* gy, const T* x, int64_t sb, int64_t sl, const float* w, const float* bias,
                          int64_t B, int64_t L, int64_t D, int64_t K, float* dpre, float* dx, float* part) {
-  at::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
     const __m512 one = _mm512_set1_ps(1.f);
     for (int64_t r = lo; r < hi; ++r) {
       const int64_t b = r / L, t = r % L;
@@ -340,7 +340,7 @@ void conv_silu_grad_impl(const float* gy, const T* x, int64_t sb, int64_t sl, co
     }
   });
   const int64_t nchunk = (B * L + kChunk - 1) / kChunk;
-  at::parallel_for(0, nchunk, 1, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, nchunk, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t ch = lo; ch < hi; ++ch) {
       float* pw = part + ch * (K + 1) * D;  // (K + 1, D): dw rows, then db
       for (int64_t i = 0; i < (K + 1) * D; ++i) pw[i] = 0.f;
@@ -369,7 +369,7 @@ void conv_silu_grad_impl(const float* gy, const T* x, int64_t sb, int64_t sl, co
 // Softmax over the last axis of each row (fp32 statistics); columns >= len[b] are masked out (0).
 template <typename T, typename U>
 void softmax_impl(const T* x, const int64_t* len, int64_t B, int64_t R, int64_t L, U* y) {
-  at::parallel_for(0, B * R, 16, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * R, 16, [&](int64_t lo, int64_t hi) {
     for (int64_t r = lo; r < hi; ++r) softmax_row(x + r * L, len[r / R], L, y + r * L);
   });
 }
@@ -379,7 +379,7 @@ void softmax_impl(const T* x, const int64_t* len, int64_t B, int64_t R, int64_t 
 template <typename T>
 void add_impl(const float* a, const T* b, const float* bias, const float* scale, int64_t N, int64_t rows,
               int64_t C, float* y) {
-  at::parallel_for(0, rows, 64, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, rows, 64, [&](int64_t lo, int64_t hi) {
     for (int64_t r = lo; r < hi; ++r)
       for (int64_t c0 = 0; c0 < C; c0 += 16) {
         const __mmask16 m = tail(C - c0);
@@ -395,7 +395,7 @@ void add_impl(const float* a, const T* b, const float* bias, const float* scale,
 // fp32 <-> bf16 of a (B, L, D) tensor whose rows may be strided (a column slice), into contiguous rows.
 template <typename T, typename U>
 void cast_impl(const T* x, int64_t sb, int64_t sl, int64_t B, int64_t L, int64_t D, U* y) {
-  at::parallel_for(0, B * L, 256, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * L, 256, [&](int64_t lo, int64_t hi) {
     for (int64_t r = lo; r < hi; ++r) {
       const T* xr = x + (r / L) * sb + (r % L) * sl;
       for (int64_t c0 = 0; c0 < D; c0 += 16) {
@@ -404,6 +404,55 @@ void cast_impl(const T* x, int64_t sb, int64_t sl, int64_t B, int64_t L, int64_t
       }
     }
   });
+}
+
+// y = x Wᵀ (+ bias) in fp32 for rows r0..r1 of x (row stride sx), with wt = Wᵀ (K, np) zero-padded to np, a
+// multiple of 16. Four rows at a time share each load of wt, NV 16-column vectors per pass (compile-time, so
+// the 4 NV accumulators stay in registers).
+template <int NV>
+void linear_block(const float* x, int64_t sx, const float* wt, const float* bias, float* y, int64_t K,
+                  int64_t n, int64_t np, int64_t r, int64_t rows, int64_t c0) {
+  __m512 acc[4][NV];
+  for (int i = 0; i < 4; ++i)
+    for (int v = 0; v < NV; ++v) acc[i][v] = _mm512_setzero_ps();
+  const float* x0 = x + r * sx;
+  const float* x1 = x0 + (rows > 1 ? sx : 0);  // missing rows repeat row 0 and are not stored
+  const float* x2 = x0 + (rows > 2 ? 2 * sx : 0);
+  const float* x3 = x0 + (rows > 3 ? 3 * sx : 0);
+  for (int64_t k = 0; k < K; ++k) {
+    const float* wk = wt + k * np + c0;
+    const __m512 b0 = _mm512_set1_ps(x0[k]), b1 = _mm512_set1_ps(x1[k]);
+    const __m512 b2 = _mm512_set1_ps(x2[k]), b3 = _mm512_set1_ps(x3[k]);
+    for (int v = 0; v < NV; ++v) {
+      const __m512 w = _mm512_loadu_ps(wk + 16 * v);
+      acc[0][v] = _mm512_fmadd_ps(b0, w, acc[0][v]);
+      acc[1][v] = _mm512_fmadd_ps(b1, w, acc[1][v]);
+      acc[2][v] = _mm512_fmadd_ps(b2, w, acc[2][v]);
+      acc[3][v] = _mm512_fmadd_ps(b3, w, acc[3][v]);
+    }
+  }
+  for (int v = 0; v < NV; ++v) {
+    const int64_t c = c0 + 16 * v;
+    if (c >= n) break;
+    const __mmask16 m = tail(n - c);
+    const __m512 b = bias ? _mm512_maskz_loadu_ps(m, bias + c) : _mm512_setzero_ps();
+    for (int i = 0; i < rows; ++i) _mm512_mask_storeu_ps(y + (r + i) * n + c, m, _mm512_add_ps(acc[i][v], b));
+  }
+}
+
+void linear_rows(const float* x, int64_t sx, const float* wt, const float* bias, float* y, int64_t K,
+                 int64_t n, int64_t np, int64_t r0, int64_t r1) {
+  for (int64_t r = r0; r < r1; r += 4) {
+    const int64_t rows = std::min<int64_t>(4, r1 - r);
+    for (int64_t c0 = 0; c0 < np; c0 += 64) {
+      switch (std::min<int64_t>(4, (np - c0) / 16)) {
+        case 1: linear_block<1>(x, sx, wt, bias, y, K, n, np, r, rows, c0); break;
+        case 2: linear_block<2>(x, sx, wt, bias, y, K, n, np, r, rows, c0); break;
+        case 3: linear_block<3>(x, sx, wt, bias, y, K, n, np, r, rows, c0); break;
+        default: linear_block<4>(x, sx, wt, bias, y, K, n, np, r, rows, c0);
+      }
+    }
+  }
 }
 
 }  // namespace
@@ -683,6 +732,35 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bi
   return y;
 }
 
+// x (R, K) fp32 with unit column stride (rows may be strided: a column slice) times wt = Wᵀ (K, np), np a
+// multiple of 16 with zero columns past n, + bias (n): a contiguous (R, n). For the skinny fp32 GEMMs (a few
+// inputs or outputs), where a BLAS call costs more in set-up and packing than in arithmetic.
+at::Tensor linear_f32(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptT& bias) {
+  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kFloat && x.dim() == 2 && x.stride(1) == 1 &&
+                  x.stride(0) >= x.size(1), "x must be float32 (R, K) with unit column stride");
+  const int64_t R = x.size(0), K = x.size(1);
+  TORCH_CHECK(wt.scalar_type() == at::kFloat && wt.dim() == 2 && wt.is_contiguous() && wt.size(0) == K &&
+                  wt.size(1) % 16 == 0 && n >= 1 && n <= wt.size(1),
+              "wt must be contiguous float32 (K, np) with np a multiple of 16 and n <= np");
+  const float* b = nullptr;
+  if (bias.has_value() && bias->defined()) {
+    TORCH_CHECK(bias->scalar_type() == at::kFloat && bias->is_contiguous() && bias->numel() == n,
+                "bias must be contiguous float32 (n,)");
+    b = bias->data_ptr<float>();
+  }
+  auto y = at::empty({R, n}, x.options());
+  const float* xp = x.data_ptr<float>();
+  const float* wp = wt.data_ptr<float>();
+  float* yp = y.data_ptr<float>();
+  const int64_t np = wt.size(1), sx = x.stride(0);
+  // ~64k multiply-adds per grain: small products stay on one thread.
+  const int64_t grain = std::max<int64_t>(4, (65536 / std::max<int64_t>(1, K * np)) / 4 * 4);
+  corrmamba::parallel_for(0, (R + 3) / 4, std::max<int64_t>(1, grain / 4), [&](int64_t lo, int64_t hi) {
+    linear_rows(xp, sx, wp, b, yp, K, n, np, 4 * lo, std::min(R, 4 * hi));
+  });
+  return y;
+}
+
 // x (B, L, D), unit stride along D, as a contiguous tensor in bf16 (to_bf16) or fp32.
 at::Tensor cast(const at::Tensor& x, bool to_bf16) {
   TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.stride(2) == 1, "x must be (B, L, D) with unit stride");
@@ -719,7 +797,7 @@ at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const Op
   const float* xp = x.data_ptr<float>();
   const float* wp = w.data_ptr<float>();
   double* op = out.data_ptr<double>();
-  at::parallel_for(0, B, 1, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t b = lo; b < hi; ++b) {
       double acc[45] = {0.0};
       double sw = 0.0;
@@ -760,7 +838,7 @@ at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at:
   const float* wp = w.data_ptr<float>();
   const float* ep = E.data_ptr<float>();
   float* op = out.data_ptr<float>();
-  at::parallel_for(0, B * N, 1024, [&](int64_t lo, int64_t hi) {
+  corrmamba::parallel_for(0, B * N, 1024, [&](int64_t lo, int64_t hi) {
     for (int64_t r = lo; r < hi; ++r) {
       const int64_t b = r / N;
       if (r % N >= len[b]) continue;
@@ -784,6 +862,8 @@ at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at:
 }
 
 void register_ops(pybind11::module& m) {
+  m.def("linear_f32", &linear_f32, "x Wt (+ bias) in fp32 for skinny GEMMs, Wt (K, np) zero-padded",
+        pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none());
   m.def("cast", &cast, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
   m.def("softmax_rows", &softmax_rows, "row softmax with a per-set column count, fp32 statistics");
   m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");

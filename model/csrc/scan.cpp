@@ -1,6 +1,5 @@
-// Torch binding of the CPU selective scan: checks, allocation, ISA dispatch, at::parallel_for over
+// Torch binding of the CPU selective scan: checks, allocation, ISA dispatch, corrmamba::parallel_for over
 // (batch, channel-block groups), and the final reductions of per-item gradient partials.
-#include <ATen/Parallel.h>
 #include <torch/extension.h>
 
 #include <atomic>
@@ -9,6 +8,7 @@
 #include "amx.h"
 #include "knn.h"
 #include "ops.h"
+#include "pool.h"
 #include "scan_params.h"
 
 namespace corrmamba_avx512 {
@@ -51,7 +51,8 @@ const float* opt_ptr(const OptT& t, const char* name, std::vector<int64_t> shape
 // Fills the shared part of the params; returns the tensors that must stay alive during the call.
 std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tensor& delta,
                               const at::Tensor& A, const at::Tensor& B, const at::Tensor& C, const OptT& D,
-                              const OptT& z, const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K) {
+                              const OptT& z, const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K,
+                              int64_t items_per_thread) {
   TORCH_CHECK(u.dim() == 3 && A.dim() == 2 && B.dim() == 3, "scan kernel: bad ranks");
   p.b = u.size(0);
   p.l = u.size(1);
@@ -83,10 +84,11 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
   p.K = K;
   p.nchunks = (p.l + K - 1) / K;
   p.nblocks = (p.d + w - 1) / w;
-  // Two items per thread (handed out dynamically, this evens out uneven lengths and preempted threads), but
-  // no more: each group adds a dB/dC partial and narrows the time tile.
-  const int64_t threads = at::get_num_threads();
-  int64_t want = (2 * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
+  // Items are handed out dynamically: this evens out uneven lengths and late or preempted threads. The
+  // backward takes two per thread, no more: each group adds a dB/dC partial and narrows the time tile. The
+  // forward has no partials and takes eight, so a worker that joins late still finds a share.
+  const int64_t threads = corrmamba::pool_threads();
+  int64_t want = (items_per_thread * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
   want = std::max<int64_t>(1, std::min<int64_t>(want, p.nblocks));
   p.blocks_per_group = std::max<int64_t>(1, (p.nblocks + want - 1) / want);  // >= 1 even when d == 0
   p.ngroups = std::max<int64_t>(1, (p.nblocks + p.blocks_per_group - 1) / p.blocks_per_group);
@@ -101,12 +103,12 @@ void run(const ScanParams& p, int64_t isa, bool bwd) {
   const int64_t w = isa == 2 ? 16 : 8;
   const int64_t ws_floats = bwd ? corrmamba::bwd_scratch_floats(p, w) : corrmamba::fwd_scratch_floats(p, w);
   const int64_t items = p.b * p.ngroups;
-  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(at::get_num_threads(), items));
+  const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(corrmamba::pool_threads(), items));
   // Items are handed out dynamically: on a shared CPU one thread may be descheduled for a whole time
   // slice, and a static split would leave its items waiting. (The counter only schedules work; every item
   // writes its own outputs and gradient partials.)
   std::atomic<int64_t> next{0};
-  at::parallel_for(0, threads, 1, [&](int64_t begin, int64_t end) {
+  corrmamba::parallel_for(0, threads, 1, [&](int64_t begin, int64_t end) {
     std::vector<float> ws(static_cast<size_t>(ws_floats));  // per thread, reused across its items
     for (int64_t it = next.fetch_add(1); it < items; it = next.fetch_add(1)) {
       if (isa == 2)
@@ -128,7 +130,7 @@ std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, c
                                  const OptT& bias, bool softplus, const OptT& lengths, bool save_checkpoints,
                                  int64_t isa, int64_t K) {
   ScanParams p;
-  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K);
+  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K, 8);
   at::Tensor out = new_out(u, p, {p.b, p.l, p.d});
   at::Tensor ck;
   p.out = out.data_ptr<float>();
@@ -148,7 +150,7 @@ std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, c
                                  const OptT& bias, bool softplus, const OptT& lengths, const at::Tensor& ck,
                                  const at::Tensor& dout, int64_t isa, int64_t K) {
   ScanParams p;
-  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K);
+  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K, 2);
   check(ck, "checkpoints", {p.b, p.nchunks, p.n, p.d});
   check(dout, "dout", {p.b, p.l, p.d});
   p.ck = const_cast<float*>(ck.data_ptr<float>());
@@ -193,4 +195,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("best_isa", &best_isa, "2 = AVX-512, 1 = AVX2, 0 = no supported vector ISA");
   corrmamba::register_ops(m);
   corrmamba::register_amx(m);
+  corrmamba::register_pool(m);
 }

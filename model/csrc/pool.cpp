@@ -1,0 +1,171 @@
+// The thread team behind corrmamba::parallel_for (pool.h explains why it is not OpenMP).
+//
+// One region at a time: the caller publishes (range, chunking, f) under a new generation, wakes sleeping
+// workers, and claims chunks from one atomic counter like any worker. When the counter is exhausted it closes
+// the generation to late joiners and waits only for workers inside it. Joining and closing are a Dekker pair
+// (join: active++ then read closed; close: write closed then read active, all sequentially consistent), so a
+// worker either is counted before the caller stops waiting or sees the region closed and never touches f.
+#include "pool.h"
+
+#include <ATen/Parallel.h>
+#include <immintrin.h>
+#include <pthread.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <exception>
+#include <mutex>
+#include <new>
+#include <thread>
+
+namespace corrmamba {
+namespace {
+
+constexpr int64_t kChunksPerThread = 4;  // small enough chunks for a late worker to take a share
+
+using Clock = std::chrono::steady_clock;
+
+struct Pool {
+  // The region; written by the caller before it bumps gen, read by workers after they see the new gen.
+  const std::function<void(int64_t, int64_t)>* fn = nullptr;
+  int64_t begin = 0, end = 0, chunk = 1, nchunks = 0, joiners = 0;
+  std::atomic<int64_t> next{0};
+  std::atomic<uint64_t> gen{0}, closed{0};
+  std::atomic<int64_t> active{0}, sleeping{0};
+  std::atomic<bool> busy{false};
+  std::exception_ptr error;
+  std::mutex error_m, sleep_m;
+  std::condition_variable wake;
+  int64_t started = 0;  // workers running (detached, never stopped: see pool())
+  std::mutex start_m;
+  std::atomic<int64_t> threads{0}, spin_us{100};
+};
+
+// Leaked on purpose: workers sleep in it until the process exits, so it must outlive static destructors.
+Pool* the_pool = new Pool();
+thread_local bool in_region = false;
+
+void run_chunks(Pool& p) {
+  for (int64_t c = p.next.fetch_add(1); c < p.nchunks; c = p.next.fetch_add(1)) {
+    const int64_t lo = p.begin + c * p.chunk, hi = std::min(p.end, lo + p.chunk);
+    try {
+      (*p.fn)(lo, hi);
+    } catch (...) {
+      std::lock_guard<std::mutex> g(p.error_m);
+      if (!p.error) p.error = std::current_exception();
+    }
+  }
+}
+
+void worker(Pool* pp, int64_t index) {
+  Pool& p = *pp;
+  in_region = true;  // nested parallel_for calls from f run inline
+  uint64_t seen = p.gen.load();
+  for (;;) {
+    uint64_t g = p.gen.load(std::memory_order_acquire);
+    if (g == seen) {
+      const auto until = Clock::now() + std::chrono::microseconds(p.spin_us.load(std::memory_order_relaxed));
+      while ((g = p.gen.load(std::memory_order_acquire)) == seen && Clock::now() < until)
+        for (int i = 0; i < 32; ++i) _mm_pause();
+      if (g == seen) {
+        std::unique_lock<std::mutex> lk(p.sleep_m);
+        p.sleeping.fetch_add(1);
+        p.wake.wait(lk, [&] { return p.gen.load() != seen; });
+        p.sleeping.fetch_sub(1);
+        continue;
+      }
+    }
+    seen = g;
+    if (index >= p.joiners) continue;  // fewer threads set than workers started
+    p.active.fetch_add(1);
+    if (p.closed.load() != g) run_chunks(p);
+    p.active.fetch_sub(1);
+  }
+}
+
+void start_workers(Pool& p, int64_t n) {
+  std::lock_guard<std::mutex> g(p.start_m);
+  for (; p.started < n; ++p.started) std::thread(worker, &p, p.started).detach();
+}
+
+// A forked child has none of the parent's threads: start from an empty pool (the parent's is left as is).
+void after_fork_child() { the_pool = new Pool(); }
+const int atfork_registered = pthread_atfork(nullptr, nullptr, after_fork_child);
+
+}  // namespace
+
+int64_t pool_threads() {
+  const int64_t n = the_pool->threads.load(std::memory_order_relaxed);
+  return n > 0 ? n : std::max<int64_t>(1, at::get_num_threads());
+}
+
+int64_t set_pool_threads(int64_t n) {
+  TORCH_CHECK(n >= 0, "pool threads must be >= 0 (0 = OpenMP with torch's thread count)");
+  return the_pool->threads.exchange(n);
+}
+
+bool pool_enabled() { return the_pool->threads.load(std::memory_order_relaxed) > 0; }
+
+void set_pool_spin_us(int64_t us) {
+  TORCH_CHECK(us >= 0, "spin must be >= 0 µs");
+  the_pool->spin_us.store(us);
+}
+
+int64_t pool_spin_us() { return the_pool->spin_us.load(); }
+
+bool pool_inline(int64_t begin, int64_t end, int64_t grain) {
+  return end - begin <= std::max<int64_t>(grain, 1) || in_region || pool_threads() < 2;
+}
+
+void pool_run(int64_t begin, int64_t end, int64_t grain, const std::function<void(int64_t, int64_t)>& f) {
+  Pool& p = *the_pool;
+  bool idle = false;
+  if (!p.busy.compare_exchange_strong(idle, true)) {  // another thread's region runs: do this one alone
+    f(begin, end);
+    return;
+  }
+  const int64_t threads = pool_threads();
+  start_workers(p, threads - 1);
+  const int64_t n = end - begin;
+  grain = std::max<int64_t>(grain, 1);
+  const int64_t nchunks = std::min((n + grain - 1) / grain, kChunksPerThread * threads);
+  p.fn = &f;
+  p.begin = begin;
+  p.end = end;
+  p.chunk = (n + nchunks - 1) / nchunks;
+  p.nchunks = (n + p.chunk - 1) / p.chunk;
+  p.joiners = threads - 1;
+  p.error = nullptr;
+  p.next.store(0);
+  const uint64_t g = p.gen.fetch_add(1) + 1;
+  if (p.sleeping.load() > 0) {
+    { std::lock_guard<std::mutex> lk(p.sleep_m); }
+    p.wake.notify_all();
+  }
+  in_region = true;
+  run_chunks(p);
+  in_region = false;
+  p.closed.store(g);
+  for (int spins = 0; p.active.load() != 0; ++spins) {
+    if (spins < 4096)
+      _mm_pause();
+    else
+      std::this_thread::yield();  // a worker holding a chunk was descheduled
+  }
+  std::exception_ptr error = p.error;
+  p.busy.store(false);
+  if (error) std::rethrow_exception(error);
+}
+
+void register_pool(pybind11::module& m) {
+  m.def("set_threads", &set_pool_threads,
+        "threads (caller included) of the extension's own team for its kernels, 0 = OpenMP with torch's threads; "
+        "returns the previous setting");
+  m.def("get_threads", &pool_threads, "threads the extension's kernels use now");
+  m.def("set_spin_us", &set_pool_spin_us, "how long an idle worker of the kernels' team spins before it sleeps");
+  m.def("get_spin_us", &pool_spin_us, "");
+}
+
+}  // namespace corrmamba

@@ -213,6 +213,9 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
     On AMX CPUs with K % 32 == 0, the project's AMX tiles (one call costs ~2 µs of set-up against oneDNN's
     ~20, and the residual add is fused); else oneDNN's blocked layout (F.linear re-packs an unpacked bf16
     weight on every call: 25-30 % of each GEMM)."""
+    hit = _frozen_hit(owner, slot)
+    if hit is not None:
+        return hit
     if not all(_packable(t) for t in sources):
         return None
 
@@ -226,9 +229,31 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
     return derived(owner, slot, sources, pack)
 
 
+def freeze(model: nn.Module) -> nn.Module:
+    """Marks every module's parameters and statistics as fixed for good (a ``Predictor``'s network): what is
+    derived from them (packed weights, batch-norm affines) is built once and no longer re-checked against
+    their versions on every call, ~2 µs each, ~170 a forward."""
+    for mod in model.modules():
+        mod.__dict__["_frozen"] = True
+    return model
+
+
+def _frozen_hit(owner: nn.Module, slot: str):
+    d = owner.__dict__
+    if d.get("_frozen"):
+        hit = d.get("_packed", {}).get(slot)
+        if hit is not None:
+            return hit[1]
+    return None
+
+
 def derived(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...], make):
     """``make()`` (a tensor derived from parameters: a packed or padded weight), cached on ``owner`` until
-    one of ``sources`` changes (in-place updates bump a tensor's version, ``.to()`` replaces its storage)."""
+    one of ``sources`` changes (in-place updates bump a tensor's version, ``.to()`` replaces its storage), or
+    for good once ``freeze`` marked the owner."""
+    hit = _frozen_hit(owner, slot)
+    if hit is not None:
+        return hit
     key = tuple((t.data_ptr(), t._version) for t in sources)
     cache = owner.__dict__.setdefault("_packed", {})
     hit = cache.get(slot)
@@ -337,13 +362,15 @@ class MaskedBatchNorm(nn.BatchNorm1d):
     def eval_affine(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-channel (scale, shift) of eval mode, cached until a parameter or statistic changes: in-place
         updates (``load_state_dict``, training steps) bump a tensor's version, ``.to()`` replaces its storage."""
+        cache = self.__dict__.get("_affine_cache")
+        if cache is not None and self.__dict__.get("_frozen"):
+            return cache[1], cache[2]
         tensors = (self.weight, self.bias, self.running_mean, self.running_var)
         # With grad: keep the graph to the affine parameters. Inference tensors have no version counter.
         if torch.is_grad_enabled() or any(t.is_inference() for t in tensors):
             scale = self.weight * torch.rsqrt(self.running_var + self.eps)
             return scale, self.bias - self.running_mean * scale
         key = tuple((t.data_ptr(), t._version, t.dtype) for t in tensors)
-        cache = getattr(self, "_affine_cache", None)
         if cache is None or cache[0] != key:
             scale = self.weight * torch.rsqrt(self.running_var + self.eps)
             shift = self.bias - self.running_mean * scale

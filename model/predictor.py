@@ -93,9 +93,10 @@ class Predictor:
         from model.scan import load_kernel
 
         self._ext = load_kernel()
-        from model.network import set_compute_dtype
+        from model.network import freeze, set_compute_dtype
 
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
+        freeze(self.model)  # the predictor's weights never change
 
     @classmethod
     def load(cls, weights: str | Path | None = None, dtype: str = "fp32",
@@ -137,14 +138,20 @@ class Predictor:
         # Process-wide setting: fine, the predictor is used from one thread at a time (see the module doc).
         if torch.get_num_threads() != n:
             torch.set_num_threads(n)
-        # The kernels' team serves this forward only: the process may train or evaluate with OpenMP next.
-        team = self._ext.set_threads(team_threads(self.max_threads)) if self._ext is not None else None
+        # The kernels' team serves this forward only (the process may train or evaluate with OpenMP next), and
+        # its workers stay awake for the forward's length.
+        team = team_threads(self.max_threads) if self._ext is not None else 0
+        if not team:
+            with torch.inference_mode():
+                return self.model(x, side, mask, trace=trace)
+        before = self._ext.set_threads(team)
+        self._ext.hold(True)
         try:
             with torch.inference_mode():
                 return self.model(x, side, mask, trace=trace)
         finally:
-            if team is not None:
-                self._ext.set_threads(team)
+            self._ext.hold(False)
+            self._ext.set_threads(before)
 
     def predict(self, sets: list[MatchInput], trace=None) -> list[MatchOutput]:
         """Runs all sets as one padded batch; each output equals the set run alone. ``trace`` (a

@@ -277,6 +277,25 @@ def test_skinny_fp32_linear_matches_plain_on_strided_rows(plain, k, n_out, bias)
         assert torch.allclose(lin(x), plain(lin, x), atol=1e-5, rtol=1e-5)
 
 
+def test_frozen_network_gives_the_checked_outputs():
+    """``freeze`` (what a Predictor does) only skips the version checks of what is derived from the weights:
+    the cached packed weights and norm affines are the ones the checked path uses."""
+    torch.manual_seed(0)
+    model = _trained_bn(CorrMamba())  # built outside inference mode, as a Predictor's: its caches are used
+    network.set_compute_dtype(model, torch.bfloat16)
+    x, side = torch.rand(2, 150, 4) - 0.5, torch.zeros(2, 150, 3)
+    mask = torch.ones(2, 150, dtype=torch.bool)
+    mask[1, 90:] = False
+    with torch.inference_mode():
+        checked = model(x, side, mask)["logits"][-1]
+        network.freeze(model)
+        assert all(m.__dict__.get("_frozen") for m in model.modules())
+        for _ in range(2):  # the first run may build caches, the second reads them unchecked
+            assert torch.equal(model(x, side, mask)["logits"][-1], checked)
+    assert any(m.__dict__.get("_packed") for m in model.modules())
+    assert any(m.__dict__.get("_affine_cache") for m in model.modules())
+
+
 def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
     torch.manual_seed(0)  # parameters made outside inference mode: inference tensors are never packed
     model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50))).requires_grad_(False)

@@ -41,6 +41,7 @@ struct Pool {
   int64_t started = 0;  // workers running (detached, never stopped: see pool())
   std::mutex start_m;
   std::atomic<int64_t> threads{0}, spin_us{100};
+  std::atomic<int64_t> held{0};  // > 0: idle workers spin without a deadline (a forward is running)
 };
 
 // Leaked on purpose: workers sleep in it until the process exits, so it must outlive static destructors.
@@ -66,13 +67,21 @@ void worker(Pool* pp, int64_t index) {
   for (;;) {
     uint64_t g = p.gen.load(std::memory_order_acquire);
     if (g == seen) {
-      const auto until = Clock::now() + std::chrono::microseconds(p.spin_us.load(std::memory_order_relaxed));
-      while ((g = p.gen.load(std::memory_order_acquire)) == seen && Clock::now() < until)
+      auto until = Clock::now() + std::chrono::microseconds(p.spin_us.load(std::memory_order_relaxed));
+      for (int64_t round = 1; (g = p.gen.load(std::memory_order_acquire)) == seen; ++round) {
         for (int i = 0; i < 32; ++i) _mm_pause();
+        const auto now = Clock::now();
+        if (p.held.load(std::memory_order_relaxed) > 0) {
+          until = now + std::chrono::microseconds(p.spin_us.load(std::memory_order_relaxed));
+          if (round % 32 == 0) std::this_thread::yield();  // ~50 µs: let a thread that wants this core run
+        } else if (now >= until) {
+          break;
+        }
+      }
       if (g == seen) {
         std::unique_lock<std::mutex> lk(p.sleep_m);
         p.sleeping.fetch_add(1);
-        p.wake.wait(lk, [&] { return p.gen.load() != seen; });
+        p.wake.wait(lk, [&] { return p.gen.load() != seen || p.held.load() > 0; });
         p.sleeping.fetch_sub(1);
         continue;
       }
@@ -114,6 +123,19 @@ void set_pool_spin_us(int64_t us) {
 }
 
 int64_t pool_spin_us() { return the_pool->spin_us.load(); }
+
+void pool_hold(bool on) {
+  Pool& p = *the_pool;
+  if (on) {
+    p.held.fetch_add(1);
+    if (p.sleeping.load() > 0) {  // wake the workers now: the forward's first region need not wait for them
+      { std::lock_guard<std::mutex> lk(p.sleep_m); }
+      p.wake.notify_all();
+    }
+  } else {
+    p.held.fetch_sub(1);
+  }
+}
 
 bool pool_inline(int64_t begin, int64_t end, int64_t grain) {
   return end - begin <= std::max<int64_t>(grain, 1) || in_region || pool_threads() < 2;
@@ -166,6 +188,8 @@ void register_pool(pybind11::module& m) {
   m.def("get_threads", &pool_threads, "threads the extension's kernels use now");
   m.def("set_spin_us", &set_pool_spin_us, "how long an idle worker of the kernels' team spins before it sleeps");
   m.def("get_spin_us", &pool_spin_us, "");
+  m.def("hold", &pool_hold, "hold(True) wakes the team's workers and keeps them spinning between regions "
+        "(yielding now and then) until the matching hold(False): for the length of one forward");
 }
 
 }  // namespace corrmamba

@@ -26,6 +26,9 @@ bool pool_enabled();
 // How long an idle worker spins for the next region before it sleeps.
 void set_pool_spin_us(int64_t us);
 int64_t pool_spin_us();
+// Nested hold(true) ... hold(false): the workers wake now and spin between regions (yielding every ~50 µs)
+// until the last hold ends, so the regions of one forward never wait for a wake-up.
+void pool_hold(bool on);
 
 bool pool_inline(int64_t begin, int64_t end, int64_t grain);
 void pool_run(int64_t begin, int64_t end, int64_t grain, const std::function<void(int64_t, int64_t)>& f);

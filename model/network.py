@@ -944,7 +944,7 @@ class CorrMambaLayer(nn.Module):
 
     def forward(self, f_prev, inputs, nbr_orig, m, lengths, trace: DecisionTrace | None = None):
         with stage("cslb"):
-            f = self.embed(inputs) if f_prev is None else f_prev + self.embed(inputs)
+            f = self.embed(inputs, residual=f_prev)
             B, N, C = f.shape
             f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None,
                                                 lengths)

@@ -28,7 +28,7 @@ from model.data.realpairs import label_pair
 from model.geometry import INLIER_THRESHOLD as LABEL_THRESHOLD
 from model.matching import ratio_mutual_mask
 from model.pairs import read_pairs
-from model.pipeline import MIN_CORRESPONDENCES, filter_then_pose, precision_recall, select_for_pose
+from model.pipeline import MIN_CORRESPONDENCES, filter_then_pose, pose_by_agreement, precision_recall, select_for_pose
 
 # method -> (how the correspondences reaching the estimator are selected, estimator). An estimator
 # "poselib+prosac" is poselib sampling the selection best logit first (PROSAC).
@@ -47,14 +47,18 @@ METHODS: dict[str, tuple[str, str]] = {
     "corrmamba_prosac_poselib": ("filter", "poselib+prosac"),
     "corrmamba_and_ratio_mutual_poselib": ("filter_and_ratio_mutual", "poselib"),
     "corrmamba_topk_poselib": ("filter_topk", "poselib"),
+    # Both poses (the filter's set, its part that ratio + mutual also pass), the one with the lower median
+    # Sampson error on that part (``model.pipeline.pose_by_agreement``).
+    "corrmamba_pick_poselib": ("filter_pick", "poselib"),
     # Pose with the focal length unknown (pose and one shared focal, for clients that send image sizes
     # only; use with `corrmamba eval --intrinsics pseudo`).
     "corrmamba_poselib_focal": ("filter", "poselib_shared_focal"),
     "ratio_mutual_poselib_focal": ("ratio_mutual", "poselib_shared_focal"),
 }
 # Selections that run the network, and those that need the ratio/mutual side information.
-NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter", "filter_and_ratio_mutual", "filter_topk"}
-NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter", "filter_and_ratio_mutual"}
+NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter", "filter_and_ratio_mutual", "filter_topk",
+               "filter_pick"}
+NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter", "filter_and_ratio_mutual", "filter_pick"}
 # The classical pipelines; the best of them (mean AUC@5/10/20) is marked in the table and the JSON.
 CLASSICAL = ("ratio_mutual_poselib", "poselib", "ratio_mutual_magsac")
 # corrmamba_topk_poselib keeps at least this many correspondences (the best logits) when the threshold
@@ -311,15 +315,21 @@ def evaluate_pairs(
         for name in methods:
             base, thr = parsed[name]
             kind, estimator = METHODS[base]
-            sel = select(kind, thr)
             method, _, variant = estimator.partition("+")
-            progressive = variant == "prosac" and sel.scores is not None
-            # Ranked: the kept set as scores (-inf elsewhere), so the estimator can order it best first.
-            scores = np.where(sel.keep, sel.scores, -np.inf) if progressive else sel.keep
-            t0 = time.perf_counter()
-            res = filter_then_pose(pair.x, scores, -np.inf, method=method, threshold=pair.threshold,
-                                   candidates=sel.candidates, progressive=progressive)
-            ms = sel.ms + 1e3 * (time.perf_counter() - t0)
+            if kind == "filter_pick":
+                sel, rm = select("filter", thr), select("ratio_mutual")
+                t0 = time.perf_counter()
+                res = pose_by_agreement(pair.x, sel.keep, rm.keep, method=method, threshold=pair.threshold)
+                ms = sel.ms + rm.ms + 1e3 * (time.perf_counter() - t0)
+            else:
+                sel = select(kind, thr)
+                progressive = variant == "prosac" and sel.scores is not None
+                # Ranked: the kept set as scores (-inf elsewhere), so the estimator can order it best first.
+                scores = np.where(sel.keep, sel.scores, -np.inf) if progressive else sel.keep
+                t0 = time.perf_counter()
+                res = filter_then_pose(pair.x, scores, -np.inf, method=method, threshold=pair.threshold,
+                                       candidates=sel.candidates, progressive=progressive)
+                ms = sel.ms + 1e3 * (time.perf_counter() - t0)
             err = geometry.pose_error_deg(res.R, res.t, pair.R, pair.t)
             p, r = precision_recall(res.inliers, pair.labels) if pair.labels is not None else (None, None)
             sp, sr = precision_recall(res.kept, pair.labels) if pair.labels is not None else (None, None)

@@ -185,11 +185,20 @@ def sampson_epipolar_distance(x: torch.Tensor, E: torch.Tensor, eps: float = 1e-
     return x2Ex1**2 / (den + eps)
 
 
-def symmetric_epipolar_distance_np(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Numpy convenience for labelling: squared symmetric distance (N,) of x (N, 4) under pose (R, t)."""
+def _pose_distance_np(distance, x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     E = essential_from_pose(torch.from_numpy(np.asarray(R, np.float64)), torch.from_numpy(
         np.asarray(t, np.float64).reshape(3)))
-    return symmetric_epipolar_distance(torch.from_numpy(np.asarray(x, np.float64))[None], E[None])[0].numpy()
+    return distance(torch.from_numpy(np.asarray(x, np.float64))[None], E[None])[0].numpy()
+
+
+def symmetric_epipolar_distance_np(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Numpy convenience for labelling: squared symmetric distance (N,) of x (N, 4) under pose (R, t)."""
+    return _pose_distance_np(symmetric_epipolar_distance, x, R, t)
+
+
+def sampson_distance_np(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Squared Sampson distance (N,) of x (N, 4) under pose (R, t), float64: the error poselib scores."""
+    return _pose_distance_np(sampson_epipolar_distance, x, R, t)
 
 
 # --------------------------------------------------------------------------- robust pose estimation

@@ -279,7 +279,8 @@ _FEW_ROWS = 16
 
 def _skinny(w: torch.Tensor) -> bool:
     """A GEMM with few inputs or outputs (Δ's projections, the coordinate embedding): the extension's fp32
-    kernel beats BLAS there (N = 2000: 2000×8×256 in 0.88 ms through BLAS, most of it set-up and packing)."""
+    kernel beats BLAS there (N = 2000 on two threads: 2000×8×256 in 75 µs against 107, 2000×256×40 in 247
+    against 320)."""
     return w.shape[1] <= 16 or w.shape[0] <= 64
 
 

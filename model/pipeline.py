@@ -29,7 +29,7 @@ if TYPE_CHECKING:  # torch is imported only when a predictor is used
     from model.predictor import Predictor
 
 __all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "MatchResult", "PoseResult", "filter_then_pose", "match_pair",
-           "pose_document", "precision_recall", "select_for_pose"]
+           "pose_by_agreement", "pose_document", "precision_recall", "select_for_pose"]
 
 # The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
 # Also the smallest set a client may send (service request validation).
@@ -114,6 +114,40 @@ def filter_then_pose(
     return PoseResult(np.asarray(est.R, dtype=np.float64), np.asarray(est.t, dtype=np.float64).reshape(3),
                       None if est.E is None else np.asarray(est.E, dtype=np.float64), inliers, kept, filtered,
                       method, focal=est.focal)
+
+
+def pose_by_agreement(
+    x: np.ndarray,
+    keep: np.ndarray,
+    agree: np.ndarray,
+    method: str = "poselib",
+    threshold: float = NORMALIZED_POSE_THRESHOLD,
+    confidence: float = 0.99999,
+) -> PoseResult:
+    """Two poses and the one that fits the surest correspondences better.
+
+    One pose comes from the filter's kept set (``keep``), the other from its part that a second signal
+    also accepts (``agree``: Lowe ratio + mutual NN), both by ``filter_then_pose`` with its fallback rule.
+    The pose with the lower median Sampson error over keep ∧ agree wins; ties and a failed second pose go
+    to the first. Indoors the agreeing part is cleaner; on easy pairs the whole kept set gives more
+    support, and the median over the agreeing part tells the two cases apart per pair."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1, 4)
+    keep = np.asarray(keep, dtype=bool).reshape(-1)
+    agree = np.asarray(agree, dtype=bool).reshape(-1)
+    if len(agree) != len(keep):
+        raise ValueError(f"{len(keep)} keep flags but {len(agree)} agreement flags")
+    first = filter_then_pose(x, keep, method=method, threshold=threshold, confidence=confidence)
+    both = keep & agree
+    if not both.any():
+        return first
+    pool, _ = select_for_pose(keep)
+    second = filter_then_pose(x, both, method=method, threshold=threshold, confidence=confidence,
+                              candidates=pool)
+
+    def fit(res: PoseResult) -> float:
+        return float(np.median(geometry.sampson_distance_np(x[both], res.R, res.t))) if res.ok else np.inf
+
+    return second if fit(second) < fit(first) else first
 
 
 def pose_document(result: PoseResult) -> dict:

@@ -90,11 +90,10 @@ class Predictor:
         self.threshold = float(threshold)
         self.dtype = info.dtype
         self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
+        from model.network import freeze, set_compute_dtype
         from model.scan import load_kernel
 
-        self._ext = load_kernel()
-        from model.network import freeze, set_compute_dtype
-
+        self._ext = load_kernel()  # its kernels' thread team (``model.runtime.team_threads``)
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
         freeze(self.model)  # the predictor's weights never change
 
@@ -138,19 +137,24 @@ class Predictor:
         # Process-wide setting: fine, the predictor is used from one thread at a time (see the module doc).
         if torch.get_num_threads() != n:
             torch.set_num_threads(n)
-        # The kernels' team serves this forward only (the process may train or evaluate with OpenMP next), and
-        # its workers stay awake for the forward's length.
+        # The kernels' team serves this forward only (the process may train or evaluate with OpenMP next).
+        # With torch on one thread its workers stay awake for the forward's length; beside torch's own
+        # OpenMP workers (fp32 from 1500 points) they sleep between regions instead of taking their core
+        # (fp32, N = 2000: 109 ms, against 127 held).
         team = team_threads(self.max_threads) if self._ext is not None else 0
         if not team:
             with torch.inference_mode():
                 return self.model(x, side, mask, trace=trace)
         before = self._ext.set_threads(team)
-        self._ext.hold(True)
+        held = n == 1
+        if held:
+            self._ext.hold(True)
         try:
             with torch.inference_mode():
                 return self.model(x, side, mask, trace=trace)
         finally:
-            self._ext.hold(False)
+            if held:
+                self._ext.hold(False)
             self._ext.set_threads(before)
 
     def predict(self, sets: list[MatchInput], trace=None) -> list[MatchOutput]:

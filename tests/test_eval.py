@@ -163,7 +163,7 @@ def test_method_registry_covers_the_contract():
     assert {"corrmamba", "ransac", "magsac", "ratio_mutual_magsac", "corrmamba_coords_only",
             "ratio_mutual_corrmamba", "poselib", "corrmamba_poselib"} <= set(METHODS)
     assert {"ratio_mutual_poselib", "corrmamba_prosac_poselib", "corrmamba_and_ratio_mutual_poselib",
-            "corrmamba_topk_poselib"} <= set(METHODS)
+            "corrmamba_topk_poselib", "corrmamba_pick_poselib"} <= set(METHODS)
 
 
 def test_ratio_mutual_poselib_selects_exactly_ratio_and_mutual(tmp_path, capsys):
@@ -210,6 +210,34 @@ def test_estimator_variants_after_the_filter(tmp_path, capsys):
     high = _run_json(["eval", "--h5", str(path), "--methods", methods, "--threshold=1e9", "--json", "--quiet",
                       "--threads", "1"], capsys)["methods"]
     assert high["corrmamba_topk_poselib"]["mean_selected"] == float(TOP_K)
+    # Every match kept: the pick is between all matches and ratio + mutual, and both give the clean pose.
+    pick = _run_json(["eval", "--h5", str(path), "--methods", "corrmamba_pick_poselib", "--threshold=-1e9",
+                      "--json", "--quiet", "--threads", "1"], capsys)["methods"]["corrmamba_pick_poselib"]
+    assert pick["auc"][0] > 60.0
+    assert pick["mean_selected"] in (240.0, low["ratio_mutual_poselib"]["mean_selected"])
+
+
+def test_pose_by_agreement_takes_the_pose_the_agreeing_part_fits():
+    """The filter keeps 60 true matches and 200 that fit another motion; ratio + mutual pass the 60 and 10
+    of the others. The kept set alone gives the wrong motion; the agreeing part's median picks the right."""
+    from model.pipeline import pose_by_agreement
+
+    from conftest import two_view_set
+
+    rng = np.random.default_rng(3)
+    good, R, t, _ = two_view_set(rng, 60, noise=1e-4)
+    bad, Rb, tb, _ = two_view_set(rng, 200, noise=1e-4)
+    x = np.concatenate([good, bad])
+    keep = np.ones(260, dtype=bool)
+    agree = np.arange(260) < 70
+    thr = geometry.NORMALIZED_POSE_THRESHOLD
+    first = pose_by_agreement(x, keep, np.zeros(260, dtype=bool), threshold=thr)  # nothing agrees: the first
+    assert geometry.pose_error_deg(first.R, first.t, Rb, tb) < 2.0
+    picked = pose_by_agreement(x, keep, agree, threshold=thr)
+    assert geometry.pose_error_deg(picked.R, picked.t, R, t) < 2.0
+    assert picked.kept.sum() == 70 and picked.filtered
+    with pytest.raises(ValueError, match="agreement flags"):
+        pose_by_agreement(x, keep, agree[:10])
 
 
 # --------------------------------------------------------------------------- real image pairs

@@ -28,7 +28,14 @@ from model.data.realpairs import label_pair
 from model.geometry import INLIER_THRESHOLD as LABEL_THRESHOLD
 from model.matching import ratio_mutual_mask
 from model.pairs import read_pairs
-from model.pipeline import MIN_CORRESPONDENCES, filter_then_pose, pose_by_agreement, precision_recall, select_for_pose
+from model.pipeline import (
+    MIN_CORRESPONDENCES,
+    agreeing_selection,
+    filter_then_pose,
+    pose_by_agreement,
+    precision_recall,
+    select_for_pose,
+)
 
 # method -> (how the correspondences reaching the estimator are selected, estimator). An estimator
 # "poselib+prosac" is poselib sampling the selection best logit first (PROSAC).
@@ -276,8 +283,8 @@ class _Selector:
         if kind == "filter_and_ratio_mutual":
             # Both signals must agree; with fewer than 8 left, the fallback hands over the filter's set.
             sel, rm = self("filter", thr), self("ratio_mutual")
-            pool, _ = select_for_pose(sel.keep)
-            return _Selection(sel.keep & rm.keep, pool, sel.ms + rm.ms, sel.scores)
+            both, pool = agreeing_selection(sel.keep, rm.keep)
+            return _Selection(both, pool, sel.ms + rm.ms, sel.scores)
         if kind == "filter_topk":
             sel = self("filter", thr)
             keep = sel.keep.copy()

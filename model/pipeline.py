@@ -28,8 +28,9 @@ from model.geometry import NORMALIZED_POSE_THRESHOLD, POSE_METHODS, estimate_rel
 if TYPE_CHECKING:  # torch is imported only when a predictor is used
     from model.predictor import Predictor
 
-__all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "MatchResult", "PoseResult", "filter_then_pose", "match_pair",
-           "pose_by_agreement", "pose_document", "precision_recall", "select_for_pose"]
+__all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "MatchResult", "PoseResult", "agreeing_selection",
+           "filter_then_pose", "match_pair", "pose_by_agreement", "pose_document", "precision_recall",
+           "select_for_pose"]
 
 # The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
 # Also the smallest set a client may send (service request validation).
@@ -66,6 +67,17 @@ def select_for_pose(keep: np.ndarray, candidates: np.ndarray | None = None) -> t
     keep = keep & pool
     filtered = int(keep.sum()) >= MIN_CORRESPONDENCES
     return (keep if filtered else pool), filtered
+
+
+def agreeing_selection(keep: np.ndarray, agree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the filter keeps and a second signal (``agree``: ratio + mutual) also accepts, and the pool a
+    fallback hands over instead when fewer than ``MIN_CORRESPONDENCES`` agree: the filter's own choice."""
+    keep = np.asarray(keep, dtype=bool).reshape(-1)
+    agree = np.asarray(agree, dtype=bool).reshape(-1)
+    if len(agree) != len(keep):
+        raise ValueError(f"{len(keep)} keep flags but {len(agree)} agreement flags")
+    pool, _ = select_for_pose(keep)
+    return keep & agree, pool
 
 
 def filter_then_pose(
@@ -132,15 +144,10 @@ def pose_by_agreement(
     to the first. Indoors the agreeing part is cleaner; on easy pairs the whole kept set gives more
     support, and the median over the agreeing part tells the two cases apart per pair."""
     x = np.asarray(x, dtype=np.float64).reshape(-1, 4)
-    keep = np.asarray(keep, dtype=bool).reshape(-1)
-    agree = np.asarray(agree, dtype=bool).reshape(-1)
-    if len(agree) != len(keep):
-        raise ValueError(f"{len(keep)} keep flags but {len(agree)} agreement flags")
+    both, pool = agreeing_selection(keep, agree)
     first = filter_then_pose(x, keep, method=method, threshold=threshold, confidence=confidence)
-    both = keep & agree
     if not both.any():
         return first
-    pool, _ = select_for_pose(keep)
     second = filter_then_pose(x, both, method=method, threshold=threshold, confidence=confidence,
                               candidates=pool)
 

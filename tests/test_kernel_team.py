@@ -76,6 +76,27 @@ def test_team_serves_two_calling_threads_at_once():
             assert np.array_equal(g, want[i])
 
 
+def test_team_runs_many_short_regions_in_a_row():
+    """Regions back to back (the workers join some late, some not at all): every one exact."""
+    rng = np.random.default_rng(0)
+    w = torch.randn(40, 256)
+    wt = torch.zeros(256, 48)
+    wt[:, :40] = w.t()
+    prev = ext.set_threads(2)
+    try:
+        for i in range(300):
+            x = torch.from_numpy(rng.standard_normal((int(rng.integers(64, 1500)), 256)).astype(np.float32))
+            got = ext.linear_f32(x, wt, 40)
+            if i % 3 == 0:
+                ext.set_threads(0)
+                want = ext.linear_f32(x, wt, 40)
+                ext.set_threads(2)
+                assert torch.equal(got, want)
+            assert torch.allclose(got, x @ w.t(), atol=1e-4, rtol=1e-4)
+    finally:
+        ext.set_threads(prev)
+
+
 def _child(q) -> None:
     torch.set_num_threads(1)  # libgomp's own team does not survive a fork; this test is about ours
     with torch.inference_mode():

@@ -4,7 +4,8 @@
 // workers, and claims chunks from one atomic counter like any worker. When the counter is exhausted it closes
 // the generation to late joiners and waits only for workers inside it. Joining and closing are a Dekker pair
 // (join: active++ then read closed; close: write closed then read active, all sequentially consistent), so a
-// worker either is counted before the caller stops waiting or sees the region closed and never touches f.
+// worker either is counted before the caller stops waiting or sees the region closed and never touches f;
+// while a counted worker runs, the caller cannot close its region's wait and publish the next one.
 #include "pool.h"
 
 #include <ATen/Parallel.h>
@@ -38,7 +39,7 @@ struct Pool {
   std::exception_ptr error;
   std::mutex error_m, sleep_m;
   std::condition_variable wake;
-  int64_t started = 0;  // workers running (detached, never stopped: see pool())
+  int64_t started = 0;  // workers running (detached, never stopped: see the_pool)
   std::mutex start_m;
   std::atomic<int64_t> threads{0}, spin_us{100};
   std::atomic<int64_t> held{0};  // > 0: idle workers spin without a deadline (a forward is running)
@@ -89,7 +90,9 @@ void worker(Pool* pp, int64_t index) {
     seen = g;
     if (index >= p.joiners) continue;  // fewer threads set than workers started
     p.active.fetch_add(1);
-    if (p.closed.load() != g) run_chunks(p);
+    // Closed generations only grow. A worker that stalled after reading gen may find g closed and later
+    // regions already run: "< g", not "!= g", or it would read the fields of a region being published.
+    if (p.closed.load() < g) run_chunks(p);
     p.active.fetch_sub(1);
   }
 }

@@ -51,8 +51,7 @@ const float* opt_ptr(const OptT& t, const char* name, std::vector<int64_t> shape
 // Fills the shared part of the params; returns the tensors that must stay alive during the call.
 std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tensor& delta,
                               const at::Tensor& A, const at::Tensor& B, const at::Tensor& C, const OptT& D,
-                              const OptT& z, const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K,
-                              int64_t items_per_thread) {
+                              const OptT& z, const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K) {
   TORCH_CHECK(u.dim() == 3 && A.dim() == 2 && B.dim() == 3, "scan kernel: bad ranks");
   p.b = u.size(0);
   p.l = u.size(1);
@@ -84,11 +83,12 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
   p.K = K;
   p.nchunks = (p.l + K - 1) / K;
   p.nblocks = (p.d + w - 1) / w;
-  // Items are handed out dynamically: this evens out uneven lengths and late or preempted threads. The
-  // backward takes two per thread, no more: each group adds a dB/dC partial and narrows the time tile. The
-  // forward has no partials and takes eight, so a worker that joins late still finds a share.
+  // Two items per thread (handed out dynamically, this evens out uneven lengths and preempted threads), but
+  // no more: each group adds a dB/dC partial and narrows the time tile. The forward too: with one channel
+  // block per item (eight items a thread) every item walks all L rows for 64 bytes of each, and L = 8192 took
+  // 8.3 ms instead of 4.1 on two threads (L = 2000: 1.11 against 1.02).
   const int64_t threads = corrmamba::pool_threads();
-  int64_t want = (items_per_thread * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
+  int64_t want = (2 * threads + p.b - 1) / std::max<int64_t>(p.b, 1);
   want = std::max<int64_t>(1, std::min<int64_t>(want, p.nblocks));
   p.blocks_per_group = std::max<int64_t>(1, (p.nblocks + want - 1) / want);  // >= 1 even when d == 0
   p.ngroups = std::max<int64_t>(1, (p.nblocks + p.blocks_per_group - 1) / p.blocks_per_group);
@@ -130,7 +130,7 @@ std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, c
                                  const OptT& bias, bool softplus, const OptT& lengths, bool save_checkpoints,
                                  int64_t isa, int64_t K) {
   ScanParams p;
-  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K, 8);
+  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K);
   at::Tensor out = new_out(u, p, {p.b, p.l, p.d});
   at::Tensor ck;
   p.out = out.data_ptr<float>();
@@ -150,7 +150,7 @@ std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, c
                                  const OptT& bias, bool softplus, const OptT& lengths, const at::Tensor& ck,
                                  const at::Tensor& dout, int64_t isa, int64_t K) {
   ScanParams p;
-  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K, 2);
+  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K);
   check(ck, "checkpoints", {p.b, p.nchunks, p.n, p.d});
   check(dout, "dout", {p.b, p.l, p.d});
   p.ck = const_cast<float*>(ck.data_ptr<float>());

@@ -21,6 +21,11 @@ from service.settings import Settings, settings_from_args
 # /metrics keep answering while /filter and /pose are refused with the app's own 503.
 PROBE_HEADROOM = 64
 _UVICORN_PAUSE_S = 0.1  # uvicorn sleeps this long between closing connections and waiting for them
+# Idle keep-alive connections close after this long. It must outlast the clients' own idle expiry (httpx
+# 5 s, load balancers typically 60 s): a server that closes first races a client that reuses the connection
+# at that moment, and the request fails with a disconnect (uvicorn's default is 5 s; once in a 90 s soak,
+# 1 request of 2916).
+KEEP_ALIVE_S = 75
 
 
 def build_server(app, settings: Settings, **config):
@@ -40,7 +45,7 @@ def build_server(app, settings: Settings, **config):
             await super().shutdown(sockets)
 
     cfg = uvicorn.Config(
-        app, lifespan="on", access_log=False, backlog=4096,
+        app, lifespan="on", access_log=False, backlog=4096, timeout_keep_alive=KEEP_ALIVE_S,
         limit_concurrency=settings.queue_max_requests + PROBE_HEADROOM,
         timeout_graceful_shutdown=max(1, int(round(settings.drain_timeout_s))),  # reset at shutdown
         **{"log_level": settings.log_level, **config})

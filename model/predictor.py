@@ -7,6 +7,7 @@ It is not thread-safe: the service calls it from its single model worker thread.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 from dataclasses import dataclass
@@ -137,23 +138,27 @@ class Predictor:
         # Process-wide setting: fine, the predictor is used from one thread at a time (see the module doc).
         if torch.get_num_threads() != n:
             torch.set_num_threads(n)
-        # The kernels' team serves this forward only (the process may train or evaluate with OpenMP next).
-        # With torch on one thread its workers stay awake for the forward's length; beside torch's own
-        # OpenMP workers (fp32 from 1500 points) they sleep between regions instead of taking their core
-        # (fp32, N = 2000: 109 ms, against 127 held).
+        with self._team(hold=n == 1), torch.inference_mode():
+            return self.model(x, side, mask, trace=trace)
+
+    @contextlib.contextmanager
+    def _team(self, hold: bool):
+        """The kernels' thread team for one forward (``model.runtime.team_threads``), given back after it: the
+        process may train or evaluate with OpenMP next. ``hold``: its workers stay awake for the forward's
+        length, which pays only with torch on one thread; beside torch's own OpenMP workers (fp32 from 1500
+        points) they sleep between regions instead of taking their core (fp32, N = 2000: 109 ms, against
+        127 held)."""
         team = team_threads(self.max_threads) if self._ext is not None else 0
         if not team:
-            with torch.inference_mode():
-                return self.model(x, side, mask, trace=trace)
+            yield
+            return
         before = self._ext.set_threads(team)
-        held = n == 1
-        if held:
+        if hold:
             self._ext.hold(True)
         try:
-            with torch.inference_mode():
-                return self.model(x, side, mask, trace=trace)
+            yield
         finally:
-            if held:
+            if hold:
                 self._ext.hold(False)
             self._ext.set_threads(before)
 

@@ -470,6 +470,13 @@ T* mptr(at::Tensor& t) {
   return reinterpret_cast<T*>(t.data_ptr());
 }
 
+// The data of an optional contiguous fp32 vector of n elements, or nullptr when it is absent.
+const float* opt_f32(const OptT& t, int64_t n, const char* what) {
+  if (!t.has_value() || !t->defined()) return nullptr;
+  TORCH_CHECK(t->scalar_type() == at::kFloat && t->numel() == n && t->is_contiguous(), what);
+  return t->data_ptr<float>();
+}
+
 }  // namespace
 
 namespace corrmamba {
@@ -714,18 +721,8 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bi
   check_bnc(b, "b");
   TORCH_CHECK(a.scalar_type() == at::kFloat && a.sizes() == b.sizes(), "a must be fp32 and b of a's shape");
   const int64_t C = a.size(2), rows = a.size(0) * a.size(1);
-  const float* bp = nullptr;
-  if (bias.has_value() && bias->defined()) {
-    TORCH_CHECK(bias->scalar_type() == at::kFloat && bias->numel() == C && bias->is_contiguous(),
-                "bias must be contiguous fp32 (C,)");
-    bp = bias->data_ptr<float>();
-  }
-  const float* sp = nullptr;
-  if (scale.has_value() && scale->defined()) {
-    TORCH_CHECK(scale->scalar_type() == at::kFloat && scale->numel() == a.size(0) * C && scale->is_contiguous(),
-                "scale must be contiguous fp32 (B, 1, C)");
-    sp = scale->data_ptr<float>();
-  }
+  const float* bp = opt_f32(bias, C, "bias must be contiguous fp32 (C,)");
+  const float* sp = opt_f32(scale, a.size(0) * C, "scale must be contiguous fp32 (B, 1, C)");
   auto y = at::empty_like(a);
   if (is_bf16(b)) add_impl(a.data_ptr<float>(), cptr<uint16_t>(b), bp, sp, a.size(1), rows, C, y.data_ptr<float>());
   else add_impl(a.data_ptr<float>(), cptr<float>(b), bp, sp, a.size(1), rows, C, y.data_ptr<float>());
@@ -742,12 +739,7 @@ at::Tensor linear_f32(const at::Tensor& x, const at::Tensor& wt, int64_t n, cons
   TORCH_CHECK(wt.scalar_type() == at::kFloat && wt.dim() == 2 && wt.is_contiguous() && wt.size(0) == K &&
                   wt.size(1) % 16 == 0 && n >= 1 && n <= wt.size(1),
               "wt must be contiguous float32 (K, np) with np a multiple of 16 and n <= np");
-  const float* b = nullptr;
-  if (bias.has_value() && bias->defined()) {
-    TORCH_CHECK(bias->scalar_type() == at::kFloat && bias->is_contiguous() && bias->numel() == n,
-                "bias must be contiguous float32 (n,)");
-    b = bias->data_ptr<float>();
-  }
+  const float* b = opt_f32(bias, n, "bias must be contiguous float32 (n,)");
   auto y = at::empty({R, n}, x.options());
   const float* xp = x.data_ptr<float>();
   const float* wp = wt.data_ptr<float>();

@@ -25,6 +25,9 @@ namespace corrmamba {
 namespace {
 
 constexpr int64_t kChunksPerThread = 4;  // small enough chunks for a late worker to take a share
+// An idle worker spins this long for the next region before it sleeps (a forward's regions come tens of µs
+// apart; while a forward holds the team it spins throughout, see pool_hold).
+constexpr auto kSpin = std::chrono::microseconds(100);
 
 using Clock = std::chrono::steady_clock;
 
@@ -41,7 +44,7 @@ struct Pool {
   std::condition_variable wake;
   int64_t started = 0;  // workers running (detached, never stopped: see the_pool)
   std::mutex start_m;
-  std::atomic<int64_t> threads{0}, spin_us{100};
+  std::atomic<int64_t> threads{0};
   std::atomic<int64_t> held{0};  // > 0: idle workers spin without a deadline (a forward is running)
 };
 
@@ -68,12 +71,12 @@ void worker(Pool* pp, int64_t index) {
   for (;;) {
     uint64_t g = p.gen.load(std::memory_order_acquire);
     if (g == seen) {
-      auto until = Clock::now() + std::chrono::microseconds(p.spin_us.load(std::memory_order_relaxed));
+      auto until = Clock::now() + kSpin;
       for (int64_t round = 1; (g = p.gen.load(std::memory_order_acquire)) == seen; ++round) {
         for (int i = 0; i < 32; ++i) _mm_pause();
         const auto now = Clock::now();
         if (p.held.load(std::memory_order_relaxed) > 0) {
-          until = now + std::chrono::microseconds(p.spin_us.load(std::memory_order_relaxed));
+          until = now + kSpin;
           if (round % 32 == 0) std::this_thread::yield();  // ~50 µs: let a thread that wants this core run
         } else if (now >= until) {
           break;
@@ -94,6 +97,16 @@ void worker(Pool* pp, int64_t index) {
     // regions already run: "< g", not "!= g", or it would read the fields of a region being published.
     if (p.closed.load() < g) run_chunks(p);
     p.active.fetch_sub(1);
+  }
+}
+
+// After a store the sleepers' predicate reads (gen, held): sleeping++ and that store are a Dekker pair, so
+// either the worker sees the store before it waits or this sees it asleep; taking the lock once orders the
+// notify after its wait began.
+void wake_sleepers(Pool& p) {
+  if (p.sleeping.load() > 0) {
+    { std::lock_guard<std::mutex> lk(p.sleep_m); }
+    p.wake.notify_all();
   }
 }
 
@@ -120,21 +133,11 @@ int64_t set_pool_threads(int64_t n) {
 
 bool pool_enabled() { return the_pool->threads.load(std::memory_order_relaxed) > 0; }
 
-void set_pool_spin_us(int64_t us) {
-  TORCH_CHECK(us >= 0, "spin must be >= 0 µs");
-  the_pool->spin_us.store(us);
-}
-
-int64_t pool_spin_us() { return the_pool->spin_us.load(); }
-
 void pool_hold(bool on) {
   Pool& p = *the_pool;
   if (on) {
     p.held.fetch_add(1);
-    if (p.sleeping.load() > 0) {  // wake the workers now: the forward's first region need not wait for them
-      { std::lock_guard<std::mutex> lk(p.sleep_m); }
-      p.wake.notify_all();
-    }
+    wake_sleepers(p);  // now: the forward's first region need not wait for them
   } else {
     p.held.fetch_sub(1);
   }
@@ -165,10 +168,7 @@ void pool_run(int64_t begin, int64_t end, int64_t grain, const std::function<voi
   p.error = nullptr;
   p.next.store(0);
   const uint64_t g = p.gen.fetch_add(1) + 1;
-  if (p.sleeping.load() > 0) {
-    { std::lock_guard<std::mutex> lk(p.sleep_m); }
-    p.wake.notify_all();
-  }
+  wake_sleepers(p);
   in_region = true;
   run_chunks(p);
   in_region = false;
@@ -189,8 +189,6 @@ void register_pool(pybind11::module& m) {
         "threads (caller included) of the extension's own team for its kernels, 0 = OpenMP with torch's threads; "
         "returns the previous setting");
   m.def("get_threads", &pool_threads, "threads the extension's kernels use now");
-  m.def("set_spin_us", &set_pool_spin_us, "how long an idle worker of the kernels' team spins before it sleeps");
-  m.def("get_spin_us", &pool_spin_us, "");
   m.def("hold", &pool_hold, "hold(True) wakes the team's workers and keeps them spinning between regions "
         "(yielding now and then) until the matching hold(False): for the length of one forward");
 }

@@ -23,9 +23,6 @@ namespace corrmamba {
 int64_t pool_threads();
 int64_t set_pool_threads(int64_t n);  // returns the previous setting
 bool pool_enabled();
-// How long an idle worker spins for the next region before it sleeps.
-void set_pool_spin_us(int64_t us);
-int64_t pool_spin_us();
 // Nested hold(true) ... hold(false): the workers wake now and spin between regions (yielding every ~50 µs)
 // until the last hold ends, so the regions of one forward never wait for a wake-up.
 void pool_hold(bool on);

@@ -141,6 +141,10 @@ def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``x[b, idx[b, i]]`` for x (B, N, ...) and idx (B, M): one index per row (index_select), where
     ``torch.gather`` with an expanded index reads an int64 per element (8× the data of an fp32 row)."""
     B, N = x.shape[:2]
+    if x.is_cpu and x.is_contiguous() and not (x.requires_grad and torch.is_grad_enabled()) and _fused_enabled():
+        ext = _avx512_ext()
+        if ext is not None:
+            return ext.take_rows(x, idx.contiguous())
     flat = idx if B == 1 else idx + torch.arange(0, B * N, N, device=idx.device)[:, None]
     return x.reshape(B * N, *x.shape[2:]).index_select(0, flat.reshape(-1)).view(B, idx.shape[1], *x.shape[2:])
 
@@ -296,7 +300,16 @@ class Linear(nn.Linear):
     """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's.
     ``residual``: returns residual + linear(x) (fp32 when the residual is), fused where the GEMM allows."""
 
+    def amx_weight(self) -> AmxWeight | None:
+        """The weight in AMX tiles where this layer's GEMM runs on them (bf16 inference on AMX), else None."""
+        packed = packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+        return packed if isinstance(packed, AmxWeight) else None
+
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
+        amx = self.amx_weight() if self.weight.dtype == torch.bfloat16 else None
+        if amx is not None and x.is_contiguous() and x.dtype in _FUSED_DTYPES:
+            # The GEMM rounds fp32 rows to bf16 as it stages them: no converted copy of x is written.
+            return norm_linear(None, self, x, None, None, residual)
         x = cast(x, self.weight.dtype)
         if self.weight.dtype == torch.float32 and _skinny(self.weight) and not self.weight.is_inference():
             ext = fused_ops(x) if not (self.weight.requires_grad and torch.is_grad_enabled()) else None
@@ -314,6 +327,26 @@ class Linear(nn.Linear):
             return packed_linear(x, packed, self.bias, residual)
         y = F.linear(x, self.weight, self.bias) if packed is None else packed_linear(x, packed, self.bias)
         return y if residual is None else residual_add(residual, y)
+
+
+def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Tensor | None,
+                lengths: torch.Tensor | None, residual: torch.Tensor | None = None) -> torch.Tensor:
+    """``lin(norm(x, m))`` (+ ``residual``); ``norm`` None: ``lin(x)``.
+
+    Where ``lin`` runs on AMX tiles (bf16 inference), the norm unit is the GEMM's prologue: its per-set
+    affine (one pass of moments over x) and ReLU are applied to each block of rows as the GEMM stages it, so
+    the unit's output, a full (B, N, C) tensor, is never written and read back. The values are the same."""
+    amx = lin.amx_weight() if lin.weight.dtype == torch.bfloat16 else None
+    ext = fused_ops(x) if amx is not None and (norm is None or not norm.training) else None
+    if ext is None or not (x.is_contiguous() or norm is not None):
+        y = x if norm is None else norm(x, m, lengths)
+        return lin(y, residual=residual)
+    x = x.contiguous()
+    pre = (None, None) if norm is None else norm.affine(x, m, lengths)
+    # The residual is added to the fp32 accumulators and the sum stored in the residual's dtype, rounded once.
+    add = None if residual is None else residual.contiguous()
+    out_bf16 = residual is None or residual.dtype == torch.bfloat16
+    return amx_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, *pre)
 
 
 # --------------------------------------------------------------------------- masked normalization
@@ -455,6 +488,16 @@ class NormAct(nn.Module):
         self.bn = MaskedBatchNorm(c, eps=1e-5)
         self.out_dtype = torch.float32  # bf16 when the layers it feeds run in bf16 (set by set_compute_dtype)
 
+    def affine(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The unit in eval mode as one per-set affine, y = relu(a x + s): (a, s), (B, C) fp32 each (x on the
+        fused ops' path)."""
+        if lengths is None:
+            lengths = lengths_of(m)
+        scale, shift = self.bn.eval_affine()
+        a, s = fused_ops(x).norm_coeffs(x.contiguous(), lengths, [scale], [shift], CN_EPS)
+        return a, s
+
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
         ext = None if self.training or self.bn.weight.dtype != torch.float32 else fused_ops(x)
         if ext is not None:
@@ -493,7 +536,8 @@ class PointCN(nn.Module):
         self.l1, self.l2 = Linear(c, c), Linear(c, c)
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        return self.l2(self.n2(self.l1(self.n1(x, m, lengths)), m, lengths), residual=x)
+        h = norm_linear(self.n1, self.l1, x, m, lengths)
+        return norm_linear(self.n2, self.l2, h, m, lengths, residual=x)
 
 
 def masked_mean(x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:

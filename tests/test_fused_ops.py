@@ -244,6 +244,43 @@ def test_amx_per_set_operands_packed_on_the_fly():
     assert torch.allclose(out_t, x_k[..., :45].float() @ src.float(), atol=1e-4, rtol=1e-5)
 
 
+@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
+    """amx_linear with a norm unit's per-set affine (pre_a, pre_s) stages relu(a x + s) in bf16 exactly as
+    norm_act stores it, and fp32 rows exactly as cast rounds them: the same bits as the two ops in a row,
+    on padded sets (three sets of x, rows off the 32-row blocks)."""
+    x, m, lengths = _padded(3, 203, 128, seed=7)
+    x = x.to(dtype)
+    unit = _trained_bn(NormAct(128)).eval()
+    tiles = ext.amx_pack(torch.randn(96, 128))
+    b, r = torch.randn(96), torch.randn(3, 203, 96)
+    with torch.inference_mode():
+        a, s = unit.affine(x, m, lengths)
+        scale, shift = unit.bn.eval_affine()
+        h = ext.norm_act(x, lengths, scale, shift, network.CN_EPS, True)
+        for add, out_bf16 in ((None, True), (r, False), (r.bfloat16(), True)):
+            want = ext.amx_linear(h, tiles, 96, b, add, out_bf16)
+            assert torch.equal(ext.amx_linear(x, tiles, 96, b, add, out_bf16, None, a, s), want)
+        assert torch.equal(ext.amx_linear(x, tiles, 96, b), ext.amx_linear(ext.cast(x, True) if dtype ==
+                                                                          torch.float32 else x, tiles, 96, b))
+    with pytest.raises(RuntimeError, match="one K-vector per set"):
+        ext.amx_linear(x, tiles, 96, b, None, True, None, a[:2], s[:2])
+
+
+def test_take_rows_matches_index_select():
+    """The row gather of the CSLB order and its inverse, for fp32, bf16 and int64 rows, batched."""
+    g = torch.Generator().manual_seed(3)
+    idx = torch.stack([torch.randperm(300, generator=g), torch.randint(0, 300, (300,), generator=g)])
+    for x in (torch.randn(2, 300, 128, generator=g), torch.randn(2, 300, 40).bfloat16(),
+              torch.randint(0, 300, (2, 300, 9), generator=g)):
+        with torch.inference_mode():
+            got = network.take_rows(x, idx)
+        assert torch.equal(got, torch.stack([x[0, idx[0]], x[1, idx[1]]]))
+    with pytest.raises(RuntimeError, match="out of range"):
+        ext.take_rows(x, idx + 300)
+
+
 def test_linear_with_a_residual_adds_it_in_fp32(plain):
     """Linear(x, residual=r) = r + Linear(x), fp32 out, on every path (fused AMX epilogue, plain twin)."""
     torch.manual_seed(0)

@@ -63,7 +63,7 @@ struct alignas(64) TileConfig {
   uint8_t rows[16] = {};
 };
 
-using namespace simd;  // tail, ld, st, softmax_row (simd.h)
+using namespace simd;  // tail, ld, st, softmax_row_max (simd.h)
 
 // In-register transpose of a 16 x 16 block of 32-bit elements (r[i] = row i in, column i out).
 inline void transpose16(__m512i r[16]) {
@@ -142,8 +142,48 @@ struct Bias {
   }
 };
 
+// The A operand: rows of x, bf16 as the tiles read them, or fp32 rounded to bf16 while a row block is staged;
+// with a norm unit's per-set, per-channel affine (a, s: (sets, K) fp32), relu(x a + s) is staged instead, so
+// the unit's output is never written to memory. Staging computes exactly what the separate ops store.
+struct AOperand {
+  const void* x = nullptr;
+  bool f32 = false;
+  const float* a = nullptr;
+  const float* s = nullptr;
+  int64_t rows_per_set = 1;  // rows of one set of x, whose affine is that set's
+  bool staged() const { return f32 || a != nullptr; }
+  template <typename T>
+  void stage_rows(const T* src, int64_t r0, int64_t rows, int64_t K, uint16_t* out) const {
+    const __m512 zero = _mm512_setzero_ps();
+    for (int64_t i = 0; i < rows; ++i) {
+      const T* row = src + (r0 + i) * K;
+      const int64_t set = (r0 + i) / rows_per_set;
+      for (int64_t c0 = 0; c0 < K; c0 += 16) {
+        __m512 v = ld(row + c0, (__mmask16)0xFFFF);
+        if (a != nullptr)
+          v = _mm512_max_ps(_mm512_fmadd_ps(v, _mm512_loadu_ps(a + set * K + c0), _mm512_loadu_ps(s + set * K + c0)),
+                            zero);
+        st(out + i * K + c0, v, (__mmask16)0xFFFF);
+      }
+    }
+  }
+  // The 32 x K bf16 block of rows r0.. (rows of them, zeros after) for the tiles: x itself where it can be.
+  const uint16_t* block(int64_t r0, int64_t rows, int64_t K, uint16_t*& stage) const {
+    if (!staged() && rows == 32) return static_cast<const uint16_t*>(x) + r0 * K;
+    if (stage == nullptr) stage = static_cast<uint16_t*>(std::aligned_alloc(64, 32 * K * 2));
+    if (rows < 32) std::memset(stage + rows * K, 0, (32 - rows) * K * 2);
+    if (!staged())
+      std::memcpy(stage, static_cast<const uint16_t*>(x) + r0 * K, rows * K * 2);
+    else if (f32)
+      stage_rows(static_cast<const float*>(x), r0, rows, K, stage);
+    else
+      stage_rows(static_cast<const uint16_t*>(x), r0, rows, K, stage);
+    return stage;
+  }
+};
+
 template <typename AddT, typename OutT>
-void gemm_blocks(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
+void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
                  int64_t K, int64_t N, int64_t b0, int64_t b1, int64_t softmax_n) {
   TileConfig cfg;
   for (int t = 0; t < 8; ++t) {
@@ -154,16 +194,13 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* a
   const int64_t Np = round32(N), NB = Np / 16, KB = K / 32;
   alignas(64) float acc[32 * 32];
   uint16_t* stage = nullptr;  // a last block of fewer than 32 rows, zero-padded
-  float* rowbuf = softmax_n >= 0 ? static_cast<float*>(std::aligned_alloc(64, 32 * Np * 4)) : nullptr;
+  // Softmax scratch rows one cache line longer than Np: at a power-of-two stride (Np = 512) the tile stores
+  // of a block's 32 rows would share two L1 sets.
+  const int64_t ldr = Np + 16;
+  float* rowbuf = softmax_n >= 0 ? static_cast<float*>(std::aligned_alloc(64, 32 * ldr * 4)) : nullptr;
   for (int64_t blk = b0; blk < b1; ++blk) {
     const int64_t r0 = blk * 32, rows = R - r0 < 32 ? R - r0 : 32;
-    const uint16_t* a = x + r0 * K;
-    if (rows < 32) {
-      if (stage == nullptr) stage = static_cast<uint16_t*>(std::aligned_alloc(64, 32 * K * 2));
-      std::memset(stage, 0, 32 * K * 2);
-      std::memcpy(stage, a, rows * K * 2);
-      a = stage;
-    }
+    const uint16_t* a = x.block(r0, rows, K, stage);
     for (int64_t n0 = 0; n0 < Np; n0 += 32) {
       _tile_zero(0);
       _tile_zero(1);
@@ -181,10 +218,10 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* a
         _tile_dpbf16ps(3, 5, 7);
       }
       if (rowbuf != nullptr) {
-        _tile_stored(0, rowbuf + n0, Np * 4);
-        _tile_stored(1, rowbuf + n0 + 16, Np * 4);
-        _tile_stored(2, rowbuf + 16 * Np + n0, Np * 4);
-        _tile_stored(3, rowbuf + 16 * Np + n0 + 16, Np * 4);
+        _tile_stored(0, rowbuf + n0, ldr * 4);
+        _tile_stored(1, rowbuf + n0 + 16, ldr * 4);
+        _tile_stored(2, rowbuf + 16 * ldr + n0, ldr * 4);
+        _tile_stored(3, rowbuf + 16 * ldr + n0 + 16, ldr * 4);
         continue;
       }
       _tile_stored(0, acc, 128);
@@ -206,13 +243,20 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* a
     }
     if (rowbuf != nullptr)
       for (int64_t r = 0; r < rows; ++r) {
-        float* row = rowbuf + r * Np;
-        if (bias.p != nullptr)
-          for (int64_t c0 = 0; c0 < N; c0 += 16) {
-            const __mmask16 m = tail(N - c0);
-            st(row + c0, _mm512_add_ps(ld(row + c0, m), bias.at(c0, m)), m);
+        // The bias and the row's maximum over its first softmax_n columns in one pass.
+        float* row = rowbuf + r * ldr;
+        __m512 mx = _mm512_set1_ps(-INFINITY);
+        for (int64_t c0 = 0; c0 < N; c0 += 16) {
+          const __mmask16 m = tail(N - c0);
+          const __mmask16 valid = c0 < softmax_n ? tail(softmax_n - c0) & m : (__mmask16)0;
+          __m512 v = ld(row + c0, m);
+          if (bias.p != nullptr) {
+            v = _mm512_add_ps(v, bias.at(c0, m));
+            st(row + c0, v, m);
           }
-        softmax_row(row, softmax_n < N ? softmax_n : N, N, y + (r0 + r) * N);
+          mx = _mm512_mask_max_ps(mx, valid, mx, v);
+        }
+        softmax_row_max(row, _mm512_reduce_max_ps(mx), softmax_n < N ? softmax_n : N, N, y + (r0 + r) * N);
       }
   }
   std::free(stage);
@@ -221,7 +265,7 @@ void gemm_blocks(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* a
 }
 
 template <typename AddT, typename OutT>
-void amx_gemm(const uint16_t* x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
+void amx_gemm(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
               int64_t K, int64_t N, int64_t softmax_n = -1) {
   const int64_t blocks = (R + 31) / 32;
   // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake).
@@ -267,10 +311,11 @@ at::Tensor amx_pack_t(const at::Tensor& src, int64_t K) {
 
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const c10::optional<at::Tensor>& bias,
                       const c10::optional<at::Tensor>& add, bool out_bf16,
-                      const c10::optional<at::Tensor>& softmax_lengths) {
+                      const c10::optional<at::Tensor>& softmax_lengths, const c10::optional<at::Tensor>& pre_a,
+                      const c10::optional<at::Tensor>& pre_s) {
   TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
-  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kBFloat16 && x.is_contiguous() && x.dim() >= 2,
-              "x must be a contiguous bf16 CPU tensor (..., K)");
+  TORCH_CHECK(x.device().is_cpu() && (x.scalar_type() == at::kBFloat16 || x.scalar_type() == at::kFloat) &&
+                  x.is_contiguous() && x.dim() >= 2, "x must be a contiguous bf16 or fp32 CPU tensor (..., K)");
   const int64_t K = x.size(-1), Np = round32(n_out);
   // One weight for all rows (packed (K/32, Np/16, 16, 32)), or one per set (B, ...): then x is (B, M, K), or
   // one (M, K) matrix shared by every set (a layer's weight times per-set operands), and y is (B, M, n_out).
@@ -284,6 +329,14 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
                   packed.size(-1) == 32 && (!per_set || shared_x || (x.dim() == 3 && x.size(0) == sets)),
               "packed must come from amx_pack of a (", n_out, ", ", K, ") weight (one per set when 5-d)");
   const int64_t rows = shared_x ? x.size(0) : x.numel() / std::max<int64_t>(K, 1) / sets;
+  // x's sets (its leading dimensions) as the prologue's affine sees them.
+  const int64_t x_sets = shared_x ? 1 : x.numel() / std::max<int64_t>(K, 1) / x.size(-2);
+  const bool pre = pre_a.has_value() && pre_a->defined();
+  TORCH_CHECK(pre == (pre_s.has_value() && pre_s->defined()), "amx_linear: pre_a and pre_s go together");
+  if (pre)
+    TORCH_CHECK(pre_a->scalar_type() == at::kFloat && pre_s->scalar_type() == at::kFloat && pre_a->is_contiguous() &&
+                    pre_s->is_contiguous() && pre_a->numel() == x_sets * K && pre_s->numel() == x_sets * K,
+                "pre_a and pre_s must be contiguous fp32 with one K-vector per set of x");
   Bias bp;
   if (bias.has_value() && bias->defined()) {
     TORCH_CHECK(bias->numel() == n_out && bias->is_contiguous() &&
@@ -309,18 +362,27 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
   shape.back() = n_out;
   auto y = at::empty(shape, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
   const int64_t wsize = per_set ? K * Np : 0, xstep = shared_x ? 0 : rows * K;
-  const auto* xp = reinterpret_cast<const uint16_t*>(x.data_ptr());
+  const bool x_f32 = x.scalar_type() == at::kFloat;
   const auto* wp = reinterpret_cast<const uint16_t*>(packed.data_ptr());
   for (int64_t b = 0; b < sets; ++b) {
     const int64_t xo = b * xstep, yo = b * rows * n_out;
+    AOperand xa;
+    xa.x = static_cast<const char*>(x.data_ptr()) + xo * x.element_size();
+    xa.f32 = x_f32;
+    xa.rows_per_set = x.size(-2);
+    if (pre) {  // a run over one set of several (per-set weights or softmax) starts at that set's affine
+      const int64_t first = xstep > 0 ? b : 0;
+      xa.a = pre_a->data_ptr<float>() + first * K;
+      xa.s = pre_s->data_ptr<float>() + first * K;
+    }
     auto run = [&](auto* out) {
       if (has_add && add->scalar_type() == at::kFloat)
-        amx_gemm(xp + xo, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out);
+        amx_gemm(xa, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out);
       else if (has_add)
-        amx_gemm(xp + xo, wp + b * wsize, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()) + yo, out + yo,
+        amx_gemm(xa, wp + b * wsize, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()) + yo, out + yo,
                  rows, K, n_out);
       else
-        amx_gemm(xp + xo, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out,
+        amx_gemm(xa, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out,
                  softmax ? std::max<int64_t>(sm_len[b], 0) : -1);
     };
     if (out_bf16)
@@ -342,12 +404,14 @@ void register_amx(pybind11::module& m) {
   m.def("amx_pack", &amx_pack, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0)");
   m.def("amx_pack_t", &amx_pack_t, "pack W = src^T for src (R, D) or (B, R, D), K >= R rows (zero past R)");
   m.def("amx_linear", &amx_linear,
-        "x W^T + bias (+ add) on AMX tiles, bf16 or fp32 out; with softmax_lengths (one per set), the row "
+        "x W^T + bias (+ add) on AMX tiles, x bf16 or fp32, bf16 or fp32 out; pre_a, pre_s (per set of x, K each): "
+        "relu(x pre_a + pre_s) in place of x; with softmax_lengths (one per set), the row "
         "softmax over the first softmax_lengths[b] columns instead; per-set weights take x (B, M, K) or one "
         "shared (M, K)",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
-        pybind11::arg("softmax_lengths") = pybind11::none());
+        pybind11::arg("softmax_lengths") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
+        pybind11::arg("pre_s") = pybind11::none());
 }
 
 }  // namespace corrmamba

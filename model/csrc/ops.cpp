@@ -495,38 +495,79 @@ std::vector<at::Tensor> masked_moments(const at::Tensor& x, const OptT& lengths)
   return {mean, var};
 }
 
-// Eval-mode context norm + batch norm + ReLU (NormAct in model/network.py): per set
-// a = rsqrt(var + eps) * bn_scale, s = bn_shift - mean * a, y = relu(a x + s).
-at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& bn_scale,
-                    const at::Tensor& bn_shift, double eps, bool out_bf16) {
+// y[b, i] = x[b, idx[b, i]] for x (B, N, ...) of any dtype: row copies on the kernels' team (index_select
+// copies them on one thread, ~110 µs for 2000 rows of 128 fp32 against ~30 here).
+at::Tensor take_rows(const at::Tensor& x, const at::Tensor& idx) {
+  TORCH_CHECK(x.device().is_cpu() && x.is_contiguous() && x.dim() >= 2, "x must be a contiguous CPU tensor (B, N, ...)");
+  TORCH_CHECK(idx.scalar_type() == at::kLong && idx.dim() == 2 && idx.is_contiguous() && idx.size(0) == x.size(0),
+              "idx must be contiguous int64 (B, M)");
+  const int64_t B = x.size(0), N = x.size(1), M = idx.size(1);
+  const int64_t row = N > 0 ? x.numel() / std::max<int64_t>(B * N, 1) * x.element_size() : 0;
+  std::vector<int64_t> shape(x.sizes().begin(), x.sizes().end());
+  shape[1] = M;
+  auto y = at::empty(shape, x.options());
+  const int64_t* ip = idx.data_ptr<int64_t>();
+  for (int64_t i = 0; i < B * M; ++i) TORCH_CHECK(ip[i] >= 0 && ip[i] < N, "take_rows: index ", ip[i], " out of range");
+  const char* src = static_cast<const char*>(x.data_ptr());
+  char* dst = static_cast<char*>(y.data_ptr());
+  corrmamba::parallel_for(0, B * M, 256, [&](int64_t lo, int64_t hi) {
+    for (int64_t r = lo; r < hi; ++r) std::memcpy(dst + r * row, src + ((r / M) * N + ip[r]) * row, row);
+  });
+  return y;
+}
+
+// Eval-mode context norm + batch norm as one per-set affine of each unit (NormAct in model/network.py): for
+// every (bn_scale, bn_shift) pair, a = rsqrt(var + eps) * bn_scale, s = bn_shift - mean * a, (B, C) each,
+// from one pass of moments over x, which all the units normalize. Returns [a0, s0, a1, s1, ...].
+std::vector<at::Tensor> norm_coeffs(const at::Tensor& x, const OptT& lengths, const std::vector<at::Tensor>& bn_scales,
+                                    const std::vector<at::Tensor>& bn_shifts, double eps) {
   check_bnc(x, "x");
-  const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
-  TORCH_CHECK(bn_scale.scalar_type() == at::kFloat && bn_scale.numel() == C && bn_scale.is_contiguous() &&
-                  bn_shift.scalar_type() == at::kFloat && bn_shift.numel() == C && bn_shift.is_contiguous(),
-              "bn_scale/bn_shift must be contiguous float32 of C elements");
+  const int64_t B = x.size(0), C = x.size(2);
+  TORCH_CHECK(bn_scales.size() == bn_shifts.size() && !bn_scales.empty(), "one bn_shift per bn_scale");
   auto ms = masked_moments(x, lengths);
   const float* mean = ms[0].data_ptr<float>();
   const float* var = ms[1].data_ptr<float>();
-  const float* g = bn_scale.data_ptr<float>();
-  const float* h = bn_shift.data_ptr<float>();
-  std::vector<float> a(B * C), s(B * C);
-  for (int64_t b = 0; b < B; ++b)
-    for (int64_t c = 0; c < C; ++c) {
-      const float inv = 1.0f / std::sqrt(var[b * C + c] + static_cast<float>(eps));
-      a[b * C + c] = inv * g[c];
-      s[b * C + c] = h[c] - mean[b * C + c] * a[b * C + c];
+  std::vector<at::Tensor> out;
+  for (size_t u = 0; u < bn_scales.size(); ++u) {
+    const at::Tensor &sc = bn_scales[u], &sh = bn_shifts[u];
+    TORCH_CHECK(sc.scalar_type() == at::kFloat && sc.numel() == C && sc.is_contiguous() &&
+                    sh.scalar_type() == at::kFloat && sh.numel() == C && sh.is_contiguous(),
+                "bn_scale/bn_shift must be contiguous float32 of C elements");
+    const float* g = sc.data_ptr<float>();
+    const float* h = sh.data_ptr<float>();
+    auto a = at::empty({B, C}, x.options().dtype(at::kFloat));
+    auto s = at::empty({B, C}, x.options().dtype(at::kFloat));
+    float* ap = a.data_ptr<float>();
+    float* sp = s.data_ptr<float>();
+    for (int64_t i = 0; i < B * C; ++i) {
+      const float inv = 1.0f / std::sqrt(var[i] + static_cast<float>(eps));
+      ap[i] = inv * g[i % C];
+      sp[i] = h[i % C] - mean[i] * ap[i];
     }
+    out.push_back(a);
+    out.push_back(s);
+  }
+  return out;
+}
+
+// y = relu(a x + s) with norm_coeffs' affine: the whole unit, where no GEMM takes it as its prologue.
+at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& bn_scale,
+                    const at::Tensor& bn_shift, double eps, bool out_bf16) {
+  const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
+  auto as = norm_coeffs(x, lengths, {bn_scale}, {bn_shift}, eps);
+  const float* a = as[0].data_ptr<float>();
+  const float* s = as[1].data_ptr<float>();
   auto y = at::empty({B, N, C}, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
   if (is_bf16(x)) {
     if (out_bf16)
-      affine_relu_impl(cptr<uint16_t>(x), a.data(), s.data(), B, N, C, mptr<uint16_t>(y));
+      affine_relu_impl(cptr<uint16_t>(x), a, s, B, N, C, mptr<uint16_t>(y));
     else
-      affine_relu_impl(cptr<uint16_t>(x), a.data(), s.data(), B, N, C, mptr<float>(y));
+      affine_relu_impl(cptr<uint16_t>(x), a, s, B, N, C, mptr<float>(y));
   } else {
     if (out_bf16)
-      affine_relu_impl(cptr<float>(x), a.data(), s.data(), B, N, C, mptr<uint16_t>(y));
+      affine_relu_impl(cptr<float>(x), a, s, B, N, C, mptr<uint16_t>(y));
     else
-      affine_relu_impl(cptr<float>(x), a.data(), s.data(), B, N, C, mptr<float>(y));
+      affine_relu_impl(cptr<float>(x), a, s, B, N, C, mptr<float>(y));
   }
   return y;
 }
@@ -860,6 +901,8 @@ void register_ops(pybind11::module& m) {
   m.def("softmax_rows", &softmax_rows, "row softmax with a per-set column count, fp32 statistics");
   m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
+  m.def("take_rows", &take_rows, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
+  m.def("norm_coeffs", &norm_coeffs, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit");
   m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments");
   m.def("row_affine_relu", &row_affine_relu, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
   m.def("affine_relu", &affine_relu, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");

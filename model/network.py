@@ -339,11 +339,11 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     amx = lin.amx_weight() if lin.weight.dtype == torch.bfloat16 else None
     ext = fused_ops(x) if amx is not None and (norm is None or not norm.training) else None
     if ext is None or not (x.is_contiguous() or norm is not None):
-        y = x if norm is None else norm(x, m, lengths)
-        return lin(y, residual=residual)
+        return lin(x if norm is None else norm(x, m, lengths), residual=residual)
     x = x.contiguous()
     pre = (None, None) if norm is None else norm.affine(x, m, lengths)
-    # The residual is added to the fp32 accumulators and the sum stored in the residual's dtype, rounded once.
+    # The epilogue adds the residual and stores the sum in the residual's dtype (a bf16 one to the product as
+    # rounded to bf16: the values of the separate add).
     add = None if residual is None else residual.contiguous()
     out_bf16 = residual is None or residual.dtype == torch.bfloat16
     return amx_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, *pre)
@@ -565,7 +565,7 @@ class CSLB(nn.Module):
         self.l2 = Linear(c, 1)
 
     def scores(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        return torch.sigmoid(self.l2(self.norm(self.l1(f), m, lengths)).float())[..., 0]  # (B, N) in (0, 1)
+        return torch.sigmoid(norm_linear(self.norm, self.l2, self.l1(f), m, lengths).float())[..., 0]  # (B, N) in (0, 1)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, order: torch.Tensor | None = None,
                 lengths: torch.Tensor | None = None):
@@ -845,14 +845,14 @@ class OAFilter(nn.Module):
         self.l3 = Linear(c, c)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, k, C)
-        h = self.l1(self.n1(x, None))
+        h = norm_linear(self.n1, self.l1, x, None, None)
         if fused_ops(h) is None:  # the plain twin (training, reference): clusters as channels, (B, C, k)
             ht = h.float().transpose(1, 2)
             ht = ht + self.l2(F.relu(self.bn2(ht, None)))
             h = ht.transpose(1, 2)
         else:
             h = self.mix_clusters(h)
-        return self.l3(self.n3(h, None), residual=x)
+        return norm_linear(self.n3, self.l3, h, None, None, residual=x)
 
     def mix_clusters(self, h: torch.Tensor) -> torch.Tensor:
         """The twin's cluster-wise step, h + W₂·ReLU(BN(h)) + b₂ over the k clusters, in the (B, k, C) layout
@@ -938,8 +938,9 @@ class OrderAwareBlock(nn.Module):
                      lambda: AmxWeight(amx.amx_pack(F.pad(self.unpool.weight, (0, 0, 0, k_pad - k))), k_pad))
         bu = derived(self, "unpool_bias_padded", (self.unpool.bias,), lambda: F.pad(self.unpool.bias.float(),
                                                                                       (0, k_pad - k)))
-        u = cast(self.unpool_norm(f, m, lengths), torch.bfloat16)
-        S2 = amx.amx_linear(u, pu.tiles, k_pad, bu, None, True, torch.full((B,), k, dtype=torch.int64))
+        # The unpool norm unit is the GEMM's prologue: its output is never written.
+        S2 = amx.amx_linear(f.contiguous(), pu.tiles, k_pad, bu, None, True, torch.full((B,), k, dtype=torch.int64),
+                            *self.unpool_norm.affine(f, m, lengths))
         up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True)
         return self.fuse_with_input(f, fw, up)
 
@@ -1116,7 +1117,8 @@ def set_compute_dtype(model: CorrMamba, dtype: torch.dtype) -> CorrMamba:
             mod.out_dtype = dtype
     for layer in model.layers:
         layer.embed.float()  # coordinates in bf16 would be off by ~1e-3 (a pixel): embed them in fp32
-        # Δ's projections are tiny GEMMs on the scan's fp32 input; in bf16 they would cost two conversions.
+        # Δ's projections are tiny GEMMs on the scan's fp32 input, and Δ, B and C set the scan's every step:
+        # in bf16 one fixture set's probabilities moved by up to 0.096 instead of 0.035.
         layer.camf.mamba.x_proj.float()
         layer.camf.mamba.dt_proj.float()
     return model

@@ -262,6 +262,9 @@ def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
         for add, out_bf16 in ((None, True), (r, False), (r.bfloat16(), True)):
             want = ext.amx_linear(h, tiles, 96, b, add, out_bf16)
             assert torch.equal(ext.amx_linear(x, tiles, 96, b, add, out_bf16, None, a, s), want)
+        # A bf16 residual is added to the product rounded to bf16: a separate bf16 add's values.
+        r16 = r.bfloat16()
+        assert torch.equal(ext.amx_linear(h, tiles, 96, b, r16, True), ext.amx_linear(h, tiles, 96, b) + r16)
         assert torch.equal(ext.amx_linear(x, tiles, 96, b), ext.amx_linear(ext.cast(x, True) if dtype ==
                                                                           torch.float32 else x, tiles, 96, b))
     with pytest.raises(RuntimeError, match="one K-vector per set"):

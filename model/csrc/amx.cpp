@@ -19,6 +19,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 #include "amx.h"
@@ -236,7 +237,12 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
         for (int64_t r = 0; r < rows; ++r) {
           __m512 v = _mm512_add_ps(_mm512_load_ps(acc + r * 32 + 16 * h), bv);
           const int64_t o = (r0 + r) * N + c0;
-          if (add) v = _mm512_add_ps(v, ld(add + o, m));
+          if (add) {
+            // A bf16 sum of bf16 operands: the product as the layer stores it, then the add (a separate
+            // bf16 add's values, without its pass over memory).
+            if (std::is_same_v<AddT, uint16_t> && std::is_same_v<OutT, uint16_t>) v = rounded(y, v);
+            v = _mm512_add_ps(v, ld(add + o, m));
+          }
           st(y + o, v, m);
         }
       }

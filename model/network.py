@@ -492,11 +492,7 @@ class NormAct(nn.Module):
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """The unit in eval mode as one per-set affine, y = relu(a x + s): (a, s), (B, C) fp32 each (x on the
         fused ops' path)."""
-        if lengths is None:
-            lengths = lengths_of(m)
-        scale, shift = self.bn.eval_affine()
-        a, s = fused_ops(x).norm_coeffs(x.contiguous(), lengths, [scale], [shift], CN_EPS)
-        return a, s
+        return norm_affines(x, m, lengths, self)[0]
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
         ext = None if self.training or self.bn.weight.dtype != torch.float32 else fused_ops(x)
@@ -525,6 +521,16 @@ class NormAct(nn.Module):
             bn_scale, bn_shift = self.bn.eval_affine()
         a = inv * bn_scale
         return torch.relu(torch.addcmul(bn_shift - mean * a, x, a))
+
+
+def norm_affines(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None, *units: NormAct
+                 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``NormAct.affine`` of several units that normalize the same x: one pass of moments for all of them."""
+    if lengths is None:
+        lengths = lengths_of(m)
+    bn = [u.bn.eval_affine() for u in units]
+    out = fused_ops(x).norm_coeffs(x.contiguous(), lengths, [b[0] for b in bn], [b[1] for b in bn], CN_EPS)
+    return list(zip(out[::2], out[1::2], strict=True))
 
 
 class PointCN(nn.Module):
@@ -565,7 +571,8 @@ class CSLB(nn.Module):
         self.l2 = Linear(c, 1)
 
     def scores(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        return torch.sigmoid(norm_linear(self.norm, self.l2, self.l1(f), m, lengths).float())[..., 0]  # (B, N) in (0, 1)
+        s = norm_linear(self.norm, self.l2, self.l1(f), m, lengths)
+        return torch.sigmoid(s.float())[..., 0]  # (B, N) in (0, 1)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, order: torch.Tensor | None = None,
                 lengths: torch.Tensor | None = None):
@@ -771,6 +778,12 @@ class MambaBlock(nn.Module):
         with torch.no_grad():
             self.dt_bias.copy_(dt + torch.log(-torch.expm1(-dt)))
 
+    def state_matrix(self) -> torch.Tensor:
+        """A = −exp(A_log) (d_inner, d_state), fp32; kept with the packed weights where no gradient flows."""
+        if self.A_log.is_inference() or (self.A_log.requires_grad and torch.is_grad_enabled()):
+            return -torch.exp(self.A_log.float())
+        return derived(self, "A", (self.A_log,), lambda: -torch.exp(self.A_log.float()))
+
     def causal_conv(self, x: torch.Tensor) -> torch.Tensor:
         """Depthwise causal conv along the sequence, channel-last: y_t = b + Σ_j w_j x_{t−K+1+j}."""
         K = self.conv_w.shape[0]
@@ -796,7 +809,7 @@ class MambaBlock(nn.Module):
         dt = self.dt_proj(dbc[..., : self.r])
         Bm = dbc[..., self.r : self.r + self.n]
         Cm = dbc[..., self.r + self.n :]
-        A = -torch.exp(self.A_log.float())
+        A = self.state_matrix()
         y = selective_scan_channels_last(
             x.contiguous(), dt.contiguous(), A, Bm.contiguous(), Cm.contiguous(), self.D.float(),
             z=z.contiguous(), delta_bias=self.dt_bias.float(), delta_softplus=True, lengths=lengths,
@@ -893,11 +906,11 @@ class OrderAwareBlock(nn.Module):
             return f + self.fuse(torch.cat([f.float(), up], dim=-1).to(f.dtype))
         w = self.fuse.weight.dtype
         B, N, C = f.shape
-        h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
         fw = cast(f, w)
         amx = amx_ext() if _packable(self.pool.weight) else None
         if amx is not None:
-            return self._forward_amx(amx, f, fw, h, m, lengths)
+            return self._forward_amx(amx, f, fw, m, lengths)
+        h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows;
         # the pool bias is constant along each of those rows and cancels.
         St = torch.bmm(self.pool.weight.expand(B, -1, -1), h.transpose(1, 2))
@@ -920,7 +933,7 @@ class OrderAwareBlock(nn.Module):
         p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
         return packed_linear(fw, p_f, None, residual=packed_linear(up, p_up, self.fuse.bias, residual=f))
 
-    def _forward_amx(self, amx, f, fw, h, m, lengths):
+    def _forward_amx(self, amx, f, fw, m, lengths):
         """The same block with all its products on AMX tiles: the per-set matrices (h, f, the pooled clusters)
         are packed on the fly, the point and cluster axes are padded to multiples of 32 with zeros that the
         softmaxes mask, and both softmaxes run in their GEMM's epilogue on the fp32 accumulators (no logits
@@ -929,18 +942,20 @@ class OrderAwareBlock(nn.Module):
         k = self.pool.out_features
         n_pad, k_pad = tile_multiple(N), tile_multiple(k)
         valid_points = lengths if lengths is not None else torch.full((B,), N, dtype=torch.int64)
+        # Both norm units of f in one pass of moments; each is applied where its GEMM reads f (never written).
+        f = f.contiguous()
+        pool_affine, unpool_affine = norm_affines(f, m, lengths, self.pool_norm, self.unpool_norm)
         # DiffPool logits transposed, (B, k, N_pad) = W_pool·hᵀ: the softmax over points then runs on rows, and
         # the pool bias, constant along each row, cancels.
-        St = amx.amx_linear(self.pool.weight, amx.amx_pack(h), n_pad, None, None, True, valid_points)
+        St = amx.amx_linear(self.pool.weight, amx.amx_pack(f, *pool_affine), n_pad, None, None, True, valid_points)
         pooled = self.filter(amx.amx_linear(St, amx.amx_pack_t(fw, n_pad), C, None, None, False))  # (B, k, C)
         # DiffUnpool: logits over k_pad clusters (zero weight rows past k, masked by the softmax).
         pu = derived(self, "unpool_padded", (self.unpool.weight,),
                      lambda: AmxWeight(amx.amx_pack(F.pad(self.unpool.weight, (0, 0, 0, k_pad - k))), k_pad))
         bu = derived(self, "unpool_bias_padded", (self.unpool.bias,), lambda: F.pad(self.unpool.bias.float(),
                                                                                       (0, k_pad - k)))
-        # The unpool norm unit is the GEMM's prologue: its output is never written.
-        S2 = amx.amx_linear(f.contiguous(), pu.tiles, k_pad, bu, None, True, torch.full((B,), k, dtype=torch.int64),
-                            *self.unpool_norm.affine(f, m, lengths))
+        S2 = amx.amx_linear(f, pu.tiles, k_pad, bu, None, True, torch.full((B,), k, dtype=torch.int64),
+                            *unpool_affine)
         up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True)
         return self.fuse_with_input(f, fw, up)
 

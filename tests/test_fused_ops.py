@@ -249,7 +249,7 @@ def test_amx_per_set_operands_packed_on_the_fly():
 def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
     """amx_linear with a norm unit's per-set affine (pre_a, pre_s) stages relu(a x + s) in bf16 exactly as
     norm_act stores it, and fp32 rows exactly as cast rounds them: the same bits as the two ops in a row,
-    on padded sets (three sets of x, rows off the 32-row blocks)."""
+    on padded sets (three sets of x, rows off the 32-row blocks); the same for amx_pack of a per-set operand."""
     x, m, lengths = _padded(3, 203, 128, seed=7)
     x = x.to(dtype)
     unit = _trained_bn(NormAct(128)).eval()
@@ -267,6 +267,9 @@ def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
         assert torch.equal(ext.amx_linear(h, tiles, 96, b, r16, True), ext.amx_linear(h, tiles, 96, b) + r16)
         assert torch.equal(ext.amx_linear(x, tiles, 96, b), ext.amx_linear(ext.cast(x, True) if dtype ==
                                                                           torch.float32 else x, tiles, 96, b))
+        # The same unit applied while a per-set operand is packed (DiffPool's W = h): the same tiles.
+        assert torch.equal(ext.amx_pack(x, a, s), ext.amx_pack(h))
+        assert torch.equal(ext.amx_pack(x), ext.amx_pack(x.bfloat16()))
     with pytest.raises(RuntimeError, match="one K-vector per set"):
         ext.amx_linear(x, tiles, 96, b, None, True, None, a[:2], s[:2])
 

@@ -90,9 +90,31 @@ inline void transpose16(__m512i r[16]) {
   }
 }
 
-// W = src (n_out = R rows, K columns, bf16): a tile row i holds the K pair i of 16 output columns, so each
-// 16 x 16 block of 32-bit K pairs is transposed. Rows past R are zero.
-void pack_rows(const uint16_t* src, int64_t R, int64_t K, uint16_t* dst) {
+// 32 bf16 of row n from column k0 of src (R, K): bf16 as stored, or fp32 rounded, or relu(src a + s) with a
+// norm unit's per-channel affine (a, s of K each), rounded as norm_act stores it.
+template <typename T>
+__m512i load32(const T* src, int64_t K, int64_t n, int64_t k0, const float* a, const float* s) {
+  if constexpr (std::is_same_v<T, uint16_t>) {
+    if (a == nullptr) return _mm512_loadu_si512(src + n * K + k0);
+  }
+  __m512 v[2];
+  for (int h = 0; h < 2; ++h) {
+    v[h] = ld(src + n * K + k0 + 16 * h, (__mmask16)0xFFFF);
+    if (a != nullptr)
+      v[h] = _mm512_max_ps(_mm512_fmadd_ps(v[h], _mm512_loadu_ps(a + k0 + 16 * h), _mm512_loadu_ps(s + k0 + 16 * h)),
+                           _mm512_setzero_ps());
+  }
+  alignas(64) uint16_t out[32];
+  st(out, v[0], (__mmask16)0xFFFF);
+  st(out + 16, v[1], (__mmask16)0xFFFF);
+  return _mm512_load_si512(out);
+}
+
+// W = src (n_out = R rows, K columns; see load32): a tile row i holds the K pair i of 16 output columns, so
+// each 16 x 16 block of 32-bit K pairs is transposed. Rows past R are zero.
+template <typename T>
+void pack_rows(const T* src, int64_t R, int64_t K, uint16_t* dst, const float* a = nullptr,
+               const float* s = nullptr) {
   const int64_t NB = round32(R) / 16, KB = K / 32;
   corrmamba::parallel_for(0, KB * NB, 16, [&](int64_t lo, int64_t hi) {
     for (int64_t t = lo; t < hi; ++t) {
@@ -100,7 +122,7 @@ void pack_rows(const uint16_t* src, int64_t R, int64_t K, uint16_t* dst) {
       __m512i r[16];
       for (int c = 0; c < 16; ++c) {
         const int64_t n = nb * 16 + c;
-        r[c] = n < R ? _mm512_loadu_si512(src + n * K + kb * 32) : _mm512_setzero_si512();
+        r[c] = n < R ? load32(src, K, n, kb * 32, a, s) : _mm512_setzero_si512();
       }
       transpose16(r);
       uint16_t* out = dst + t * 16 * 32;
@@ -286,33 +308,53 @@ void amx_gemm(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add,
 template <typename Pack>
 at::Tensor pack_batched(const at::Tensor& src_in, int64_t n_out, int64_t K, Pack pack) {
   TORCH_CHECK(amx_available(), "amx packing: this CPU (or kernel) does not run AMX-BF16");
-  TORCH_CHECK(src_in.device().is_cpu() && src_in.scalar_type() == at::kBFloat16 &&
-                  (src_in.dim() == 2 || src_in.dim() == 3), "src must be a bf16 CPU matrix or batch of matrices");
+  TORCH_CHECK(src_in.device().is_cpu() && (src_in.dim() == 2 || src_in.dim() == 3),
+              "src must be a CPU matrix or batch of matrices");
   auto src = src_in.contiguous();
   const int64_t B = src.dim() == 3 ? src.size(0) : 1, per = src.size(-2) * src.size(-1);
   const int64_t tiles = K / 32 * (round32(n_out) / 16) * 16 * 32;
   std::vector<int64_t> shape = {K / 32, round32(n_out) / 16, 16, 32};
   if (src.dim() == 3) shape.insert(shape.begin(), B);
-  auto out = at::empty(shape, src.options());
-  for (int64_t b = 0; b < B; ++b)
-    pack(reinterpret_cast<const uint16_t*>(src.data_ptr()) + b * per, reinterpret_cast<uint16_t*>(out.data_ptr()) + b * tiles);
+  auto out = at::empty(shape, src.options().dtype(at::kBFloat16));
+  for (int64_t b = 0; b < B; ++b) {
+    auto* o = reinterpret_cast<uint16_t*>(out.data_ptr()) + b * tiles;
+    if (src.scalar_type() == at::kFloat)
+      pack(src.data_ptr<float>() + b * per, o, b);
+    else
+      pack(reinterpret_cast<const uint16_t*>(src.data_ptr()) + b * per, o, b);
+  }
   return out;
 }
 
 }  // namespace
 
-at::Tensor amx_pack(const at::Tensor& w) {
-  auto src = w.to(at::kBFloat16);  // weights of any float dtype, rounded to nearest even
+at::Tensor amx_pack(const at::Tensor& w, const c10::optional<at::Tensor>& pre_a, const c10::optional<at::Tensor>& pre_s) {
+  // Weights of any float dtype, rounded to nearest even; fp32 and bf16 are read as they are.
+  auto src = w.scalar_type() == at::kFloat || w.scalar_type() == at::kBFloat16 ? w : w.to(at::kFloat);
   const int64_t R = src.size(-2), K = src.size(-1);
   TORCH_CHECK(K % 32 == 0 && K > 0 && R > 0, "amx_pack: K must be a positive multiple of 32, got ", K);
-  return pack_batched(src, R, K, [&](const uint16_t* in, uint16_t* out) { pack_rows(in, R, K, out); });
+  const bool pre = pre_a.has_value() && pre_a->defined();
+  const int64_t B = src.dim() == 3 ? src.size(0) : 1;
+  TORCH_CHECK(pre == (pre_s.has_value() && pre_s->defined()), "amx_pack: pre_a and pre_s go together");
+  if (pre)
+    TORCH_CHECK(pre_a->scalar_type() == at::kFloat && pre_s->scalar_type() == at::kFloat && pre_a->is_contiguous() &&
+                    pre_s->is_contiguous() && pre_a->numel() == B * K && pre_s->numel() == B * K,
+                "pre_a and pre_s must be contiguous fp32 with one K-vector per matrix");
+  const float* a = pre ? pre_a->data_ptr<float>() : nullptr;
+  const float* s = pre ? pre_s->data_ptr<float>() : nullptr;
+  return pack_batched(src, R, K, [&](const auto* in, uint16_t* out, int64_t b) {
+    pack_rows(in, R, K, out, a ? a + b * K : nullptr, s ? s + b * K : nullptr);
+  });
 }
 
 at::Tensor amx_pack_t(const at::Tensor& src, int64_t K) {
   TORCH_CHECK(src.dim() >= 2, "amx_pack_t: src must be (R, D) or (B, R, D)");
   const int64_t R = src.size(-2), D = src.size(-1);
   TORCH_CHECK(K % 32 == 0 && K >= R && D > 0, "amx_pack_t: K must be a multiple of 32 and >= the rows of src");
-  return pack_batched(src, D, K, [&](const uint16_t* in, uint16_t* out) { pack_cols(in, R, D, K, out); });
+  TORCH_CHECK(src.scalar_type() == at::kBFloat16, "amx_pack_t: src must be bf16");
+  return pack_batched(src, D, K, [&](const auto* in, uint16_t* out, int64_t) {
+    if constexpr (std::is_same_v<std::decay_t<decltype(*in)>, uint16_t>) pack_cols(in, R, D, K, out);
+  });
 }
 
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const c10::optional<at::Tensor>& bias,
@@ -407,7 +449,9 @@ namespace corrmamba {
 
 void register_amx(pybind11::module& m) {
   m.def("amx_available", &amx_available, "AMX-BF16 tiles usable by this process");
-  m.def("amx_pack", &amx_pack, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0)");
+  m.def("amx_pack", &amx_pack, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0); "
+        "pre_a, pre_s (one K-vector per matrix): relu(W pre_a + pre_s) in place of W",
+        pybind11::arg("w"), pybind11::arg("pre_a") = pybind11::none(), pybind11::arg("pre_s") = pybind11::none());
   m.def("amx_pack_t", &amx_pack_t, "pack W = src^T for src (R, D) or (B, R, D), K >= R rows (zero past R)");
   m.def("amx_linear", &amx_linear,
         "x W^T + bias (+ add) on AMX tiles, x bf16 or fp32, bf16 or fp32 out; pre_a, pre_s (per set of x, K each): "

@@ -330,8 +330,12 @@ class Linear(nn.Linear):
 
 
 def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Tensor | None,
-                lengths: torch.Tensor | None, residual: torch.Tensor | None = None) -> torch.Tensor:
-    """``lin(norm(x, m))`` (+ ``residual``); ``norm`` None: ``lin(x)``.
+                lengths: torch.Tensor | None, residual: torch.Tensor | None = None,
+                x_moments: list[torch.Tensor] | None = None, moments: bool = False):
+    """``lin(norm(x, m))`` (+ ``residual``); ``norm`` None: ``lin(x)``. With ``moments``, returns
+    ``(y, moments of y)``: [mean, var] (B, 1, C) of the output as stored, over each set's valid points, taken
+    in the GEMM's epilogue on the AMX path (None elsewhere); passed on as the next call's ``x_moments``, the
+    next norm unit does not read its input for them.
 
     Where ``lin`` runs on AMX tiles (bf16 inference), the norm unit is the GEMM's prologue: its per-set
     affine (one pass of moments over x) and ReLU are applied to each block of rows as the GEMM stages it, so
@@ -339,14 +343,19 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     amx = lin.amx_weight() if lin.weight.dtype == torch.bfloat16 else None
     ext = fused_ops(x) if amx is not None and (norm is None or not norm.training) else None
     if ext is None or not (x.is_contiguous() or norm is not None):
-        return lin(x if norm is None else norm(x, m, lengths), residual=residual)
+        y = lin(x if norm is None else norm(x, m, lengths), residual=residual)
+        return (y, None) if moments else y
     x = x.contiguous()
-    pre = (None, None) if norm is None else norm.affine(x, m, lengths)
+    pre = (None, None) if norm is None else norm.affine(x, m, lengths, x_moments)
     # The epilogue adds the residual and stores the sum in the residual's dtype (a bf16 one to the product as
     # rounded to bf16: the values of the separate add).
     add = None if residual is None else residual.contiguous()
     out_bf16 = residual is None or residual.dtype == torch.bfloat16
-    return amx_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, *pre)
+    if not moments:
+        return amx_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, *pre)
+    counts = lengths if lengths is not None else torch.full((x.shape[0],), x.shape[1], dtype=torch.int64)
+    y, mean, var = amx_ext().amx_linear_moments(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, *pre, counts)
+    return y, [mean, var]
 
 
 # --------------------------------------------------------------------------- masked normalization
@@ -488,11 +497,11 @@ class NormAct(nn.Module):
         self.bn = MaskedBatchNorm(c, eps=1e-5)
         self.out_dtype = torch.float32  # bf16 when the layers it feeds run in bf16 (set by set_compute_dtype)
 
-    def affine(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None
-               ) -> tuple[torch.Tensor, torch.Tensor]:
+    def affine(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None,
+               moments: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """The unit in eval mode as one per-set affine, y = relu(a x + s): (a, s), (B, C) fp32 each (x on the
-        fused ops' path)."""
-        return norm_affines(x, m, lengths, self)[0]
+        fused ops' path; ``moments``: x's, when the GEMM that made x took them)."""
+        return norm_affines(x, m, lengths, self, moments=moments)[0]
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
         ext = None if self.training or self.bn.weight.dtype != torch.float32 else fused_ops(x)
@@ -523,13 +532,15 @@ class NormAct(nn.Module):
         return torch.relu(torch.addcmul(bn_shift - mean * a, x, a))
 
 
-def norm_affines(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None, *units: NormAct
-                 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """``NormAct.affine`` of several units that normalize the same x: one pass of moments for all of them."""
+def norm_affines(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None, *units: NormAct,
+                 moments: list[torch.Tensor] | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``NormAct.affine`` of several units that normalize the same x: one pass of moments for all of them
+    (none with ``moments``)."""
     if lengths is None:
         lengths = lengths_of(m)
     bn = [u.bn.eval_affine() for u in units]
-    out = fused_ops(x).norm_coeffs(x.contiguous(), lengths, [b[0] for b in bn], [b[1] for b in bn], CN_EPS)
+    out = fused_ops(x).norm_coeffs(x.contiguous(), lengths, [b[0] for b in bn], [b[1] for b in bn], CN_EPS,
+                                   moments or [])
     return list(zip(out[::2], out[1::2], strict=True))
 
 
@@ -542,8 +553,13 @@ class PointCN(nn.Module):
         self.l1, self.l2 = Linear(c, c), Linear(c, c)
 
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        h = norm_linear(self.n1, self.l1, x, m, lengths)
-        return norm_linear(self.n2, self.l2, h, m, lengths, residual=x)
+        return self.run(x, m, lengths)[0]
+
+    def run(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None,
+            moments: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
+        """The block and the moments of its output (``norm_linear``); ``moments``: those of x, or None."""
+        h, hm = norm_linear(self.n1, self.l1, x, m, lengths, x_moments=moments, moments=True)
+        return norm_linear(self.n2, self.l2, h, m, lengths, residual=x, x_moments=hm, moments=True)
 
 
 def masked_mean(x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
@@ -897,19 +913,24 @@ class OrderAwareBlock(nn.Module):
         self.fuse = Linear(2 * c, c)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
+        return self.run(f, m, lengths)[0]
+
+    def run(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None,
+            moments: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
+        """The block and the moments of its output, taken on the AMX path (else None); ``moments``: f's."""
         ext = fused_ops(f)
         if ext is None:  # the plain twin (training, reference)
             S = masked_softmax(self.pool(self.pool_norm(f, m)), m, dim=1)  # (B, N, k), over points
             pooled = self.filter(S.transpose(1, 2) @ f.float())  # (B, k, C)
             S2 = torch.softmax(self.unpool(self.unpool_norm(f, m)).float(), dim=2)  # (B, N, k), over clusters
             up = S2 @ pooled.float()  # (B, N, C)
-            return f + self.fuse(torch.cat([f.float(), up], dim=-1).to(f.dtype))
+            return f + self.fuse(torch.cat([f.float(), up], dim=-1).to(f.dtype)), None
         w = self.fuse.weight.dtype
         B, N, C = f.shape
         fw = cast(f, w)
         amx = amx_ext() if _packable(self.pool.weight) else None
         if amx is not None:
-            return self._forward_amx(amx, f, fw, m, lengths)
+            return self._forward_amx(amx, f, fw, m, lengths, moments)
         h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows;
         # the pool bias is constant along each of those rows and cancels.
@@ -919,21 +940,28 @@ class OrderAwareBlock(nn.Module):
         pooled = self.filter(torch.bmm(St, fw))  # (B, k, C)
         S2 = ext.softmax_rows(self.unpool(self.unpool_norm(f, m, lengths)).contiguous(), None, lowp)  # over clusters
         up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
-        return self.fuse_with_input(f, fw, up)
+        return self.fuse_with_input(f, fw, up), None
 
     def fuse_with_input(self, f: torch.Tensor, fw: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
         """f + fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), each adding into
         the fp32 residual: f + b + W_up·up, then + W_f·f (``fw``: f in the GEMMs' dtype)."""
         B, N, C = f.shape
         wf = self.fuse.weight
-        p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
+        p_f, p_up = self.fuse_weights()
         if p_up is None:
             t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
             return residual_add(f, t, bias=self.fuse.bias)
-        p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
         return packed_linear(fw, p_f, None, residual=packed_linear(up, p_up, self.fuse.bias, residual=f))
 
-    def _forward_amx(self, amx, f, fw, m, lengths):
+    def fuse_weights(self):
+        """The packed halves (W_f, W_up) of the fuse weight, or (None, None) where the plain GEMMs run."""
+        wf, C = self.fuse.weight, self.fuse.in_features // 2
+        p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
+        if p_up is None:
+            return None, None
+        return packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C]), p_up
+
+    def _forward_amx(self, amx, f, fw, m, lengths, moments):
         """The same block with all its products on AMX tiles: the per-set matrices (h, f, the pooled clusters)
         are packed on the fly, the point and cluster axes are padded to multiples of 32 with zeros that the
         softmaxes mask, and both softmaxes run in their GEMM's epilogue on the fp32 accumulators (no logits
@@ -944,7 +972,7 @@ class OrderAwareBlock(nn.Module):
         valid_points = lengths if lengths is not None else torch.full((B,), N, dtype=torch.int64)
         # Both norm units of f in one pass of moments; each is applied where its GEMM reads f (never written).
         f = f.contiguous()
-        pool_affine, unpool_affine = norm_affines(f, m, lengths, self.pool_norm, self.unpool_norm)
+        pool_affine, unpool_affine = norm_affines(f, m, lengths, self.pool_norm, self.unpool_norm, moments=moments)
         # DiffPool logits transposed, (B, k, N_pad) = W_pool·hᵀ: the softmax over points then runs on rows, and
         # the pool bias, constant along each row, cancels.
         St = amx.amx_linear(self.pool.weight, amx.amx_pack(f, *pool_affine), n_pad, None, None, True, valid_points)
@@ -957,7 +985,11 @@ class OrderAwareBlock(nn.Module):
         S2 = amx.amx_linear(f, pu.tiles, k_pad, bu, None, True, torch.full((B,), k, dtype=torch.int64),
                             *unpool_affine)
         up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True)
-        return self.fuse_with_input(f, fw, up)
+        # The output's moments for the next norm unit, from the last GEMM's epilogue.
+        t = packed_linear(up, self.fuse_weights()[1], self.fuse.bias, residual=f)
+        y, mean, var = amx.amx_linear_moments(fw.contiguous(), self.fuse_weights()[0].tiles, C, None, t, False,
+                                              None, None, valid_points)
+        return y, [mean, var]
 
 
 # --------------------------------------------------------------------------- the network
@@ -1025,13 +1057,14 @@ class CorrMambaLayer(nn.Module):
             h = self.camf(h, m_sorted, lengths, residual=f_sorted)
             f = take_rows(h, inv)  # back to input order
         with stage("pointcn"):
+            moments = None  # of f, passed on from the GEMM that made it (``norm_linear``)
             for blk in self.pre:
-                f = blk(f, m, lengths)
+                f, moments = blk.run(f, m, lengths, moments)
         with stage("order_aware"):
-            f = self.oa(f, m, lengths)
+            f, moments = self.oa.run(f, m, lengths, moments)
         with stage("pointcn"):
             for blk in self.post:
-                f = blk(f, m, lengths)
+                f, moments = blk.run(f, m, lengths, moments)
             logits = self.predictor(f).float()[..., 0]
         return f, logits, order, scores
 

@@ -274,6 +274,25 @@ def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
         ext.amx_linear(x, tiles, 96, b, None, True, None, a[:2], s[:2])
 
 
+@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+def test_gemm_epilogue_moments_match_the_moments_of_its_output():
+    """amx_linear_moments: the output of amx_linear, and per-set mean and variance over each set's valid rows
+    of what it stored (bf16 or fp32, with a residual), as masked_moments reads them back; the norm unit then
+    takes the same affine from them as from its input."""
+    x, m, lengths = _padded(3, 203, 128, seed=9)
+    tiles, b, r = ext.amx_pack(torch.randn(96, 128)), torch.randn(96), torch.randn(3, 203, 96)
+    unit = _trained_bn(NormAct(96)).eval()
+    with torch.inference_mode():
+        for add, out_bf16 in ((None, True), (r, False), (r.bfloat16(), True)):
+            y, mean, var = ext.amx_linear_moments(x, tiles, 96, b, add, out_bf16, None, None, lengths)
+            assert torch.equal(y, ext.amx_linear(x, tiles, 96, b, add, out_bf16))
+            want_mean, want_var = ext.masked_moments(y, lengths)
+            assert torch.allclose(mean, want_mean, atol=1e-6, rtol=1e-5)
+            assert torch.allclose(var, want_var, atol=1e-6, rtol=1e-5)
+            for got, want in zip(unit.affine(y, m, lengths, [mean, var]), unit.affine(y, m, lengths), strict=True):
+                assert torch.allclose(got, want, atol=1e-5, rtol=1e-4)
+
+
 def test_take_rows_matches_index_select():
     """The row gather of the CSLB order and its inverse, for fp32, bf16 and int64 rows, batched."""
     g = torch.Generator().manual_seed(3)

@@ -206,8 +206,10 @@ struct AOperand {
 };
 
 template <typename AddT, typename OutT>
+// mom: per row block, fp32 sums of the stored outputs and of their squares over the block's rows below
+// mom_rows, (blocks, 2, Np) (the moments of the next norm unit, taken while the tile is in registers).
 void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
-                 int64_t K, int64_t N, int64_t b0, int64_t b1, int64_t softmax_n) {
+                 int64_t K, int64_t N, int64_t b0, int64_t b1, int64_t softmax_n, float* mom, int64_t mom_rows) {
   TileConfig cfg;
   for (int t = 0; t < 8; ++t) {
     cfg.rows[t] = 16;
@@ -256,6 +258,7 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
         if (c0 >= N) break;
         const __mmask16 m = tail(N - c0);
         const __m512 bv = bias.at(c0, m);
+        __m512 s1 = _mm512_setzero_ps(), s2 = _mm512_setzero_ps();
         for (int64_t r = 0; r < rows; ++r) {
           __m512 v = _mm512_add_ps(_mm512_load_ps(acc + r * 32 + 16 * h), bv);
           const int64_t o = (r0 + r) * N + c0;
@@ -265,7 +268,16 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
             if (std::is_same_v<AddT, uint16_t> && std::is_same_v<OutT, uint16_t>) v = rounded(y, v);
             v = _mm512_add_ps(v, ld(add + o, m));
           }
+          if (mom != nullptr && r0 + r < mom_rows) {
+            const __m512 q = rounded(y, v);  // the value stored
+            s1 = _mm512_add_ps(s1, q);
+            s2 = _mm512_fmadd_ps(q, q, s2);
+          }
           st(y + o, v, m);
+        }
+        if (mom != nullptr) {
+          _mm512_storeu_ps(mom + blk * 2 * Np + c0, s1);
+          _mm512_storeu_ps(mom + (blk * 2 + 1) * Np + c0, s2);
         }
       }
     }
@@ -294,12 +306,12 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
 
 template <typename AddT, typename OutT>
 void amx_gemm(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
-              int64_t K, int64_t N, int64_t softmax_n = -1) {
+              int64_t K, int64_t N, int64_t softmax_n = -1, float* mom = nullptr, int64_t mom_rows = 0) {
   const int64_t blocks = (R + 31) / 32;
   // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake).
   const int64_t grain = std::max<int64_t>(1, (2 * 64 * 128 * 128) / std::max<int64_t>(1, 32 * K * N));
   corrmamba::parallel_for(0, blocks, grain, [&](int64_t b0, int64_t b1) {
-    gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1, softmax_n);
+    gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1, softmax_n, mom, mom_rows);
   });
 }
 
@@ -357,10 +369,13 @@ at::Tensor amx_pack_t(const at::Tensor& src, int64_t K) {
   });
 }
 
-at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const c10::optional<at::Tensor>& bias,
-                      const c10::optional<at::Tensor>& add, bool out_bf16,
-                      const c10::optional<at::Tensor>& softmax_lengths, const c10::optional<at::Tensor>& pre_a,
-                      const c10::optional<at::Tensor>& pre_s) {
+using OptT = c10::optional<at::Tensor>;
+
+// moments_lengths (one count per set of x): also the per-set mean and variance (sets, 1, n_out) over the
+// first moments_lengths[b] rows of the output as stored, in masked_moments' layout: [y, mean, var].
+std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
+                                        const OptT& bias, const OptT& add, bool out_bf16, const OptT& softmax_lengths,
+                                        const OptT& pre_a, const OptT& pre_s, const OptT& moments_lengths) {
   TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
   TORCH_CHECK(x.device().is_cpu() && (x.scalar_type() == at::kBFloat16 || x.scalar_type() == at::kFloat) &&
                   x.is_contiguous() && x.dim() >= 2, "x must be a contiguous bf16 or fp32 CPU tensor (..., K)");
@@ -370,8 +385,10 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
   const bool per_set = packed.dim() == 5;
   const bool shared_x = per_set && x.dim() == 2;
   const bool softmax = softmax_lengths.has_value() && softmax_lengths->defined();
-  // A per-set softmax length also splits a shared weight's rows by set.
-  const int64_t sets = per_set ? packed.size(0) : (softmax && x.dim() == 3 ? x.size(0) : 1);
+  const bool moments = moments_lengths.has_value() && moments_lengths->defined();
+  TORCH_CHECK(!(softmax && moments), "amx_linear: softmax_lengths and moments_lengths are exclusive");
+  // A per-set softmax or moments length also splits a shared weight's rows by set.
+  const int64_t sets = per_set ? packed.size(0) : ((softmax || moments) && x.dim() == 3 ? x.size(0) : 1);
   TORCH_CHECK(packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && (packed.dim() == 4 || per_set) &&
                   packed.size(-4) * 32 == K && packed.size(-3) * 16 == Np && packed.size(-2) == 16 &&
                   packed.size(-1) == 32 && (!per_set || shared_x || (x.dim() == 3 && x.size(0) == sets)),
@@ -405,6 +422,19 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
     const int64_t* lp = softmax_lengths->data_ptr<int64_t>();
     sm_len.assign(lp, lp + sets);
   }
+  std::vector<int64_t> mom_len;
+  at::Tensor mean, var;
+  std::vector<float> mom;
+  const int64_t blocks = (rows + 31) / 32;
+  if (moments) {
+    TORCH_CHECK(moments_lengths->scalar_type() == at::kLong && moments_lengths->numel() == sets &&
+                    moments_lengths->is_contiguous(), "moments_lengths must be int64 with one count per set");
+    const int64_t* lp = moments_lengths->data_ptr<int64_t>();
+    for (int64_t b = 0; b < sets; ++b) mom_len.push_back(std::min<int64_t>(std::max<int64_t>(lp[b], 0), rows));
+    mean = at::empty({sets, 1, n_out}, x.options().dtype(at::kFloat));
+    var = at::empty({sets, 1, n_out}, x.options().dtype(at::kFloat));
+    mom.assign(static_cast<size_t>(blocks * 2 * Np), 0.f);
+  }
   std::vector<int64_t> shape(x.sizes().begin(), x.sizes().end());
   if (shared_x) shape.insert(shape.begin(), sets);
   shape.back() = n_out;
@@ -423,22 +453,52 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
       xa.a = pre_a->data_ptr<float>() + first * K;
       xa.s = pre_s->data_ptr<float>() + first * K;
     }
+    float* mp = moments ? mom.data() : nullptr;
+    const int64_t mrows = moments ? mom_len[b] : 0;
     auto run = [&](auto* out) {
       if (has_add && add->scalar_type() == at::kFloat)
-        amx_gemm(xa, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out);
+        amx_gemm(xa, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out, -1, mp, mrows);
       else if (has_add)
         amx_gemm(xa, wp + b * wsize, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()) + yo, out + yo,
-                 rows, K, n_out);
+                 rows, K, n_out, -1, mp, mrows);
       else
         amx_gemm(xa, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out,
-                 softmax ? std::max<int64_t>(sm_len[b], 0) : -1);
+                 softmax ? std::max<int64_t>(sm_len[b], 0) : -1, mp, mrows);
     };
     if (out_bf16)
       run(reinterpret_cast<uint16_t*>(y.data_ptr()));
     else
       run(y.data_ptr<float>());
+    if (moments) {  // the block partials in a fixed order, in double: independent of the thread count
+      const double cnt = mom_len[b] > 1 ? static_cast<double>(mom_len[b]) : 1.0;
+      float* mu = mean.data_ptr<float>() + b * n_out;
+      float* va = var.data_ptr<float>() + b * n_out;
+      for (int64_t c = 0; c < n_out; ++c) {
+        double s1 = 0.0, s2 = 0.0;
+        for (int64_t k = 0; k < blocks; ++k) {
+          s1 += mom[k * 2 * Np + c];
+          s2 += mom[(k * 2 + 1) * Np + c];
+        }
+        const double m1 = s1 / cnt, v = s2 / cnt - m1 * m1;
+        mu[c] = static_cast<float>(m1);
+        va[c] = static_cast<float>(v > 0.0 ? v : 0.0);
+      }
+    }
   }
-  return y;
+  if (moments) return {y, mean, var};
+  return {y};
+}
+
+at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const OptT& bias,
+                      const OptT& add, bool out_bf16, const OptT& softmax_lengths, const OptT& pre_a,
+                      const OptT& pre_s) {
+  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, softmax_lengths, pre_a, pre_s, c10::nullopt)[0];
+}
+
+std::vector<at::Tensor> amx_linear_moments(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
+                                           const OptT& bias, const OptT& add, bool out_bf16, const OptT& pre_a,
+                                           const OptT& pre_s, const at::Tensor& moments_lengths) {
+  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, moments_lengths);
 }
 
 }  // namespace corrmamba
@@ -462,6 +522,12 @@ void register_amx(pybind11::module& m) {
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
         pybind11::arg("softmax_lengths") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none());
+  m.def("amx_linear_moments", &amx_linear_moments,
+        "amx_linear, and the per-set mean and variance of its output over the first moments_lengths[b] rows "
+        "(as masked_moments returns them): [y, mean, var]",
+        pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias"),
+        pybind11::arg("add"), pybind11::arg("out_bf16"), pybind11::arg("pre_a"), pybind11::arg("pre_s"),
+        pybind11::arg("moments_lengths"));
 }
 
 }  // namespace corrmamba

@@ -519,12 +519,19 @@ at::Tensor take_rows(const at::Tensor& x, const at::Tensor& idx) {
 // Eval-mode context norm + batch norm as one per-set affine of each unit (NormAct in model/network.py): for
 // every (bn_scale, bn_shift) pair, a = rsqrt(var + eps) * bn_scale, s = bn_shift - mean * a, (B, C) each,
 // from one pass of moments over x, which all the units normalize. Returns [a0, s0, a1, s1, ...].
+// With ``moments`` [mean, var] (B, 1, C) given (an AMX GEMM's epilogue took them), x is not read.
 std::vector<at::Tensor> norm_coeffs(const at::Tensor& x, const OptT& lengths, const std::vector<at::Tensor>& bn_scales,
-                                    const std::vector<at::Tensor>& bn_shifts, double eps) {
+                                    const std::vector<at::Tensor>& bn_shifts, double eps,
+                                    const std::vector<at::Tensor>& moments) {
   check_bnc(x, "x");
   const int64_t B = x.size(0), C = x.size(2);
   TORCH_CHECK(bn_scales.size() == bn_shifts.size() && !bn_scales.empty(), "one bn_shift per bn_scale");
-  auto ms = masked_moments(x, lengths);
+  TORCH_CHECK(moments.empty() || (moments.size() == 2 && moments[0].scalar_type() == at::kFloat &&
+                                  moments[1].scalar_type() == at::kFloat && moments[0].numel() == B * C &&
+                                  moments[1].numel() == B * C && moments[0].is_contiguous() &&
+                                  moments[1].is_contiguous()),
+              "moments must be [mean, var], contiguous float32 with B*C elements each");
+  auto ms = moments.empty() ? masked_moments(x, lengths) : moments;
   const float* mean = ms[0].data_ptr<float>();
   const float* var = ms[1].data_ptr<float>();
   std::vector<at::Tensor> out;
@@ -554,7 +561,7 @@ std::vector<at::Tensor> norm_coeffs(const at::Tensor& x, const OptT& lengths, co
 at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& bn_scale,
                     const at::Tensor& bn_shift, double eps, bool out_bf16) {
   const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
-  auto as = norm_coeffs(x, lengths, {bn_scale}, {bn_shift}, eps);
+  auto as = norm_coeffs(x, lengths, {bn_scale}, {bn_shift}, eps, {});
   const float* a = as[0].data_ptr<float>();
   const float* s = as[1].data_ptr<float>();
   auto y = at::empty({B, N, C}, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
@@ -902,7 +909,10 @@ void register_ops(pybind11::module& m) {
   m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
   m.def("take_rows", &take_rows, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
-  m.def("norm_coeffs", &norm_coeffs, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit");
+  m.def("norm_coeffs", &norm_coeffs, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "
+        "(from moments [mean, var] when given)", pybind11::arg("x"), pybind11::arg("lengths"),
+        pybind11::arg("bn_scales"), pybind11::arg("bn_shifts"), pybind11::arg("eps"),
+        pybind11::arg("moments") = std::vector<at::Tensor>{});
   m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments");
   m.def("row_affine_relu", &row_affine_relu, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
   m.def("affine_relu", &affine_relu, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");

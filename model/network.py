@@ -296,24 +296,9 @@ def _padded_t(w: torch.Tensor) -> torch.Tensor:
     return wt
 
 
-def _split_weight(w: torch.Tensor) -> torch.Tensor:
-    """fp32 W (n, k) as [W_hi | W_hi | W_lo | 0] in bf16, round32(3k) columns, for ``amx_linear_split``."""
-    n, k = w.shape
-    hi = w.detach().bfloat16()
-    out = torch.zeros(n, tile_multiple(3 * k), dtype=torch.bfloat16)
-    out[:, :k], out[:, k : 2 * k], out[:, 2 * k : 3 * k] = hi, hi, (w.detach() - hi.float()).bfloat16()
-    return out
-
-
 class Linear(nn.Linear):
     """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's.
-    ``residual``: returns residual + linear(x) (fp32 when the residual is), fused where the GEMM allows.
-
-    ``split_products``: an fp32 layer of a bf16 network (set by ``set_compute_dtype``) whose GEMM runs on AMX
-    as three bf16 products (x_hi W_hi + x_lo W_hi + x_hi W_lo, ~2^-16 relative: near fp32) instead of fp32
-    FMAs, 4-5× faster for Δ's projections and the coordinate embedding."""
-
-    split_products = False
+    ``residual``: returns residual + linear(x) (fp32 when the residual is), fused where the GEMM allows."""
 
     def amx_weight(self) -> AmxWeight | None:
         """The weight in AMX tiles where this layer's GEMM runs on them (bf16 inference on AMX), else None."""
@@ -325,14 +310,6 @@ class Linear(nn.Linear):
         if amx is not None and x.is_contiguous() and x.dtype in _FUSED_DTYPES:
             # The GEMM rounds fp32 rows to bf16 as it stages them: no converted copy of x is written.
             return norm_linear(None, self, x, None, None, residual)
-        if self.split_products and x.dtype == torch.float32 and x.stride(-1) == 1 and fused_ops(x) is not None:
-            amx = amx_ext() if not (self.weight.requires_grad and torch.is_grad_enabled()) else None
-            if amx is not None and not self.weight.is_inference():
-                tiles = derived(self, "split", (self.weight,), lambda: amx.amx_pack(_split_weight(self.weight)))
-                bias = None if self.bias is None else self.bias.contiguous()
-                y = amx.amx_linear_split(x.reshape(-1, x.shape[-1]), tiles, self.out_features, bias)
-                y = y.view(*x.shape[:-1], self.out_features)
-                return y if residual is None else residual_add(residual, y)
         x = cast(x, self.weight.dtype)
         if self.weight.dtype == torch.float32 and _skinny(self.weight) and not self.weight.is_inference():
             ext = fused_ops(x) if not (self.weight.requires_grad and torch.is_grad_enabled()) else None
@@ -1187,12 +1164,11 @@ def set_compute_dtype(model: CorrMamba, dtype: torch.dtype) -> CorrMamba:
         elif isinstance(mod, NormAct):
             mod.out_dtype = dtype
     for layer in model.layers:
-        # Coordinates in bf16 would be off by ~1e-3 (a pixel), and Δ, B and C set the scan's every step (Δ's
-        # projections in bf16 moved one fixture set's probabilities by up to 0.096 instead of 0.035): these
-        # stay fp32, computed from three bf16 products where the network runs bf16 (``Linear``).
-        for lin in (layer.embed, layer.camf.mamba.x_proj, layer.camf.mamba.dt_proj):
-            lin.float()
-            lin.split_products = dtype == torch.bfloat16
+        layer.embed.float()  # coordinates in bf16 would be off by ~1e-3 (a pixel): embed them in fp32
+        # Δ's projections are tiny GEMMs on the scan's fp32 input, and Δ, B and C set the scan's every step:
+        # in bf16 one fixture set's probabilities moved by up to 0.096 instead of 0.035.
+        layer.camf.mamba.x_proj.float()
+        layer.camf.mamba.dt_proj.float()
     return model
 
 

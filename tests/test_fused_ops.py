@@ -293,26 +293,6 @@ def test_gemm_epilogue_moments_match_the_moments_of_its_output():
                 assert torch.allclose(got, want, atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
-@pytest.mark.parametrize("rows,k,n_out", [(2000, 256, 40), (300, 8, 256), (37, 11, 128), (5, 3, 5)])
-def test_split_products_give_near_fp32_gemms(rows, k, n_out):
-    """amx_linear_split: three bf16 products on AMX tiles within 2e-5 of the float64 product (plain bf16 is
-    ~4e-3 off), on strided rows (Δ's projection reads a column slice), and Linear takes it in a bf16 network."""
-    g = torch.Generator().manual_seed(rows + k)
-    w, b = torch.randn(n_out, k, generator=g) / k**0.5, torch.randn(n_out, generator=g)
-    x = torch.randn(rows, k + 9, generator=g)[:, 4 : 4 + k]
-    y = ext.amx_linear_split(x, ext.amx_pack(network._split_weight(w)), n_out, b)
-    ref = x.double() @ w.double().T + b.double()
-    assert (y.double() - ref).abs().max().item() < 2e-5 * ref.abs().max().item()
-    lin = network.Linear(k, n_out).requires_grad_(False)
-    lin.split_products = True
-    with torch.no_grad():
-        lin.weight.copy_(w)
-        lin.bias.copy_(b)
-    with torch.inference_mode():
-        assert torch.equal(lin(x[None]), y[None])
-
-
 def test_take_rows_matches_index_select():
     """The row gather of the CSLB order and its inverse, for fp32, bf16 and int64 rows, batched."""
     g = torch.Generator().manual_seed(3)

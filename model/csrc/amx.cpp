@@ -174,27 +174,7 @@ struct AOperand {
   const float* a = nullptr;
   const float* s = nullptr;
   int64_t rows_per_set = 1;  // rows of one set of x, whose affine is that set's
-  // split_k > 0: x holds fp32 rows of split_k values (row stride ldx), staged as [hi | lo | hi | 0] with
-  // hi = bf16(x), lo = bf16(x - hi): against a weight packed as [W_hi | W_hi | W_lo | 0], the three bf16
-  // products give x W to ~2^-16 relative, near fp32, in one GEMM (amx_linear_split).
-  int64_t split_k = 0;
-  int64_t ldx = 0;
-  bool staged() const { return f32 || a != nullptr || split_k > 0; }
-  void stage_split(const float* src, int64_t r0, int64_t rows, int64_t K, uint16_t* out) const {
-    for (int64_t i = 0; i < rows; ++i) {
-      const float* row = src + (r0 + i) * ldx;
-      uint16_t* o = out + i * K;
-      std::memset(o + 3 * split_k, 0, (K - 3 * split_k) * 2);
-      for (int64_t c0 = 0; c0 < split_k; c0 += 16) {
-        const __mmask16 m = tail(split_k - c0);
-        const __m512 v = ld(row + c0, m);
-        const __m512 hi = rounded(o, v);
-        st(o + c0, hi, m);
-        st(o + split_k + c0, _mm512_sub_ps(v, hi), m);
-        st(o + 2 * split_k + c0, hi, m);
-      }
-    }
-  }
+  bool staged() const { return f32 || a != nullptr; }
   template <typename T>
   void stage_rows(const T* src, int64_t r0, int64_t rows, int64_t K, uint16_t* out) const {
     const __m512 zero = _mm512_setzero_ps();
@@ -217,8 +197,6 @@ struct AOperand {
     if (rows < 32) std::memset(stage + rows * K, 0, (32 - rows) * K * 2);
     if (!staged())
       std::memcpy(stage, static_cast<const uint16_t*>(x) + r0 * K, rows * K * 2);
-    else if (split_k > 0)
-      stage_split(static_cast<const float*>(x), r0, rows, K, stage);
     else if (f32)
       stage_rows(static_cast<const float*>(x), r0, rows, K, stage);
     else
@@ -517,33 +495,6 @@ at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_o
   return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, softmax_lengths, pre_a, pre_s, c10::nullopt)[0];
 }
 
-// y = x Wᵀ + bias in fp32 for fp32 rows x (R, k) (row stride free) and W packed by the caller as
-// [W_hi | W_hi | W_lo | 0] with round32(3k) columns (AOperand::split_k): near-fp32 products on AMX tiles.
-at::Tensor amx_linear_split(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const OptT& bias) {
-  TORCH_CHECK(amx_available(), "amx_linear_split: this CPU (or kernel) does not run AMX-BF16");
-  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kFloat && x.dim() == 2 && x.stride(1) == 1 &&
-                  x.size(1) > 0, "x must be fp32 CPU rows (R, k) with unit column stride");
-  const int64_t R = x.size(0), k = x.size(1), K = round32(3 * k), Np = round32(n_out);
-  TORCH_CHECK(packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && packed.dim() == 4 &&
-                  packed.size(0) * 32 == K && packed.size(1) * 16 == Np,
-              "packed must come from amx_pack of a (", n_out, ", ", K, ") split weight");
-  Bias bp;
-  if (bias.has_value() && bias->defined()) {
-    TORCH_CHECK(bias->numel() == n_out && bias->is_contiguous() && bias->scalar_type() == at::kFloat,
-                "bias must be contiguous fp32 with n_out elements");
-    bp = Bias{bias->data_ptr(), false};
-  }
-  auto y = at::empty({R, n_out}, x.options());
-  AOperand xa;
-  xa.x = x.data_ptr<float>();
-  xa.f32 = true;
-  xa.split_k = k;
-  xa.ldx = x.stride(0);
-  amx_gemm(xa, reinterpret_cast<const uint16_t*>(packed.data_ptr()), bp, static_cast<const float*>(nullptr),
-           y.data_ptr<float>(), R, K, n_out);
-  return y;
-}
-
 std::vector<at::Tensor> amx_linear_moments(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
                                            const OptT& bias, const OptT& add, bool out_bf16, const OptT& pre_a,
                                            const OptT& pre_s, const at::Tensor& moments_lengths) {
@@ -571,9 +522,6 @@ void register_amx(pybind11::module& m) {
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
         pybind11::arg("softmax_lengths") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none());
-  m.def("amx_linear_split", &amx_linear_split,
-        "fp32 x W^T + bias from three bf16 products on AMX tiles (W packed as [W_hi | W_hi | W_lo | 0])",
-        pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias") = pybind11::none());
   m.def("amx_linear_moments", &amx_linear_moments,
         "amx_linear, and the per-set mean and variance of its output over the first moments_lengths[b] rows "
         "(as masked_moments returns them): [y, mean, var]",

@@ -503,13 +503,16 @@ class NormAct(nn.Module):
         fused ops' path; ``moments``: x's, when the GEMM that made x took them)."""
         return norm_affines(x, m, lengths, self, moments=moments)[0]
 
-    def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None,
+                moments: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """``moments``: x's [mean, var] where the GEMM that made x took them (``norm_linear``), else None."""
         ext = None if self.training or self.bn.weight.dtype != torch.float32 else fused_ops(x)
         if ext is not None:
             if lengths is None:
                 lengths = lengths_of(m)
             scale, shift = self.bn.eval_affine()
-            return ext.norm_act(x.contiguous(), lengths, scale, shift, CN_EPS, self.out_dtype == torch.bfloat16)
+            return ext.norm_act(x.contiguous(), lengths, scale, shift, CN_EPS, self.out_dtype == torch.bfloat16,
+                                moments or [])
         if self.training and _fused_training(x, self.bn.weight):
             if lengths is None:
                 lengths = lengths_of(m) if m is not None else torch.full((x.shape[0],), x.shape[1])
@@ -587,7 +590,8 @@ class CSLB(nn.Module):
         self.l2 = Linear(c, 1)
 
     def scores(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        s = norm_linear(self.norm, self.l2, self.l1(f), m, lengths)
+        h, moments = norm_linear(None, self.l1, f, m, lengths, moments=True)
+        s = norm_linear(self.norm, self.l2, h, m, lengths, x_moments=moments)
         return torch.sigmoid(s.float())[..., 0]  # (B, N) in (0, 1)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, order: torch.Tensor | None = None,
@@ -748,7 +752,8 @@ class LGPL(nn.Module):
                 idx = grouped[..., p].reshape(B, N * self.g, 1).expand(-1, -1, C)
                 out = out - torch.gather(q, 1, idx).view(B, N, self.g, C)
             h = F.relu(out).reshape(B, N, self.g * C)
-        return self.norm(self.conv2(h), m, lengths)
+        y, moments = norm_linear(None, self.conv2, h, m, lengths, moments=True)
+        return self.norm(y, m, lengths, moments)
 
 
 # --------------------------------------------------------------------------- CAMF
@@ -811,6 +816,10 @@ class MambaBlock(nn.Module):
         return y
 
     def forward(self, f: torch.Tensor, lengths: torch.Tensor | None) -> torch.Tensor:
+        return self.run(f, lengths)[0]
+
+    def run(self, f: torch.Tensor, lengths: torch.Tensor | None) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
+        """F_M and its moments for the norm unit after it (``norm_linear``; None off the AMX path)."""
         xz = self.in_proj(f)
         x, z = xz[..., : self.di], xz[..., self.di :]
         ext = fused_ops(x)
@@ -830,7 +839,7 @@ class MambaBlock(nn.Module):
             x.contiguous(), dt.contiguous(), A, Bm.contiguous(), Cm.contiguous(), self.D.float(),
             z=z.contiguous(), delta_bias=self.dt_bias.float(), delta_softplus=True, lengths=lengths,
         )
-        return self.out_proj(y, residual=f)
+        return norm_linear(None, self.out_proj, y, None, lengths, residual=f, moments=True)
 
 
 class CAMF(nn.Module):
@@ -846,7 +855,8 @@ class CAMF(nn.Module):
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None,
                 residual: torch.Tensor | None = None) -> torch.Tensor:
         """F_CA, or residual + F_CA in one pass when ``residual`` is given."""
-        fcn = self.norm(self.mamba(f, lengths), m, lengths)
+        fm, moments = self.mamba.run(f, lengths)
+        fcn = self.norm(fm, m, lengths, moments)
         w = torch.sigmoid(self.att2(F.relu(self.att1(masked_mean(fcn, m)))).float())
         return fcn * w if residual is None else residual_add(residual, fcn, scale=w)
 

@@ -559,9 +559,9 @@ std::vector<at::Tensor> norm_coeffs(const at::Tensor& x, const OptT& lengths, co
 
 // y = relu(a x + s) with norm_coeffs' affine: the whole unit, where no GEMM takes it as its prologue.
 at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& bn_scale,
-                    const at::Tensor& bn_shift, double eps, bool out_bf16) {
+                    const at::Tensor& bn_shift, double eps, bool out_bf16, const std::vector<at::Tensor>& moments) {
   const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
-  auto as = norm_coeffs(x, lengths, {bn_scale}, {bn_shift}, eps, {});
+  auto as = norm_coeffs(x, lengths, {bn_scale}, {bn_shift}, eps, moments);
   const float* a = as[0].data_ptr<float>();
   const float* s = as[1].data_ptr<float>();
   auto y = at::empty({B, N, C}, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
@@ -913,7 +913,10 @@ void register_ops(pybind11::module& m) {
         "(from moments [mean, var] when given)", pybind11::arg("x"), pybind11::arg("lengths"),
         pybind11::arg("bn_scales"), pybind11::arg("bn_shifts"), pybind11::arg("eps"),
         pybind11::arg("moments") = std::vector<at::Tensor>{});
-  m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments");
+  m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments (given, "
+        "or read from x)", pybind11::arg("x"), pybind11::arg("lengths"), pybind11::arg("bn_scale"),
+        pybind11::arg("bn_shift"), pybind11::arg("eps"), pybind11::arg("out_bf16"),
+        pybind11::arg("moments") = std::vector<at::Tensor>{});
   m.def("row_affine_relu", &row_affine_relu, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
   m.def("affine_relu", &affine_relu, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
   m.def("affine_relu_grad_sums", &affine_relu_grad_sums, "backward of affine_relu: per-set sum g, sum g x");

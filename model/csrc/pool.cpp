@@ -1,7 +1,11 @@
 // The thread team behind corrmamba::parallel_for (pool.h explains why it is not OpenMP).
 //
 // One region at a time: the caller publishes (range, chunking, f) under a new generation, wakes sleeping
-// workers, and claims chunks from one atomic counter like any worker. When the counter is exhausted it closes
+// workers, and claims chunks like any worker. Each thread has a home segment of the chunks (the caller the
+// first, worker i the (i+1)-th) and claims from it first, then from the others' (one atomic cursor per
+// segment): with every thread active, thread t works on the same rows in every region, so what one kernel
+// wrote stays in that core's L2 for the next, and a late worker's segment is simply taken by the others.
+// When every cursor is exhausted it closes
 // the generation to late joiners and waits only for workers inside it. Joining and closing are a Dekker pair
 // (join: active++ then read closed; close: write closed then read active, all sequentially consistent), so a
 // worker either is counted before the caller stops waiting or sees the region closed and never touches f;
@@ -31,11 +35,18 @@ constexpr auto kSpin = std::chrono::microseconds(100);
 
 using Clock = std::chrono::steady_clock;
 
+constexpr int64_t kMaxSegments = 64;  // threads beyond this share segments (claims stay exact)
+
+struct alignas(64) Cursor {
+  std::atomic<int64_t> next{0};
+  int64_t end = 0;
+};
+
 struct Pool {
   // The region; written by the caller before it bumps gen, read by workers after they see the new gen.
   const std::function<void(int64_t, int64_t)>* fn = nullptr;
-  int64_t begin = 0, end = 0, chunk = 1, nchunks = 0, joiners = 0;
-  std::atomic<int64_t> next{0};
+  int64_t begin = 0, end = 0, chunk = 1, nchunks = 0, joiners = 0, segments = 1;
+  Cursor seg[kMaxSegments];
   std::atomic<uint64_t> gen{0}, closed{0};
   std::atomic<int64_t> active{0}, sleeping{0};
   std::atomic<bool> busy{false};
@@ -52,14 +63,18 @@ struct Pool {
 Pool* the_pool = new Pool();
 thread_local bool in_region = false;
 
-void run_chunks(Pool& p) {
-  for (int64_t c = p.next.fetch_add(1); c < p.nchunks; c = p.next.fetch_add(1)) {
-    const int64_t lo = p.begin + c * p.chunk, hi = std::min(p.end, lo + p.chunk);
-    try {
-      (*p.fn)(lo, hi);
-    } catch (...) {
-      std::lock_guard<std::mutex> g(p.error_m);
-      if (!p.error) p.error = std::current_exception();
+// Thread `self`'s home segment first, then the others' in turn.
+void run_chunks(Pool& p, int64_t self) {
+  for (int64_t k = 0; k < p.segments; ++k) {
+    Cursor& cur = p.seg[(self + k) % p.segments];
+    for (int64_t c = cur.next.fetch_add(1); c < cur.end; c = cur.next.fetch_add(1)) {
+      const int64_t lo = p.begin + c * p.chunk, hi = std::min(p.end, lo + p.chunk);
+      try {
+        (*p.fn)(lo, hi);
+      } catch (...) {
+        std::lock_guard<std::mutex> g(p.error_m);
+        if (!p.error) p.error = std::current_exception();
+      }
     }
   }
 }
@@ -95,7 +110,7 @@ void worker(Pool* pp, int64_t index) {
     p.active.fetch_add(1);
     // Closed generations only grow. A worker that stalled after reading gen may find g closed and later
     // regions already run: "< g", not "!= g", or it would read the fields of a region being published.
-    if (p.closed.load() < g) run_chunks(p);
+    if (p.closed.load() < g) run_chunks(p, (index + 1) % p.segments);
     p.active.fetch_sub(1);
   }
 }
@@ -166,11 +181,15 @@ void pool_run(int64_t begin, int64_t end, int64_t grain, const std::function<voi
   p.nchunks = (n + p.chunk - 1) / p.chunk;
   p.joiners = threads - 1;
   p.error = nullptr;
-  p.next.store(0);
+  p.segments = std::min<int64_t>(std::min(threads, kMaxSegments), p.nchunks);
+  for (int64_t s = 0; s < p.segments; ++s) {
+    p.seg[s].next.store(p.nchunks * s / p.segments);
+    p.seg[s].end = p.nchunks * (s + 1) / p.segments;
+  }
   const uint64_t g = p.gen.fetch_add(1) + 1;
   wake_sleepers(p);
   in_region = true;
-  run_chunks(p);
+  run_chunks(p, 0);
   in_region = false;
   p.closed.store(g);
   for (int spins = 0; p.active.load() != 0; ++spins) {

@@ -600,7 +600,9 @@ class CSLB(nn.Module):
         if order is None:
             key = s if m is None else torch.where(m[..., 0] > 0, s, torch.full_like(s, -1.0))
             # Stable sort: equal scores (identical inputs) keep input order, so eval is deterministic.
-            order = torch.sort(key, dim=1, descending=True, stable=True).indices  # (B, N)
+            ext = fused_ops(key)
+            order = (torch.sort(key, dim=1, descending=True, stable=True).indices if ext is None
+                     else ext.sort_desc(key.contiguous()))  # (B, N)
         f_sorted = take_rows(f, order)
         if self.training:
             logit = torch.log(s.clamp_min(1e-12))

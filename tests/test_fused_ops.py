@@ -293,6 +293,19 @@ def test_gemm_epilogue_moments_match_the_moments_of_its_output():
                 assert torch.allclose(got, want, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.parametrize("n", [1, 7, 2000, 8192])
+def test_radix_sort_gives_torch_stable_descending_order(n):
+    """The CSLB order: ties in index order, -0 equal to 0, NaN first, infinities, padded keys of -1."""
+    g = torch.Generator().manual_seed(n)
+    k = torch.rand(3, n, generator=g)
+    k[0, ::3] = 0.5
+    k[1, : n // 2] = -1.0
+    k[2, ::5], k[2, 1::7] = -0.0, 0.0
+    if n > 4:
+        k[2, 2], k[1, 3], k[1, 4] = float("nan"), float("inf"), -float("inf")
+    assert torch.equal(ext.sort_desc(k), torch.sort(k, dim=1, descending=True, stable=True).indices)
+
+
 def test_take_rows_matches_index_select():
     """The row gather of the CSLB order and its inverse, for fp32, bf16 and int64 rows, batched."""
     g = torch.Generator().manual_seed(3)

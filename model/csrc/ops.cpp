@@ -12,6 +12,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <limits>
 #include <vector>
 
 #include "ops.h"
@@ -516,6 +517,48 @@ at::Tensor take_rows(const at::Tensor& x, const at::Tensor& idx) {
   return y;
 }
 
+// Indices that sort each row of keys (B, N) fp32 in descending order, equal keys in index order: what
+// torch.sort(descending=True, stable=True) returns (NaN first, -0 equal to 0), by an LSD radix sort of the
+// keys' bits (three stable counting passes of 11 bits): O(N), where torch's comparison sort took ~150 µs
+// for N = 2000.
+at::Tensor sort_desc(const at::Tensor& keys) {
+  TORCH_CHECK(keys.device().is_cpu() && keys.scalar_type() == at::kFloat && keys.dim() == 2 && keys.is_contiguous(),
+              "keys must be a contiguous float32 CPU tensor (B, N)");
+  const int64_t B = keys.size(0), N = keys.size(1);
+  auto out = at::empty({B, N}, keys.options().dtype(at::kLong));
+  const float* kp = keys.data_ptr<float>();
+  int64_t* op = out.data_ptr<int64_t>();
+  corrmamba::parallel_for(0, B, 1, [&](int64_t lo, int64_t hi) {
+    std::vector<uint32_t> key(N), key2(N);
+    std::vector<int64_t> idx(N), idx2(N);
+    for (int64_t b = lo; b < hi; ++b) {
+      for (int64_t i = 0; i < N; ++i) {
+        float v = kp[b * N + i] + 0.0f;  // -0 -> +0
+        if (std::isnan(v)) v = std::numeric_limits<float>::quiet_NaN();
+        uint32_t u;
+        std::memcpy(&u, &v, 4);
+        u = (u & 0x80000000u) ? ~u : (u | 0x80000000u);  // unsigned order = float order
+        key[i] = ~u;                                      // descending
+        idx[i] = i;
+      }
+      for (int shift = 0; shift < 32; shift += 11) {
+        int64_t count[2049] = {0};
+        for (int64_t i = 0; i < N; ++i) ++count[((key[i] >> shift) & 2047u) + 1];
+        for (int d = 0; d < 2048; ++d) count[d + 1] += count[d];
+        for (int64_t i = 0; i < N; ++i) {
+          const int64_t at = count[(key[i] >> shift) & 2047u]++;
+          key2[at] = key[i];
+          idx2[at] = idx[i];
+        }
+        key.swap(key2);
+        idx.swap(idx2);
+      }
+      std::memcpy(op + b * N, idx.data(), N * sizeof(int64_t));
+    }
+  });
+  return out;
+}
+
 // Eval-mode context norm + batch norm as one per-set affine of each unit (NormAct in model/network.py): for
 // every (bn_scale, bn_shift) pair, a = rsqrt(var + eps) * bn_scale, s = bn_shift - mean * a, (B, C) each,
 // from one pass of moments over x, which all the units normalize. Returns [a0, s0, a1, s1, ...].
@@ -908,6 +951,7 @@ void register_ops(pybind11::module& m) {
   m.def("softmax_rows", &softmax_rows, "row softmax with a per-set column count, fp32 statistics");
   m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
+  m.def("sort_desc", &sort_desc, "indices of each row's descending stable sort (torch.sort's), by radix");
   m.def("take_rows", &take_rows, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
   m.def("norm_coeffs", &norm_coeffs, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "
         "(from moments [mean, var] when given)", pybind11::arg("x"), pybind11::arg("lengths"),

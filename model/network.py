@@ -827,7 +827,6 @@ class MambaBlock(nn.Module):
         ext = fused_ops(x)
         if ext is not None:
             x = ext.conv_silu(x, self.conv_w.float().contiguous(), self.conv_b.float().contiguous())
-            z = ext.cast(z, False)  # the scan reads fp32 rows
         elif self.training and _fused_training(x, self.conv_w):
             x = _ConvSiluTrain.apply(x, self.conv_w, self.conv_b)
         else:
@@ -837,9 +836,10 @@ class MambaBlock(nn.Module):
         Bm = dbc[..., self.r : self.r + self.n]
         Cm = dbc[..., self.r + self.n :]
         A = self.state_matrix()
+        # In inference the scan reads B, C and z where they are (column slices; z in bf16 on the AMX path).
         y = selective_scan_channels_last(
-            x.contiguous(), dt.contiguous(), A, Bm.contiguous(), Cm.contiguous(), self.D.float(),
-            z=z.contiguous(), delta_bias=self.dt_bias.float(), delta_softplus=True, lengths=lengths,
+            x.contiguous(), dt.contiguous(), A, Bm, Cm, self.D.float(), z=z, delta_bias=self.dt_bias.float(),
+            delta_softplus=True, lengths=lengths,
         )
         return norm_linear(None, self.out_proj, y, None, lengths, residual=f, moments=True)
 

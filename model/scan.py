@@ -232,6 +232,12 @@ def _reference_channels_last(u, delta, A, B, C, D, z, delta_bias, delta_softplus
     return y.to(u.dtype)
 
 
+def _rows(t: torch.Tensor, *dtypes: torch.dtype) -> bool:
+    """A (b, l, w) tensor the kernel's forward reads in place: fp32 (or ``dtypes``) rows of unit column stride."""
+    return (t.dtype in (torch.float32, *dtypes) and t.dim() == 3 and t.stride(2) == 1
+            and t.stride(0) == t.shape[1] * t.stride(1) and t.stride(1) >= t.shape[2])
+
+
 def selective_scan_channels_last(
     u: torch.Tensor,
     delta: torch.Tensor,
@@ -261,8 +267,14 @@ def selective_scan_channels_last(
     def f32(t: torch.Tensor | None) -> torch.Tensor | None:
         return None if t is None else t.to(torch.float32).contiguous()
 
-    args = [f32(t) for t in (u, delta, A, B, C, D, z, delta_bias)]
-    save = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in args)
+    inputs = (u, delta, A, B, C, D, z, delta_bias)
+    save = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs)
+    args = [f32(t) for t in inputs]
+    if not save:  # inference: B and C as column slices of one tensor, z as a slice in fp32 or bf16, uncopied
+        if _rows(B) and _rows(C) and B.stride() == C.stride():
+            args[3], args[4] = B, C
+        if z is not None and _rows(z, torch.bfloat16):
+            args[6] = z
     y = _ScanChannelsLast.apply(*args, bool(delta_softplus), lengths, save, isa)
     return y if dtype_in == torch.float32 else y.to(dtype_in)
 

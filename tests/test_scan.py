@@ -165,6 +165,32 @@ def test_mamba_layout_entry_point_matches_reference():
                  1e-5, "y (views)")  # fmt: skip
 
 
+@pytest.mark.parametrize("isa", ["avx512", "avx2"])
+def test_inference_reads_sliced_b_c_and_bf16_z_in_place(isa, monkeypatch):
+    """In inference the kernel reads B and C as column slices of one tensor (Δ's projection output) and z as
+    a column slice in fp32 or bf16 (the input projection's second half): the same bits as contiguous fp32
+    copies, with lengths and d off the vector width."""
+    if isa not in isas():
+        pytest.skip(f"CPU lacks {isa}")
+    monkeypatch.setenv("CORRMAMBA_SCAN_ISA", isa)
+    b, d, n, l = 3, 37, 16, 90
+    x = make(b, d, n, l, seed=12, dtype=torch.float32)
+    g = torch.Generator().manual_seed(3)
+    dbc = torch.randn(b, l, 5 + 2 * n, generator=g)
+    xz = torch.randn(b, l, 2 * d + 3, generator=g)
+    B, C, z = dbc[..., 5 : 5 + n], dbc[..., 5 + n :], xz[..., d + 3 :]
+    lengths = torch.tensor([90, 41, 0])
+    with torch.no_grad():
+        args = {**x, "B": B, "C": C, "z": z}
+        want = selective_scan_channels_last(**{**args, "B": B.contiguous(), "C": C.contiguous(),
+                                               "z": z.contiguous()}, delta_softplus=True, lengths=lengths)
+        assert torch.equal(selective_scan_channels_last(**args, delta_softplus=True, lengths=lengths), want)
+        z16 = xz.bfloat16()[..., d + 3 :]
+        want16 = selective_scan_channels_last(**{**args, "z": z16.float()}, delta_softplus=True, lengths=lengths)
+        got16 = selective_scan_channels_last(**{**args, "z": z16}, delta_softplus=True, lengths=lengths)
+        assert got16.dtype == torch.float32 and torch.equal(got16, want16)
+
+
 def test_lengths_equal_running_each_sequence_alone():
     b, d, n, l = 4, 24, 16, 150
     x = make(b, d, n, l, seed=21, dtype=torch.float32)

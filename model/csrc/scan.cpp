@@ -48,10 +48,26 @@ const float* opt_ptr(const OptT& t, const char* name, std::vector<int64_t> shape
   return t->data_ptr<float>();
 }
 
-// Fills the shared part of the params; returns the tensors that must stay alive during the call.
+// Rows of a (b, l, w) tensor that may be a column slice (unit column stride, rows ld apart, sets l * ld
+// apart), fp32 (or bf16 where allowed): returns ld.
+int64_t check_rows(const at::Tensor& t, const char* name, std::vector<int64_t> shape, bool bf16_ok) {
+  TORCH_CHECK(t.device().is_cpu(), name, " must be a CPU tensor");
+  TORCH_CHECK(t.scalar_type() == at::kFloat || (bf16_ok && t.scalar_type() == at::kBFloat16), name,
+              " must be float32", bf16_ok ? " or bfloat16" : "");
+  TORCH_CHECK(t.sizes().vec() == shape, name, " has shape ", t.sizes(), ", expected ", at::IntArrayRef(shape));
+  const int64_t ld = t.stride(1);
+  TORCH_CHECK(t.stride(2) == 1 && ld >= shape[2] && t.stride(0) == shape[1] * ld, name,
+              " must have unit column stride and rows of one stride");
+  return ld;
+}
+
+// Fills the shared part of the params; returns the tensors that must stay alive during the call. The forward
+// without checkpoints (inference) also takes B and C as column slices of one tensor and z as a column slice
+// in fp32 or bf16; everything else is contiguous fp32.
 std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tensor& delta,
                               const at::Tensor& A, const at::Tensor& B, const at::Tensor& C, const OptT& D,
-                              const OptT& z, const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K) {
+                              const OptT& z, const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K,
+                              bool strided = false) {
   TORCH_CHECK(u.dim() == 3 && A.dim() == 2 && B.dim() == 3, "scan kernel: bad ranks");
   p.b = u.size(0);
   p.l = u.size(1);
@@ -63,14 +79,27 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
   check(u, "u", {p.b, p.l, p.d});
   check(delta, "delta", {p.b, p.l, p.d});
   check(A, "A", {p.d, p.n});
-  check(B, "B", {p.b, p.l, p.n});
-  check(C, "C", {p.b, p.l, p.n});
+  if (strided) {
+    p.ld_bc = check_rows(B, "B", {p.b, p.l, p.n}, false);
+    TORCH_CHECK(check_rows(C, "C", {p.b, p.l, p.n}, false) == p.ld_bc, "B and C must have the same row stride");
+  } else {
+    check(B, "B", {p.b, p.l, p.n});
+    check(C, "C", {p.b, p.l, p.n});
+  }
   p.u = u.data_ptr<float>();
   p.delta = delta.data_ptr<float>();
   p.B = B.data_ptr<float>();
   p.C = C.data_ptr<float>();
   p.D = opt_ptr(D, "D", {p.d});
-  p.z = opt_ptr(z, "z", {p.b, p.l, p.d});
+  if (strided && z.has_value() && z->defined()) {
+    p.ld_z = check_rows(*z, "z", {p.b, p.l, p.d}, true);
+    if (z->scalar_type() == at::kBFloat16)
+      p.z16 = reinterpret_cast<const uint16_t*>(z->data_ptr());
+    else
+      p.z = z->data_ptr<float>();
+  } else {
+    p.z = opt_ptr(z, "z", {p.b, p.l, p.d});
+  }
   p.bias = opt_ptr(bias, "delta_bias", {p.d});
   p.softplus = softplus;
   if (lengths.has_value() && lengths->defined()) {
@@ -130,7 +159,7 @@ std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, c
                                  const OptT& bias, bool softplus, const OptT& lengths, bool save_checkpoints,
                                  int64_t isa, int64_t K) {
   ScanParams p;
-  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K);
+  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K, !save_checkpoints);
   at::Tensor out = new_out(u, p, {p.b, p.l, p.d});
   at::Tensor ck;
   p.out = out.data_ptr<float>();

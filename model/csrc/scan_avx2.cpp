@@ -21,6 +21,13 @@ struct V {
   static inline void store(float* p, R v) { _mm256_storeu_ps(p, v); }
   static inline R loadm(const float* p, M m) { return _mm256_maskload_ps(p, m); }
   static inline void storem(float* p, R v, M m) { _mm256_maskstore_ps(p, m, v); }
+  // cnt (<= W) bf16 values as fp32 lanes, zeros after.
+  static inline R load_bf16(const uint16_t* p, int64_t cnt) {
+    alignas(16) uint16_t tmp[8] = {0, 0, 0, 0, 0, 0, 0, 0};
+    for (int64_t i = 0; i < cnt; ++i) tmp[i] = p[i];
+    const __m128i h = _mm_load_si128(reinterpret_cast<const __m128i*>(tmp));
+    return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(h), 16));
+  }
   static inline R add(R a, R b) { return _mm256_add_ps(a, b); }
   static inline R sub(R a, R b) { return _mm256_sub_ps(a, b); }
   static inline R mul(R a, R b) { return _mm256_mul_ps(a, b); }

@@ -5,7 +5,7 @@
 
 // Everything below is compiled for AVX-512; the binding calls it only when the CPU reports avx512f.
 #pragma GCC push_options
-#pragma GCC target("avx512f,fma,avx2")
+#pragma GCC target("avx512f,avx512bw,avx512vl,fma,avx2")
 
 namespace corrmamba_avx512 {
 
@@ -20,6 +20,11 @@ struct V {
   static inline void store(float* p, R v) { _mm512_storeu_ps(p, v); }
   static inline R loadm(const float* p, M m) { return _mm512_maskz_loadu_ps(m, p); }
   static inline void storem(float* p, R v, M m) { _mm512_mask_storeu_ps(p, m, v); }
+  // cnt (<= W) bf16 values as fp32 lanes, zeros after.
+  static inline R load_bf16(const uint16_t* p, int64_t cnt) {
+    const __m256i h = _mm256_maskz_loadu_epi16(mask(cnt), p);
+    return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
+  }
   static inline R add(R a, R b) { return _mm512_add_ps(a, b); }
   static inline R sub(R a, R b) { return _mm512_sub_ps(a, b); }
   static inline R mul(R a, R b) { return _mm512_mul_ps(a, b); }

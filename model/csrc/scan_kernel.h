@@ -121,9 +121,11 @@ struct ScanKernel {
     const int64_t Lb = corrmamba::scan_len(p, bi);
     const float* ub = p.u + bi * l * d;
     const float* db = p.delta + bi * l * d;
-    const float* zb = p.z ? p.z + bi * l * d : nullptr;
-    const float* Bb = p.B + bi * l * N;
-    const float* Cb = p.C + bi * l * N;
+    const int64_t ldz = p.ld_z > 0 ? p.ld_z : d, ldbc = p.ld_bc > 0 ? p.ld_bc : N;
+    const float* zb = p.z ? p.z + bi * l * ldz : nullptr;
+    const uint16_t* zb16 = p.z16 ? p.z16 + bi * l * ldz : nullptr;
+    const float* Bb = p.B + bi * l * ldbc;
+    const float* Cb = p.C + bi * l * ldbc;
     float* ob = p.out + bi * l * d;
     float* dts = ws;         // (K, W) delta after bias/softplus
     float* dus = dts + K * W;  // (K, W) delta * u
@@ -157,16 +159,17 @@ struct ScanKernel {
           if (plen > 0) {
             prefetch_rows(db, pt0, plen, d, pd0, false);
             prefetch_rows(ub, pt0, plen, d, pd0, false);
-            prefetch_rows(zb, pt0, plen, d, pd0, false);
+            prefetch_rows(zb, pt0, plen, ldz, pd0, false);
             prefetch_rows(ob, pt0, plen, d, pd0, true);
           }
         }
         const R Dv = p.D ? V::loadm(p.D + d0, m) : V::zero();
         const R biasv = p.bias ? V::loadm(p.bias + d0, m) : V::zero();
         prep_delta(p, db, ub, t0, len, d0, m, biasv, dts, dus, nullptr);
-        if (zb) {
+        if (zb || zb16) {
+          const int64_t cnt = d - d0 < W ? d - d0 : W;
           for (int64_t i = 0; i < len; ++i) {
-            const R zv = V::loadm(zb + (t0 + i) * d + d0, m);
+            const R zv = zb ? V::loadm(zb + (t0 + i) * ldz + d0, m) : V::load_bf16(zb16 + (t0 + i) * ldz + d0, cnt);
             V::store(gts + i * W, V::mul(zv, sigmoid(zv)));
           }
         }
@@ -174,8 +177,8 @@ struct ScanKernel {
           const int64_t t = t0 + i, off = t * d + d0;
           const R dt = V::load(dts + i * W);
           const R du = V::load(dus + i * W);
-          const float* Bt = Bb + t * N;
-          const float* Ct = Cb + t * N;
+          const float* Bt = Bb + t * ldbc;
+          const float* Ct = Cb + t * ldbc;
           // Two partial sums halve the dependent FMA chain of y.
           R y = V::mul(Dv, V::loadm(ub + off, m)), y1 = V::zero();
 #pragma GCC unroll 16
@@ -188,7 +191,7 @@ struct ScanKernel {
               y = V::fmadd(h[n], V::set1(Ct[n]), y);
           }
           y = V::add(y, y1);
-          if (zb) y = V::mul(y, V::load(gts + i * W));
+          if (zb || zb16) y = V::mul(y, V::load(gts + i * W));
           V::storem(ob + off, y, m);
         }
         for (int64_t n = 0; n < N; ++n) V::store(hb + n * W, h[n]);

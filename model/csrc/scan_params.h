@@ -29,6 +29,9 @@ struct ScanParams {
   const float* C = nullptr;
   const float* D = nullptr;
   const float* z = nullptr;
+  const uint16_t* z16 = nullptr;  // z as bf16 instead (forward only)
+  int64_t ld_bc = 0;             // row stride of B and C (forward: a column slice of one tensor); 0 = n
+  int64_t ld_z = 0;              // row stride of z (forward: a column slice); 0 = d
   const float* bias = nullptr;
   const int64_t* lengths = nullptr;  // (b); steps t >= lengths[b] are skipped
 

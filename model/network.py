@@ -977,7 +977,7 @@ class OrderAwareBlock(nn.Module):
         """The same block with all its products on AMX tiles: the per-set matrices (h, f, the pooled clusters)
         are packed on the fly, the point and cluster axes are padded to multiples of 32 with zeros that the
         softmaxes mask, and both softmaxes run in their GEMM's epilogue on the fp32 accumulators (no logits
-        tensor is written or read back)."""
+        tensor is written or read back), unnormalized: their consumers scale each row by its 1 / sum."""
         B, N, C = f.shape
         k = self.pool.out_features
         n_pad, k_pad = tile_multiple(N), tile_multiple(k)
@@ -987,16 +987,18 @@ class OrderAwareBlock(nn.Module):
         pool_affine, unpool_affine = norm_affines(f, m, lengths, self.pool_norm, self.unpool_norm, moments=moments)
         # DiffPool logits transposed, (B, k, N_pad) = W_pool·hᵀ: the softmax over points then runs on rows, and
         # the pool bias, constant along each row, cancels.
-        St = amx.amx_linear(self.pool.weight, amx.amx_pack(f, *pool_affine), n_pad, None, None, True, valid_points)
-        pooled = self.filter(amx.amx_linear(St, amx.amx_pack_t(fw, n_pad), C, None, None, False))  # (B, k, C)
+        # Both softmaxes are left unnormalized: each row's 1 / sum scales the products of the GEMM after it.
+        St, st_inv = amx.amx_linear_softmax(self.pool.weight, amx.amx_pack(f, *pool_affine), n_pad, None,
+                                            valid_points)
+        pooled = self.filter(amx.amx_linear(St, amx.amx_pack_t(fw, n_pad), C, None, None, False, st_inv))  # (B, k, C)
         # DiffUnpool: logits over k_pad clusters (zero weight rows past k, masked by the softmax).
         pu = derived(self, "unpool_padded", (self.unpool.weight,),
                      lambda: AmxWeight(amx.amx_pack(F.pad(self.unpool.weight, (0, 0, 0, k_pad - k))), k_pad))
         bu = derived(self, "unpool_bias_padded", (self.unpool.bias,), lambda: F.pad(self.unpool.bias.float(),
                                                                                       (0, k_pad - k)))
-        S2 = amx.amx_linear(f, pu.tiles, k_pad, bu, None, True, torch.full((B,), k, dtype=torch.int64),
-                            *unpool_affine)
-        up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True)
+        S2, s2_inv = amx.amx_linear_softmax(f, pu.tiles, k_pad, bu, torch.full((B,), k, dtype=torch.int64),
+                                            *unpool_affine)
+        up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True, s2_inv)
         # The output's moments for the next norm unit, from the last GEMM's epilogue.
         t = packed_linear(up, self.fuse_weights()[1], self.fuse.bias, residual=f)
         y, mean, var = amx.amx_linear_moments(fw.contiguous(), self.fuse_weights()[0].tiles, C, None, t, False,

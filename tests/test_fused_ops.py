@@ -217,12 +217,18 @@ def test_amx_linear_matches_float_products_with_tails_bias_and_residual(rows, k,
     assert torch.allclose(low.float(), ref + b, atol=1e-2 * scale, rtol=1e-2)
     with pytest.raises(RuntimeError, match="K must be"):
         ext.amx_pack(torch.randn(8, 33))
-    # The softmax epilogue: rows of x Wᵀ + b over their first n columns, zeros after.
+    # The softmax epilogue: rows of x Wᵀ + b over their first n columns, zeros after, left unnormalized
+    # (bf16 exponentials and each row's 1 / sum, which the consumer applies as its row_scale).
     n = max(1, n_out - 7)
-    sm = ext.amx_linear(x, tiles, n_out, b, None, False, torch.tensor([n]))
+    e, inv = ext.amx_linear_softmax(x, tiles, n_out, b, torch.tensor([n]))
+    assert e.dtype == torch.bfloat16 and inv.shape == (1, rows)
     want = torch.zeros_like(ref)
     want[..., :n] = torch.softmax(ref[..., :n] + b[:n], dim=-1)
-    assert torch.allclose(sm, want, atol=1e-6, rtol=1e-4)
+    assert torch.allclose(e.float() * inv[..., None], want, atol=1e-6, rtol=8e-3)
+    assert torch.allclose(inv, 1 / e.float().sum(-1), rtol=1e-5)
+    scale_of_ref, scale = scale, torch.rand(1, rows, generator=g)
+    scaled = ext.amx_linear(x, tiles, n_out, b, None, False, scale)
+    assert (scaled - (ref * scale[..., None] + b)).abs().max().item() < 1e-5 * scale_of_ref + 1e-5
 
 
 @pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")

@@ -64,7 +64,7 @@ struct alignas(64) TileConfig {
   uint8_t rows[16] = {};
 };
 
-using namespace simd;  // tail, ld, st, softmax_row_max (simd.h)
+using namespace simd;  // tail, ld, st, exp_row (simd.h)
 
 // In-register transpose of a 16 x 16 block of 32-bit elements (r[i] = row i in, column i out).
 inline void transpose16(__m512i r[16]) {
@@ -152,9 +152,23 @@ void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* d
   });
 }
 
+// What the epilogue does besides y = x Wᵀ + bias (+ add), for the rows of one run (one set).
+// - row_scale: each output row's products times row_scale[r] first (a softmax's normalization, folded into
+//   the GEMM that consumes its unnormalized exponentials).
+// - mom: per row block, fp32 sums of the stored outputs and of their squares over the rows below mom_rows,
+//   (blocks, 2, Np): the moments of the next norm unit, taken while the tile is in registers.
+// - softmax_n >= 0: each output row is exp(v - max) of v = x Wᵀ + bias over its first softmax_n columns (the
+//   rest 0), unnormalized, and row_inv[r] = 1 / (the sum of the stored values), from the fp32 accumulators
+//   of a whole row block (32 x Np floats of scratch); add is unused. The consumer scales by row_inv.
+struct Epilogue {
+  const float* row_scale = nullptr;
+  float* mom = nullptr;
+  int64_t mom_rows = 0;
+  int64_t softmax_n = -1;
+  float* row_inv = nullptr;
+};
+
 // One thread's row blocks [b0, b1): A tiles 4/5 (rows 0-15 / 16-31), B tiles 6/7, accumulators 0-3.
-// softmax_n >= 0: each output row is the softmax of (x Wᵀ + bias) over its first softmax_n columns (the rest
-// 0), taken from the fp32 accumulators of a whole row block (32 x Np floats of scratch); add is unused.
 // The bias (fp32 or bf16, as the layer holds it), 16 lanes from column c0.
 struct Bias {
   const void* p = nullptr;
@@ -206,10 +220,10 @@ struct AOperand {
 };
 
 template <typename AddT, typename OutT>
-// mom: per row block, fp32 sums of the stored outputs and of their squares over the block's rows below
-// mom_rows, (blocks, 2, Np) (the moments of the next norm unit, taken while the tile is in registers).
 void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
-                 int64_t K, int64_t N, int64_t b0, int64_t b1, int64_t softmax_n, float* mom, int64_t mom_rows) {
+                 int64_t K, int64_t N, int64_t b0, int64_t b1, const Epilogue& ep) {
+  const int64_t softmax_n = ep.softmax_n, mom_rows = ep.mom_rows;
+  float* mom = ep.mom;
   TileConfig cfg;
   for (int t = 0; t < 8; ++t) {
     cfg.rows[t] = 16;
@@ -260,7 +274,9 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
         const __m512 bv = bias.at(c0, m);
         __m512 s1 = _mm512_setzero_ps(), s2 = _mm512_setzero_ps();
         for (int64_t r = 0; r < rows; ++r) {
-          __m512 v = _mm512_add_ps(_mm512_load_ps(acc + r * 32 + 16 * h), bv);
+          __m512 v = _mm512_load_ps(acc + r * 32 + 16 * h);
+          if (ep.row_scale != nullptr) v = _mm512_mul_ps(v, _mm512_set1_ps(ep.row_scale[r0 + r]));
+          v = _mm512_add_ps(v, bv);
           const int64_t o = (r0 + r) * N + c0;
           if (add) {
             // A bf16 sum of bf16 operands: the product as the layer stores it, then the add (a separate
@@ -296,7 +312,7 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
           }
           mx = _mm512_mask_max_ps(mx, valid, mx, v);
         }
-        softmax_row_max(row, _mm512_reduce_max_ps(mx), softmax_n < N ? softmax_n : N, N, y + (r0 + r) * N);
+        ep.row_inv[r0 + r] = exp_row(row, _mm512_reduce_max_ps(mx), softmax_n < N ? softmax_n : N, N, y + (r0 + r) * N);
       }
   }
   std::free(stage);
@@ -306,12 +322,12 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
 
 template <typename AddT, typename OutT>
 void amx_gemm(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
-              int64_t K, int64_t N, int64_t softmax_n = -1, float* mom = nullptr, int64_t mom_rows = 0) {
+              int64_t K, int64_t N, const Epilogue& ep = Epilogue()) {
   const int64_t blocks = (R + 31) / 32;
   // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake).
   const int64_t grain = std::max<int64_t>(1, (2 * 64 * 128 * 128) / std::max<int64_t>(1, 32 * K * N));
   corrmamba::parallel_for(0, blocks, grain, [&](int64_t b0, int64_t b1) {
-    gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1, softmax_n, mom, mom_rows);
+    gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1, ep);
   });
 }
 
@@ -373,9 +389,12 @@ using OptT = c10::optional<at::Tensor>;
 
 // moments_lengths (one count per set of x): also the per-set mean and variance (sets, 1, n_out) over the
 // first moments_lengths[b] rows of the output as stored, in masked_moments' layout: [y, mean, var].
+// softmax_lengths (one count per set): the unnormalized softmax epilogue, and [y, row_inv (sets, rows)].
+// row_scale (sets, rows): each output row's products scaled first (a row_inv of the GEMM that made x).
 std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
                                         const OptT& bias, const OptT& add, bool out_bf16, const OptT& softmax_lengths,
-                                        const OptT& pre_a, const OptT& pre_s, const OptT& moments_lengths) {
+                                        const OptT& pre_a, const OptT& pre_s, const OptT& moments_lengths,
+                                        const OptT& row_scale) {
   TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
   TORCH_CHECK(x.device().is_cpu() && (x.scalar_type() == at::kBFloat16 || x.scalar_type() == at::kFloat) &&
                   x.is_contiguous() && x.dim() >= 2, "x must be a contiguous bf16 or fp32 CPU tensor (..., K)");
@@ -422,6 +441,11 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
     const int64_t* lp = softmax_lengths->data_ptr<int64_t>();
     sm_len.assign(lp, lp + sets);
   }
+  const bool scaled = row_scale.has_value() && row_scale->defined();
+  if (scaled)
+    TORCH_CHECK(row_scale->scalar_type() == at::kFloat && row_scale->is_contiguous() &&
+                    row_scale->numel() == sets * rows, "row_scale must be contiguous fp32 with one value per output row");
+  at::Tensor row_inv = softmax ? at::empty({sets, rows}, x.options().dtype(at::kFloat)) : at::Tensor();
   std::vector<int64_t> mom_len;
   at::Tensor mean, var;
   std::vector<float> mom;
@@ -453,17 +477,22 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
       xa.a = pre_a->data_ptr<float>() + first * K;
       xa.s = pre_s->data_ptr<float>() + first * K;
     }
-    float* mp = moments ? mom.data() : nullptr;
-    const int64_t mrows = moments ? mom_len[b] : 0;
+    Epilogue ep;
+    ep.mom = moments ? mom.data() : nullptr;
+    ep.mom_rows = moments ? mom_len[b] : 0;
+    ep.row_scale = scaled ? row_scale->data_ptr<float>() + b * rows : nullptr;
+    if (softmax) {
+      ep.softmax_n = std::max<int64_t>(sm_len[b], 0);
+      ep.row_inv = row_inv.data_ptr<float>() + b * rows;
+    }
     auto run = [&](auto* out) {
       if (has_add && add->scalar_type() == at::kFloat)
-        amx_gemm(xa, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out, -1, mp, mrows);
+        amx_gemm(xa, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out, ep);
       else if (has_add)
         amx_gemm(xa, wp + b * wsize, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()) + yo, out + yo,
-                 rows, K, n_out, -1, mp, mrows);
+                 rows, K, n_out, ep);
       else
-        amx_gemm(xa, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out,
-                 softmax ? std::max<int64_t>(sm_len[b], 0) : -1, mp, mrows);
+        amx_gemm(xa, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out, ep);
     };
     if (out_bf16)
       run(reinterpret_cast<uint16_t*>(y.data_ptr()));
@@ -486,19 +515,28 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
     }
   }
   if (moments) return {y, mean, var};
+  if (softmax) return {y, row_inv};
   return {y};
 }
 
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const OptT& bias,
-                      const OptT& add, bool out_bf16, const OptT& softmax_lengths, const OptT& pre_a,
-                      const OptT& pre_s) {
-  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, softmax_lengths, pre_a, pre_s, c10::nullopt)[0];
+                      const OptT& add, bool out_bf16, const OptT& row_scale, const OptT& pre_a, const OptT& pre_s) {
+  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, c10::nullopt,
+                         row_scale)[0];
+}
+
+std::vector<at::Tensor> amx_linear_softmax(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
+                                           const OptT& bias, const at::Tensor& softmax_lengths, const OptT& pre_a,
+                                           const OptT& pre_s) {
+  return amx_linear_impl(x, packed, n_out, bias, c10::nullopt, true, softmax_lengths, pre_a, pre_s, c10::nullopt,
+                         c10::nullopt);
 }
 
 std::vector<at::Tensor> amx_linear_moments(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
                                            const OptT& bias, const OptT& add, bool out_bf16, const OptT& pre_a,
                                            const OptT& pre_s, const at::Tensor& moments_lengths) {
-  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, moments_lengths);
+  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, moments_lengths,
+                         c10::nullopt);
 }
 
 }  // namespace corrmamba
@@ -514,13 +552,18 @@ void register_amx(pybind11::module& m) {
         pybind11::arg("w"), pybind11::arg("pre_a") = pybind11::none(), pybind11::arg("pre_s") = pybind11::none());
   m.def("amx_pack_t", &amx_pack_t, "pack W = src^T for src (R, D) or (B, R, D), K >= R rows (zero past R)");
   m.def("amx_linear", &amx_linear,
-        "x W^T + bias (+ add) on AMX tiles, x bf16 or fp32, bf16 or fp32 out; pre_a, pre_s (per set of x, K each): "
-        "relu(x pre_a + pre_s) in place of x; with softmax_lengths (one per set), the row "
-        "softmax over the first softmax_lengths[b] columns instead; per-set weights take x (B, M, K) or one "
-        "shared (M, K)",
+        "x W^T + bias (+ add) on AMX tiles, x bf16 or fp32, bf16 or fp32 out; row_scale (one per output row): "
+        "the products scaled per row first; pre_a, pre_s (per set of x, K each): relu(x pre_a + pre_s) in place "
+        "of x; per-set weights take x (B, M, K) or one shared (M, K)",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
-        pybind11::arg("softmax_lengths") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
+        pybind11::arg("row_scale") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
+        pybind11::arg("pre_s") = pybind11::none());
+  m.def("amx_linear_softmax", &amx_linear_softmax,
+        "the row softmax of x W^T + bias over the first softmax_lengths[b] columns, unnormalized: "
+        "[exp(v - max) in bf16, 1 / row sums (sets, rows)], the sums to be applied by the consumer (row_scale)",
+        pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias"),
+        pybind11::arg("softmax_lengths"), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none());
   m.def("amx_linear_moments", &amx_linear_moments,
         "amx_linear, and the per-set mean and variance of its output over the first moments_lengths[b] rows "

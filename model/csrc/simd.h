@@ -70,25 +70,21 @@ inline __m512 rounded(const uint16_t*, __m512 v) {
   return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
 }
 
-// softmax_row for a row whose maximum over its first n values is known: the exponentials overwrite the
-// fp32 row in place (scratch) and y is written once. The same values as softmax_row.
+// The unnormalized softmax of a row whose maximum over its first n values is known: y = e^(x - max) over
+// those (rounded to U), 0 after; returns 1 / the sum of the stored values (0 for an empty row).
 template <typename U>
-inline void softmax_row_max(float* row, float max, int64_t n, int64_t L, U* yr) {
+inline float exp_row(const float* row, float max, int64_t n, int64_t L, U* yr) {
   const __m512 vmax = _mm512_set1_ps(max);
   __m512 sum = _mm512_setzero_ps();
   for (int64_t c0 = 0; c0 < L; c0 += 16) {
     const __mmask16 m = tail(L - c0);
     const __mmask16 valid = c0 < n ? tail(n - c0) & m : (__mmask16)0;
     const __m512 e = rounded(yr, _mm512_maskz_mov_ps(valid, exp_ps(_mm512_sub_ps(ld(row + c0, m), vmax))));
-    st(row + c0, e, m);
+    st(yr + c0, e, m);
     sum = _mm512_add_ps(sum, e);
   }
   const float total = _mm512_reduce_add_ps(sum);
-  const __m512 inv = _mm512_set1_ps(total > 0.f ? 1.f / total : 0.f);
-  for (int64_t c0 = 0; c0 < L; c0 += 16) {
-    const __mmask16 m = tail(L - c0);
-    st(yr + c0, _mm512_mul_ps(ld(row + c0, m), inv), m);
-  }
+  return total > 0.f ? 1.f / total : 0.f;
 }
 
 // Softmax of one row of L values over its first n (fp32 statistics; the rest, and the whole row when n = 0,

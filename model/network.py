@@ -32,7 +32,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from model.geometry import solve_eight_point, symmetric_epipolar_distance, weighted_eight_point
+from model.geometry import symmetric_epipolar_distance, weighted_eight_point
 from model.scan import kernel_isa, load_kernel, selective_scan_channels_last
 
 # Stage labels for `corrmamba bench model --profile`: profiler ranges, plus wall-clock sums while
@@ -1093,8 +1093,7 @@ def layer_geometry(x: torch.Tensor, logits: torch.Tensor, mask: torch.Tensor | N
     ext = fused_ops(w)
     if ext is not None:
         w = w.contiguous()
-        XwX = ext.eight_point_normal(x.contiguous(), w, lengths)
-        E = solve_eight_point(XwX)
+        E = ext.eight_point_solve(ext.eight_point_normal(x.contiguous(), w, lengths))
         return E, ext.epipolar_features(x.contiguous(), E, w, lengths)
     E = weighted_eight_point(x, w, mask)
     r = torch.log1p(symmetric_epipolar_distance(x, E).detach() * 1e4).clamp(max=20.0) / 5.0

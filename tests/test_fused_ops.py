@@ -120,6 +120,30 @@ def test_softmax_rows_and_residual_add_match_torch():
     assert torch.equal(ext.cast(sliced.bfloat16(), False), sliced.bfloat16().float())
 
 
+def test_eight_point_solve_matches_eigh():
+    """The Jacobi solve of the 9 x 9 normal matrix against geometry.solve_eight_point (LAPACK's eigh), up to
+    E's arbitrary sign, for well-posed and rank-deficient (fewer than 8 points) matrices."""
+    from model.geometry import solve_eight_point
+
+    g = torch.Generator().manual_seed(4)
+    for n in (3, 8, 9, 50, 2000):
+        X = torch.randn(2, n, 9, generator=g, dtype=torch.float64)
+        w = torch.rand(2, n, generator=g, dtype=torch.float64)
+        XwX = torch.einsum("bni,bn,bnj->bij", X, w, X).contiguous()
+        got, want = ext.eight_point_solve(XwX), solve_eight_point(XwX)
+        assert got.dtype == torch.float32 and got.shape == (2, 3, 3)
+        assert torch.allclose(got.flatten(1).norm(dim=1), torch.ones(2), atol=1e-6)
+        # Smallest eigenvector of XwX (+ the ridge): XwX e = λ_min e for both.
+        lam = torch.linalg.eigvalsh(XwX)[:, 0]
+        for e in (got, want):
+            v = e.double().flatten(1)
+            res = (XwX @ v[..., None])[..., 0] - lam[:, None] * v
+            assert res.abs().max().item() < 1e-5 * max(1.0, XwX.abs().max().item())
+        if n >= 9:  # a unique smallest eigenvector
+            diff = torch.minimum((got - want).abs().amax((1, 2)), (got + want).abs().amax((1, 2)))
+            assert diff.max().item() < 1e-6
+
+
 @torch.inference_mode()
 def test_layer_geometry_matches_plain_on_padded_sets(plain):
     """The eight-point normal matrix and the fed-forward residual: padded sets, zero weights, a set whose

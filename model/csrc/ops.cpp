@@ -517,6 +517,65 @@ at::Tensor take_rows(const at::Tensor& x, const at::Tensor& idx) {
   return y;
 }
 
+// geometry.solve_eight_point for a batch of normal matrices XwX (B, 9, 9) float64: the eigenvector of the
+// smallest eigenvalue of XwX + 1e-12 I, as E (B, 3, 3) fp32 of unit Frobenius norm (its sign is arbitrary,
+// as eigh's), by cyclic Jacobi rotations in double. LAPACK's eigh costs ~45 µs a call for this 9 x 9 problem,
+// most of it set-up; the rotations take a few µs and agree to ~1e-12.
+at::Tensor eight_point_solve(const at::Tensor& XwX) {
+  TORCH_CHECK(XwX.device().is_cpu() && XwX.scalar_type() == at::kDouble && XwX.dim() == 3 && XwX.size(1) == 9 &&
+                  XwX.size(2) == 9 && XwX.is_contiguous(), "XwX must be a contiguous float64 CPU tensor (B, 9, 9)");
+  const int64_t B = XwX.size(0);
+  auto E = at::empty({B, 3, 3}, XwX.options().dtype(at::kFloat));
+  const double* src = XwX.data_ptr<double>();
+  float* out = E.data_ptr<float>();
+  for (int64_t b = 0; b < B; ++b) {
+    double a[9][9], v[9][9];
+    for (int i = 0; i < 9; ++i)
+      for (int j = 0; j < 9; ++j) {
+        a[i][j] = 0.5 * (src[b * 81 + i * 9 + j] + src[b * 81 + j * 9 + i]) + (i == j ? 1e-12 : 0.0);
+        v[i][j] = i == j ? 1.0 : 0.0;
+      }
+    for (int sweep = 0; sweep < 50; ++sweep) {
+      double off = 0.0, diag = 0.0;
+      for (int i = 0; i < 9; ++i) {
+        diag += a[i][i] * a[i][i];
+        for (int j = i + 1; j < 9; ++j) off += a[i][j] * a[i][j];
+      }
+      if (!(off > 1e-32 * diag)) break;  // converged (or not finite)
+      for (int p = 0; p < 8; ++p)
+        for (int q = p + 1; q < 9; ++q) {
+          if (a[p][q] == 0.0) continue;
+          const double theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+          const double t = (theta >= 0 ? 1.0 : -1.0) / (std::fabs(theta) + std::sqrt(theta * theta + 1.0));
+          const double c = 1.0 / std::sqrt(t * t + 1.0), s = t * c;
+          for (int k = 0; k < 9; ++k) {  // a <- a J (columns p, q)
+            const double akp = a[k][p], akq = a[k][q];
+            a[k][p] = c * akp - s * akq;
+            a[k][q] = s * akp + c * akq;
+          }
+          for (int k = 0; k < 9; ++k) {  // a <- J^T a (rows p, q)
+            const double apk = a[p][k], aqk = a[q][k];
+            a[p][k] = c * apk - s * aqk;
+            a[q][k] = s * apk + c * aqk;
+          }
+          for (int k = 0; k < 9; ++k) {  // eigenvectors as columns of v
+            const double vkp = v[k][p], vkq = v[k][q];
+            v[k][p] = c * vkp - s * vkq;
+            v[k][q] = s * vkp + c * vkq;
+          }
+        }
+    }
+    int m = 0;
+    for (int i = 1; i < 9; ++i)
+      if (a[i][i] < a[m][m]) m = i;
+    double norm = 0.0;
+    for (int k = 0; k < 9; ++k) norm += v[k][m] * v[k][m];
+    norm = std::max(std::sqrt(norm), 1e-12);
+    for (int k = 0; k < 9; ++k) out[b * 9 + k] = static_cast<float>(v[k][m] / norm);
+  }
+  return E;
+}
+
 // Indices that sort each row of keys (B, N) fp32 in descending order, equal keys in index order: what
 // torch.sort(descending=True, stable=True) returns (NaN first, -0 equal to 0), by an LSD radix sort of the
 // keys' bits (three stable counting passes of 11 bits): O(N), where torch's comparison sort took ~150 µs
@@ -951,6 +1010,7 @@ void register_ops(pybind11::module& m) {
   m.def("softmax_rows", &softmax_rows, "row softmax with a per-set column count, fp32 statistics");
   m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
+  m.def("eight_point_solve", &eight_point_solve, "unit E from the smallest eigenvector of each 9x9 normal matrix");
   m.def("sort_desc", &sort_desc, "indices of each row's descending stable sort (torch.sort's), by radix");
   m.def("take_rows", &take_rows, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
   m.def("norm_coeffs", &norm_coeffs, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "

@@ -267,14 +267,15 @@ def selective_scan_channels_last(
     def f32(t: torch.Tensor | None) -> torch.Tensor | None:
         return None if t is None else t.to(torch.float32).contiguous()
 
-    inputs = (u, delta, A, B, C, D, z, delta_bias)
+    inputs = [u, delta, A, B, C, D, z, delta_bias]
     save = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs)
-    args = [f32(t) for t in inputs]
+    in_place = set()
     if not save:  # inference: B and C as column slices of one tensor, z as a slice in fp32 or bf16, uncopied
         if _rows(B) and _rows(C) and B.stride() == C.stride():
-            args[3], args[4] = B, C
+            in_place |= {3, 4}
         if z is not None and _rows(z, torch.bfloat16):
-            args[6] = z
+            in_place.add(6)
+    args = [t if i in in_place else f32(t) for i, t in enumerate(inputs)]
     y = _ScanChannelsLast.apply(*args, bool(delta_softplus), lengths, save, isa)
     return y if dtype_in == torch.float32 else y.to(dtype_in)
 

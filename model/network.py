@@ -832,14 +832,14 @@ class MambaBlock(nn.Module):
         else:
             x = F.silu(self.causal_conv(x))
         dbc = self.x_proj(x)
-        dt = self.dt_proj(dbc[..., : self.r])
         Bm = dbc[..., self.r : self.r + self.n]
         Cm = dbc[..., self.r + self.n :]
         A = self.state_matrix()
-        # In inference the scan reads B, C and z where they are (column slices; z in bf16 on the AMX path).
+        # In inference the scan reads B, C and z where they are (column slices; z in bf16 on the AMX path), and
+        # computes Δ's second projection (8 inputs a channel) per step instead of reading a (B, L, d) Δ.
         y = selective_scan_channels_last(
-            x.contiguous(), dt.contiguous(), A, Bm, Cm, self.D.float(), z=z, delta_bias=self.dt_bias.float(),
-            delta_softplus=True, lengths=lengths,
+            x.contiguous(), dbc[..., : self.r], A, Bm, Cm, self.D.float(), z=z, delta_bias=self.dt_bias.float(),
+            delta_softplus=True, lengths=lengths, delta_proj=self.dt_proj.weight,
         )
         return norm_linear(None, self.out_proj, y, None, lengths, residual=f, moments=True)
 

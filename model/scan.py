@@ -249,17 +249,28 @@ def selective_scan_channels_last(
     delta_bias: torch.Tensor | None = None,
     delta_softplus: bool = False,
     lengths: torch.Tensor | None = None,
+    delta_proj: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Selective scan in channel-last layout: u, delta, z (b, l, d); B, C (b, l, n); A (d, n); D,
     delta_bias (d,); lengths (b,) int64 or None. Returns y (b, l, d) in u's dtype; autograd-capable.
+
+    ``delta_proj`` (d, r): delta is (b, l, r) and Δ = delta · delta_projᵀ (Mamba's dt_proj, bias-free); in
+    inference the kernel computes it per step (no (b, l, d) Δ is written), else it is computed first.
 
     With ``lengths``, steps t >= lengths[b] are skipped: y is 0 there, the state is not updated and they get
     no gradient, so padded batches cost nothing. Contiguous fp32 inputs are used without any copy; bf16/fp16
     are computed in fp32 and the output is cast back; float64 runs the (float64) reference."""
     if lengths is not None:
         lengths = lengths.to(device="cpu", dtype=torch.int64).contiguous()
+    inputs = [u, delta, A, B, C, D, z, delta_bias]
+    save = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in [*inputs, delta_proj])
     # float64 callers (equivariance/gradient checks) want float64 arithmetic, which the fp32 kernel lacks.
-    if _forced_reference() or u.device.type != "cpu" or u.dtype == torch.float64 or load_kernel() is None:
+    reference = _forced_reference() or u.device.type != "cpu" or u.dtype == torch.float64 or load_kernel() is None
+    if delta_proj is not None and (save or reference or u.dtype != torch.float32 or delta_proj.dtype != torch.float32
+                                   or not _rows(delta)):
+        return selective_scan_channels_last(u, F.linear(delta, delta_proj), A, B, C, D, z, delta_bias,
+                                            delta_softplus, lengths)
+    if reference:
         return _reference_channels_last(u, delta, A, B, C, D, z, delta_bias, delta_softplus, lengths)
     isa = _ISAS[kernel_isa() or "avx2"]
     dtype_in = u.dtype
@@ -267,15 +278,17 @@ def selective_scan_channels_last(
     def f32(t: torch.Tensor | None) -> torch.Tensor | None:
         return None if t is None else t.to(torch.float32).contiguous()
 
-    inputs = [u, delta, A, B, C, D, z, delta_bias]
-    save = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in inputs)
     in_place = set()
     if not save:  # inference: B and C as column slices of one tensor, z as a slice in fp32 or bf16, uncopied
         if _rows(B) and _rows(C) and B.stride() == C.stride():
             in_place |= {3, 4}
         if z is not None and _rows(z, torch.bfloat16):
             in_place.add(6)
+    if delta_proj is not None:  # inference on fp32 (see above): the kernel's forward alone, no autograd node
+        in_place.add(1)
     args = [t if i in in_place else f32(t) for i, t in enumerate(inputs)]
+    if delta_proj is not None:
+        return _ext.fwd(*args, bool(delta_softplus), lengths, False, isa, CHUNK, delta_proj.t().contiguous())[0]
     y = _ScanChannelsLast.apply(*args, bool(delta_softplus), lengths, save, isa)
     return y if dtype_in == torch.float32 else y.to(dtype_in)
 

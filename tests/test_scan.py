@@ -191,6 +191,33 @@ def test_inference_reads_sliced_b_c_and_bf16_z_in_place(isa, monkeypatch):
         assert got16.dtype == torch.float32 and torch.equal(got16, want16)
 
 
+@pytest.mark.parametrize("isa", ["avx512", "avx2"])
+def test_delta_projection_inside_the_kernel_matches_the_explicit_product(isa, monkeypatch):
+    """delta_proj: Δ = delta · Wᵀ per step inside the forward (inference, delta a column slice) equals the scan
+    of the explicit product; with gradients the product is formed first and W gets its gradient."""
+    if isa not in isas():
+        pytest.skip(f"CPU lacks {isa}")
+    monkeypatch.setenv("CORRMAMBA_SCAN_ISA", isa)
+    b, d, n, l, r = 2, 37, 16, 90, 8
+    x = make(b, d, n, l, seed=13, dtype=torch.float32)
+    g = torch.Generator().manual_seed(5)
+    dbc = torch.randn(b, l, r + 2 * n, generator=g)
+    w = torch.randn(d, r, generator=g) / r**0.5
+    lengths = torch.tensor([90, 33])
+    args = {k: v for k, v in x.items() if k != "delta"}
+    with torch.no_grad():
+        want = selective_scan_channels_last(delta=dbc[..., :r] @ w.T, **args, delta_softplus=True, lengths=lengths)
+        got = selective_scan_channels_last(delta=dbc[..., :r], **args, delta_softplus=True, lengths=lengths,
+                                           delta_proj=w)
+    assert_close(got, want, 1e-5, "y")
+    wg = w.clone().requires_grad_(True)
+    y = selective_scan_channels_last(delta=dbc[..., :r], **args, delta_softplus=True, delta_proj=wg)
+    y.square().sum().backward()
+    w2 = w.clone().requires_grad_(True)
+    selective_scan_channels_last(delta=dbc[..., :r] @ w2.T, **args, delta_softplus=True).square().sum().backward()
+    assert_close(wg.grad, w2.grad, 1e-5, "dW")
+
+
 def test_lengths_equal_running_each_sequence_alone():
     b, d, n, l = 4, 24, 16, 150
     x = make(b, d, n, l, seed=21, dtype=torch.float32)

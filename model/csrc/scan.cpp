@@ -67,7 +67,7 @@ int64_t check_rows(const at::Tensor& t, const char* name, std::vector<int64_t> s
 std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tensor& delta,
                               const at::Tensor& A, const at::Tensor& B, const at::Tensor& C, const OptT& D,
                               const OptT& z, const OptT& bias, bool softplus, const OptT& lengths, int64_t isa, int64_t K,
-                              bool strided = false) {
+                              bool strided = false, const OptT& delta_proj = c10::nullopt) {
   TORCH_CHECK(u.dim() == 3 && A.dim() == 2 && B.dim() == 3, "scan kernel: bad ranks");
   p.b = u.size(0);
   p.l = u.size(1);
@@ -77,7 +77,17 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
               corrmamba::kMaxState, "]");
   TORCH_CHECK(K >= 1, "scan kernel: chunk must be >= 1");
   check(u, "u", {p.b, p.l, p.d});
-  check(delta, "delta", {p.b, p.l, p.d});
+  if (delta_proj.has_value() && delta_proj->defined()) {  // delta (b, l, r) rows, delta_proj (r, d): Δ = delta · W
+    TORCH_CHECK(strided, "scan kernel: delta_proj is for the forward without checkpoints");
+    TORCH_CHECK(delta.dim() == 3 && delta.size(0) == p.b && delta.size(1) == p.l, "delta must be (b, l, r)");
+    p.dt_rank = delta.size(2);
+    check(*delta_proj, "delta_proj", {p.dt_rank, p.d});
+    p.ld_dt = check_rows(delta, "delta", {p.b, p.l, p.dt_rank}, false);
+    p.dt_in = delta.data_ptr<float>();
+    p.dt_w = delta_proj->data_ptr<float>();
+  } else {
+    check(delta, "delta", {p.b, p.l, p.d});
+  }
   check(A, "A", {p.d, p.n});
   if (strided) {
     p.ld_bc = check_rows(B, "B", {p.b, p.l, p.n}, false);
@@ -87,7 +97,7 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
     check(C, "C", {p.b, p.l, p.n});
   }
   p.u = u.data_ptr<float>();
-  p.delta = delta.data_ptr<float>();
+  p.delta = p.dt_w ? nullptr : delta.data_ptr<float>();
   p.B = B.data_ptr<float>();
   p.C = C.data_ptr<float>();
   p.D = opt_ptr(D, "D", {p.d});
@@ -157,9 +167,9 @@ at::Tensor new_out(const at::Tensor& like, const ScanParams& p, at::IntArrayRef 
 std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
                                  const at::Tensor& B, const at::Tensor& C, const OptT& D, const OptT& z,
                                  const OptT& bias, bool softplus, const OptT& lengths, bool save_checkpoints,
-                                 int64_t isa, int64_t K) {
+                                 int64_t isa, int64_t K, const OptT& delta_proj) {
   ScanParams p;
-  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K, !save_checkpoints);
+  auto keep = setup(p, u, delta, A, B, C, D, z, bias, softplus, lengths, isa, K, !save_checkpoints, delta_proj);
   at::Tensor out = new_out(u, p, {p.b, p.l, p.d});
   at::Tensor ck;
   p.out = out.data_ptr<float>();
@@ -217,7 +227,12 @@ int64_t best_isa() { return cpu_has_avx512() ? 2 : (cpu_has_avx2() ? 1 : 0); }
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("fwd", &scan_fwd, "selective scan forward (channel-last, fp32)");
+  m.def("fwd", &scan_fwd, "selective scan forward (channel-last, fp32); with delta_proj (r, d), delta is (b, l, r) "
+        "and the kernel computes delta · delta_proj (inference)",
+        pybind11::arg("u"), pybind11::arg("delta"), pybind11::arg("A"), pybind11::arg("B"), pybind11::arg("C"),
+        pybind11::arg("D"), pybind11::arg("z"), pybind11::arg("delta_bias"), pybind11::arg("delta_softplus"),
+        pybind11::arg("lengths"), pybind11::arg("save"), pybind11::arg("isa"), pybind11::arg("chunk"),
+        pybind11::arg("delta_proj") = pybind11::none());
   m.def("bwd", &scan_bwd, "selective scan backward (channel-last, fp32)");
   m.def("knn", &corrmamba::knn, "exact kNN graph of correspondence sets (fp32, no N x N matrix)",
         pybind11::arg("x"), pybind11::arg("lengths"), pybind11::arg("k"), pybind11::arg("isa") = -1);

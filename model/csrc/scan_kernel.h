@@ -101,7 +101,15 @@ struct ScanKernel {
                                 int64_t len, int64_t d0, M m, R biasv, float* dts, float* dus, float* sgs) {
     for (int64_t i = 0; i < len; ++i) {
       const int64_t off = (t0 + i) * p.d + d0;
-      R dt = V::add(V::loadm(db + off, m), biasv);
+      R dt;
+      if (p.dt_w) {  // Δ's projection here, summed in the order of the separate GEMM (fma from 0)
+        const float* xr = db + (t0 + i) * p.ld_dt;
+        R acc = V::zero();
+        for (int64_t j = 0; j < p.dt_rank; ++j) acc = V::fmadd(V::set1(xr[j]), V::loadm(p.dt_w + j * p.d + d0, m), acc);
+        dt = V::add(acc, biasv);
+      } else {
+        dt = V::add(V::loadm(db + off, m), biasv);
+      }
       R sig = V::set1(1.f);
       if (p.softplus) dt = softplus(dt, sig);
       V::store(dts + i * W, dt);
@@ -120,7 +128,7 @@ struct ScanKernel {
     item_range(p, item, bi, blk0, blk1);
     const int64_t Lb = corrmamba::scan_len(p, bi);
     const float* ub = p.u + bi * l * d;
-    const float* db = p.delta + bi * l * d;
+    const float* db = p.dt_w ? p.dt_in + bi * l * p.ld_dt : p.delta + bi * l * d;  // Δ, or Δ's projection input
     const int64_t ldz = p.ld_z > 0 ? p.ld_z : d, ldbc = p.ld_bc > 0 ? p.ld_bc : N;
     const float* zb = p.z ? p.z + bi * l * ldz : nullptr;
     const uint16_t* zb16 = p.z16 ? p.z16 + bi * l * ldz : nullptr;
@@ -157,7 +165,7 @@ struct ScanKernel {
           const int64_t plen = same ? len : (pt0 + K < Lb ? K : Lb - pt0);
           const int64_t pd0 = same ? d0 + W : blk0 * W;
           if (plen > 0) {
-            prefetch_rows(db, pt0, plen, d, pd0, false);
+            if (!p.dt_w) prefetch_rows(db, pt0, plen, d, pd0, false);
             prefetch_rows(ub, pt0, plen, d, pd0, false);
             prefetch_rows(zb, pt0, plen, ldz, pd0, false);
             prefetch_rows(ob, pt0, plen, d, pd0, true);

@@ -32,6 +32,11 @@ struct ScanParams {
   const uint16_t* z16 = nullptr;  // z as bf16 instead (forward only)
   int64_t ld_bc = 0;             // row stride of B and C (forward: a column slice of one tensor); 0 = n
   int64_t ld_z = 0;              // row stride of z (forward: a column slice); 0 = d
+  // Forward: delta = dt_in · dt_w computed per step (Δ's last projection fused): dt_in (b, l, dt_rank) with
+  // row stride ld_dt, dt_w (dt_rank, d); delta is then unused.
+  const float* dt_in = nullptr;
+  const float* dt_w = nullptr;
+  int64_t dt_rank = 0, ld_dt = 0;
   const float* bias = nullptr;
   const int64_t* lengths = nullptr;  // (b); steps t >= lengths[b] are skipped
 

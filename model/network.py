@@ -307,8 +307,9 @@ class Linear(nn.Linear):
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         amx = self.amx_weight() if self.weight.dtype == torch.bfloat16 else None
-        if amx is not None and x.is_contiguous() and x.dtype in _FUSED_DTYPES:
-            # The GEMM rounds fp32 rows to bf16 as it stages them: no converted copy of x is written.
+        if amx is not None and x.is_contiguous() and fused_ops(x) is not None:
+            # The GEMM rounds fp32 rows to bf16 as it stages them: no converted copy of x is written. (The same
+            # conditions as norm_linear's, which otherwise calls back here.)
             return norm_linear(None, self, x, None, None, residual)
         x = cast(x, self.weight.dtype)
         if self.weight.dtype == torch.float32 and _skinny(self.weight) and not self.weight.is_inference():
@@ -322,7 +323,8 @@ class Linear(nn.Linear):
         # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
         # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs).
         small = x.numel() <= _FEW_ROWS * x.shape[-1] and amx_ext() is None
-        packed = None if small else packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+        needs_grad = x.requires_grad and torch.is_grad_enabled()  # packed GEMMs have no backward
+        packed = None if small or needs_grad else packed_weight(self, "weight", (self.weight,), lambda: self.weight)
         if packed is not None and (residual is None or residual.dtype == torch.float32):
             return packed_linear(x, packed, self.bias, residual)
         y = F.linear(x, self.weight, self.bias) if packed is None else packed_linear(x, packed, self.bias)
@@ -952,26 +954,26 @@ class OrderAwareBlock(nn.Module):
         pooled = self.filter(torch.bmm(St, fw))  # (B, k, C)
         S2 = ext.softmax_rows(self.unpool(self.unpool_norm(f, m, lengths)).contiguous(), None, lowp)  # over clusters
         up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
-        return self.fuse_with_input(f, fw, up), None
+        return self.fuse_with_input(f, fw, up, lengths)
 
-    def fuse_with_input(self, f: torch.Tensor, fw: torch.Tensor, up: torch.Tensor) -> torch.Tensor:
+    def fuse_with_input(self, f: torch.Tensor, fw: torch.Tensor, up: torch.Tensor, lengths: torch.Tensor | None
+                        ) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
         """f + fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), each adding into
-        the fp32 residual: f + b + W_up·up, then + W_f·f (``fw``: f in the GEMMs' dtype)."""
+        the fp32 residual: f + b + W_up·up, then + W_f·f (``fw``: f in the GEMMs' dtype); with the output's
+        moments from the last GEMM's epilogue on AMX tiles (else None)."""
         B, N, C = f.shape
         wf = self.fuse.weight
-        p_f, p_up = self.fuse_weights()
-        if p_up is None:
-            t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
-            return residual_add(f, t, bias=self.fuse.bias)
-        return packed_linear(fw, p_f, None, residual=packed_linear(up, p_up, self.fuse.bias, residual=f))
-
-    def fuse_weights(self):
-        """The packed halves (W_f, W_up) of the fuse weight, or (None, None) where the plain GEMMs run."""
-        wf, C = self.fuse.weight, self.fuse.in_features // 2
         p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
         if p_up is None:
-            return None, None
-        return packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C]), p_up
+            t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
+            return residual_add(f, t, bias=self.fuse.bias), None
+        p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
+        t = packed_linear(up, p_up, self.fuse.bias, residual=f)
+        if not isinstance(p_f, AmxWeight):
+            return packed_linear(fw, p_f, None, residual=t), None
+        counts = lengths if lengths is not None else torch.full((B,), N, dtype=torch.int64)
+        y, mean, var = amx_ext().amx_linear_moments(fw.contiguous(), p_f.tiles, C, None, t, False, None, None, counts)
+        return y, [mean, var]
 
     def _forward_amx(self, amx, f, fw, m, lengths, moments):
         """The same block with all its products on AMX tiles: the per-set matrices (h, f, the pooled clusters)
@@ -999,11 +1001,7 @@ class OrderAwareBlock(nn.Module):
         S2, s2_inv = amx.amx_linear_softmax(f, pu.tiles, k_pad, bu, torch.full((B,), k, dtype=torch.int64),
                                             *unpool_affine)
         up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True, s2_inv)
-        # The output's moments for the next norm unit, from the last GEMM's epilogue.
-        t = packed_linear(up, self.fuse_weights()[1], self.fuse.bias, residual=f)
-        y, mean, var = amx.amx_linear_moments(fw.contiguous(), self.fuse_weights()[0].tiles, C, None, t, False,
-                                              None, None, valid_points)
-        return y, [mean, var]
+        return self.fuse_with_input(f, fw, up, lengths)
 
 
 # --------------------------------------------------------------------------- the network

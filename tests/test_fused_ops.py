@@ -336,6 +336,16 @@ def test_radix_sort_gives_torch_stable_descending_order(n):
     assert torch.equal(ext.sort_desc(k), torch.sort(k, dim=1, descending=True, stable=True).indices)
 
 
+def test_bf16_linear_takes_an_input_that_needs_a_gradient():
+    """A frozen bf16 layer on an input that requires a gradient runs the plain GEMM (the fused path has no
+    backward) and back-propagates into the input."""
+    torch.manual_seed(1)
+    lin = network.Linear(128, 64).to(torch.bfloat16).requires_grad_(False)
+    x = torch.randn(1, 50, 128, requires_grad=True)
+    lin(x).float().sum().backward()
+    assert x.grad is not None and x.grad.shape == x.shape
+
+
 def test_take_rows_matches_index_select():
     """The row gather of the CSLB order and its inverse, for fp32, bf16 and int64 rows, batched."""
     g = torch.Generator().manual_seed(3)

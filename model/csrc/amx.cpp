@@ -100,9 +100,7 @@ __m512i load32(const T* src, int64_t K, int64_t n, int64_t k0, const float* a, c
   __m512 v[2];
   for (int h = 0; h < 2; ++h) {
     v[h] = ld(src + n * K + k0 + 16 * h, (__mmask16)0xFFFF);
-    if (a != nullptr)
-      v[h] = _mm512_max_ps(_mm512_fmadd_ps(v[h], _mm512_loadu_ps(a + k0 + 16 * h), _mm512_loadu_ps(s + k0 + 16 * h)),
-                           _mm512_setzero_ps());
+    if (a != nullptr) v[h] = affine_relu(v[h], _mm512_loadu_ps(a + k0 + 16 * h), _mm512_loadu_ps(s + k0 + 16 * h));
   }
   alignas(64) uint16_t out[32];
   st(out, v[0], (__mmask16)0xFFFF);
@@ -191,15 +189,12 @@ struct AOperand {
   bool staged() const { return f32 || a != nullptr; }
   template <typename T>
   void stage_rows(const T* src, int64_t r0, int64_t rows, int64_t K, uint16_t* out) const {
-    const __m512 zero = _mm512_setzero_ps();
     for (int64_t i = 0; i < rows; ++i) {
       const T* row = src + (r0 + i) * K;
       const int64_t set = (r0 + i) / rows_per_set;
       for (int64_t c0 = 0; c0 < K; c0 += 16) {
         __m512 v = ld(row + c0, (__mmask16)0xFFFF);
-        if (a != nullptr)
-          v = _mm512_max_ps(_mm512_fmadd_ps(v, _mm512_loadu_ps(a + set * K + c0), _mm512_loadu_ps(s + set * K + c0)),
-                            zero);
+        if (a != nullptr) v = affine_relu(v, _mm512_loadu_ps(a + set * K + c0), _mm512_loadu_ps(s + set * K + c0));
         st(out + i * K + c0, v, (__mmask16)0xFFFF);
       }
     }
@@ -233,10 +228,7 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
   const int64_t Np = round32(N), NB = Np / 16, KB = K / 32;
   alignas(64) float acc[32 * 32];
   uint16_t* stage = nullptr;  // a last block of fewer than 32 rows, zero-padded
-  // Softmax scratch rows one cache line longer than Np: at a power-of-two stride (Np = 512) the tile stores
-  // of a block's 32 rows would share two L1 sets.
-  const int64_t ldr = Np + 16;
-  float* rowbuf = softmax_n >= 0 ? static_cast<float*>(std::aligned_alloc(64, 32 * ldr * 4)) : nullptr;
+  float* rowbuf = softmax_n >= 0 ? static_cast<float*>(std::aligned_alloc(64, 32 * Np * 4)) : nullptr;
   for (int64_t blk = b0; blk < b1; ++blk) {
     const int64_t r0 = blk * 32, rows = R - r0 < 32 ? R - r0 : 32;
     const uint16_t* a = x.block(r0, rows, K, stage);
@@ -257,10 +249,10 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
         _tile_dpbf16ps(3, 5, 7);
       }
       if (rowbuf != nullptr) {
-        _tile_stored(0, rowbuf + n0, ldr * 4);
-        _tile_stored(1, rowbuf + n0 + 16, ldr * 4);
-        _tile_stored(2, rowbuf + 16 * ldr + n0, ldr * 4);
-        _tile_stored(3, rowbuf + 16 * ldr + n0 + 16, ldr * 4);
+        _tile_stored(0, rowbuf + n0, Np * 4);
+        _tile_stored(1, rowbuf + n0 + 16, Np * 4);
+        _tile_stored(2, rowbuf + 16 * Np + n0, Np * 4);
+        _tile_stored(3, rowbuf + 16 * Np + n0 + 16, Np * 4);
         continue;
       }
       _tile_stored(0, acc, 128);
@@ -300,7 +292,7 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
     if (rowbuf != nullptr)
       for (int64_t r = 0; r < rows; ++r) {
         // The bias and the row's maximum over its first softmax_n columns in one pass.
-        float* row = rowbuf + r * ldr;
+        float* row = rowbuf + r * Np;
         __m512 mx = _mm512_set1_ps(-INFINITY);
         for (int64_t c0 = 0; c0 < N; c0 += 16) {
           const __mmask16 m = tail(N - c0);

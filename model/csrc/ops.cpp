@@ -136,14 +136,12 @@ void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t 
 template <typename T, typename U>
 void affine_relu_impl(const T* x, const float* a, const float* s, int64_t B, int64_t N, int64_t C, U* y) {
   corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
-    const __m512 zero = _mm512_setzero_ps();
     for (int64_t r = lo; r < hi; ++r) {
       const float* ab = a + (r / N) * C;
       const float* sb = s + (r / N) * C;
       for (int64_t c0 = 0; c0 < C; c0 += 16) {
         const __mmask16 m = tail(C - c0);
-        __m512 v = _mm512_fmadd_ps(ld(x + r * C + c0, m), ld(ab + c0, m), ld(sb + c0, m));
-        st(y + r * C + c0, _mm512_max_ps(v, zero), m);
+        st(y + r * C + c0, affine_relu(ld(x + r * C + c0, m), ld(ab + c0, m), ld(sb + c0, m)), m);
       }
     }
   });

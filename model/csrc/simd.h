@@ -38,6 +38,12 @@ inline void st(uint16_t* p, __m512 v, __mmask16 m) {  // round to nearest even (
   _mm256_mask_storeu_epi16(p, m, _mm512_cvtepi32_epi16(_mm512_srli_epi32(u, 16)));
 }
 
+// relu(v a + s): a norm unit's per-channel affine and ReLU (the same fma everywhere, so fused and separate
+// ops store the same values).
+inline __m512 affine_relu(__m512 v, __m512 a, __m512 s) {
+  return _mm512_max_ps(_mm512_fmadd_ps(v, a, s), _mm512_setzero_ps());
+}
+
 // e^x, |error| ~2e-7 relative: range reduction to 2^n e^r, degree-6 polynomial.
 inline __m512 exp_ps(__m512 x) {
   x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.f)), _mm512_set1_ps(87.f));

@@ -355,8 +355,7 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     out_bf16 = residual is None or residual.dtype == torch.bfloat16
     if not moments:
         return amx_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, *pre)
-    counts = lengths if lengths is not None else torch.full((x.shape[0],), x.shape[1], dtype=torch.int64)
-    y, mean, var = amx_ext().amx_linear_moments(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, *pre, counts)
+    y, mean, var = amx_ext().amx_linear_moments(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, *pre, lengths)
     return y, [mean, var]
 
 
@@ -971,8 +970,7 @@ class OrderAwareBlock(nn.Module):
         t = packed_linear(up, p_up, self.fuse.bias, residual=f)
         if not isinstance(p_f, AmxWeight):
             return packed_linear(fw, p_f, None, residual=t), None
-        counts = lengths if lengths is not None else torch.full((B,), N, dtype=torch.int64)
-        y, mean, var = amx_ext().amx_linear_moments(fw.contiguous(), p_f.tiles, C, None, t, False, None, None, counts)
+        y, mean, var = amx_ext().amx_linear_moments(fw.contiguous(), p_f.tiles, C, None, t, False, None, None, lengths)
         return y, [mean, var]
 
     def _forward_amx(self, amx, f, fw, m, lengths, moments):

@@ -321,6 +321,11 @@ def test_gemm_epilogue_moments_match_the_moments_of_its_output():
             assert torch.allclose(var, want_var, atol=1e-6, rtol=1e-5)
             for got, want in zip(unit.affine(y, m, lengths, [mean, var]), unit.affine(y, m, lengths), strict=True):
                 assert torch.allclose(got, want, atol=1e-5, rtol=1e-4)
+        # Without lengths every row of every set counts.
+        full = torch.full((3,), 203, dtype=torch.int64)
+        for got, want in zip(ext.amx_linear_moments(x, tiles, 96, b, None, True, None, None),
+                             ext.amx_linear_moments(x, tiles, 96, b, None, True, None, None, full), strict=True):
+            assert torch.equal(got, want)
 
 
 @pytest.mark.parametrize("n", [1, 7, 2000, 8192])

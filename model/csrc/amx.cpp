@@ -379,13 +379,14 @@ at::Tensor amx_pack_t(const at::Tensor& src, int64_t K) {
 
 using OptT = c10::optional<at::Tensor>;
 
-// moments_lengths (one count per set of x): also the per-set mean and variance (sets, 1, n_out) over the
-// first moments_lengths[b] rows of the output as stored, in masked_moments' layout: [y, mean, var].
+// moments: also the per-set mean and variance (sets, 1, n_out) of the output as stored, over the first
+// moments_lengths[b] rows of each set (all rows when absent), in masked_moments' layout: [y, mean, var].
 // softmax_lengths (one count per set): the unnormalized softmax epilogue, and [y, row_inv (sets, rows)].
 // row_scale (sets, rows): each output row's products scaled first (a row_inv of the GEMM that made x).
 std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
                                         const OptT& bias, const OptT& add, bool out_bf16, const OptT& softmax_lengths,
-                                        const OptT& pre_a, const OptT& pre_s, const OptT& moments_lengths,
+                                        const OptT& pre_a, const OptT& pre_s, bool moments,
+                                        const OptT& moments_lengths,
                                         const OptT& row_scale) {
   TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
   TORCH_CHECK(x.device().is_cpu() && (x.scalar_type() == at::kBFloat16 || x.scalar_type() == at::kFloat) &&
@@ -396,8 +397,7 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
   const bool per_set = packed.dim() == 5;
   const bool shared_x = per_set && x.dim() == 2;
   const bool softmax = softmax_lengths.has_value() && softmax_lengths->defined();
-  const bool moments = moments_lengths.has_value() && moments_lengths->defined();
-  TORCH_CHECK(!(softmax && moments), "amx_linear: softmax_lengths and moments_lengths are exclusive");
+  TORCH_CHECK(!(softmax && moments), "amx_linear: softmax and moments are exclusive");
   // A per-set softmax or moments length also splits a shared weight's rows by set.
   const int64_t sets = per_set ? packed.size(0) : ((softmax || moments) && x.dim() == 3 ? x.size(0) : 1);
   TORCH_CHECK(packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && (packed.dim() == 4 || per_set) &&
@@ -443,10 +443,14 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
   std::vector<float> mom;
   const int64_t blocks = (rows + 31) / 32;
   if (moments) {
-    TORCH_CHECK(moments_lengths->scalar_type() == at::kLong && moments_lengths->numel() == sets &&
-                    moments_lengths->is_contiguous(), "moments_lengths must be int64 with one count per set");
-    const int64_t* lp = moments_lengths->data_ptr<int64_t>();
-    for (int64_t b = 0; b < sets; ++b) mom_len.push_back(std::min<int64_t>(std::max<int64_t>(lp[b], 0), rows));
+    if (moments_lengths.has_value() && moments_lengths->defined()) {
+      TORCH_CHECK(moments_lengths->scalar_type() == at::kLong && moments_lengths->numel() == sets &&
+                      moments_lengths->is_contiguous(), "moments_lengths must be int64 with one count per set");
+      const int64_t* lp = moments_lengths->data_ptr<int64_t>();
+      for (int64_t b = 0; b < sets; ++b) mom_len.push_back(std::min<int64_t>(std::max<int64_t>(lp[b], 0), rows));
+    } else {
+      mom_len.assign(sets, rows);
+    }
     mean = at::empty({sets, 1, n_out}, x.options().dtype(at::kFloat));
     var = at::empty({sets, 1, n_out}, x.options().dtype(at::kFloat));
     mom.assign(static_cast<size_t>(blocks * 2 * Np), 0.f);
@@ -513,21 +517,21 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
 
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const OptT& bias,
                       const OptT& add, bool out_bf16, const OptT& row_scale, const OptT& pre_a, const OptT& pre_s) {
-  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, c10::nullopt,
+  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, false, c10::nullopt,
                          row_scale)[0];
 }
 
 std::vector<at::Tensor> amx_linear_softmax(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
                                            const OptT& bias, const at::Tensor& softmax_lengths, const OptT& pre_a,
                                            const OptT& pre_s) {
-  return amx_linear_impl(x, packed, n_out, bias, c10::nullopt, true, softmax_lengths, pre_a, pre_s, c10::nullopt,
-                         c10::nullopt);
+  return amx_linear_impl(x, packed, n_out, bias, c10::nullopt, true, softmax_lengths, pre_a, pre_s, false,
+                         c10::nullopt, c10::nullopt);
 }
 
 std::vector<at::Tensor> amx_linear_moments(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
                                            const OptT& bias, const OptT& add, bool out_bf16, const OptT& pre_a,
-                                           const OptT& pre_s, const at::Tensor& moments_lengths) {
-  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, moments_lengths,
+                                           const OptT& pre_s, const OptT& moments_lengths) {
+  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, true, moments_lengths,
                          c10::nullopt);
 }
 
@@ -559,10 +563,11 @@ void register_amx(pybind11::module& m) {
         pybind11::arg("pre_s") = pybind11::none());
   m.def("amx_linear_moments", &amx_linear_moments,
         "amx_linear, and the per-set mean and variance of its output over the first moments_lengths[b] rows "
+        "(None: all) "
         "(as masked_moments returns them): [y, mean, var]",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias"),
         pybind11::arg("add"), pybind11::arg("out_bf16"), pybind11::arg("pre_a"), pybind11::arg("pre_s"),
-        pybind11::arg("moments_lengths"));
+        pybind11::arg("moments_lengths") = pybind11::none());
 }
 
 }  // namespace corrmamba

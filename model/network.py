@@ -161,14 +161,17 @@ def lengths_of(m: torch.Tensor | None) -> torch.Tensor | None:
 
 
 def residual_add(x: torch.Tensor, y: torch.Tensor, scale: torch.Tensor | None = None,
-                 bias: torch.Tensor | None = None) -> torch.Tensor:
-    """x + y·scale + bias with an fp32 residual stream ``x``; ``y`` may be a bf16 GEMM output."""
+                 bias: torch.Tensor | None = None, rows: torch.Tensor | None = None) -> torch.Tensor:
+    """x + y·scale + bias with an fp32 residual stream ``x``; ``y`` may be a bf16 GEMM output. ``rows`` (B, N):
+    x + take_rows(y·scale, rows), the branch taken back to x's order while adding."""
     ext = fused_ops(y) if x.dtype == torch.float32 else None
     if ext is not None:
         s = None if scale is None else scale.float().contiguous()
         b = None if bias is None else bias.float().contiguous()
-        return ext.add_residual(x.contiguous(), y.contiguous(), b, s)
-    out = x + (y if scale is None else y * scale)
+        r = None if rows is None else rows.contiguous()
+        return ext.add_residual(x.contiguous(), y.contiguous(), b, s, r)
+    branch = y if scale is None else y * scale
+    out = x + (branch if rows is None else take_rows(branch, rows))
     return out if bias is None else out + bias
 
 
@@ -856,12 +859,13 @@ class CAMF(nn.Module):
         self.att2 = Linear(c // cfg.attention_reduction, c)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None,
-                residual: torch.Tensor | None = None) -> torch.Tensor:
-        """F_CA, or residual + F_CA in one pass when ``residual`` is given."""
+                residual: torch.Tensor | None = None, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """F_CA, or residual + F_CA in one pass when ``residual`` is given; with ``rows``, residual +
+        take_rows(F_CA, rows) (F_CA taken back to the residual's order as it is added)."""
         fm, moments = self.mamba.run(f, lengths)
         fcn = self.norm(fm, m, lengths, moments)
         w = torch.sigmoid(self.att2(F.relu(self.att1(masked_mean(fcn, m)))).float())
-        return fcn * w if residual is None else residual_add(residual, fcn, scale=w)
+        return fcn * w if residual is None else residual_add(residual, fcn, scale=w, rows=rows)
 
 
 # --------------------------------------------------------------------------- order-aware block
@@ -1064,8 +1068,8 @@ class CorrMambaLayer(nn.Module):
                 trace.record(order=order, groups=grouped)
             h = self.lgpl(f_sorted, grouped, m_sorted, lengths)
         with stage("camf"):
-            h = self.camf(h, m_sorted, lengths, residual=f_sorted)
-            f = take_rows(h, inv)  # back to input order
+            # f + F_CA back in input order: (f[order] + F_CA)[inv] = f + F_CA[inv], in one pass.
+            f = self.camf(h, m_sorted, lengths, residual=f, rows=inv)
         with stage("pointcn"):
             moments = None  # of f, passed on from the GEMM that made it (``norm_linear``)
             for blk in self.pre:

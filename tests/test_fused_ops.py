@@ -351,6 +351,20 @@ def test_bf16_linear_takes_an_input_that_needs_a_gradient():
     assert x.grad is not None and x.grad.shape == x.shape
 
 
+def test_residual_add_takes_permuted_branch_rows():
+    """add_residual with b_rows: x + take_rows(y·scale, rows), the CAMF output taken back to input order while
+    it is added; the same bits as the gather, then the add."""
+    g = torch.Generator().manual_seed(8)
+    x, y = torch.randn(2, 300, 128, generator=g), torch.randn(2, 300, 128, generator=g).bfloat16()
+    w = torch.rand(2, 1, 128, generator=g)
+    rows = torch.stack([torch.randperm(300, generator=g) for _ in range(2)])
+    with torch.inference_mode():
+        want = ext.add_residual(x, network.take_rows(y, rows), None, w)
+        assert torch.equal(network.residual_add(x, y, scale=w, rows=rows), want)
+    with pytest.raises(RuntimeError, match="out of range"):
+        ext.add_residual(x, y, None, w, rows + 300)
+
+
 def test_take_rows_matches_index_select():
     """The row gather of the CSLB order and its inverse, for fp32, bf16 and int64 rows, batched."""
     g = torch.Generator().manual_seed(3)

@@ -377,12 +377,13 @@ void softmax_impl(const T* x, const int64_t* len, int64_t B, int64_t R, int64_t 
 // the GEMMs that feed it run in bf16 (PyTorch's mixed-dtype add is a slow generic loop).
 template <typename T>
 void add_impl(const float* a, const T* b, const float* bias, const float* scale, int64_t N, int64_t rows,
-              int64_t C, float* y) {
+              int64_t C, float* y, const int64_t* b_rows = nullptr) {
   corrmamba::parallel_for(0, rows, 64, [&](int64_t lo, int64_t hi) {
     for (int64_t r = lo; r < hi; ++r)
       for (int64_t c0 = 0; c0 < C; c0 += 16) {
         const __mmask16 m = tail(C - c0);
-        __m512 bv = ld(b + r * C + c0, m);
+        const int64_t rb = b_rows ? (r / N) * N + b_rows[r] : r;  // the branch's row (same set)
+        __m512 bv = ld(b + rb * C + c0, m);
         if (scale) bv = _mm512_mul_ps(bv, ld(scale + (r / N) * C + c0, m));
         __m512 v = _mm512_add_ps(ld(a + r * C + c0, m), bv);
         if (bias) v = _mm512_add_ps(v, ld(bias + c0, m));
@@ -864,16 +865,26 @@ at::Tensor softmax_rows(const at::Tensor& x, const OptT& lengths, bool out_bf16)
 }
 
 // a (fp32) + b (fp32 or bf16, same shape) [* scale (B, 1, C) per set] [+ bias (C,)], as a new fp32 tensor.
-at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bias, const OptT& scale) {
+// y = a + b·scale (+ bias); with b_rows (B, N) int64, row r of set s takes b's row b_rows[s, r] of that set
+// (a permutation taken back while adding: no gathered copy of b).
+at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bias, const OptT& scale,
+                        const OptT& b_rows) {
   check_bnc(a, "a");
   check_bnc(b, "b");
   TORCH_CHECK(a.scalar_type() == at::kFloat && a.sizes() == b.sizes(), "a must be fp32 and b of a's shape");
-  const int64_t C = a.size(2), rows = a.size(0) * a.size(1);
+  const int64_t C = a.size(2), N = a.size(1), rows = a.size(0) * N;
   const float* bp = opt_f32(bias, C, "bias must be contiguous fp32 (C,)");
   const float* sp = opt_f32(scale, a.size(0) * C, "scale must be contiguous fp32 (B, 1, C)");
+  const int64_t* rp = nullptr;
+  if (b_rows.has_value() && b_rows->defined()) {
+    TORCH_CHECK(b_rows->scalar_type() == at::kLong && b_rows->is_contiguous() && b_rows->numel() == rows,
+                "b_rows must be contiguous int64 (B, N)");
+    rp = b_rows->data_ptr<int64_t>();
+    for (int64_t i = 0; i < rows; ++i) TORCH_CHECK(rp[i] >= 0 && rp[i] < N, "b_rows: index ", rp[i], " out of range");
+  }
   auto y = at::empty_like(a);
-  if (is_bf16(b)) add_impl(a.data_ptr<float>(), cptr<uint16_t>(b), bp, sp, a.size(1), rows, C, y.data_ptr<float>());
-  else add_impl(a.data_ptr<float>(), cptr<float>(b), bp, sp, a.size(1), rows, C, y.data_ptr<float>());
+  if (is_bf16(b)) add_impl(a.data_ptr<float>(), cptr<uint16_t>(b), bp, sp, N, rows, C, y.data_ptr<float>(), rp);
+  else add_impl(a.data_ptr<float>(), cptr<float>(b), bp, sp, N, rows, C, y.data_ptr<float>(), rp);
   return y;
 }
 
@@ -1006,7 +1017,9 @@ void register_ops(pybind11::module& m) {
         pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none());
   m.def("cast", &cast, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
   m.def("softmax_rows", &softmax_rows, "row softmax with a per-set column count, fp32 statistics");
-  m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias)");
+  m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",
+        pybind11::arg("a"), pybind11::arg("b"), pybind11::arg("bias") = pybind11::none(),
+        pybind11::arg("scale") = pybind11::none(), pybind11::arg("b_rows") = pybind11::none());
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
   m.def("eight_point_solve", &eight_point_solve, "unit E from the smallest eigenvector of each 9x9 normal matrix");
   m.def("sort_desc", &sort_desc, "indices of each row's descending stable sort (torch.sort's), by radix");

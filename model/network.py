@@ -304,12 +304,20 @@ class Linear(nn.Linear):
     ``residual``: returns residual + linear(x) (fp32 when the residual is), fused where the GEMM allows."""
 
     def amx_weight(self) -> AmxWeight | None:
-        """The weight in AMX tiles where this layer's GEMM runs on them (bf16 inference on AMX), else None."""
+        """The weight in AMX tiles where this layer's GEMM runs on them (bf16 inference on AMX), else None;
+        kept on a frozen layer (~70 calls a forward; callers still check that the fused path applies)."""
+        hit = self.__dict__.get("_amx_weight")
+        if hit is not None:
+            return hit
         packed = packed_weight(self, "weight", (self.weight,), lambda: self.weight)
-        return packed if isinstance(packed, AmxWeight) else None
+        if not isinstance(packed, AmxWeight):
+            return None
+        if self.__dict__.get("_frozen"):
+            self.__dict__["_amx_weight"] = packed
+        return packed
 
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
-        amx = self.amx_weight() if self.weight.dtype == torch.bfloat16 else None
+        amx = self.amx_weight()
         if amx is not None and x.is_contiguous() and fused_ops(x) is not None:
             # The GEMM rounds fp32 rows to bf16 as it stages them: no converted copy of x is written. (The same
             # conditions as norm_linear's, which otherwise calls back here.)
@@ -345,7 +353,7 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     Where ``lin`` runs on AMX tiles (bf16 inference), the norm unit is the GEMM's prologue: its per-set
     affine (one pass of moments over x) and ReLU are applied to each block of rows as the GEMM stages it, so
     the unit's output, a full (B, N, C) tensor, is never written and read back. The values are the same."""
-    amx = lin.amx_weight() if lin.weight.dtype == torch.bfloat16 else None
+    amx = lin.amx_weight()
     ext = fused_ops(x) if amx is not None and (norm is None or not norm.training) else None
     if ext is None or not (x.is_contiguous() or norm is not None):
         y = lin(x if norm is None else norm(x, m, lengths), residual=residual)
@@ -543,12 +551,15 @@ def norm_affines(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor 
                  moments: list[torch.Tensor] | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``NormAct.affine`` of several units that normalize the same x: one pass of moments for all of them
     (none with ``moments``)."""
-    if lengths is None:
+    if lengths is None and m is not None:
         lengths = lengths_of(m)
-    bn = [u.bn.eval_affine() for u in units]
-    out = fused_ops(x).norm_coeffs(x.contiguous(), lengths, [b[0] for b in bn], [b[1] for b in bn], CN_EPS,
-                                   moments or [])
-    return list(zip(out[::2], out[1::2], strict=True))
+    scales, shifts = [], []
+    for u in units:
+        scale, shift = u.bn.eval_affine()
+        scales.append(scale)
+        shifts.append(shift)
+    out = _avx512_ext().norm_coeffs(x.contiguous(), lengths, scales, shifts, CN_EPS, moments or [])
+    return [(out[i], out[i + 1]) for i in range(0, len(out), 2)]
 
 
 class PointCN(nn.Module):

@@ -82,7 +82,9 @@ async def run_service_load(url: str, bodies: list[bytes], headers: dict, clients
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     lat: list[float] = []
     errors = 0
-    totals = {"sent": 0, "ok": 0, "failed": 0}  # every request, warm-up included (the soak test's "lost")
+    # Every request, warm-up included (the soak test's "lost"); each failure by its status code or, where no
+    # answer came, by the exception's name, so that a lost request says how it was lost.
+    totals: dict = {"sent": 0, "ok": 0, "failed": 0, "failures": {}}
     async with httpx.AsyncClient(timeout=120.0, limits=limits) as http:
         before = _scrape((await http.get(f"{url}/metrics")).text)
         t_start = time.perf_counter()
@@ -94,10 +96,12 @@ async def run_service_load(url: str, bodies: list[bytes], headers: dict, clients
             totals["sent"] += 1
             try:
                 r = await http.post(url_ep, content=bodies[i % len(bodies)], headers=headers)
-                ok = r.status_code == 200
-            except httpx.HTTPError:
-                ok = False
+                ok, why = r.status_code == 200, str(r.status_code)
+            except httpx.HTTPError as exc:
+                ok, why = False, type(exc).__name__
             totals["ok" if ok else "failed"] += 1
+            if not ok:
+                totals["failures"][why] = totals["failures"].get(why, 0) + 1
             done = time.perf_counter()
             # Completions inside the window count, whenever they were sent (long latencies would
             # otherwise drop most of a short window's answers).

@@ -90,6 +90,10 @@ inline void transpose16(__m512i r[16]) {
   }
 }
 
+// lo, hi as 32 bf16 (lo first), rounded to nearest even in one instruction, as st rounds on these CPUs (AMX
+// implies AVX512-BF16).
+inline __m512i bf16x32(__m512 lo, __m512 hi) { return (__m512i)_mm512_cvtne2ps_pbh(hi, lo); }
+
 // 32 bf16 of row n from column k0 of src (R, K): bf16 as stored, or fp32 rounded, or relu(src a + s) with a
 // norm unit's per-channel affine (a, s of K each), rounded as norm_act stores it.
 template <typename T>
@@ -102,10 +106,7 @@ __m512i load32(const T* src, int64_t K, int64_t n, int64_t k0, const float* a, c
     v[h] = ld(src + n * K + k0 + 16 * h, (__mmask16)0xFFFF);
     if (a != nullptr) v[h] = affine_relu(v[h], _mm512_loadu_ps(a + k0 + 16 * h), _mm512_loadu_ps(s + k0 + 16 * h));
   }
-  alignas(64) uint16_t out[32];
-  st(out, v[0], (__mmask16)0xFFFF);
-  st(out + 16, v[1], (__mmask16)0xFFFF);
-  return _mm512_load_si512(out);
+  return bf16x32(v[0], v[1]);
 }
 
 // W = src (n_out = R rows, K columns; see load32): a tile row i holds the K pair i of 16 output columns, so
@@ -187,15 +188,21 @@ struct AOperand {
   const float* s = nullptr;
   int64_t rows_per_set = 1;  // rows of one set of x, whose affine is that set's
   bool staged() const { return f32 || a != nullptr; }
+  // 32 lanes a step (K % 32 == 0), two vectors rounded by one conversion.
   template <typename T>
   void stage_rows(const T* src, int64_t r0, int64_t rows, int64_t K, uint16_t* out) const {
     for (int64_t i = 0; i < rows; ++i) {
       const T* row = src + (r0 + i) * K;
       const int64_t set = (r0 + i) / rows_per_set;
-      for (int64_t c0 = 0; c0 < K; c0 += 16) {
-        __m512 v = ld(row + c0, (__mmask16)0xFFFF);
-        if (a != nullptr) v = affine_relu(v, _mm512_loadu_ps(a + set * K + c0), _mm512_loadu_ps(s + set * K + c0));
-        st(out + i * K + c0, v, (__mmask16)0xFFFF);
+      const float* ar = a != nullptr ? a + set * K : nullptr;
+      const float* sr = a != nullptr ? s + set * K : nullptr;
+      for (int64_t c0 = 0; c0 < K; c0 += 32) {
+        __m512 lo = ld(row + c0, (__mmask16)0xFFFF), hi = ld(row + c0 + 16, (__mmask16)0xFFFF);
+        if (ar != nullptr) {
+          lo = affine_relu(lo, _mm512_loadu_ps(ar + c0), _mm512_loadu_ps(sr + c0));
+          hi = affine_relu(hi, _mm512_loadu_ps(ar + c0 + 16), _mm512_loadu_ps(sr + c0 + 16));
+        }
+        _mm512_storeu_si512(out + i * K + c0, bf16x32(lo, hi));
       }
     }
   }

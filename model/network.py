@@ -882,11 +882,15 @@ class CAMF(nn.Module):
 # --------------------------------------------------------------------------- order-aware block
 
 
-def masked_softmax(logits: torch.Tensor, m: torch.Tensor | None, dim: int) -> torch.Tensor:
-    logits = logits.float()
-    if m is not None:
-        logits = logits.masked_fill(m <= 0, float("-inf"))
-    return torch.softmax(logits, dim=dim)
+def _map_softmax(logits: torch.Tensor) -> torch.Tensor:
+    """The order-aware block's row softmax (plain twin). Under bf16 autocast the (B, N, 500) maps stay bf16
+    from their GEMM to the next (softmax's statistics are fp32 inside the kernel), where autocast would take
+    them to fp32 for the softmax and back to bf16 for the product, and their gradients the same way: about a
+    quarter of the block's training time at N = 1000."""
+    if logits.dtype == torch.bfloat16 and torch.is_autocast_enabled("cpu"):
+        with torch.autocast("cpu", enabled=False):
+            return torch.softmax(logits, dim=-1)
+    return torch.softmax(logits.float(), dim=-1)
 
 
 class OAFilter(nn.Module):
@@ -948,11 +952,16 @@ class OrderAwareBlock(nn.Module):
         """The block and the moments of its output, taken on the AMX path (else None); ``moments``: f's."""
         ext = fused_ops(f)
         if ext is None:  # the plain twin (training, reference)
-            S = masked_softmax(self.pool(self.pool_norm(f, m)), m, dim=1)  # (B, N, k), over points
-            pooled = self.filter(S.transpose(1, 2) @ f.float())  # (B, k, C)
-            S2 = torch.softmax(self.unpool(self.unpool_norm(f, m)).float(), dim=2)  # (B, N, k), over clusters
-            up = S2 @ pooled.float()  # (B, N, C)
-            return f + self.fuse(torch.cat([f.float(), up], dim=-1).to(f.dtype)), None
+            # DiffPool's logits made transposed, (B, k, N), so that its softmax over the points runs along
+            # contiguous rows (the pool bias is constant along each row: it cancels, its gradient is 0).
+            B = f.shape[0]
+            St = torch.baddbmm(self.pool.bias[:, None], self.pool.weight.expand(B, -1, -1),
+                               cast(self.pool_norm(f, m), self.pool.weight.dtype).transpose(1, 2))
+            St = _map_softmax(St if m is None else St.masked_fill(m.transpose(1, 2) <= 0, float("-inf")))
+            pooled = self.filter(St @ f.to(St.dtype))  # (B, k, C)
+            S2 = _map_softmax(self.unpool(self.unpool_norm(f, m)))  # (B, N, k), over clusters
+            up = S2 @ pooled.to(S2.dtype)  # (B, N, C)
+            return f + self.fuse(torch.cat([f.to(up.dtype), up], dim=-1)), None
         w = self.fuse.weight.dtype
         B, N, C = f.shape
         fw = cast(f, w)

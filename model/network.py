@@ -299,6 +299,55 @@ def _padded_t(w: torch.Tensor) -> torch.Tensor:
     return wt
 
 
+class _AmxLinearTrain(torch.autograd.Function):
+    """Training forward and backward of a linear layer under bf16 autocast on AMX tiles (model/csrc/amx.cpp).
+    The kernels round fp32 operands to bf16 as they stage them, where autocast writes a bf16 copy of x and W
+    first and converts the weight gradient back. Forward y = x Wᵀ + b in bf16, as autocast stores it, or
+    residual + x Wᵀ + b in fp32 with an fp32 residual (added in the epilogue). Backward: dx = dy W on the
+    tiles (Wᵀ packed; by oneDNN's bf16 GEMM where the output width is not a multiple of 32), dW = dyᵀ x and
+    db = Σ dy in fp32 from one staged pass (``amx_grad_weight``). W is packed anew each call: the optimizer
+    changes it every step, and packing a 128 × 128 weight takes ~10 µs."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, residual):
+        # Outputs and gradients keep the input's shape straight from the kernels: a view here would make
+        # autograd copy it (a leaf's gradient, an in-place use of the output).
+        amx = amx_ext()
+        x = x.contiguous()
+        add = None if residual is None else residual.contiguous()
+        y = amx.amx_linear(x, amx.amx_pack(weight.detach()), weight.shape[0],
+                           None if bias is None else bias.detach(), add, add is None)
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return y
+
+    @staticmethod
+    def backward(ctx, gy):
+        x, weight = ctx.saved_tensors
+        amx = amx_ext()
+        gy = gy.contiguous()
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            if weight.shape[0] % 32 == 0:
+                gx = amx.amx_linear(gy, amx.amx_pack(weight.detach().t().contiguous()), weight.shape[1], None,
+                                    None, False)
+            else:
+                gx = torch.matmul(gy.to(torch.bfloat16), weight.detach().to(torch.bfloat16))
+            gx = gx.to(x.dtype)
+        if ctx.needs_input_grad[1] or (ctx.has_bias and ctx.needs_input_grad[2]):
+            gw, gb = amx.amx_grad_weight(gy.view(-1, weight.shape[0]), x.view(-1, weight.shape[1]))
+        return gx, gw, gb if ctx.has_bias else None, (gy if ctx.needs_input_grad[3] else None)
+
+
+def _amx_training(x: torch.Tensor, lin: nn.Linear) -> bool:
+    """Whether ``lin`` takes ``_AmxLinearTrain``: a gradient is needed, bf16 autocast is on, the CPU runs
+    AMX, the input width is a multiple of 32 (the tiles' K) and the parameters are fp32."""
+    return (torch.is_grad_enabled() and (x.requires_grad or lin.weight.requires_grad)
+            and torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+            and lin.weight.dtype == torch.float32 and lin.in_features % 32 == 0
+            and x.dtype in _FUSED_DTYPES and _fused_enabled() and amx_ext() is not None)
+
+
 class Linear(nn.Linear):
     """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's.
     ``residual``: returns residual + linear(x) (fp32 when the residual is), fused where the GEMM allows."""
@@ -322,6 +371,10 @@ class Linear(nn.Linear):
             # The GEMM rounds fp32 rows to bf16 as it stages them: no converted copy of x is written. (The same
             # conditions as norm_linear's, which otherwise calls back here.)
             return norm_linear(None, self, x, None, None, residual)
+        if _amx_training(x, self):
+            if residual is None or residual.dtype == torch.float32:
+                return _AmxLinearTrain.apply(x, self.weight, self.bias, residual)
+            return residual + _AmxLinearTrain.apply(x, self.weight, self.bias, None)
         x = cast(x, self.weight.dtype)
         if self.weight.dtype == torch.float32 and _skinny(self.weight) and not self.weight.is_inference():
             ext = fused_ops(x) if not (self.weight.requires_grad and torch.is_grad_enabled()) else None

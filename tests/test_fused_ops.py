@@ -570,3 +570,60 @@ def test_lgpl_training_gradients_match_plain_autograd(plain):
     rel = lambda a, b: ((a - b).norm() / b.norm()).item()  # noqa: E731
     for fused, twin, exact in zip(run(False, True), run(True, True), ref, strict=True):
         assert rel(fused, exact) <= 1.5 * rel(twin, exact) + 1e-3, (rel(fused, exact), rel(twin, exact))
+
+
+@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.parametrize("rows,o,i", [(1, 3, 5), (37, 40, 256), (1025, 128, 384), (1200, 500, 128)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_amx_weight_gradient_matches_float_products_and_ignores_threads(rows, o, i, dtype):
+    """gyᵀ x on the tiles is the exact sum of the bf16-rounded products (fp32 accumulation: ~1e-6), its bias
+    sums are the column sums of gy as given, and the row chunks fix the summation order, so one thread and
+    two give the same bits. Shapes off every tile and chunk size."""
+    g = torch.Generator().manual_seed(rows)
+    gy = torch.randn(rows, o, generator=g).to(dtype)
+    x = torch.randn(rows, i, generator=g).to(dtype)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = ext.amx_grad_weight(gy, x)
+        torch.set_num_threads(2)
+        two = ext.amx_grad_weight(gy, x)
+    finally:
+        torch.set_num_threads(threads)
+    gw, gb = two
+    ref = gy.bfloat16().double().t() @ x.bfloat16().double()
+    assert gw.shape == (o, i) and gb.shape == (o,)
+    assert (gw.double() - ref).abs().max() <= 1e-5 * ref.abs().max() + 1e-6
+    assert torch.allclose(gb.double(), gy.double().sum(0), atol=1e-4)
+    assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
+
+
+@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.parametrize("n_out,residual,x_grad", [(96, True, True), (500, False, True), (128, False, False)])
+def test_amx_training_linear_gradients_match_fp32_autograd(n_out, residual, x_grad):
+    """Under bf16 autocast a training linear runs on the tiles (forward, dx, dW, db, the residual's identity
+    gradient): bf16 out as autocast's, fp32 with an fp32 residual; values and gradients are fp32 autograd's
+    within bf16 rounding. 500 outputs (DiffPool's logits) take oneDNN's GEMM for dx; an input without a
+    gradient gets none."""
+    torch.manual_seed(0)
+    lin = network.Linear(128, n_out)
+    x = torch.randn(3, 70, 128, requires_grad=x_grad)
+    r = torch.randn(3, 70, n_out, requires_grad=True) if residual else None
+    gy = torch.randn(3, 70, n_out)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = lin(x, residual=r)
+    assert y.dtype == (torch.float32 if residual else torch.bfloat16)
+    assert type(y.grad_fn).__name__ == "_AmxLinearTrainBackward"
+    y.backward(gy.to(y.dtype))
+    leaves = [t for t in (x, lin.weight, lin.bias, r) if t is not None and t.requires_grad]
+    got = [t.grad.clone() for t in leaves]
+    for t in leaves:
+        t.grad = None
+    ref_y = torch.nn.functional.linear(x, lin.weight, lin.bias) + (0 if r is None else r)
+    ref_y.backward(gy.to(y.dtype).float())
+    assert (y.float() - ref_y).abs().max() <= 1e-2 * ref_y.abs().max()
+    for a, t in zip(got, leaves, strict=True):
+        assert a.dtype == t.dtype
+        assert (a - t.grad).abs().max() <= 1e-2 * t.grad.abs().max(), (a - t.grad).abs().max()
+    if not x_grad:
+        assert x.grad is None

@@ -75,8 +75,11 @@ def test_geometric_loss_zero_for_gt_and_positive_for_wrong():
     assert p_gt["geo"] < 1e-12 < p_bad["geo"]
 
 
-def test_loss_decreases_on_tiny_set(tiny_h5, tmp_path):
-    tr.main(train_args(tiny_h5, tmp_path, 16, lr=3e-3, geo_after=1000, side_dropout=0.0, log_every=1))
+@pytest.mark.parametrize("bf16", [False, True])
+def test_loss_decreases_on_tiny_set(tiny_h5, tmp_path, bf16):
+    """fp32, and bf16 autocast (with its AMX training linears where the CPU has AMX)."""
+    tr.main(train_args(tiny_h5, tmp_path, 16, lr=3e-3, geo_after=1000, side_dropout=0.0, log_every=1,
+                       **({"bf16": True} if bf16 else {})))
     losses = [float(r["loss"]) for r in csv.DictReader(open(tmp_path / "log.csv")) if r["loss"]]
     assert len(losses) == 16
     first, last = sum(losses[:4]) / 4, sum(losses[-4:]) / 4

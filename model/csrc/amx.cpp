@@ -386,6 +386,150 @@ at::Tensor amx_pack_t(const at::Tensor& src, int64_t K) {
 
 using OptT = c10::optional<at::Tensor>;
 
+namespace {
+
+// 16 values from fp32 or bf16 memory (masked), rounded to bf16 as 16-bit lanes.
+template <typename T>
+inline __m256i bf16x16(const T* p, __mmask16 m) {
+  return (__m256i)_mm512_cvtneps_pbh(ld(p, m));
+}
+
+// One chunk of rows [r0, r0 + rows) of the weight gradient dW = gyᵀ x (gy (R, O), x (R, I)): its partial
+// (Op, Ip) product into part and its column sums of gy (the bias gradient) into bpart (Op). The chunk is
+// staged once: gyᵀ as A tiles (16 outputs x 32 rows, abuf[kc][ob]) by 16 x 16 transposes, x as B tiles of
+// row pairs (bbuf[kc][ib]); rows past R and columns past O, I are zero.
+template <typename G, typename X>
+void grad_weight_chunk(const G* gy, const X* x, int64_t O, int64_t I, int64_t r0, int64_t rows, uint16_t* abuf,
+                       uint16_t* bbuf, float* part, float* bpart) {
+  const int64_t Op = round32(O), Ip = round32(I), OB = Op / 16, IB = Ip / 16, KC = (rows + 31) / 32;
+  for (int64_t kc = 0; kc < KC; ++kc) {
+    for (int64_t ob = 0; ob < OB; ++ob) {
+      const int64_t o0 = ob * 16;
+      const __mmask16 m = o0 < O ? tail(O - o0) : (__mmask16)0;
+      __m512 bsum = _mm512_setzero_ps();
+      for (int h = 0; h < 2; ++h) {
+        __m512i v[16];
+        for (int j = 0; j < 16; ++j) {
+          const int64_t r = kc * 32 + h * 16 + j;
+          const __m512 f = r < rows ? ld(gy + (r0 + r) * O + o0, m) : _mm512_setzero_ps();
+          bsum = _mm512_add_ps(bsum, f);
+          v[j] = _mm512_castps_si512(f);
+        }
+        transpose16(v);  // v[j]: output o0 + j over the 16 rows
+        uint16_t* out = abuf + (kc * OB + ob) * 16 * 32 + h * 16;
+        for (int j = 0; j < 16; ++j)
+          _mm256_storeu_si256(reinterpret_cast<__m256i*>(out + j * 32),
+                              (__m256i)_mm512_cvtneps_pbh(_mm512_castsi512_ps(v[j])));
+      }
+      _mm512_storeu_ps(bpart + o0, _mm512_add_ps(_mm512_loadu_ps(bpart + o0), bsum));
+    }
+    for (int64_t ib = 0; ib < IB; ++ib) {
+      const int64_t i0 = ib * 16;
+      const __mmask16 m = i0 < I ? tail(I - i0) : (__mmask16)0;
+      uint16_t* out = bbuf + (kc * IB + ib) * 16 * 32;
+      for (int kp = 0; kp < 16; ++kp) {
+        const int64_t r = kc * 32 + 2 * kp;
+        const __m256i a = r < rows ? bf16x16(x + (r0 + r) * I + i0, m) : _mm256_setzero_si256();
+        const __m256i b = r + 1 < rows ? bf16x16(x + (r0 + r + 1) * I + i0, m) : _mm256_setzero_si256();
+        _mm512_storeu_si512(out + kp * 32, _mm512_or_si512(_mm512_cvtepu16_epi32(a),
+                                                           _mm512_slli_epi32(_mm512_cvtepu16_epi32(b), 16)));
+      }
+    }
+  }
+  for (int64_t ob = 0; ob < OB; ob += 2)
+    for (int64_t ib = 0; ib < IB; ib += 2) {
+      _tile_zero(0);
+      _tile_zero(1);
+      _tile_zero(2);
+      _tile_zero(3);
+      for (int64_t kc = 0; kc < KC; ++kc) {
+        _tile_loadd(4, abuf + (kc * OB + ob) * 16 * 32, 64);
+        _tile_loadd(5, abuf + (kc * OB + ob + 1) * 16 * 32, 64);
+        _tile_loadd(6, bbuf + (kc * IB + ib) * 16 * 32, 64);
+        _tile_loadd(7, bbuf + (kc * IB + ib + 1) * 16 * 32, 64);
+        _tile_dpbf16ps(0, 4, 6);
+        _tile_dpbf16ps(1, 4, 7);
+        _tile_dpbf16ps(2, 5, 6);
+        _tile_dpbf16ps(3, 5, 7);
+      }
+      float* c = part + ob * 16 * Ip + ib * 16;
+      _tile_stored(0, c, Ip * 4);
+      _tile_stored(1, c + 16, Ip * 4);
+      _tile_stored(2, c + 16 * Ip, Ip * 4);
+      _tile_stored(3, c + 16 * Ip + 16, Ip * 4);
+    }
+}
+
+constexpr int64_t kGradRows = 512;  // rows per chunk: its staged operands (~2 x 128 KB at 128 wide) stay in L2
+
+}  // namespace
+
+// The weight and bias gradients of y = x Wᵀ + b: [gyᵀ x (O, I), Σ_r gy[r] (O)], fp32, from gy (R, O) and
+// x (R, I), each fp32 or bf16 (rounded to bf16 for the tiles; the bias sums take gy as it is). Chunks of
+// kGradRows rows make partials that are summed in chunk order, so the result does not depend on the thread
+// count.
+std::vector<at::Tensor> amx_grad_weight(const at::Tensor& gy_in, const at::Tensor& x_in) {
+  TORCH_CHECK(amx_available(), "amx_grad_weight: this CPU (or kernel) does not run AMX-BF16");
+  TORCH_CHECK(gy_in.dim() == 2 && x_in.dim() == 2 && gy_in.size(0) == x_in.size(0) && gy_in.is_cpu() &&
+                  x_in.is_cpu(), "amx_grad_weight: gy (R, O) and x (R, I) CPU matrices");
+  for (const auto* t : {&gy_in, &x_in})
+    TORCH_CHECK(t->scalar_type() == at::kFloat || t->scalar_type() == at::kBFloat16,
+                "amx_grad_weight: fp32 or bf16 operands");
+  auto gy = gy_in.contiguous(), x = x_in.contiguous();
+  const int64_t R = gy.size(0), O = gy.size(1), I = x.size(1), Op = round32(O), Ip = round32(I);
+  const int64_t chunks = std::max<int64_t>(1, (R + kGradRows - 1) / kGradRows);
+  std::vector<float> part(static_cast<size_t>(chunks * Op * Ip)), bpart(static_cast<size_t>(chunks * Op), 0.f);
+  corrmamba::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
+    TileConfig cfg;
+    for (int t = 0; t < 8; ++t) {
+      cfg.rows[t] = 16;
+      cfg.colsb[t] = 64;
+    }
+    _tile_loadconfig(&cfg);
+    const int64_t rows_max = std::max<int64_t>(32, std::min<int64_t>(kGradRows, round32(R)));
+    auto* abuf = static_cast<uint16_t*>(std::aligned_alloc(64, rows_max * Op * 2));
+    auto* bbuf = static_cast<uint16_t*>(std::aligned_alloc(64, rows_max * Ip * 2));
+    for (int64_t c = c0; c < c1; ++c) {
+      const int64_t r0 = c * kGradRows, rows = std::min<int64_t>(kGradRows, R - r0);
+      float* p = part.data() + c * Op * Ip;
+      float* bp = bpart.data() + c * Op;
+      if (rows <= 0) {
+        std::memset(p, 0, Op * Ip * 4);
+        continue;
+      }
+      auto run = [&](const auto* g, const auto* xs) { grad_weight_chunk(g, xs, O, I, r0, rows, abuf, bbuf, p, bp); };
+      const bool gf = gy.scalar_type() == at::kFloat, xf = x.scalar_type() == at::kFloat;
+      const auto* gb16 = reinterpret_cast<const uint16_t*>(gy.data_ptr());
+      const auto* xb16 = reinterpret_cast<const uint16_t*>(x.data_ptr());
+      if (gf && xf) run(gy.data_ptr<float>(), x.data_ptr<float>());
+      else if (gf) run(gy.data_ptr<float>(), xb16);
+      else if (xf) run(gb16, x.data_ptr<float>());
+      else run(gb16, xb16);
+    }
+    std::free(abuf);
+    std::free(bbuf);
+    _tile_release();
+  });
+  auto gw = at::empty({O, I}, gy.options().dtype(at::kFloat));
+  auto gb = at::empty({O}, gy.options().dtype(at::kFloat));
+  float* w = gw.data_ptr<float>();
+  for (int64_t o = 0; o < O; ++o)
+    for (int64_t i0 = 0; i0 < I; i0 += 16) {
+      const __mmask16 m = tail(I - i0);
+      __m512 acc = _mm512_setzero_ps();
+      for (int64_t c = 0; c < chunks; ++c) acc = _mm512_add_ps(acc, ld(part.data() + (c * Op + o) * Ip + i0, m));
+      st(w + o * I + i0, acc, m);
+    }
+  float* b = gb.data_ptr<float>();
+  for (int64_t o = 0; o < O; ++o) {
+    float acc = 0.f;
+    for (int64_t c = 0; c < chunks; ++c) acc += bpart[c * Op + o];
+    b[o] = acc;
+  }
+  return {gw, gb};
+}
+
+
 // moments: also the per-set mean and variance (sets, 1, n_out) of the output as stored, over the first
 // moments_lengths[b] rows of each set (all rows when absent), in masked_moments' layout: [y, mean, var].
 // softmax_lengths (one count per set): the unnormalized softmax epilogue, and [y, row_inv (sets, rows)].
@@ -562,6 +706,9 @@ void register_amx(pybind11::module& m) {
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
         pybind11::arg("row_scale") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none());
+  m.def("amx_grad_weight", &amx_grad_weight,
+        "[gy^T x (O, I), column sums of gy (O)] in fp32 for gy (R, O), x (R, I) fp32 or bf16: a linear layer's "
+        "weight and bias gradients on AMX tiles");
   m.def("amx_linear_softmax", &amx_linear_softmax,
         "the row softmax of x W^T + bias over the first softmax_lengths[b] columns, unnormalized: "
         "[exp(v - max) in bf16, 1 / row sums (sets, rows)], the sums to be applied by the consumer (row_scale)",

@@ -221,6 +221,52 @@ struct AOperand {
   }
 };
 
+// The plain epilogue of one 32 x 32 output block with bf16 output and both 16-column halves inside the
+// output: each row's two halves rounded by one conversion and stored by one 64-byte store. The same values
+// as the per-half loop in gemm_blocks (same operations per lane, same rounding, same moment order).
+template <typename AddT>
+void bf16_epilogue_pair(const float* acc, Bias bias, const AddT* add, uint16_t* y, int64_t r0, int64_t rows,
+                        int64_t N, int64_t n0, int64_t blk, int64_t Np, const Epilogue& ep) {
+  const __m512 bv0 = bias.at(n0, (__mmask16)0xFFFF), bv1 = bias.at(n0 + 16, (__mmask16)0xFFFF);
+  __m512 s1a = _mm512_setzero_ps(), s2a = s1a, s1b = s1a, s2b = s1a;
+  for (int64_t r = 0; r < rows; ++r) {
+    __m512 v0 = _mm512_load_ps(acc + r * 32), v1 = _mm512_load_ps(acc + r * 32 + 16);
+    if (ep.row_scale != nullptr) {
+      const __m512 sc = _mm512_set1_ps(ep.row_scale[r0 + r]);
+      v0 = _mm512_mul_ps(v0, sc);
+      v1 = _mm512_mul_ps(v1, sc);
+    }
+    v0 = _mm512_add_ps(v0, bv0);
+    v1 = _mm512_add_ps(v1, bv1);
+    const int64_t o = (r0 + r) * N + n0;
+    if (add) {
+      if (std::is_same_v<AddT, uint16_t>) {  // the product as stored, then the add (see gemm_blocks)
+        v0 = rounded(y, v0);
+        v1 = rounded(y, v1);
+      }
+      v0 = _mm512_add_ps(v0, ld(add + o, (__mmask16)0xFFFF));
+      v1 = _mm512_add_ps(v1, ld(add + o + 16, (__mmask16)0xFFFF));
+    }
+    const __m512i packed = bf16x32(v0, v1);
+    if (ep.mom != nullptr && r0 + r < ep.mom_rows) {  // the values stored
+      const __m512 q0 = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(packed)), 16));
+      const __m512 q1 = _mm512_castsi512_ps(
+          _mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(packed, 1)), 16));
+      s1a = _mm512_add_ps(s1a, q0);
+      s2a = _mm512_fmadd_ps(q0, q0, s2a);
+      s1b = _mm512_add_ps(s1b, q1);
+      s2b = _mm512_fmadd_ps(q1, q1, s2b);
+    }
+    _mm512_storeu_si512(y + o, packed);
+  }
+  if (ep.mom != nullptr) {
+    _mm512_storeu_ps(ep.mom + blk * 2 * Np + n0, s1a);
+    _mm512_storeu_ps(ep.mom + (blk * 2 + 1) * Np + n0, s2a);
+    _mm512_storeu_ps(ep.mom + blk * 2 * Np + n0 + 16, s1b);
+    _mm512_storeu_ps(ep.mom + (blk * 2 + 1) * Np + n0 + 16, s2b);
+  }
+}
+
 template <typename AddT, typename OutT>
 void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
                  int64_t K, int64_t N, int64_t b0, int64_t b1, const Epilogue& ep) {
@@ -266,6 +312,12 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
       _tile_stored(1, acc + 16, 128);
       _tile_stored(2, acc + 16 * 32, 128);
       _tile_stored(3, acc + 16 * 32 + 16, 128);
+      if constexpr (std::is_same_v<OutT, uint16_t>) {
+        if (n0 + 32 <= N) {
+          bf16_epilogue_pair(acc, bias, add, y, r0, rows, N, n0, blk, Np, ep);
+          continue;
+        }
+      }
       for (int64_t h = 0; h < 2; ++h) {
         const int64_t c0 = n0 + 16 * h;
         if (c0 >= N) break;

@@ -972,17 +972,17 @@ class OAFilter(nn.Module):
         """The twin's cluster-wise step, h + W₂·ReLU(BN(h)) + b₂ over the k clusters, in the (B, k, C) layout
         as one batched GEMM: the twin's transposed (B, C, k) map costs three strided copies per layer."""
         scale, shift = self.bn2.eval_affine()
-        h = h.float().contiguous()
+        h = h.contiguous()  # bf16 from the AMX GEMM before it: read as it is, no fp32 copy
         g = fused_ops(h).row_affine_relu(h, scale.float(), shift.float(), self.l2.weight.dtype == torch.bfloat16)
         amx = amx_ext() if _packable(self.l2.weight) else None
         if amx is not None:  # W₂ (k × k, columns padded to 32) times g on AMX, h + b₂ added in its epilogue
             B, k, C = h.shape
             kp = tile_multiple(k)
             w2 = derived(self, "l2_padded", (self.l2.weight,), lambda: F.pad(self.l2.weight, (0, kp - k)).contiguous())
-            return amx.amx_linear(w2, amx.amx_pack_t(g, kp), C, None, torch.add(h, self.l2.bias.float()[:, None]),
-                                  False)
+            b2 = derived(self, "l2_bias_rows", (self.l2.bias,), lambda: self.l2.bias.float()[:, None].contiguous())
+            return amx.amx_linear(w2, amx.amx_pack_t(g, kp), C, None, torch.add(h, b2), False)  # fp32 h + b₂
         w = self.l2.weight.expand(h.shape[0], -1, -1)
-        return residual_add(h, torch.baddbmm(self.l2.bias[:, None], w, g))
+        return residual_add(h.float(), torch.baddbmm(self.l2.bias[:, None], w, g))
 
 
 class OrderAwareBlock(nn.Module):

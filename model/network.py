@@ -306,7 +306,7 @@ class _AmxLinearTrain(torch.autograd.Function):
     residual + x Wᵀ + b in fp32 with an fp32 residual (added in the epilogue). Backward: dx = dy W on the
     tiles (Wᵀ packed; by oneDNN's bf16 GEMM where the output width is not a multiple of 32), dW = dyᵀ x and
     db = Σ dy in fp32 from one staged pass (``amx_grad_weight``). W is packed anew each call: the optimizer
-    changes it every step, and packing a 128 × 128 weight takes ~10 µs."""
+    changes it every step, and packing a 128 × 128 weight (or its transpose) takes 6-30 µs."""
 
     @staticmethod
     def forward(ctx, x, weight, bias, residual):

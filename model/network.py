@@ -514,17 +514,20 @@ class _NormActTrain(torch.autograd.Function):
         r_bn = torch.rsqrt(var_bn + eps_bn)
         a = inv * (gamma * r_bn)
         s = beta - mean * a
-        y = ext.affine_relu(x, a.contiguous(), s.contiguous())
-        ctx.save_for_backward(x, y, lengths, mean, var, inv, a, gamma, r_bn, w, cnt)
+        a, s = a.contiguous(), s.contiguous()
+        y = ext.affine_relu(x, a, s)
+        # y itself is not kept: the backward recomputes the ReLU's mask from x, a, s (one read fewer a pass).
+        ctx.save_for_backward(x, lengths, mean, var, inv, a, s, gamma, r_bn, w, cnt)
         ctx.mark_non_differentiable(var_bn)
         return y, var_bn
 
     @staticmethod
     def backward(ctx, gy, _):
-        x, y, lengths, mean, var, inv, a, gamma, r_bn, w, cnt = ctx.saved_tensors
+        x, lengths, mean, var, inv, a, s, gamma, r_bn, w, cnt = ctx.saved_tensors
         ext = _avx512_ext()
         B, _, C = mean.shape
-        G1, G2 = (t.view(B, 1, C) for t in ext.affine_relu_grad_sums(gy.contiguous(), y, x))
+        gy = gy.contiguous()
+        G1, G2 = (t.view(B, 1, C) for t in ext.affine_relu_grad_sums(gy, x, a, s))
         da = G2 - mean * G1  # y = relu(a (x − mean) + beta)
         d_mean = -a * G1
         d_inv = da * gamma * r_bn
@@ -536,8 +539,7 @@ class _NormActTrain(torch.autograd.Function):
         d_var = torch.where(var > 0, d_var, torch.zeros_like(d_var))  # the moments' clamp at 0
         d_mean = d_mean - 2.0 * mean * d_var  # var = E[x²] − mean²
         alpha, beta_x = d_mean / cnt, 2.0 * d_var / cnt
-        dx = ext.affine_relu_grad_x(gy.contiguous(), y, x, a.contiguous(), alpha.contiguous(),
-                                    beta_x.contiguous(), lengths)
+        dx = ext.affine_relu_grad_x(gy, x, a, s, alpha.contiguous(), beta_x.contiguous(), lengths)
         return dx.to(x.dtype), None, d_gamma.view(C), G1.sum(0).view(C), None
 
 

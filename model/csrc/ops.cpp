@@ -161,35 +161,43 @@ void row_affine_relu_impl(const T* x, const float* sc, const float* sh, int64_t 
   });
 }
 
+// Where y = relu(x af + sf) > 0, recomputed from x with the forward's own fma (the same predicate as reading
+// y back, without its pass over memory).
+inline __mmask16 relu_on(__m512 xv, __m512 af, __m512 sf, __mmask16 m) {
+  return _mm512_mask_cmp_ps_mask(m, _mm512_fmadd_ps(xv, af, sf), _mm512_setzero_ps(), _CMP_GT_OQ);
+}
+
 // Backward of y = relu(a x + s), per-set sums over ALL rows of one chunk: G1 = sum g, G2 = sum g x, where
-// g = gy * [y > 0] (padded rows count: their y depends on a and s like any other row).
+// g = gy * [y > 0] (padded rows count: their y depends on a and s like any other row); af, sf: the set's a, s.
 template <typename T>
-void grad_chunk_sums(const float* gy, const float* y, const T* x, int64_t r0, int64_t r1, int64_t C, double* s1,
-                     double* s2) {
+void grad_chunk_sums(const float* gy, const T* x, const float* af, const float* sf, int64_t r0, int64_t r1,
+                     int64_t C, double* s1, double* s2) {
   const __m512 zero = _mm512_setzero_ps();
   for (int64_t c0 = 0; c0 < C; c0 += 16) {
     const __mmask16 m = tail(C - c0);
+    const __m512 av = ld(af + c0, m), sv = ld(sf + c0, m);
     __m512 a = zero, q = zero;
     for (int64_t r = r0; r < r1; ++r) {
-      const __mmask16 on = _mm512_mask_cmp_ps_mask(m, ld(y + r * C + c0, m), zero, _CMP_GT_OQ);
-      const __m512 g = _mm512_maskz_loadu_ps(on, gy + r * C + c0);
+      const __m512 xv = ld(x + r * C + c0, m);
+      const __m512 g = _mm512_maskz_loadu_ps(relu_on(xv, av, sv, m), gy + r * C + c0);
       a = _mm512_add_ps(a, g);
-      q = _mm512_fmadd_ps(g, ld(x + r * C + c0, m), q);
+      q = _mm512_fmadd_ps(g, xv, q);
     }
     store_pair(a, q, c0, C, s1, s2);
   }
 }
 
 template <typename T>
-void grad_sums_impl(const float* gy, const float* y, const T* x, int64_t B, int64_t N, int64_t C, double* part,
-                    float* G1, float* G2) {
+void grad_sums_impl(const float* gy, const T* x, const float* af, const float* sf, int64_t B, int64_t N, int64_t C,
+                    double* part, float* G1, float* G2) {
   const int64_t nchunk = (N + kChunk - 1) / kChunk;
   corrmamba::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
     for (int64_t w = lo; w < hi; ++w) {
       const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
       const int64_t r1 = r0 + kChunk < N ? r0 + kChunk : N;
       const int64_t off = b * N * C;
-      grad_chunk_sums(gy + off, y + off, x + off, r0, r1, C, part + w * 2 * C, part + w * 2 * C + C);
+      grad_chunk_sums(gy + off, x + off, af + b * C, sf + b * C, r0, r1, C, part + w * 2 * C,
+                      part + w * 2 * C + C);
     }
   });
   double* tot = part + B * nchunk * 2 * C;
@@ -202,19 +210,18 @@ void grad_sums_impl(const float* gy, const float* y, const T* x, int64_t B, int6
 
 // dx = g a[b] + [row valid] (alpha[b] + beta[b] x): the direct path plus the paths through the set's moments.
 template <typename T>
-void grad_x_impl(const float* gy, const float* y, const T* x, const float* a, const float* al, const float* be,
+void grad_x_impl(const float* gy, const T* x, const float* a, const float* s, const float* al, const float* be,
                  const int64_t* len, int64_t B, int64_t N, int64_t C, float* dx) {
   corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
-    const __m512 zero = _mm512_setzero_ps();
     for (int64_t r = lo; r < hi; ++r) {
       const int64_t b = r / N;
       const bool valid = r % N < len[b];
       for (int64_t c0 = 0; c0 < C; c0 += 16) {
         const __mmask16 m = tail(C - c0);
-        const __mmask16 on = _mm512_mask_cmp_ps_mask(m, ld(y + r * C + c0, m), zero, _CMP_GT_OQ);
-        __m512 v = _mm512_mul_ps(_mm512_maskz_loadu_ps(on, gy + r * C + c0), ld(a + b * C + c0, m));
-        if (valid) v = _mm512_add_ps(v, _mm512_fmadd_ps(ld(be + b * C + c0, m), ld(x + r * C + c0, m),
-                                                        ld(al + b * C + c0, m)));
+        const __m512 xv = ld(x + r * C + c0, m), av = ld(a + b * C + c0, m);
+        const __mmask16 on = relu_on(xv, av, ld(s + b * C + c0, m), m);
+        __m512 v = _mm512_mul_ps(_mm512_maskz_loadu_ps(on, gy + r * C + c0), av);
+        if (valid) v = _mm512_add_ps(v, _mm512_fmadd_ps(ld(be + b * C + c0, m), xv, ld(al + b * C + c0, m)));
         st(dx + r * C + c0, v, m);
       }
     }
@@ -717,44 +724,48 @@ at::Tensor row_affine_relu(const at::Tensor& x, const at::Tensor& scale, const a
   return y;
 }
 
-void check_grad_args(const at::Tensor& gy, const at::Tensor& y, const at::Tensor& x) {
+// gy (B, N, C) fp32 and the forward's per-set affine a, s (B*C fp32 each) beside x.
+void check_grad_args(const at::Tensor& gy, const at::Tensor& x, const at::Tensor& a, const at::Tensor& s) {
   check_bnc(x, "x");
-  TORCH_CHECK(gy.scalar_type() == at::kFloat && y.scalar_type() == at::kFloat && gy.is_contiguous() &&
-                  y.is_contiguous() && gy.sizes() == x.sizes() && y.sizes() == x.sizes(),
-              "gy and y must be contiguous float32 of x's shape");
+  TORCH_CHECK(gy.scalar_type() == at::kFloat && gy.is_contiguous() && gy.sizes() == x.sizes(),
+              "gy must be contiguous float32 of x's shape");
+  for (const at::Tensor* t : {&a, &s})
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->is_contiguous() && t->numel() == x.size(0) * x.size(2),
+                "a and s must be contiguous float32 with B*C elements");
 }
 
 // Backward of affine_relu, first pass: per-set sums G1 = sum g and G2 = sum g x over all rows (B, C).
-std::vector<at::Tensor> affine_relu_grad_sums(const at::Tensor& gy, const at::Tensor& y, const at::Tensor& x) {
-  check_grad_args(gy, y, x);
+std::vector<at::Tensor> affine_relu_grad_sums(const at::Tensor& gy, const at::Tensor& x, const at::Tensor& a,
+                                              const at::Tensor& s) {
+  check_grad_args(gy, x, a, s);
   const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
   auto G1 = at::empty({B, C}, x.options().dtype(at::kFloat));
   auto G2 = at::empty({B, C}, x.options().dtype(at::kFloat));
   std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 2 * B * C + 1), 0.0);
   if (is_bf16(x))
-    grad_sums_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<uint16_t>(x), B, N, C, part.data(),
-                   mptr<float>(G1), mptr<float>(G2));
+    grad_sums_impl(gy.data_ptr<float>(), cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C,
+                   part.data(), mptr<float>(G1), mptr<float>(G2));
   else
-    grad_sums_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<float>(x), B, N, C, part.data(),
-                   mptr<float>(G1), mptr<float>(G2));
+    grad_sums_impl(gy.data_ptr<float>(), cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C,
+                   part.data(), mptr<float>(G1), mptr<float>(G2));
   return {G1, G2};
 }
 
 // Backward of affine_relu, second pass: dx = g a[b] + [valid] (alpha[b] + beta[b] x), fp32.
-at::Tensor affine_relu_grad_x(const at::Tensor& gy, const at::Tensor& y, const at::Tensor& x, const at::Tensor& a,
+at::Tensor affine_relu_grad_x(const at::Tensor& gy, const at::Tensor& x, const at::Tensor& a, const at::Tensor& s,
                               const at::Tensor& alpha, const at::Tensor& beta, const OptT& lengths) {
-  check_grad_args(gy, y, x);
+  check_grad_args(gy, x, a, s);
   const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
-  for (const at::Tensor* t : {&a, &alpha, &beta})
+  for (const at::Tensor* t : {&alpha, &beta})
     TORCH_CHECK(t->scalar_type() == at::kFloat && t->is_contiguous() && t->numel() == B * C,
-                "a, alpha and beta must be contiguous float32 with B*C elements");
+                "alpha and beta must be contiguous float32 with B*C elements");
   auto len = valid_lengths(lengths, B, N);
   auto dx = at::empty({B, N, C}, x.options().dtype(at::kFloat));
   if (is_bf16(x))
-    grad_x_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<uint16_t>(x), a.data_ptr<float>(),
+    grad_x_impl(gy.data_ptr<float>(), cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(),
                 alpha.data_ptr<float>(), beta.data_ptr<float>(), len.data(), B, N, C, mptr<float>(dx));
   else
-    grad_x_impl(gy.data_ptr<float>(), y.data_ptr<float>(), cptr<float>(x), a.data_ptr<float>(),
+    grad_x_impl(gy.data_ptr<float>(), cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(),
                 alpha.data_ptr<float>(), beta.data_ptr<float>(), len.data(), B, N, C, mptr<float>(dx));
   return dx;
 }
@@ -1034,8 +1045,10 @@ void register_ops(pybind11::module& m) {
         pybind11::arg("moments") = std::vector<at::Tensor>{});
   m.def("row_affine_relu", &row_affine_relu, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
   m.def("affine_relu", &affine_relu, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
-  m.def("affine_relu_grad_sums", &affine_relu_grad_sums, "backward of affine_relu: per-set sum g, sum g x");
-  m.def("affine_relu_grad_x", &affine_relu_grad_x, "backward of affine_relu: dx with the moment paths");
+  m.def("affine_relu_grad_sums", &affine_relu_grad_sums,
+        "backward of affine_relu(x, a, s): per-set sum g, sum g x (the ReLU's mask recomputed from x, a, s)");
+  m.def("affine_relu_grad_x", &affine_relu_grad_x,
+        "backward of affine_relu(x, a, s): dx with the moment paths (the ReLU's mask recomputed from x, a, s)");
   m.def("lgpl_group", &lgpl_group, "LGPL: neighbours sorted by feature distance, grouped");
   m.def("lgpl_edges", &lgpl_edges, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
   m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");

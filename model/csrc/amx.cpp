@@ -447,10 +447,21 @@ inline __m256i bf16x16(const T* p, __mmask16 m) {
   return (__m256i)_mm512_cvtneps_pbh(ld(p, m));
 }
 
+// 16 values of a row (masked) as fp32 (f, for the bias sums: bf16 widened, fp32 as it is) and as bf16 in the
+// low half of 32-bit lanes (e, for the tiles: fp32 rounded to nearest even).
+inline void row16(const uint16_t* p, __mmask16 m, __m512& f, __m512i& e) {
+  e = _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(m, p));
+  f = _mm512_castsi512_ps(_mm512_slli_epi32(e, 16));
+}
+inline void row16(const float* p, __mmask16 m, __m512& f, __m512i& e) {
+  f = ld(p, m);
+  e = _mm512_cvtepu16_epi32((__m256i)_mm512_cvtneps_pbh(f));
+}
+
 // One chunk of rows [r0, r0 + rows) of the weight gradient dW = gyᵀ x (gy (R, O), x (R, I)): its partial
 // (Op, Ip) product into part and its column sums of gy (the bias gradient) into bpart (Op). The chunk is
-// staged once: gyᵀ as A tiles (16 outputs x 32 rows, abuf[kc][ob]) by 16 x 16 transposes, x as B tiles of
-// row pairs (bbuf[kc][ib]); rows past R and columns past O, I are zero.
+// staged once: gyᵀ as A tiles (16 outputs x 32 rows, abuf[kc][ob]) by one 16 x 16 transpose of row-pair words,
+// x as B tiles of row pairs (bbuf[kc][ib]); rows past R and columns past O, I are zero.
 template <typename G, typename X>
 void grad_weight_chunk(const G* gy, const X* x, int64_t O, int64_t I, int64_t r0, int64_t rows, uint16_t* abuf,
                        uint16_t* bbuf, float* part, float* bpart) {
@@ -459,21 +470,20 @@ void grad_weight_chunk(const G* gy, const X* x, int64_t O, int64_t I, int64_t r0
     for (int64_t ob = 0; ob < OB; ++ob) {
       const int64_t o0 = ob * 16;
       const __mmask16 m = o0 < O ? tail(O - o0) : (__mmask16)0;
-      __m512 bsum = _mm512_setzero_ps();
-      for (int h = 0; h < 2; ++h) {
-        __m512i v[16];
-        for (int j = 0; j < 16; ++j) {
-          const int64_t r = kc * 32 + h * 16 + j;
-          const __m512 f = r < rows ? ld(gy + (r0 + r) * O + o0, m) : _mm512_setzero_ps();
-          bsum = _mm512_add_ps(bsum, f);
-          v[j] = _mm512_castps_si512(f);
-        }
-        transpose16(v);  // v[j]: output o0 + j over the 16 rows
-        uint16_t* out = abuf + (kc * OB + ob) * 16 * 32 + h * 16;
-        for (int j = 0; j < 16; ++j)
-          _mm256_storeu_si256(reinterpret_cast<__m256i*>(out + j * 32),
-                              (__m256i)_mm512_cvtneps_pbh(_mm512_castsi512_ps(v[j])));
+      __m512 bsum = _mm512_setzero_ps();  // rows summed in order, as gy holds them
+      __m512i v[16];
+      for (int p = 0; p < 16; ++p) {  // v[p]: rows 2p and 2p + 1 as bf16 pairs, one 32-bit word per output
+        const int64_t r = kc * 32 + 2 * p;
+        __m512 fa = _mm512_setzero_ps(), fb = fa;
+        __m512i ea = _mm512_setzero_si512(), eb = ea;
+        if (r < rows) row16(gy + (r0 + r) * O + o0, m, fa, ea);
+        if (r + 1 < rows) row16(gy + (r0 + r + 1) * O + o0, m, fb, eb);
+        bsum = _mm512_add_ps(_mm512_add_ps(bsum, fa), fb);
+        v[p] = _mm512_or_si512(ea, _mm512_slli_epi32(eb, 16));
       }
+      transpose16(v);  // v[j]: output o0 + j over the 32 rows, in order: the A tile's row j
+      uint16_t* out = abuf + (kc * OB + ob) * 16 * 32;
+      for (int j = 0; j < 16; ++j) _mm512_storeu_si512(out + j * 32, v[j]);
       _mm512_storeu_ps(bpart + o0, _mm512_add_ps(_mm512_loadu_ps(bpart + o0), bsum));
     }
     for (int64_t ib = 0; ib < IB; ++ib) {

@@ -328,9 +328,9 @@ class _AmxLinearTrain(torch.autograd.Function):
         gy = gy.contiguous()
         gx = gw = gb = None
         if ctx.needs_input_grad[0]:
-            if weight.shape[0] % 32 == 0:
-                gx = amx.amx_linear(gy, amx.amx_pack(weight.detach().t().contiguous()), weight.shape[1], None,
-                                    None, False)
+            if weight.shape[0] % 32 == 0:  # Wᵀ packed straight from W's rows (amx_pack_t), no transposed copy
+                wt = amx.amx_pack_t(weight.detach().to(torch.bfloat16), weight.shape[0])
+                gx = amx.amx_linear(gy, wt, weight.shape[1], None, None, False)
             else:
                 gx = torch.matmul(gy.to(torch.bfloat16), weight.detach().to(torch.bfloat16))
             gx = gx.to(x.dtype)

@@ -66,6 +66,17 @@ struct alignas(64) TileConfig {
 
 using namespace simd;  // tail, ld, st, exp_row (simd.h)
 
+// This thread's tiles, every one 16 rows x 64 bytes (A: 16 x 32 bf16, B: 16 K pairs x 16 columns, C: 16 x 16
+// fp32); released with _tile_release.
+inline void load_tile_config() {
+  TileConfig cfg;
+  for (int t = 0; t < 8; ++t) {
+    cfg.rows[t] = 16;
+    cfg.colsb[t] = 64;
+  }
+  _tile_loadconfig(&cfg);
+}
+
 // In-register transpose of a 16 x 16 block of 32-bit elements (r[i] = row i in, column i out).
 inline void transpose16(__m512i r[16]) {
   __m512i t[16];
@@ -130,6 +141,28 @@ void pack_rows(const T* src, int64_t R, int64_t K, uint16_t* dst, const float* a
   });
 }
 
+// 16 values of a row (masked) as fp32 (f: bf16 widened, fp32 as it is) and as bf16 in the low half of 32-bit
+// lanes (e: fp32 rounded to nearest even).
+inline void row16(const uint16_t* p, __mmask16 m, __m512& f, __m512i& e) {
+  e = _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(m, p));
+  f = _mm512_castsi512_ps(_mm512_slli_epi32(e, 16));
+}
+inline void row16(const float* p, __mmask16 m, __m512& f, __m512i& e) {
+  f = ld(p, m);
+  e = _mm512_cvtepu16_epi32((__m256i)_mm512_cvtneps_pbh(f));
+}
+
+// Rows ra and rb (nullptr: zeros), 16 columns (masked), as one bf16 pair (ra[i], rb[i]) per 32-bit lane: a
+// tile's K pairs; fa, fb: the two rows as fp32.
+template <typename T>
+inline __m512i row_pair(const T* ra, const T* rb, __mmask16 m, __m512& fa, __m512& fb) {
+  __m512i ea = _mm512_setzero_si512(), eb = ea;
+  fa = fb = _mm512_setzero_ps();
+  if (ra != nullptr) row16(ra, m, fa, ea);
+  if (rb != nullptr) row16(rb, m, fb, eb);
+  return _mm512_or_si512(ea, _mm512_slli_epi32(eb, 16));
+}
+
 // W = srcᵀ (n_out = D columns of src, K rows, the first R of them from src (R, D), the rest zero): a tile row
 // is two consecutive src rows interleaved, no transpose.
 void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* dst) {
@@ -141,11 +174,9 @@ void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* d
       uint16_t* out = dst + t * 16 * 32;
       for (int i = 0; i < 16; ++i) {
         const int64_t k = kb * 32 + 2 * i;
-        const __m512i a = k < R ? _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(m, src + k * D + c0))
-                                : _mm512_setzero_si512();
-        const __m512i b = k + 1 < R ? _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(m, src + (k + 1) * D + c0))
-                                    : _mm512_setzero_si512();
-        _mm512_storeu_si512(out + i * 32, _mm512_or_si512(a, _mm512_slli_epi32(b, 16)));
+        __m512 fa, fb;
+        _mm512_storeu_si512(out + i * 32, row_pair(k < R ? src + k * D + c0 : nullptr,
+                                                   k + 1 < R ? src + (k + 1) * D + c0 : nullptr, m, fa, fb));
       }
     }
   });
@@ -188,22 +219,15 @@ struct AOperand {
   const float* s = nullptr;
   int64_t rows_per_set = 1;  // rows of one set of x, whose affine is that set's
   bool staged() const { return f32 || a != nullptr; }
-  // 32 lanes a step (K % 32 == 0), two vectors rounded by one conversion.
+  // 32 lanes a step (K % 32 == 0), as amx_pack stages its rows (load32).
   template <typename T>
   void stage_rows(const T* src, int64_t r0, int64_t rows, int64_t K, uint16_t* out) const {
     for (int64_t i = 0; i < rows; ++i) {
-      const T* row = src + (r0 + i) * K;
       const int64_t set = (r0 + i) / rows_per_set;
       const float* ar = a != nullptr ? a + set * K : nullptr;
       const float* sr = a != nullptr ? s + set * K : nullptr;
-      for (int64_t c0 = 0; c0 < K; c0 += 32) {
-        __m512 lo = ld(row + c0, (__mmask16)0xFFFF), hi = ld(row + c0 + 16, (__mmask16)0xFFFF);
-        if (ar != nullptr) {
-          lo = affine_relu(lo, _mm512_loadu_ps(ar + c0), _mm512_loadu_ps(sr + c0));
-          hi = affine_relu(hi, _mm512_loadu_ps(ar + c0 + 16), _mm512_loadu_ps(sr + c0 + 16));
-        }
-        _mm512_storeu_si512(out + i * K + c0, bf16x32(lo, hi));
-      }
+      for (int64_t c0 = 0; c0 < K; c0 += 32)
+        _mm512_storeu_si512(out + i * K + c0, load32(src, K, r0 + i, c0, ar, sr));
     }
   }
   // The 32 x K bf16 block of rows r0.. (rows of them, zeros after) for the tiles: x itself where it can be.
@@ -273,12 +297,7 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
                  int64_t K, int64_t N, int64_t b0, int64_t b1, const Epilogue& ep) {
   const int64_t softmax_n = ep.softmax_n, mom_rows = ep.mom_rows;
   float* mom = ep.mom;
-  TileConfig cfg;
-  for (int t = 0; t < 8; ++t) {
-    cfg.rows[t] = 16;
-    cfg.colsb[t] = 64;
-  }
-  _tile_loadconfig(&cfg);
+  load_tile_config();
   const int64_t Np = round32(N), NB = Np / 16, KB = K / 32;
   alignas(64) float acc[32 * 32];
   uint16_t* stage = nullptr;  // a last block of fewer than 32 rows, zero-padded
@@ -441,23 +460,6 @@ using OptT = c10::optional<at::Tensor>;
 
 namespace {
 
-// 16 values from fp32 or bf16 memory (masked), rounded to bf16 as 16-bit lanes.
-template <typename T>
-inline __m256i bf16x16(const T* p, __mmask16 m) {
-  return (__m256i)_mm512_cvtneps_pbh(ld(p, m));
-}
-
-// 16 values of a row (masked) as fp32 (f, for the bias sums: bf16 widened, fp32 as it is) and as bf16 in the
-// low half of 32-bit lanes (e, for the tiles: fp32 rounded to nearest even).
-inline void row16(const uint16_t* p, __mmask16 m, __m512& f, __m512i& e) {
-  e = _mm512_cvtepu16_epi32(_mm256_maskz_loadu_epi16(m, p));
-  f = _mm512_castsi512_ps(_mm512_slli_epi32(e, 16));
-}
-inline void row16(const float* p, __mmask16 m, __m512& f, __m512i& e) {
-  f = ld(p, m);
-  e = _mm512_cvtepu16_epi32((__m256i)_mm512_cvtneps_pbh(f));
-}
-
 // One chunk of rows [r0, r0 + rows) of the weight gradient dW = gyᵀ x (gy (R, O), x (R, I)): its partial
 // (Op, Ip) product into part and its column sums of gy (the bias gradient) into bpart (Op). The chunk is
 // staged once: gyᵀ as A tiles (16 outputs x 32 rows, abuf[kc][ob]) by one 16 x 16 transpose of row-pair words,
@@ -474,12 +476,10 @@ void grad_weight_chunk(const G* gy, const X* x, int64_t O, int64_t I, int64_t r0
       __m512i v[16];
       for (int p = 0; p < 16; ++p) {  // v[p]: rows 2p and 2p + 1 as bf16 pairs, one 32-bit word per output
         const int64_t r = kc * 32 + 2 * p;
-        __m512 fa = _mm512_setzero_ps(), fb = fa;
-        __m512i ea = _mm512_setzero_si512(), eb = ea;
-        if (r < rows) row16(gy + (r0 + r) * O + o0, m, fa, ea);
-        if (r + 1 < rows) row16(gy + (r0 + r + 1) * O + o0, m, fb, eb);
+        __m512 fa, fb;
+        v[p] = row_pair(r < rows ? gy + (r0 + r) * O + o0 : nullptr,
+                        r + 1 < rows ? gy + (r0 + r + 1) * O + o0 : nullptr, m, fa, fb);
         bsum = _mm512_add_ps(_mm512_add_ps(bsum, fa), fb);
-        v[p] = _mm512_or_si512(ea, _mm512_slli_epi32(eb, 16));
       }
       transpose16(v);  // v[j]: output o0 + j over the 32 rows, in order: the A tile's row j
       uint16_t* out = abuf + (kc * OB + ob) * 16 * 32;
@@ -492,10 +492,9 @@ void grad_weight_chunk(const G* gy, const X* x, int64_t O, int64_t I, int64_t r0
       uint16_t* out = bbuf + (kc * IB + ib) * 16 * 32;
       for (int kp = 0; kp < 16; ++kp) {
         const int64_t r = kc * 32 + 2 * kp;
-        const __m256i a = r < rows ? bf16x16(x + (r0 + r) * I + i0, m) : _mm256_setzero_si256();
-        const __m256i b = r + 1 < rows ? bf16x16(x + (r0 + r + 1) * I + i0, m) : _mm256_setzero_si256();
-        _mm512_storeu_si512(out + kp * 32, _mm512_or_si512(_mm512_cvtepu16_epi32(a),
-                                                           _mm512_slli_epi32(_mm512_cvtepu16_epi32(b), 16)));
+        __m512 fa, fb;
+        _mm512_storeu_si512(out + kp * 32, row_pair(r < rows ? x + (r0 + r) * I + i0 : nullptr,
+                                                    r + 1 < rows ? x + (r0 + r + 1) * I + i0 : nullptr, m, fa, fb));
       }
     }
   }
@@ -543,12 +542,7 @@ std::vector<at::Tensor> amx_grad_weight(const at::Tensor& gy_in, const at::Tenso
   const int64_t chunks = std::max<int64_t>(1, (R + kGradRows - 1) / kGradRows);
   std::vector<float> part(static_cast<size_t>(chunks * Op * Ip)), bpart(static_cast<size_t>(chunks * Op), 0.f);
   corrmamba::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
-    TileConfig cfg;
-    for (int t = 0; t < 8; ++t) {
-      cfg.rows[t] = 16;
-      cfg.colsb[t] = 64;
-    }
-    _tile_loadconfig(&cfg);
+    load_tile_config();
     const int64_t rows_max = std::max<int64_t>(32, std::min<int64_t>(kGradRows, round32(R)));
     auto* abuf = static_cast<uint16_t*>(std::aligned_alloc(64, rows_max * Op * 2));
     auto* bbuf = static_cast<uint16_t*>(std::aligned_alloc(64, rows_max * Ip * 2));

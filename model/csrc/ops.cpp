@@ -161,10 +161,10 @@ void row_affine_relu_impl(const T* x, const float* sc, const float* sh, int64_t 
   });
 }
 
-// Where y = relu(x af + sf) > 0, recomputed from x with the forward's own fma (the same predicate as reading
-// y back, without its pass over memory).
+// Where y = relu(x af + sf) > 0, recomputed from x by the forward's own affine_relu (the same predicate as
+// reading y back, without its pass over memory).
 inline __mmask16 relu_on(__m512 xv, __m512 af, __m512 sf, __mmask16 m) {
-  return _mm512_mask_cmp_ps_mask(m, _mm512_fmadd_ps(xv, af, sf), _mm512_setzero_ps(), _CMP_GT_OQ);
+  return _mm512_mask_cmp_ps_mask(m, affine_relu(xv, af, sf), _mm512_setzero_ps(), _CMP_GT_OQ);
 }
 
 // Backward of y = relu(a x + s), per-set sums over ALL rows of one chunk: G1 = sum g, G2 = sum g x, where
@@ -502,6 +502,11 @@ std::vector<at::Tensor> masked_moments(const at::Tensor& x, const OptT& lengths)
   return {mean, var};
 }
 
+// Row indices into a set of N rows: each in [0, N), or a clear error naming ``what``.
+static void check_row_indices(const int64_t* idx, int64_t count, int64_t N, const char* what) {
+  for (int64_t i = 0; i < count; ++i) TORCH_CHECK(idx[i] >= 0 && idx[i] < N, what, ": index ", idx[i], " out of range");
+}
+
 // y[b, i] = x[b, idx[b, i]] for x (B, N, ...) of any dtype: row copies on the kernels' team (index_select
 // copies them on one thread, ~110 µs for 2000 rows of 128 fp32 against ~30 here).
 at::Tensor take_rows(const at::Tensor& x, const at::Tensor& idx) {
@@ -514,7 +519,7 @@ at::Tensor take_rows(const at::Tensor& x, const at::Tensor& idx) {
   shape[1] = M;
   auto y = at::empty(shape, x.options());
   const int64_t* ip = idx.data_ptr<int64_t>();
-  for (int64_t i = 0; i < B * M; ++i) TORCH_CHECK(ip[i] >= 0 && ip[i] < N, "take_rows: index ", ip[i], " out of range");
+  check_row_indices(ip, B * M, N, "take_rows");
   const char* src = static_cast<const char*>(x.data_ptr());
   char* dst = static_cast<char*>(y.data_ptr());
   corrmamba::parallel_for(0, B * M, 256, [&](int64_t lo, int64_t hi) {
@@ -891,7 +896,7 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bi
     TORCH_CHECK(b_rows->scalar_type() == at::kLong && b_rows->is_contiguous() && b_rows->numel() == rows,
                 "b_rows must be contiguous int64 (B, N)");
     rp = b_rows->data_ptr<int64_t>();
-    for (int64_t i = 0; i < rows; ++i) TORCH_CHECK(rp[i] >= 0 && rp[i] < N, "b_rows: index ", rp[i], " out of range");
+    check_row_indices(rp, rows, N, "b_rows");
   }
   auto y = at::empty_like(a);
   if (is_bf16(b)) add_impl(a.data_ptr<float>(), cptr<uint16_t>(b), bp, sp, N, rows, C, y.data_ptr<float>(), rp);

@@ -73,6 +73,8 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
   p.l = u.size(1);
   p.d = u.size(2);
   p.n = A.size(1);
+  p.ld_bc = p.n;  // contiguous rows unless a strided forward's slices say otherwise (below)
+  p.ld_z = p.d;
   TORCH_CHECK(p.n >= 1 && p.n <= corrmamba::kMaxState, "scan kernel: d_state must be in [1, ",
               corrmamba::kMaxState, "]");
   TORCH_CHECK(K >= 1, "scan kernel: chunk must be >= 1");

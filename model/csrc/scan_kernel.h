@@ -129,7 +129,7 @@ struct ScanKernel {
     const int64_t Lb = corrmamba::scan_len(p, bi);
     const float* ub = p.u + bi * l * d;
     const float* db = p.dt_w ? p.dt_in + bi * l * p.ld_dt : p.delta + bi * l * d;  // Δ, or Δ's projection input
-    const int64_t ldz = p.ld_z > 0 ? p.ld_z : d, ldbc = p.ld_bc > 0 ? p.ld_bc : N;
+    const int64_t ldz = p.ld_z, ldbc = p.ld_bc;
     const float* zb = p.z ? p.z + bi * l * ldz : nullptr;
     const uint16_t* zb16 = p.z16 ? p.z16 + bi * l * ldz : nullptr;
     const float* Bb = p.B + bi * l * ldbc;

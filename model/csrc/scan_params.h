@@ -30,8 +30,8 @@ struct ScanParams {
   const float* D = nullptr;
   const float* z = nullptr;
   const uint16_t* z16 = nullptr;  // z as bf16 instead (forward only)
-  int64_t ld_bc = 0;             // row stride of B and C (forward: a column slice of one tensor); 0 = n
-  int64_t ld_z = 0;              // row stride of z (forward: a column slice); 0 = d
+  int64_t ld_bc = 0;             // row stride of B and C: n, or wider where the forward reads column slices
+  int64_t ld_z = 0;              // row stride of z: d, or wider where the forward reads a column slice
   // Forward: delta = dt_in · dt_w computed per step (Δ's last projection fused): dt_in (b, l, dt_rank) with
   // row stride ld_dt, dt_w (dt_rank, d); delta is then unused.
   const float* dt_in = nullptr;

@@ -28,6 +28,7 @@ from model.data.render import (
     surface_points,
     true3d_flags,
 )
+from model.data.scenes import kitchen_scene
 from model.data.textures import (
     TEST_TEXTURES,
     TRAIN_TEXTURES,
@@ -36,6 +37,7 @@ from model.data.textures import (
     load_texture,
     plain_texture,
     random_texture,
+    tile_texture,
 )
 from model.geometry import symmetric_epipolar_distance_np
 from model.matching import match_images
@@ -210,12 +212,12 @@ def test_profile_option_is_validated(capsys):
     args = build_parser(["data", "render"]).parse_args(["data", "render", "--out", "x.h5", "--pairs", "1"])
     assert args.profile == "default"
     with pytest.raises(SystemExit) as exc:
-        cli_main(["data", "render", "--out", "x.h5", "--pairs", "1", "--profile", "kitchen"])
+        cli_main(["data", "render", "--out", "x.h5", "--pairs", "1", "--profile", "cave"])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert "--profile" in err and "invalid choice: 'kitchen'" in err
-    with pytest.raises(ValueError, match="unknown render profile 'kitchen'"):
-        resolve_profile(np.random.default_rng(0), "kitchen")
+    assert "--profile" in err and "invalid choice: 'cave'" in err
+    with pytest.raises(ValueError, match="unknown render profile 'cave'"):
+        resolve_profile(np.random.default_rng(0), "cave")
 
 
 # --------------------------------------------------------------------------- profiles
@@ -241,7 +243,7 @@ def test_profile_renders_valid_labelled_pairs(profile):
 
 def test_mixed_draws_every_profile_per_scene():
     drawn = {resolve_profile(pair_rng(3, i), "mixed") for i in range(60)}
-    assert drawn == set(MIXED) == set(PROFILES)
+    assert drawn == set(MIXED) == set(PROFILES) - {"kitchen"}  # kept as before kitchen existed
     sc = render_scene(pair_rng(3, 0), "train", 2, "mixed")
     assert sc.profile == resolve_profile(pair_rng(3, 0), "mixed")
 
@@ -297,6 +299,25 @@ def test_facade_textures_are_periodic():
         photo.append(corr(random_texture(rng, "train", (400, 640)), 80, 1))
     assert np.mean(at_period) > 0.8 and min(at_period) > 0.6
     assert np.mean(photo) < np.mean(at_period) - 0.2
+
+
+def test_tile_textures_repeat_at_the_tile():
+    rng = np.random.default_rng(4)
+    tex = tile_texture(rng, "train", (300, 600), grid=(6, 12))  # tiles 50 × 50 texels
+    lag = lambda k: float(np.corrcoef(tex[:, :-k].ravel(), tex[:, k:].ravel())[0, 1])  # noqa: E731
+    assert lag(50) > 0.7 and lag(50) - lag(25) > 0.2  # grout lines line up a tile apart, not between
+
+
+def test_kitchen_views_look_down_at_the_table():
+    down = []
+    for i in range(20):
+        planes, depth, _ = kitchen_scene(pair_rng(11, i), "train", 500.0)
+        floor, top = planes[0], planes[1]  # the upright frame's first two planes: floor and table top
+        down.append(np.degrees(np.arcsin(-floor.normal[2])))  # optical axis below the horizon, degrees
+        assert abs(floor.normal @ top.normal) > 1 - 1e-9  # the table top is level with the floor
+        assert 0.5 < depth < 6.0
+    down = np.array(down)
+    assert down.min() > -5 and np.mean(down > 20) > 0.4  # at the table from above, or level at the counter
 
 
 def test_facade_cameras_have_wide_baselines_at_eye_height():

@@ -21,7 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="scene / camera sampling: default (the original renders), indoor (plain rooms, "
                              "roll, motion blur), object (textured objects on a plain table, orbit ≤ 30°), "
                              "facade (window grids, wide baseline), wide (more sizes and focal lengths), "
-                             "mixed (one of the five per scene)")
+                             "kitchen (a table seen from above, cupboards, tiled backsplash; handheld), "
+                             "mixed (one of the first five per scene)")
     parser.add_argument("--part", type=int, default=0,
                         help="piece K of a large set: scenes K*1e6... of the same seed (files can be merged)")
 

@@ -13,8 +13,8 @@ SIFT runs once per view and serves all pairs of that view, which is what makes �
 
 A profile (``PROFILES``, `--profile`) chooses how scenes, cameras and camera effects are drawn; geometry,
 labels, matching and the file layout are the same for all. ``default`` is the original sampling (its output
-for a seed is unchanged); ``indoor``, ``object``, ``facade`` and ``wide`` aim at the real cases where the
-filter loses (docs/model.md, "Render profiles"); ``mixed`` draws one of the five per scene.
+for a seed is unchanged); ``indoor``, ``object``, ``facade``, ``wide`` and ``kitchen`` aim at the real cases
+where the filter loses (docs/model.md, "Render profiles"); ``mixed`` draws one of the first five per scene.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from model.data.cameras import (
     sample_wide_baseline,
 )
 from model.data.hdf5 import PairRecord, pair_rng
-from model.data.scenes import Plane, Scene, facade_scene, indoor_scene, make_scene, object_scene
+from model.data.scenes import Plane, Scene, facade_scene, indoor_scene, kitchen_scene, make_scene, object_scene
 from model.geometry import INLIER_THRESHOLD, normalize_correspondences, symmetric_epipolar_distance_np
 from model.matching import detect_sift, nn_match
 from model.pipeline import MIN_CORRESPONDENCES
@@ -94,6 +94,8 @@ class Photometric:
 
 
 ORIGINAL_PHOTOMETRIC = Photometric()
+# Handheld indoor captures (Kinect colour): blur on most views, stronger motion blur, more sensor noise.
+HANDHELD_PHOTOMETRIC = Photometric(blur_cdf=(0.2, 0.85), motion_len=(3, 16), noise=(1.0, 6.0), centred_blur=True)
 
 
 def render_view(
@@ -273,7 +275,7 @@ PROFILES: dict[str, Profile] = {
     # most views, more sensor noise.
     "indoor": Profile(INDOOR_SIZES, (50.0, 75.0), (250.0, 2500.0), indoor_scene,
                       functools.partial(_joint_cameras, poses=sample_handheld),
-                      Photometric(blur_cdf=(0.2, 0.85), motion_len=(3, 16), noise=(1.0, 6.0), centred_blur=True)),
+                      HANDHELD_PHOTOMETRIC),
     # A phone circling textured objects on a plain table, views ≤ 30° apart.
     "object": Profile(PHONE_SIZES, (50.0, 75.0), (250.0, 2500.0), object_scene,
                       functools.partial(_joint_cameras, poses=sample_object_orbit),
@@ -285,8 +287,15 @@ PROFILES: dict[str, Profile] = {
     "wide": Profile(WIDE_SIZES, (30.0, 100.0), (150.0, 3000.0), make_scene,
                     functools.partial(_relative_cameras, motion=_free_motion, zoom_p=0.5, zoom=(0.7, 1.4)),
                     ORIGINAL_PHOTOMETRIC),
+    # A kitchen from eye height, looking down at a table (7-Scenes' redkitchen): printed matter on the
+    # table, cupboards and a tiled backsplash behind, the indoor profile's handheld cameras and effects.
+    "kitchen": Profile(INDOOR_SIZES, (50.0, 75.0), (250.0, 2500.0), kitchen_scene,
+                       functools.partial(_joint_cameras, poses=sample_handheld),
+                       HANDHELD_PHOTOMETRIC),
 }
-MIXED = tuple(PROFILES)  # ``mixed``: each scene draws one of these, equally often
+# ``mixed``: each scene draws one of these, equally often. ``kitchen`` came later and is not among them, so
+# that a mixed file made with an earlier version is made again, scene for scene, from its seed.
+MIXED = ("default", "indoor", "object", "facade", "wide")
 PROFILE_NAMES = (*PROFILES, "mixed")
 
 

@@ -4,7 +4,8 @@ scene ahead along +z of the reference camera at the origin).
 ``make_scene`` draws the original rooms, streets and facades. The render profiles add scenes aimed at the
 real cases where the filter loses: ``indoor_scene`` (small rooms whose walls, floor and ceiling are mostly
 plain), ``object_scene`` (a few strongly textured boxes on a plain or weakly textured table) and
-``facade_scene`` (building fronts with repeated windows). Every scene puts its centre of interest near
+``facade_scene`` (building fronts with repeated windows) and ``kitchen_scene`` (a table seen from above with
+flat printed matter and mugs, cupboards and a tiled backsplash behind it). Every scene puts its centre of interest near
 (0, 0, depth), the point the camera samplers of ``model.data.cameras`` aim at.
 """
 
@@ -17,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.data.textures import facade_texture, plain_texture, random_texture
+from model.data.cameras import look_at
+from model.data.textures import facade_texture, plain_texture, random_texture, tile_texture
 
 Texture = Callable[[np.random.Generator, str, tuple[int, int]], np.ndarray]
 Scene = tuple[list["Plane"], float, float]  # planes, typical depth, background level
@@ -217,3 +219,75 @@ def facade_scene(rng: np.random.Generator, split: str, f_px: float) -> Scene:
         planes.append(textured_plane(rng, split, base - np.array([0, H2, 0]), d * W2, (0, H2, 0), f_px, D, light,
                                      tile_m=max(W2, H2), texture=facade_texture))
     return planes, D, background
+
+
+def kitchen_scene(rng: np.random.Generator, split: str, f_px: float) -> Scene:
+    """A kitchen seen from eye height, looking down at a table (like 7-Scenes' "redkitchen").
+
+    Built upright (camera at the origin, y down, floor at eye height), then turned so that the point of
+    interest, on the table or the counter behind it, lies on the optical axis at (0, 0, depth):
+    - a table 0.75 m high whose weakly textured top carries flat printed matter (magazines, papers: strongly
+      textured quads nearly in its plane) and a few mugs;
+    - behind it a counter: plain cupboard fronts below, a dark top with textured boxes (books, frames),
+      a tiled backsplash (a repeated grid, like the facades' windows) and a plain wall with pictures;
+    - often a side wall and chair backs: thin structures at a depth step from the table.
+    """
+    light = _light(rng)
+    eye = rng.uniform(1.35, 1.7)
+    table_y = eye - rng.uniform(0.72, 0.78)
+    z0, length, width, xc = rng.uniform(0.2, 0.6), rng.uniform(1.0, 2.0), rng.uniform(0.8, 1.6), rng.uniform(-0.4, 0.4)
+    zc = z0 + length + rng.uniform(0.6, 1.8)  # cupboard fronts
+    room_w = rng.uniform(3.0, 5.0)
+    x0 = xc - room_w / 2
+    counter_y, splash_y, top_y = eye - 0.9, eye - 1.5, eye - 2.5
+    printed = functools.partial(random_texture, low_contrast_p=0.0)
+
+    def quad(P0, U, V, dist, texture, tile_m=None) -> Plane:
+        return textured_plane(rng, split, P0, U, V, f_px, dist, light, tile_m=tile_m, texture=texture)
+
+    wood = functools.partial(random_texture, low_contrast_p=0.8)
+    planes = [quad((x0, eye, -1.0), (room_w, 0, 0), (0, 0, zc + 2.0), eye, plain_texture)]  # floor
+    planes.append(quad((xc - width / 2, table_y, z0), (width, 0, 0), (0, 0, length), z0 + length / 2, wood))
+    planes.append(quad((xc - width / 2, table_y, z0), (width, 0, 0), (0, 0.05, 0), z0, wood))  # top's edge
+    for k in range(int(rng.integers(2, 7))):  # magazines and papers, a hair above the top (no z-fight)
+        mw, ml, yaw = rng.uniform(0.2, 0.3), rng.uniform(0.27, 0.4), rng.uniform(-np.pi, np.pi)
+        u = np.array([math.cos(yaw), 0.0, math.sin(yaw)])
+        v = np.array([-u[2], 0.0, u[0]])
+        cx, cz = rng.uniform(xc - width / 2 + 0.15, xc + width / 2 - 0.15), rng.uniform(z0 + 0.15, z0 + length - 0.15)
+        p0 = np.array([cx, table_y - 0.002 * (k + 1), cz]) - u * mw / 2 - v * ml / 2
+        planes.append(quad(p0, u * mw, v * ml, float(np.hypot(cz, eye - table_y)), printed, tile_m=max(mw, ml)))
+    for _ in range(int(rng.integers(0, 4))):  # mugs and tins
+        s = rng.uniform(0.07, 0.13)
+        cf = (rng.uniform(xc - width / 2 + 0.1, xc + width / 2 - 0.1), table_y,
+              rng.uniform(z0 + 0.1, z0 + length - 0.1))
+        planes += box_planes(rng, split, cf, (s, s * rng.uniform(0.9, 1.4), s), rng.uniform(-0.8, 0.8), f_px, light,
+                             texture=printed)
+    planes.append(quad((x0, counter_y, zc), (room_w, 0, 0), (0, eye - counter_y, 0), zc, plain_texture))  # cupboards
+    planes.append(quad((x0, counter_y, zc), (room_w, 0, 0), (0, 0, 0.6), zc, plain_texture))  # counter top
+    rows = int(round((counter_y - splash_y) / rng.uniform(0.07, 0.16)))
+    tiles = functools.partial(tile_texture, grid=(rows, max(2, int(round(rows * room_w / (counter_y - splash_y))))))
+    planes.append(quad((x0, splash_y, zc + 0.6), (room_w, 0, 0), (0, counter_y - splash_y, 0), zc, tiles,
+                       tile_m=room_w))
+    planes.append(quad((x0, top_y, zc + 0.6), (room_w, 0, 0), (0, splash_y - top_y, 0), zc, plain_texture))
+    for _ in range(int(rng.integers(0, 3))):  # pictures and a screen on the wall above the tiles
+        pw, ph = rng.uniform(0.3, 1.0), rng.uniform(0.25, 0.7)
+        px, py = rng.uniform(x0, x0 + room_w - pw), rng.uniform(top_y, splash_y - ph)
+        planes.append(quad((px, py, zc + 0.58), (pw, 0, 0), (0, ph, 0), zc, printed, tile_m=pw))
+    for _ in range(int(rng.integers(2, 6))):  # books, boxes, frames on the counter
+        size = rng.uniform([0.05, 0.15, 0.05], [0.4, 0.45, 0.3])
+        cf = (rng.uniform(x0 + 0.3, x0 + room_w - 0.3), counter_y, zc + rng.uniform(0.15, 0.45))
+        planes += box_planes(rng, split, cf, size, rng.uniform(-0.6, 0.6), f_px, light, texture=printed)
+    if rng.random() < 0.6:
+        xw = x0 if rng.random() < 0.5 else x0 + room_w
+        planes.append(quad((xw, top_y, -1.0), (0, 0, zc + 1.6), (0, eye - top_y, 0), zc / 2, plain_texture))
+    for _ in range(int(rng.integers(0, 3))):  # chair backs standing at the table's sides
+        side = rng.choice([-1.0, 1.0])
+        cf = (xc + side * (width / 2 + 0.25), table_y + 0.3, rng.uniform(z0 + 0.2, z0 + length - 0.2))
+        planes += box_planes(rng, split, cf, (0.04, 0.45, 0.42), 0.0, f_px, light, texture=wood)
+    if rng.random() < 0.6:
+        target = np.array([rng.uniform(xc - width / 3, xc + width / 3), table_y, z0 + length * rng.uniform(0.3, 0.8)])
+    else:
+        target = np.array([rng.uniform(x0 + 0.5, x0 + room_w - 0.5), rng.uniform(splash_y, counter_y), zc + 0.3])
+    R, _ = look_at(np.zeros(3), target)
+    turned = [Plane(R @ p.P0, R @ p.U, R @ p.V, p.tex, p.texel) for p in planes]
+    return turned, float(np.linalg.norm(target)), float(rng.uniform(0.05, 0.3))

@@ -135,6 +135,30 @@ def facade_texture(
     return (tex * _shading(rng, h, w)).astype(np.float32)
 
 
+def tile_texture(
+    rng: np.random.Generator, split: str, size: tuple[int, int], grid: tuple[int, int] | None = None
+) -> np.ndarray:
+    """Wall tiles (a kitchen backsplash): ``grid`` = (rows, columns) of near-uniform glazed squares with
+    small per-tile gains and a faint photograph in the glaze, split by darker grout lines. Like a facade's
+    window grid, every tile corner looks like every other, so SIFT's nearest neighbour often picks the
+    wrong one. Without ``grid``, 6–20 rows of square tiles."""
+    names = textures_for(split)
+    h, w = size
+    if grid is None:
+        rows = int(rng.integers(6, 21))
+        grid = (rows, max(2, int(round(rows * w / h))))
+    rows, cols = max(1, min(grid[0], h // 6)), max(1, min(grid[1], w // 6))
+    glaze = _random_crop(rng, names, (h, w)).astype(np.float32) / 255.0
+    tex = (glaze - glaze.mean()) * rng.uniform(0.03, 0.12) + rng.uniform(0.45, 0.9)
+    yy, xx = np.mgrid[0:h, 0:w]
+    r, c = yy * rows // h, xx * cols // w
+    tex *= rng.uniform(0.93, 1.07, (rows, cols))[r, c]
+    grout = max(1, int(round(rng.uniform(0.04, 0.1) * min(h / rows, w / cols))))
+    lines = ((yy * rows) % h < grout * rows) | ((xx * cols) % w < grout * cols)
+    tex[lines] = rng.uniform(0.2, 0.5)
+    return (np.clip(tex, 0.0, 1.0) * _shading(rng, h, w)).astype(np.float32)
+
+
 def _random_crop(rng: np.random.Generator, names: tuple[str, ...], size: tuple[int, int]) -> np.ndarray:
     """``_crop`` of one of ``names``, drawn at random (uint8)."""
     return _crop(rng, load_texture(names[rng.integers(len(names))]), size)

@@ -37,6 +37,7 @@ from model.data.textures import (
     load_texture,
     plain_texture,
     random_texture,
+    stripe_texture,
     tile_texture,
 )
 from model.geometry import symmetric_epipolar_distance_np
@@ -306,6 +307,13 @@ def test_tile_textures_repeat_at_the_tile():
     tex = tile_texture(rng, "train", (300, 600), grid=(6, 12))  # tiles 50 × 50 texels
     lag = lambda k: float(np.corrcoef(tex[:, :-k].ravel(), tex[:, k:].ravel())[0, 1])  # noqa: E731
     assert lag(50) > 0.7 and lag(50) - lag(25) > 0.2  # grout lines line up a tile apart, not between
+
+
+def test_stripe_textures_repeat_along_one_axis():
+    for seed in range(6):
+        tex = stripe_texture(np.random.default_rng(seed), "train", (200, 300))
+        across = min(np.std(tex, axis=1).mean(), np.std(tex, axis=0).mean())  # along the stripes: flat
+        assert across < 0.5 * max(np.std(tex, axis=1).mean(), np.std(tex, axis=0).mean())
 
 
 def test_kitchen_views_look_down_at_the_table():

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.data.cameras import look_at
-from model.data.textures import facade_texture, plain_texture, random_texture, tile_texture
+from model.data.textures import facade_texture, plain_texture, random_texture, stripe_texture, tile_texture
 
 Texture = Callable[[np.random.Generator, str, tuple[int, int]], np.ndarray]
 Scene = tuple[list["Plane"], float, float]  # planes, typical depth, background level
@@ -230,7 +230,8 @@ def kitchen_scene(rng: np.random.Generator, split: str, f_px: float) -> Scene:
       textured quads nearly in its plane) and a few mugs;
     - behind it a counter: plain cupboard fronts below, a dark top with textured boxes (books, frames),
       a tiled backsplash (a repeated grid, like the facades' windows) and a plain wall with pictures;
-    - often a side wall and chair backs: thin structures at a depth step from the table.
+    - often a side wall and chair backs: thin structures at a depth step from the table;
+    - a striped carpet on most floors (``stripe_texture``), whose matches shift by whole periods.
     """
     light = _light(rng)
     eye = rng.uniform(1.35, 1.7)
@@ -246,7 +247,8 @@ def kitchen_scene(rng: np.random.Generator, split: str, f_px: float) -> Scene:
         return textured_plane(rng, split, P0, U, V, f_px, dist, light, tile_m=tile_m, texture=texture)
 
     wood = functools.partial(random_texture, low_contrast_p=0.8)
-    planes = [quad((x0, eye, -1.0), (room_w, 0, 0), (0, 0, zc + 2.0), eye, plain_texture)]  # floor
+    floor = stripe_texture if rng.random() < 0.6 else plain_texture  # a striped carpet, or a plain floor
+    planes = [quad((x0, eye, -1.0), (room_w, 0, 0), (0, 0, zc + 2.0), eye, floor, tile_m=max(room_w, zc + 2.0))]
     planes.append(quad((xc - width / 2, table_y, z0), (width, 0, 0), (0, 0, length), z0 + length / 2, wood))
     planes.append(quad((xc - width / 2, table_y, z0), (width, 0, 0), (0, 0.05, 0), z0, wood))  # top's edge
     for k in range(int(rng.integers(2, 7))):  # magazines and papers, a hair above the top (no z-fight)

@@ -159,6 +159,26 @@ def tile_texture(
     return (np.clip(tex, 0.0, 1.0) * _shading(rng, h, w)).astype(np.float32)
 
 
+def stripe_texture(rng: np.random.Generator, split: str, size: tuple[int, int]) -> np.ndarray:
+    """A striped carpet or runner: one random profile of light and dark bands, 4–14 texels long, repeated
+    across the texture with small per-band gains and a faint photograph in the pile. Matches along such a
+    floor shift by whole periods and agree with each other: a coherent wrong cluster, which the real
+    kitchen pairs show and which the filter must learn to reject."""
+    names = textures_for(split)
+    h, w = size
+    period = int(rng.integers(4, 15))
+    levels = rng.uniform(0.05, 0.9, int(rng.integers(2, 5)))
+    profile = np.repeat(levels, np.diff(np.sort(np.r_[0, rng.choice(np.arange(1, period), len(levels) - 1,
+                                                                    replace=False), period])))
+    along = rng.random() < 0.5  # stripes across the texture's rows or its columns
+    n = h if along else w
+    bands = np.resize(profile, n) * rng.uniform(0.9, 1.1, n // period + 1).repeat(period)[:n]
+    tex = np.broadcast_to(bands[:, None] if along else bands[None, :], (h, w)).astype(np.float32)
+    pile = _random_crop(rng, names, (h, w)).astype(np.float32) / 255.0
+    tex = tex + (pile - pile.mean()) * rng.uniform(0.03, 0.1)
+    return (np.clip(tex, 0.0, 1.0) * _shading(rng, h, w)).astype(np.float32)
+
+
 def _random_crop(rng: np.random.Generator, names: tuple[str, ...], size: tuple[int, int]) -> np.ndarray:
     """``_crop`` of one of ``names``, drawn at random (uint8)."""
     return _crop(rng, load_texture(names[rng.integers(len(names))]), size)

@@ -123,16 +123,19 @@ def test_compact_checkpoint_roundtrip(tmp_path):
         ck.read_checkpoint(tmp_path / "bad.pt")
 
 
-def test_shipped_checkpoint_loads_and_matches_its_card():
-    if not ck.DEFAULT_WEIGHTS.exists():
+@pytest.mark.parametrize("weights", sorted(ck.DEFAULT_WEIGHTS.parent.rglob("*.pt")) or [ck.DEFAULT_WEIGHTS],
+                         ids=lambda p: p.name)
+def test_committed_checkpoints_load_and_match_their_cards(weights):
+    """The shipped weights and every candidate beside them: compact, loadable, and described by a card."""
+    if not weights.exists():
         pytest.skip("no shipped weights yet")
-    card = json.loads(ck.DEFAULT_WEIGHTS.with_suffix(".json").read_text())
-    assert card["sha256"] == ck.file_sha256(ck.DEFAULT_WEIGHTS)
-    model, ckpt = ck.load_model(ck.DEFAULT_WEIGHTS)
+    card = json.loads(weights.with_suffix(".json").read_text())
+    assert card["sha256"] == ck.file_sha256(weights)
+    model, ckpt = ck.load_model(weights)
     assert ckpt["version"] == card["version"] and ckpt.get("trained") is True
     assert card["training"]["command"].startswith("corrmamba train")
     assert card["training"]["steps"] == ckpt["step"] > 0
-    assert ck.DEFAULT_WEIGHTS.stat().st_size < 20e6
+    assert weights.stat().st_size < 20e6
 
 
 def test_model_card_commands_are_complete_and_parse():

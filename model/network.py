@@ -328,11 +328,11 @@ class _AmxLinearTrain(torch.autograd.Function):
         gy = gy.contiguous()
         gx = gw = gb = None
         if ctx.needs_input_grad[0]:
+            w16 = weight.detach().to(torch.bfloat16)
             if weight.shape[0] % 32 == 0:  # Wᵀ packed straight from W's rows (amx_pack_t), no transposed copy
-                wt = amx.amx_pack_t(weight.detach().to(torch.bfloat16), weight.shape[0])
-                gx = amx.amx_linear(gy, wt, weight.shape[1], None, None, False)
+                gx = amx.amx_linear(gy, amx.amx_pack_t(w16, weight.shape[0]), weight.shape[1], None, None, False)
             else:
-                gx = torch.matmul(gy.to(torch.bfloat16), weight.detach().to(torch.bfloat16))
+                gx = torch.matmul(gy.to(torch.bfloat16), w16)
             gx = gx.to(x.dtype)
         if ctx.needs_input_grad[1] or (ctx.has_bias and ctx.needs_input_grad[2]):
             gw, gb = amx.amx_grad_weight(gy.view(-1, weight.shape[0]), x.view(-1, weight.shape[1]))

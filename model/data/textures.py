@@ -135,18 +135,13 @@ def facade_texture(
     return (tex * _shading(rng, h, w)).astype(np.float32)
 
 
-def tile_texture(
-    rng: np.random.Generator, split: str, size: tuple[int, int], grid: tuple[int, int] | None = None
-) -> np.ndarray:
+def tile_texture(rng: np.random.Generator, split: str, size: tuple[int, int], grid: tuple[int, int]) -> np.ndarray:
     """Wall tiles (a kitchen backsplash): ``grid`` = (rows, columns) of near-uniform glazed squares with
     small per-tile gains and a faint photograph in the glaze, split by darker grout lines. Like a facade's
     window grid, every tile corner looks like every other, so SIFT's nearest neighbour often picks the
-    wrong one. Without ``grid``, 6–20 rows of square tiles."""
+    wrong one. The caller sizes the grid to the wall (tiles of a real size)."""
     names = textures_for(split)
     h, w = size
-    if grid is None:
-        rows = int(rng.integers(6, 21))
-        grid = (rows, max(2, int(round(rows * w / h))))
     rows, cols = max(1, min(grid[0], h // 6)), max(1, min(grid[1], w // 6))
     glaze = _random_crop(rng, names, (h, w)).astype(np.float32) / 255.0
     tex = (glaze - glaze.mean()) * rng.uniform(0.03, 0.12) + rng.uniform(0.45, 0.9)
@@ -167,9 +162,9 @@ def stripe_texture(rng: np.random.Generator, split: str, size: tuple[int, int]) 
     names = textures_for(split)
     h, w = size
     period = int(rng.integers(4, 15))
-    levels = rng.uniform(0.05, 0.9, int(rng.integers(2, 5)))
-    profile = np.repeat(levels, np.diff(np.sort(np.r_[0, rng.choice(np.arange(1, period), len(levels) - 1,
-                                                                    replace=False), period])))
+    levels = rng.uniform(0.05, 0.9, int(rng.integers(2, 5)))  # the bands of one period, light to dark
+    cuts = np.sort(rng.choice(np.arange(1, period), len(levels) - 1, replace=False))  # where each band ends
+    profile = np.repeat(levels, np.diff(np.r_[0, cuts, period]))
     along = rng.random() < 0.5  # stripes across the texture's rows or its columns
     n = h if along else w
     bands = np.resize(profile, n) * rng.uniform(0.9, 1.1, n // period + 1).repeat(period)[:n]

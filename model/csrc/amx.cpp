@@ -273,10 +273,8 @@ void bf16_epilogue_pair(const float* acc, Bias bias, const AddT* add, uint16_t* 
     }
     const __m512i packed = bf16x32(v0, v1);
     if (ep.mom != nullptr && r0 + r < ep.mom_rows) {  // the values stored
-      const __m512 q0 = _mm512_castsi512_ps(
-          _mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(packed)), 16));
-      const __m512 q1 = _mm512_castsi512_ps(
-          _mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(packed, 1)), 16));
+      const __m512 q0 = widen_bf16(_mm512_castsi512_si256(packed));
+      const __m512 q1 = widen_bf16(_mm512_extracti64x4_epi64(packed, 1));
       s1a = _mm512_add_ps(s1a, q0);
       s2a = _mm512_fmadd_ps(q0, q0, s2a);
       s1b = _mm512_add_ps(s1b, q1);

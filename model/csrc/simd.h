@@ -20,12 +20,12 @@ inline const bool kNativeBf16 = [] {
 
 inline __mmask16 tail(int64_t cnt) { return cnt >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << cnt) - 1u); }
 
+// 16 bf16 values as fp32 (exact: a bf16 is the top half of an fp32).
+inline __m512 widen_bf16(__m256i h) { return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16)); }
+
 // 16 lanes from fp32 or bf16 memory (masked tail), as fp32.
 inline __m512 ld(const float* p, __mmask16 m) { return _mm512_maskz_loadu_ps(m, p); }
-inline __m512 ld(const uint16_t* p, __mmask16 m) {
-  __m256i h = _mm256_maskz_loadu_epi16(m, p);
-  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
-}
+inline __m512 ld(const uint16_t* p, __mmask16 m) { return widen_bf16(_mm256_maskz_loadu_epi16(m, p)); }
 inline void st(float* p, __m512 v, __mmask16 m) { _mm512_mask_storeu_ps(p, m, v); }
 inline void st(uint16_t* p, __m512 v, __mmask16 m) {  // round to nearest even (values here are finite)
   if (kNativeBf16) {  // the same rounding, except that it flushes subnormals to zero
@@ -73,7 +73,7 @@ inline __m512 rounded(const uint16_t*, __m512 v) {
     u = _mm512_add_epi32(u, _mm512_add_epi32(lsb, _mm512_set1_epi32(0x7FFF)));
     h = _mm512_cvtepi32_epi16(_mm512_srli_epi32(u, 16));
   }
-  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(h), 16));
+  return widen_bf16(h);
 }
 
 // The unnormalized softmax of a row whose maximum over its first n values is known: y = e^(x - max) over

@@ -33,7 +33,7 @@ import torch
 from model import geometry
 from model.matching import nn_match
 from model.pairs import GTPair, read_pairs
-from model.pipeline import PoseResult, filter_then_pose
+from model.pipeline import POSE_RULES, PoseResult, pose_after_filter
 
 # COLMAP's default minimum number of inliers for a verified pair (TwoViewGeometryOptions.min_num_inliers).
 MIN_INLIERS = 15
@@ -280,6 +280,7 @@ def verify_database(
     pairs: Iterable[frozenset[str]] | None = None,
     min_inliers: int = MIN_INLIERS,
     pose_method: str = "poselib",
+    pose_rule: str = "filter",
     max_error_px: float = MAX_ERROR_PX,
     overwrite: bool = False,
     chunk: int = 64,
@@ -287,12 +288,16 @@ def verify_database(
     backend: str = "in-process",
 ) -> VerifySummary:
     """Verifies every matched pair of ``database`` (those in ``pairs`` when given) and writes its
-    two-view geometry. Pairs already verified are skipped unless ``overwrite``."""
+    two-view geometry. Pairs already verified are skipped unless ``overwrite``. ``pose_rule``: what runs
+    after the filter (``model.pipeline.POSE_RULES``; "pick" uses the ratios and mutual flags recomputed
+    from the descriptors)."""
     pycolmap = require_pycolmap()
     from tqdm import tqdm
 
     if pose_method not in geometry.POSE_METHODS:
         raise ValueError(f"unknown pose method {pose_method!r}; expected one of {geometry.POSE_METHODS}")
+    if pose_rule not in POSE_RULES:
+        raise ValueError(f"unknown pose rule {pose_rule!r}; expected one of {POSE_RULES}")
     if not Path(database).is_file():
         raise FileNotFoundError(f"database not found: {database}")
     wanted = set(pairs) if pairs is not None else None
@@ -334,7 +339,8 @@ def verify_database(
                 pose = None
                 if p.pair_id in keeps:
                     thr = max_error_px / geometry.mean_focal(p.K1, p.K2)
-                    pose = filter_then_pose(p.x, keeps[p.pair_id], method=pose_method, threshold=thr)
+                    pose = pose_after_filter(p.x, keeps[p.pair_id], p.ratios, p.mutual, rule=pose_rule,
+                                             method=pose_method, threshold=thr)
                 tvg = two_view_geometry(p, pose, min_inliers)
                 db.write_two_view_geometry(p.image_id1, p.image_id2, tvg)
                 s.add(len(p), len(tvg.inlier_matches) if is_verified_inliers(tvg, min_inliers) else None)

@@ -32,7 +32,7 @@ from model.pipeline import (
     MIN_CORRESPONDENCES,
     agreeing_selection,
     filter_then_pose,
-    pose_by_agreement,
+    pose_after_filter,
     precision_recall,
     select_for_pose,
 )
@@ -323,11 +323,12 @@ def evaluate_pairs(
             base, thr = parsed[name]
             kind, estimator = METHODS[base]
             method, _, variant = estimator.partition("+")
-            if kind == "filter_pick":
-                sel, rm = select("filter", thr), select("ratio_mutual")
+            if kind == "filter_pick":  # /pose's rule "pick" (it makes the ratio/mutual selection itself)
+                sel = select("filter", thr)
                 t0 = time.perf_counter()
-                res = pose_by_agreement(pair.x, sel.keep, rm.keep, method=method, threshold=pair.threshold)
-                ms = sel.ms + rm.ms + 1e3 * (time.perf_counter() - t0)
+                res = pose_after_filter(pair.x, sel.keep, pair.ratios, pair.mutual, rule="pick", method=method,
+                                        threshold=pair.threshold)
+                ms = sel.ms + 1e3 * (time.perf_counter() - t0)
             else:
                 sel = select(kind, thr)
                 progressive = variant == "prosac" and sel.scores is not None

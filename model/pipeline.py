@@ -9,6 +9,10 @@ benchmark, so all of them measure the same pipeline:
 3. run the robust estimator (``model.geometry.estimate_relative_pose``) and map its inliers back onto
    all N input correspondences.
 
+``pose_after_filter`` applies the model card's rule (``POSE_RULES``): that chain alone ("filter"), or, where
+the client sent Lowe ratios and mutual flags and K is known, the better of two such poses per pair
+("pick", ``pose_by_agreement``).
+
 ``match_pair`` runs the whole chain on two images (SIFT + NN → normalization → filter → pose), as
 `corrmamba match` does. Precision and recall have one definition here too (``precision_recall``), and the
 estimators one list (``POSE_METHODS``).
@@ -17,24 +21,28 @@ estimators one list (``POSE_METHODS``).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from model import geometry
-from model.geometry import NORMALIZED_POSE_THRESHOLD, POSE_METHODS, estimate_relative_pose
+from model.geometry import NORMALIZED_POSE_THRESHOLD, POSE_METHODS, UNKNOWN_FOCAL_METHODS, estimate_relative_pose
+from model.matching import ratio_mutual_mask
 
 if TYPE_CHECKING:  # torch is imported only when a predictor is used
     from model.predictor import Predictor
 
-__all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "MatchResult", "PoseResult", "agreeing_selection",
-           "filter_then_pose", "match_pair", "pose_by_agreement", "pose_document", "precision_recall",
-           "select_for_pose"]
+__all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "POSE_RULES", "MatchResult", "PoseResult",
+           "agreeing_selection", "filter_then_pose", "match_pair", "pose_after_filter", "pose_by_agreement",
+           "pose_document", "precision_recall", "select_for_pose"]
 
 # The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
 # Also the smallest set a client may send (service request validation).
 MIN_CORRESPONDENCES = geometry.EIGHT_POINT_MIN
+# What runs after the filter (the model card's ``pose_rule``, chosen on the validation sets): "filter" = the
+# estimator on the kept set; "pick" = ``pose_by_agreement`` with Lowe ratio + mutual NN as the second signal.
+POSE_RULES = ("filter", "pick")
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,8 @@ class PoseResult:
     reason: str | None = None  # why there is no pose; None on success
     # poselib_shared_focal only: the estimated focal length in units of the normalization's focal
     focal: float | None = None
+    # pose_by_agreement only: the pose came from the kept set's part that ratio + mutual also pass
+    agreeing: bool = False
 
     @property
     def ok(self) -> bool:
@@ -154,7 +164,36 @@ def pose_by_agreement(
     def fit(res: PoseResult) -> float:
         return float(np.median(geometry.sampson_distance_np(x[both], res.R, res.t))) if res.ok else np.inf
 
-    return second if fit(second) < fit(first) else first
+    if fit(second) >= fit(first):
+        return first
+    # Fewer than MIN_CORRESPONDENCES agreed: the second pose saw the fallback pool, the filter's own choice.
+    return replace(second, agreeing=True) if second.filtered else replace(second, filtered=first.filtered)
+
+
+def pose_after_filter(
+    x: np.ndarray,
+    keep: np.ndarray,
+    ratios: np.ndarray | None = None,
+    mutual: np.ndarray | None = None,
+    rule: str = "filter",
+    method: str = "poselib",
+    threshold: float = NORMALIZED_POSE_THRESHOLD,
+    confidence: float = 0.99999,
+    focal_known: bool = True,
+) -> PoseResult:
+    """The pose for the filter's decisions ``keep`` under ``rule`` (one of ``POSE_RULES``).
+
+    "pick" needs the ratio/mutual side information and known intrinsics: without the first there is no
+    second signal, and with a guessed focal length (``focal_known`` False: pseudo-intrinsics from the image
+    size; or an estimator that estimates it, ``geometry.UNKNOWN_FOCAL_METHODS``) the Sampson error that
+    compares the two poses is in the wrong units. Either way it falls back to "filter"."""
+    if rule not in POSE_RULES:
+        raise ValueError(f"pose rule must be one of {POSE_RULES}, got {rule!r}")
+    calibrated = focal_known and method not in UNKNOWN_FOCAL_METHODS
+    if rule == "pick" and ratios is not None and mutual is not None and calibrated:
+        return pose_by_agreement(x, keep, ratio_mutual_mask(ratios, mutual), method=method, threshold=threshold,
+                                 confidence=confidence)
+    return filter_then_pose(x, keep, method=method, threshold=threshold, confidence=confidence)
 
 
 def pose_document(result: PoseResult) -> dict:
@@ -163,7 +202,7 @@ def pose_document(result: PoseResult) -> dict:
         return {"pose": None, "pose_error": result.reason}
     return {"pose": {"R": result.R.tolist(), "t": result.t.tolist(), "inliers": result.inliers.tolist(),
                      "num_inliers": int(result.inliers.sum()), "method": result.method,
-                     "input": "filtered" if result.filtered else "all"},
+                     "input": "agreeing" if result.agreeing else "filtered" if result.filtered else "all"},
             "pose_error": None}
 
 
@@ -211,10 +250,11 @@ def match_pair(
     side_info: bool = True,
 ) -> MatchResult:
     """SIFT + NN, normalization (K or pseudo-intrinsics from the image size), the filter, then
-    ``filter_then_pose`` at ``px_threshold`` / mean focal."""
+    ``pose_after_filter`` under the model card's rule at ``px_threshold`` / mean focal."""
     from model.matching import match_images
     from model.predictor import MatchInput
 
+    focal_known = K1 is not None and K2 is not None
     K1 = geometry.pseudo_intrinsics(image1.shape[1], image1.shape[0]) if K1 is None else K1
     K2 = geometry.pseudo_intrinsics(image2.shape[1], image2.shape[0]) if K2 is None else K2
     t0 = time.perf_counter()
@@ -230,7 +270,9 @@ def match_pair(
                                             mutual=m.mutual if side_info else None)])[0]
         logits, probs, inliers, essential = out.logits, out.probabilities, out.inliers, out.essential
     t2 = time.perf_counter()
-    pose = filter_then_pose(x, inliers, method=method, threshold=px_threshold / geometry.mean_focal(K1, K2))
+    side = (m.ratios, m.mutual) if side_info else (None, None)
+    pose = pose_after_filter(x, inliers, *side, rule=predictor.info.pose_rule, method=method,
+                             threshold=px_threshold / geometry.mean_focal(K1, K2), focal_known=focal_known)
     t3 = time.perf_counter()
     timing = {"sift_ms": 1e3 * (t1 - t0), "filter_ms": 1e3 * (t2 - t1), "pose_ms": 1e3 * (t3 - t2)}
     return MatchResult(m.matches, x, m.ratios, m.mutual, K1, K2, logits, probs, inliers, essential, pose,

@@ -51,6 +51,7 @@ class ModelInfo:
     trained: bool
     weights: str  # path of the checkpoint, or "untrained (random init)"
     threshold: float
+    pose_rule: str = "filter"  # model.pipeline.POSE_RULES: what /pose runs after the filter (the card's)
 
 
 def side_channels(n: int, ratios: np.ndarray | None, mutual: np.ndarray | None) -> np.ndarray:
@@ -129,7 +130,7 @@ class Predictor:
             threshold = float(card.get("threshold", 0.0))
         info = ModelInfo(name="CorrMamba", version=version, params=count_parameters(model),
                          scan_impl=scan_implementation(), dtype=dtype, trained=trained, weights=where,
-                         threshold=threshold)
+                         threshold=threshold, pose_rule=str(card.get("pose_rule", "filter")))
         return cls(model, info, threshold)
 
     def _forward(self, sets: list[MatchInput], trace=None) -> dict:

@@ -32,7 +32,7 @@ class PoseResult(FilterResult):
     t: np.ndarray | None = None  # (3,) unit
     pose_inliers: np.ndarray | None = None  # (N,) bool
     pose_method: str | None = None
-    pose_input: str | None = None  # "filtered" or "all"
+    pose_input: str | None = None  # "filtered", "agreeing" or "all"
     pose_error: str | None = None
 
 

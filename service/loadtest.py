@@ -142,7 +142,7 @@ def run_in_process(sets: list[np.ndarray], seconds: float, warmup_s: float, weig
     """The same sets, one Predictor call each, back to back (plus the pose step for /pose)."""
     import torch
 
-    from model.pipeline import filter_then_pose
+    from model.pipeline import pose_after_filter
     from model.predictor import MatchInput, Predictor
     from service.settings import cpu_limit
 
@@ -159,8 +159,8 @@ def run_in_process(sets: list[np.ndarray], seconds: float, warmup_s: float, weig
     while (t := time.perf_counter()) < t0 + seconds:
         x = sets[i % len(sets)]
         out = p.predict([MatchInput(x)])[0]
-        if endpoint == "pose":  # the server's default estimator on normalized input
-            filter_then_pose(x, out.inliers, method="poselib")
+        if endpoint == "pose":  # the server's default estimator and rule on normalized input (no side info)
+            pose_after_filter(x, out.inliers, rule=p.info.pose_rule, method="poselib")
         lat.append(time.perf_counter() - t)
         i += 1
     elapsed = time.perf_counter() - t0

@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from model import geometry
-from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS
+from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS, POSE_RULES
 
 MAX_PIXEL = 1e6  # |pixel coordinate| and |K entry| bound: keeps fp32 features finite
 MAX_NORMALIZED = 1e3  # |K⁻¹·pixel| bound (tan of a 179.9° field of view)
@@ -54,6 +54,10 @@ class RansacOptions(BaseModel):
     threshold_normalized: float | None = Field(
         None, gt=0, le=1, description="threshold in normalized units; default 1e-3 for normalized input")
     confidence: float = Field(0.99999, gt=0, lt=1)
+    rule: Literal[POSE_RULES] | None = Field(
+        None, description="after the filter: 'filter' (the estimator on its inliers) or 'pick' (also on the part "
+        "that ratio + mutual pass, the pose that fits that part better; needs ratios, mutual and K); "
+        "default: the model card's pose_rule")
 
 
 class FilterRequest(BaseModel):
@@ -98,7 +102,9 @@ class Pose(BaseModel):
     inliers: list[bool] = Field(description="RANSAC inliers over all N correspondences")
     num_inliers: int
     method: str
-    input: Literal["filtered", "all"] = Field(description="which correspondences the estimator saw")
+    input: Literal["filtered", "agreeing", "all"] = Field(
+        description="which correspondences the estimator saw: the filter's inliers, their part that ratio + "
+        "mutual also pass (rule 'pick'), or all (fewer than 8 kept)")
 
 
 class PoseResponse(FilterResponse):
@@ -123,6 +129,7 @@ class ModelResponse(BaseModel):
     batching: dict[str, float | int]
     limits: dict[str, float | int]
     pose_method: str
+    pose_rule: str = Field(description="what /pose runs after the filter by default (the model card's)")
 
 
 # --------------------------------------------------------------------------- value validation

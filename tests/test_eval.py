@@ -240,6 +240,39 @@ def test_pose_by_agreement_takes_the_pose_the_agreeing_part_fits():
         pose_by_agreement(x, keep, agree[:10])
 
 
+def test_pose_after_filter_applies_the_rule():
+    """The same two motions as above, with ratios and mutual flags that make ratio + mutual pass the 60 true
+    matches and 10 others: "pick" finds the true motion from the agreeing part, "filter" follows the kept
+    set; without side information or with an unknown focal length "pick" is "filter"."""
+    from model.pipeline import pose_after_filter, pose_by_agreement, pose_document
+
+    from conftest import two_view_set
+
+    rng = np.random.default_rng(3)
+    good, R, t, _ = two_view_set(rng, 60, noise=1e-4)
+    bad, Rb, tb, _ = two_view_set(rng, 200, noise=1e-4)
+    x = np.concatenate([good, bad])
+    keep = np.ones(260, dtype=bool)
+    ratios = np.where(np.arange(260) < 70, 0.5, 0.9).astype(np.float32)
+    mutual = np.ones(260, dtype=bool)
+    thr = geometry.NORMALIZED_POSE_THRESHOLD
+    picked = pose_after_filter(x, keep, ratios, mutual, rule="pick", threshold=thr)
+    assert geometry.pose_error_deg(picked.R, picked.t, R, t) < 2.0
+    assert picked.agreeing and pose_document(picked)["pose"]["input"] == "agreeing"
+    direct = pose_by_agreement(x, keep, ratios < 0.8, threshold=thr)
+    np.testing.assert_array_equal(picked.R, direct.R)
+    plain = pose_after_filter(x, keep, ratios, mutual, rule="filter", threshold=thr)
+    assert geometry.pose_error_deg(plain.R, plain.t, Rb, tb) < 2.0
+    assert not plain.agreeing and pose_document(plain)["pose"]["input"] == "filtered"
+    for res in (pose_after_filter(x, keep, None, None, rule="pick", threshold=thr),
+                pose_after_filter(x, keep, ratios, mutual, rule="pick", method="poselib_shared_focal",
+                                  threshold=thr),
+                pose_after_filter(x, keep, ratios, mutual, rule="pick", threshold=thr, focal_known=False)):
+        assert res.kept.all() and not res.agreeing
+    with pytest.raises(ValueError, match="pose rule"):
+        pose_after_filter(x, keep, rule="best")
+
+
 # --------------------------------------------------------------------------- real image pairs
 
 

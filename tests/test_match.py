@@ -66,7 +66,7 @@ def test_match_writes_pictures_and_pose_json(image_pair, tmp_path, capsys):
     R = np.array(doc["pose"]["R"])
     np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-6)
     assert len(doc["pose"]["inliers"]) == n and doc["pose"]["num_inliers"] == sum(doc["pose"]["inliers"]) > 0
-    if doc["pose"]["input"] == "filtered":  # the estimator only saw what the filter kept
+    if doc["pose"]["input"] in ("filtered", "agreeing"):  # the estimator only saw (part of) what was kept
         assert doc["num_inliers"] >= MIN_CORRESPONDENCES
         assert all(f for f, p in zip(doc["inliers"], doc["pose"]["inliers"], strict=True) if p)
     else:  # too few kept: the estimator saw every match

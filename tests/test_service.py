@@ -213,6 +213,34 @@ def test_pose_equals_direct_estimate(client, predictor, method):
     assert pose["inliers"] == full.tolist() and pose["num_inliers"] == int(full.sum())
 
 
+@pytest.mark.parametrize("rule", [None, "filter", "pick"])
+def test_pose_rule_equals_direct_rule(client, predictor, rule):
+    """/pose runs ``model.pipeline.pose_after_filter`` under the request's rule, else the model card's (also
+    in /v1/model); "pick" uses the ratios and mutual flags the client sent."""
+    from model.pipeline import pose_after_filter
+
+    pix = scene(160, 5)
+    rng = np.random.default_rng(5)
+    ratios = rng.uniform(0.3, 1.0, 160).astype(np.float32)
+    mutual = rng.random(160) < 0.7
+    want, x = direct(predictor, pix, ratios=ratios, mutual=mutual)
+    ransac = {"method": "poselib"} | ({} if rule is None else {"rule": rule})
+    r = client.post("/pose", json={"correspondences": pix.tolist(), "K1": K1.tolist(), "K2": K2.tolist(),
+                                   "ratios": ratios.astype(float).tolist(), "mutual": mutual.tolist(),
+                                   "ransac": ransac})
+    assert r.status_code == 200, r.text
+    used = rule or client.get("/v1/model").json()["pose_rule"]
+    assert used == (rule or predictor.info.pose_rule)
+    res = pose_after_filter(x.astype(np.float64), want.inliers, ratios, mutual, rule=used, method="poselib",
+                            threshold=1.0 / geometry.mean_focal(K1, K2))
+    pose = r.json()["pose"]
+    np.testing.assert_allclose(pose["R"], res.R, atol=1e-9)
+    assert pose["inliers"] == res.inliers.tolist()
+    assert pose["input"] == ("agreeing" if res.agreeing else "filtered" if res.filtered else "all")
+    bad = client.post("/pose", json={"correspondences": pix.tolist(), "ransac": {"rule": "best"}})
+    assert bad.status_code == 422 and "rule" in bad.text
+
+
 def test_degenerate_and_extreme_inputs_still_answer_finite_json(client):
     same = {"correspondences": [[0.1, 0.2, 0.1, 0.2]] * 8}  # all points identical, N = 8
     # Just inside the bounds: |x| < 10 without K, |K^-1 pixel| < 1000 with a 1-pixel focal length.

@@ -154,7 +154,10 @@ def test_model_card_commands_are_complete_and_parse():
         build_parser(argv[1:]).parse_args(argv[1:])  # every flag exists (argparse exits otherwise)
         assert not any(part.startswith("/") for tok in argv for part in tok.split(",")), cmd
     train = build_parser(shlex.split(card["training"]["command"])[1:])
-    assert train.parse_args(shlex.split(card["training"]["command"])[1:]).steps == card["training"]["steps"]
+    planned = train.parse_args(shlex.split(card["training"]["command"])[1:]).steps
+    steps = card["training"]["steps"]
+    # The plan's last step, or an earlier best checkpoint that the card names.
+    assert planned == steps or (planned > steps and f"step {steps}" in card["training"].get("checkpoint", ""))
     for name, ev in card["evaluation"].items():
         argv = shlex.split(ev["command"])
         assert argv[argv.index("--methods") + 1].split(",") == list(ev["methods"]), name

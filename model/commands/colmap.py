@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from model import colmap, geometry
+from model.pipeline import POSE_RULES
 
 SUBCOMMANDS = ("verify", "reconstruct")
 
@@ -45,6 +46,9 @@ def add_verification_arguments(p: argparse.ArgumentParser) -> None:
                    help="inliers for a pair to count as verified (COLMAP's default 15)")
     p.add_argument("--pose-method", default="poselib", choices=geometry.POSE_METHODS,
                    help="robust estimator run on what the filter kept")
+    p.add_argument("--pose-rule", default="card", choices=("card", *POSE_RULES),
+                   help="what runs after the filter: the model card's rule (default; with --url the service's), "
+                   "'filter', or 'pick' (also the part that ratio + mutual pass)")
     p.add_argument("--max-error", type=float, default=colmap.MAX_ERROR_PX,
                    help="estimator threshold in pixels (COLMAP's verification default 4)")
     p.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
@@ -52,9 +56,13 @@ def add_verification_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def make_filter(args: argparse.Namespace):
-    """(filter function, backend name) from --url / --weights."""
+    """(filter function, backend name, the model card's pose rule) from --url / --weights."""
     if args.url:
-        return colmap.filter_over_http(args.url, args.concurrency), f"http {args.url}"
+        import httpx
+
+        r = httpx.get(f"{args.url.rstrip('/')}/v1/model", timeout=30.0)
+        r.raise_for_status()
+        return colmap.filter_over_http(args.url, args.concurrency), f"http {args.url}", r.json()["pose_rule"]
     import torch
 
     from model.predictor import Predictor
@@ -63,13 +71,14 @@ def make_filter(args: argparse.Namespace):
     predictor = Predictor.load(args.weights)
     if not predictor.info.trained:
         _log("warning: no trained weights: verification runs an UNTRAINED network")
-    return colmap.filter_in_process(predictor), "in-process"
+    return colmap.filter_in_process(predictor), "in-process", predictor.info.pose_rule
 
 
 def run_verify(args: argparse.Namespace, database: Path, pairs=None) -> colmap.VerifySummary:
-    filter_fn, backend = make_filter(args)
+    filter_fn, backend, card_rule = make_filter(args)
+    rule = card_rule if args.pose_rule == "card" else args.pose_rule
     return colmap.verify_database(database, filter_fn=filter_fn, pairs=pairs, min_inliers=args.min_inliers,
-                                  pose_method=args.pose_method, max_error_px=args.max_error,
+                                  pose_method=args.pose_method, pose_rule=rule, max_error_px=args.max_error,
                                   overwrite=getattr(args, "overwrite", False), backend=backend)
 
 

@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
 from model import geometry
-from model.pipeline import filter_then_pose, pose_document
+from model.pipeline import pose_after_filter, pose_document
 from model.predictor import MatchInput
 from service import binary
 from service.batcher import BatcherStopped, DeadlineExceeded, ModelError, QueueFull, ShuttingDown
@@ -106,8 +106,10 @@ def filter_doc(out, version: str) -> dict[str, Any]:
 
 
 def estimate_pose(state: AppState, ms: MatchSet, inliers: np.ndarray, opts: RansacOptions) -> dict[str, Any]:
-    """The /pose fields: ``model.pipeline.filter_then_pose`` on the predicted inliers, timed per method."""
+    """The /pose fields: ``model.pipeline.pose_after_filter`` on the predicted inliers under the request's
+    rule (default: the model card's), timed per method."""
     method = opts.method or state.settings.pose_method
+    rule = opts.rule or state.predictor.info.pose_rule
     if opts.threshold_normalized is not None:
         thr = opts.threshold_normalized
     else:
@@ -117,8 +119,9 @@ def estimate_pose(state: AppState, ms: MatchSet, inliers: np.ndarray, opts: Rans
     if method == "poselib" and ms.focal and not ms.focal_known:
         method = "poselib_shared_focal"
     t0 = time.perf_counter()
-    result = filter_then_pose(ms.x, np.asarray(inliers, dtype=bool), method=method, threshold=thr,
-                              confidence=opts.confidence)
+    result = pose_after_filter(ms.x, np.asarray(inliers, dtype=bool), ms.ratios, ms.mutual, rule=rule,
+                               method=method, threshold=thr, confidence=opts.confidence,
+                               focal_known=ms.focal_known)
     state.metrics.pose_duration.labels(method=method).observe(time.perf_counter() - t0)
     doc = pose_document(result)
     if doc["pose"] is not None and result.focal is not None:

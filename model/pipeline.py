@@ -148,26 +148,24 @@ def pose_by_agreement(
 ) -> PoseResult:
     """Two poses and the one that fits the surest correspondences better.
 
-    One pose comes from the filter's kept set (``keep``), the other from its part that a second signal
-    also accepts (``agree``: Lowe ratio + mutual NN), both by ``filter_then_pose`` with its fallback rule.
-    The pose with the lower median Sampson error over keep ∧ agree wins; ties and a failed second pose go
-    to the first. Indoors the agreeing part is cleaner; on easy pairs the whole kept set gives more
-    support, and the median over the agreeing part tells the two cases apart per pair."""
+    One pose comes from the filter's kept set (``keep``), by ``filter_then_pose`` with its fallback rule; the
+    other from its part that a second signal also accepts (``agree``: Lowe ratio + mutual NN), when at least
+    ``MIN_CORRESPONDENCES`` agree (with fewer, the fallback would hand the estimator the first pose's input
+    again, and the seeded estimators would return the same pose). The pose with the lower median Sampson
+    error over keep ∧ agree wins; ties and a failed second pose go to the first. Indoors the agreeing part is
+    cleaner; on easy pairs the whole kept set gives more support, and the median over the agreeing part
+    tells the two cases apart per pair."""
     x = np.asarray(x, dtype=np.float64).reshape(-1, 4)
-    both, pool = agreeing_selection(keep, agree)
+    both, _ = agreeing_selection(keep, agree)
     first = filter_then_pose(x, keep, method=method, threshold=threshold, confidence=confidence)
-    if not both.any():
+    if int(both.sum()) < MIN_CORRESPONDENCES:
         return first
-    second = filter_then_pose(x, both, method=method, threshold=threshold, confidence=confidence,
-                              candidates=pool)
+    second = filter_then_pose(x, both, method=method, threshold=threshold, confidence=confidence)
 
     def fit(res: PoseResult) -> float:
         return float(np.median(geometry.sampson_distance_np(x[both], res.R, res.t))) if res.ok else np.inf
 
-    if fit(second) >= fit(first):
-        return first
-    # Fewer than MIN_CORRESPONDENCES agreed: the second pose saw the fallback pool, the filter's own choice.
-    return replace(second, agreeing=True) if second.filtered else replace(second, filtered=first.filtered)
+    return replace(second, agreeing=True) if fit(second) < fit(first) else first
 
 
 def pose_after_filter(
@@ -262,15 +260,14 @@ def match_pair(
     t1 = time.perf_counter()
     n = len(m)
     x = geometry.normalize_correspondences(m.matches, K1, K2) if n else np.zeros((0, 4))
+    side = (m.ratios, m.mutual) if side_info else (None, None)  # for the filter and the pose rule alike
     if n == 0:
         logits, probs = np.zeros(0, np.float32), np.zeros(0, np.float32)
         inliers, essential = np.zeros(0, bool), np.zeros((3, 3))
     else:
-        out = predictor.predict([MatchInput(x=x, ratios=m.ratios if side_info else None,
-                                            mutual=m.mutual if side_info else None)])[0]
+        out = predictor.predict([MatchInput(x, *side)])[0]
         logits, probs, inliers, essential = out.logits, out.probabilities, out.inliers, out.essential
     t2 = time.perf_counter()
-    side = (m.ratios, m.mutual) if side_info else (None, None)
     pose = pose_after_filter(x, inliers, *side, rule=predictor.info.pose_rule, method=method,
                              threshold=px_threshold / geometry.mean_focal(K1, K2), focal_known=focal_known)
     t3 = time.perf_counter()

@@ -217,17 +217,22 @@ def test_estimator_variants_after_the_filter(tmp_path, capsys):
     assert pick["mean_selected"] in (240.0, low["ratio_mutual_poselib"]["mean_selected"])
 
 
-def test_pose_by_agreement_takes_the_pose_the_agreeing_part_fits():
-    """The filter keeps 60 true matches and 200 that fit another motion; ratio + mutual pass the 60 and 10
-    of the others. The kept set alone gives the wrong motion; the agreeing part's median picks the right."""
-    from model.pipeline import pose_by_agreement
-
+def _two_motions():
+    """60 true matches (motion R, t) then 200 that fit another motion (Rb, tb): x (260, 4), R, t, Rb, tb."""
     from conftest import two_view_set
 
     rng = np.random.default_rng(3)
     good, R, t, _ = two_view_set(rng, 60, noise=1e-4)
     bad, Rb, tb, _ = two_view_set(rng, 200, noise=1e-4)
-    x = np.concatenate([good, bad])
+    return np.concatenate([good, bad]), R, t, Rb, tb
+
+
+def test_pose_by_agreement_takes_the_pose_the_agreeing_part_fits():
+    """The filter keeps 60 true matches and 200 that fit another motion; ratio + mutual pass the 60 and 10
+    of the others. The kept set alone gives the wrong motion; the agreeing part's median picks the right."""
+    from model.pipeline import pose_by_agreement
+
+    x, R, t, Rb, tb = _two_motions()
     keep = np.ones(260, dtype=bool)
     agree = np.arange(260) < 70
     thr = geometry.NORMALIZED_POSE_THRESHOLD
@@ -246,12 +251,7 @@ def test_pose_after_filter_applies_the_rule():
     set; without side information or with an unknown focal length "pick" is "filter"."""
     from model.pipeline import pose_after_filter, pose_by_agreement, pose_document
 
-    from conftest import two_view_set
-
-    rng = np.random.default_rng(3)
-    good, R, t, _ = two_view_set(rng, 60, noise=1e-4)
-    bad, Rb, tb, _ = two_view_set(rng, 200, noise=1e-4)
-    x = np.concatenate([good, bad])
+    x, R, t, Rb, tb = _two_motions()
     keep = np.ones(260, dtype=bool)
     ratios = np.where(np.arange(260) < 70, 0.5, 0.9).astype(np.float32)
     mutual = np.ones(260, dtype=bool)

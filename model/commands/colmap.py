@@ -56,13 +56,16 @@ def add_verification_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def make_filter(args: argparse.Namespace):
-    """(filter function, backend name, the model card's pose rule) from --url / --weights."""
+    """(filter function, backend name, pose rule) from --url / --weights / --pose-rule; ``card`` resolves to
+    the loaded model card's rule, with --url to the service's (``/v1/model``)."""
+    rule = None if args.pose_rule == "card" else args.pose_rule
     if args.url:
-        import httpx
+        if rule is None:
+            from service.client import Client
 
-        r = httpx.get(f"{args.url.rstrip('/')}/v1/model", timeout=30.0)
-        r.raise_for_status()
-        return colmap.filter_over_http(args.url, args.concurrency), f"http {args.url}", r.json()["pose_rule"]
+            with Client(args.url) as client:
+                rule = client.model()["pose_rule"]
+        return colmap.filter_over_http(args.url, args.concurrency), f"http {args.url}", rule
     import torch
 
     from model.predictor import Predictor
@@ -71,12 +74,11 @@ def make_filter(args: argparse.Namespace):
     predictor = Predictor.load(args.weights)
     if not predictor.info.trained:
         _log("warning: no trained weights: verification runs an UNTRAINED network")
-    return colmap.filter_in_process(predictor), "in-process", predictor.info.pose_rule
+    return colmap.filter_in_process(predictor), "in-process", rule or predictor.info.pose_rule
 
 
 def run_verify(args: argparse.Namespace, database: Path, pairs=None) -> colmap.VerifySummary:
-    filter_fn, backend, card_rule = make_filter(args)
-    rule = card_rule if args.pose_rule == "card" else args.pose_rule
+    filter_fn, backend, rule = make_filter(args)
     return colmap.verify_database(database, filter_fn=filter_fn, pairs=pairs, min_inliers=args.min_inliers,
                                   pose_method=args.pose_method, pose_rule=rule, max_error_px=args.max_error,
                                   overwrite=getattr(args, "overwrite", False), backend=backend)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.pipeline import POSE_RULES
 from model.runtime import forward_threads, team_threads
 
 log = logging.getLogger("corrmamba")
@@ -52,6 +53,7 @@ class ModelInfo:
     weights: str  # path of the checkpoint, or "untrained (random init)"
     threshold: float
     pose_rule: str = "filter"  # model.pipeline.POSE_RULES: what /pose runs after the filter (the card's)
+    sha256: str | None = None  # of the weights file (what a card's figures must name); None untrained
 
 
 def side_channels(n: int, ratios: np.ndarray | None, mutual: np.ndarray | None) -> np.ndarray:
@@ -113,9 +115,11 @@ class Predictor:
         load_kernel()
         path = Path(weights) if weights is not None else ck.DEFAULT_WEIGHTS
         card: dict = {}
+        sha = None
         if path.exists():
             model, ckpt = ck.load_model(path)
             version, trained, where = ckpt["version"], bool(ckpt.get("trained", True)), str(path)
+            sha = ck.file_sha256(path)
             card_path = path.with_suffix(".json")
             if card_path.exists():
                 card = json.loads(card_path.read_text())
@@ -128,9 +132,13 @@ class Predictor:
             log.warning("no shipped weights at %s: running an UNTRAINED CorrMamba (random init)", path)
         if threshold is None:
             threshold = float(card.get("threshold", 0.0))
+        pose_rule = str(card.get("pose_rule", "filter"))
+        if pose_rule not in POSE_RULES:  # fail at start-up, not at the first /pose
+            raise ValueError(f"model card {path.with_suffix('.json')} names pose_rule {pose_rule!r}; "
+                             f"expected one of {POSE_RULES}")
         info = ModelInfo(name="CorrMamba", version=version, params=count_parameters(model),
                          scan_impl=scan_implementation(), dtype=dtype, trained=trained, weights=where,
-                         threshold=threshold, pose_rule=str(card.get("pose_rule", "filter")))
+                         threshold=threshold, pose_rule=pose_rule, sha256=sha)
         return cls(model, info, threshold)
 
     def _forward(self, sets: list[MatchInput], trace=None) -> dict:

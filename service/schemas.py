@@ -125,11 +125,13 @@ class ModelResponse(BaseModel):
     dtype: str
     trained: bool
     weights: str
+    sha256: str | None = Field(description="SHA-256 of the weights file (the model card's); null when untrained")
     threshold: float
     batching: dict[str, float | int]
     limits: dict[str, float | int]
     pose_method: str
-    pose_rule: str = Field(description="what /pose runs after the filter by default (the model card's)")
+    pose_rule: Literal[POSE_RULES] = Field(
+        description="what /pose runs after the filter by default (the model card's)")
 
 
 # --------------------------------------------------------------------------- value validation

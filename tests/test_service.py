@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -262,6 +263,9 @@ def test_info_endpoints(client, predictor):
     i = predictor.info
     assert (info["name"], info["version"], info["params"], info["scan_impl"], info["dtype"], info["trained"],
             info["weights"]) == (i.name, i.version, i.params, i.scan_impl, i.dtype, i.trained, str(i.weights))
+    if i.trained:  # the deployed file is the one the card describes
+        card = json.loads(Path(i.weights).with_suffix(".json").read_text())
+        assert info["sha256"] == card["sha256"]
     text = client.get("/metrics").text
     for name in METRIC_NAMES:
         assert f"# TYPE {name.removesuffix('_total')}" in text, name

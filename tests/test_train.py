@@ -10,6 +10,7 @@ import torch
 
 from model import checkpoint as ck
 from model.commands import train as tr
+from model.commands.ship import check_evaluation, ship
 from model.data.hdf5 import write_record
 from model.data.synth import make_pair
 from model.geometry import essential_from_pose, normalize_essential, sampson_epipolar_distance
@@ -123,6 +124,31 @@ def test_compact_checkpoint_roundtrip(tmp_path):
         ck.read_checkpoint(tmp_path / "bad.pt")
 
 
+def test_ship_accepts_only_figures_measured_on_the_shipped_file(tmp_path):
+    """The fp16 export is not the fp32 checkpoint: a card may quote only evaluations that ran the export
+    (eval records the file's SHA-256; classical-only documents name no model)."""
+    from model.network import CorrMamba
+    from model.predictor import Predictor
+
+    torch.manual_seed(0)
+    src = ck.save_checkpoint(tmp_path / "best.pt", CorrMamba().eval(), version="0.0.1+step3", step=3)
+    out = tmp_path / "w" / "corrmamba.pt"
+    out.parent.mkdir()
+    sha = ship(src, out)["sha256"]
+    info = Predictor.load(out).info
+    assert info.sha256 == sha == ck.file_sha256(out)
+    doc = {"model": {"weights": str(out), "sha256": info.sha256}, "methods": {}}
+    card = ship(src, out, {"real": doc, "real/classical": {"methods": {}}})  # the export is reproducible
+    assert card["sha256"] == sha and json.loads(out.with_suffix(".json").read_text())["evaluation"]["real"]
+    other = {"model": {"weights": str(src), "sha256": ck.file_sha256(src)}, "methods": {}}
+    with pytest.raises(ValueError, match="'fp32'.*not on the shipped file"):
+        ship(src, out, {"real": doc, "fp32": other})
+    card["pose_rule"] = "vote"  # a card the service cannot serve fails at load, not at the first /pose
+    out.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(ValueError, match="pose_rule 'vote'"):
+        Predictor.load(out)
+
+
 @pytest.mark.parametrize("weights", sorted(ck.DEFAULT_WEIGHTS.parent.rglob("*.pt")) or [ck.DEFAULT_WEIGHTS],
                          ids=lambda p: p.name)
 def test_committed_checkpoints_load_and_match_their_cards(weights):
@@ -131,6 +157,7 @@ def test_committed_checkpoints_load_and_match_their_cards(weights):
         pytest.skip("no shipped weights yet")
     card = json.loads(weights.with_suffix(".json").read_text())
     assert card["sha256"] == ck.file_sha256(weights)
+    check_evaluation(card["evaluation"], card["sha256"])  # every figure is the committed file's own
     model, ckpt = ck.load_model(weights)
     assert ckpt["version"] == card["version"] and ckpt.get("trained") is True
     assert card["training"]["command"].startswith("corrmamba train")

@@ -82,7 +82,7 @@ def _model_filter(args: argparse.Namespace):
 
     info = pred.info
     model = {"name": info.name, "version": info.version, "trained": info.trained, "weights": info.weights,
-             "params": info.params, "scan_impl": info.scan_impl, "dtype": info.dtype}
+             "sha256": info.sha256, "params": info.params, "scan_impl": info.scan_impl, "dtype": info.dtype}
     return filt, thr, model
 
 

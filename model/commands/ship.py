@@ -16,6 +16,19 @@ from model import checkpoint as ck
 from model.network import count_parameters
 
 
+def check_evaluation(evaluation: dict, sha256: str) -> None:
+    """Every evaluation document that ran a model must have run the shipped file itself: a card's figures
+    from the fp32 checkpoint differ from those of its fp16 export by rounding-level near-tie swaps."""
+    for name, doc in evaluation.items():
+        model = doc.get("model")
+        if model is None:  # classical methods only: no weights involved
+            continue
+        if model.get("sha256") != sha256:
+            raise ValueError(f"evaluation {name!r} was measured on {model.get('weights')!r} "
+                             f"(sha256 {model.get('sha256')}), not on the shipped file (sha256 {sha256}): "
+                             "rerun its `corrmamba eval` with --weights set to the shipped file")
+
+
 def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json: dict | None = None,
          threshold: float = 0.0, notes: str = "") -> dict:
     model, ckpt = ck.load_model(ckpt_path)
@@ -24,11 +37,13 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
     ck.save_checkpoint(out, model, version=ckpt["version"], trained=True, compact=True,
                        step=int(ckpt.get("step", 0)), wall_s=float(ckpt.get("wall_s", 0.0)), meta=meta,
                        metrics=ckpt.get("metrics", {}))
+    sha = ck.file_sha256(out)
+    check_evaluation(eval_json or {}, sha)
     card = {
         "name": "CorrMamba",
         "version": ckpt["version"],
         "weights_file": out.name,
-        "sha256": ck.file_sha256(out),
+        "sha256": sha,
         "storage": "fp16 (loaded as fp32)",
         "params": count_parameters(model),
         "config": model.config.to_dict(),

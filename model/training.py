@@ -57,6 +57,12 @@ def drop_side(side: torch.Tensor, p: float, gen: torch.Generator) -> torch.Tenso
     return side * keep[:, None, None]
 
 
+def make_optimizer(params, lr: float, fused: bool = True) -> torch.optim.Adam:
+    """The trainer's Adam (``corrmamba train`` and ``corrmamba bench train`` alike). Fused: one kernel for all
+    parameters, where the per-tensor loop costs ~16 ms a step (3.5M parameters in 352 tensors)."""
+    return torch.optim.Adam(params, lr=lr, fused=fused)
+
+
 def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: torch.Tensor, beta: float,
                bf16: bool, clip: float = 5.0) -> tuple[torch.Tensor, dict]:
     """One optimizer step: forward (bf16 autocast if asked), loss, backward, gradient clipping, Adam.
@@ -71,7 +77,7 @@ def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: 
     parts["skipped"] = 1.0
     if torch.isfinite(loss):
         loss.backward()
-        norm = torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+        norm = torch.nn.utils.clip_grad_norm_(model.parameters(), clip, foreach=True)
         if torch.isfinite(norm):
             opt.step()
             parts["skipped"] = 0.0

@@ -49,11 +49,11 @@ def synthetic_batches(n_max: int, batch: int, count: int, seed: int = 0) -> list
 
 def bench_train(n_max: int, batch: int, bf16: bool, steps: int) -> dict:
     from model.network import CorrMamba
-    from model.training import train_step
+    from model.training import make_optimizer, train_step
 
     torch.manual_seed(0)
     model = CorrMamba().train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+    opt = make_optimizer(model.parameters(), lr=1e-4)  # the trainer's
     batches = synthetic_batches(n_max, batch, 4)
     times = []
     for i in range(steps + 2):

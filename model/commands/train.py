@@ -37,6 +37,7 @@ from model.training import (
     geo_after_default,
     lengths,
     log_row,
+    make_optimizer,
     set_epoch,
     train_step,
     truncate_log,
@@ -99,7 +100,7 @@ def main(args: argparse.Namespace) -> int:
     loader = DataLoader(train_ds, batch_sampler=sampler, collate_fn=collate_padded, num_workers=0)
 
     def adam(params) -> torch.optim.Adam:
-        return torch.optim.Adam(params, lr=args.lr, fused=args.fused)
+        return make_optimizer(params, args.lr, args.fused)
 
     def fresh_plan(start: int) -> Plan:
         warm = min(500, int(0.05 * (args.steps - start))) if args.warmup is None else args.warmup

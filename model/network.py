@@ -330,10 +330,10 @@ class _AmxLinearTrain(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             w16 = weight.detach().to(torch.bfloat16)
             if weight.shape[0] % 32 == 0:  # Wᵀ packed straight from W's rows (amx_pack_t), no transposed copy
-                gx = amx.amx_linear(gy, amx.amx_pack_t(w16, weight.shape[0]), weight.shape[1], None, None, False)
+                gx = amx.amx_linear(gy, amx.amx_pack_t(w16, weight.shape[0]), weight.shape[1], None, None,
+                                    x.dtype == torch.bfloat16)  # stored in x's dtype, not converted after
             else:
-                gx = torch.matmul(gy.to(torch.bfloat16), w16)
-            gx = gx.to(x.dtype)
+                gx = torch.matmul(gy.to(torch.bfloat16), w16).to(x.dtype)
         if ctx.needs_input_grad[1] or (ctx.has_bias and ctx.needs_input_grad[2]):
             gw, gb = amx.amx_grad_weight(gy.view(-1, weight.shape[0]), x.view(-1, weight.shape[1]))
         return gx, gw, gb if ctx.has_bias else None, (gy if ctx.needs_input_grad[3] else None)
@@ -1008,11 +1008,12 @@ class OrderAwareBlock(nn.Module):
         ext = fused_ops(f)
         if ext is None:  # the plain twin (training, reference)
             # DiffPool's logits made transposed, (B, k, N), so that its softmax over the points runs along
-            # contiguous rows (the pool bias is constant along each row: it cancels, its gradient is 0).
-            B = f.shape[0]
-            St = torch.baddbmm(self.pool.bias[:, None], self.pool.weight.expand(B, -1, -1),
-                               cast(self.pool_norm(f, m), self.pool.weight.dtype).transpose(1, 2))
-            St = _map_softmax(St if m is None else St.masked_fill(m.transpose(1, 2) <= 0, float("-inf")))
+            # contiguous rows. The pool bias is constant along each row: it cancels and its gradient is 0, so
+            # it is left out (adding it costs a broadcast copy of the map, and its zero gradient a reduction).
+            # The mask goes in place: the product keeps its inputs for the backward, not its output.
+            hT = cast(self.pool_norm(f, m), self.pool.weight.dtype).transpose(1, 2)
+            St = torch.bmm(self.pool.weight.expand(f.shape[0], -1, -1), hT)  # (a matmul would return a transpose)
+            St = _map_softmax(St if m is None else St.masked_fill_(m.transpose(1, 2) <= 0, float("-inf")))
             pooled = self.filter(St @ f.to(St.dtype))  # (B, k, C)
             S2 = _map_softmax(self.unpool(self.unpool_norm(f, m)))  # (B, N, k), over clusters
             up = S2 @ pooled.to(S2.dtype)  # (B, N, C)

@@ -91,8 +91,13 @@ def test_gradients_reach_every_parameter_including_cslb_scorer():
     out = m(x, side, mask)
     loss = sum(lg[mask].sigmoid().mean() for lg in out["logits"]) + sum(E.pow(2).sum() for E in out["essentials"])
     loss.backward()
-    missing = [n for n, p in m.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()
-               or p.grad.abs().sum() == 0]
+    # DiffPool's bias is constant along each row of its softmax over the points: it cancels, so it takes no
+    # part in the computation (kept for the checkpoint format) and gets no gradient.
+    cancels = {n for n, _ in m.named_parameters() if n.endswith(".oa.pool.bias")}
+    assert len(cancels) == m.config.layers
+    assert all(p.grad is None for n, p in m.named_parameters() if n in cancels)
+    missing = [n for n, p in m.named_parameters() if n not in cancels and (
+        p.grad is None or not torch.isfinite(p.grad).all() or p.grad.abs().sum() == 0)]
     assert not missing, missing
     # The scorer's only path to the loss is the straight-through R (the order itself is discrete).
     assert m.layers[0].cslb.l2.weight.grad.abs().sum() > 0

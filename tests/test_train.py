@@ -93,7 +93,9 @@ def test_resume_restores_model_optimizer_and_step(tiny_h5, tmp_path):
     assert a["step"] == 4
     model, _ = ck.load_model(tmp_path / "last.pt")
     opt_state = a["optimizer"]["state"]
-    assert len(opt_state) == len(list(model.parameters()))
+    # Adam keeps a state for every parameter but DiffPool's biases, which cancel in its softmax (no gradient).
+    trained = [n for n, _ in model.named_parameters() if not n.endswith(".oa.pool.bias")]
+    assert len(opt_state) == len(trained)
     with open(tmp_path / "log.csv", "a", newline="") as fh:  # rows of steps after last.pt (a crash)
         csv.writer(fh).writerow([5, 1.0] + [""] * 12)
     tr.main(train_args(tiny_h5, tmp_path, 6, resume=True, log_every=1))

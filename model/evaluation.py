@@ -49,6 +49,8 @@ METHODS: dict[str, tuple[str, str]] = {
     "ratio_mutual_corrmamba": ("ratio_mutual_filter", "ransac"),
     "poselib": ("all", "poselib"),
     "corrmamba_poselib": ("filter", "poselib"),
+    # The filter's kept set into the estimator of ratio_mutual_magsac: the two selections side by side.
+    "corrmamba_magsac": ("filter", "magsac"),
     # Estimator variants after the filter: its ranking as PROSAC's sampling order, the filter's inliers
     # that also pass ratio + mutual, and a top-k floor (at least the TOP_K best logits are kept).
     "corrmamba_prosac_poselib": ("filter", "poselib+prosac"),

@@ -161,7 +161,7 @@ def test_unknown_method_fails_with_reason(tmp_path, capsys):
 
 def test_method_registry_covers_the_contract():
     assert {"corrmamba", "ransac", "magsac", "ratio_mutual_magsac", "corrmamba_coords_only",
-            "ratio_mutual_corrmamba", "poselib", "corrmamba_poselib"} <= set(METHODS)
+            "ratio_mutual_corrmamba", "poselib", "corrmamba_poselib", "corrmamba_magsac"} <= set(METHODS)
     assert {"ratio_mutual_poselib", "corrmamba_prosac_poselib", "corrmamba_and_ratio_mutual_poselib",
             "corrmamba_topk_poselib", "corrmamba_pick_poselib"} <= set(METHODS)
 
@@ -215,6 +215,19 @@ def test_estimator_variants_after_the_filter(tmp_path, capsys):
                       "--json", "--quiet", "--threads", "1"], capsys)["methods"]["corrmamba_pick_poselib"]
     assert pick["auc"][0] > 60.0
     assert pick["mean_selected"] in (240.0, low["ratio_mutual_poselib"]["mean_selected"])
+
+
+def test_corrmamba_magsac_is_magsac_on_the_filters_selection(tmp_path, capsys):
+    """The filter's kept set into ratio_mutual_magsac's estimator: with every match kept it is MAGSAC++ on
+    all matches, with the filter's selection statistics."""
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=2, n=200)
+    doc = _run_json(["eval", "--h5", str(path), "--methods", "corrmamba_magsac,magsac,corrmamba", "--threshold=-1e9",
+                     "--json", "--quiet", "--threads", "1"], capsys)["methods"]  # fmt: skip
+    assert doc["corrmamba_magsac"]["auc"] == doc["magsac"]["auc"] and doc["magsac"]["auc"][0] > 60.0
+    for key in ("mean_selected", "selection_precision", "selection_recall"):
+        assert doc["corrmamba_magsac"][key] == doc["corrmamba"][key]
+    assert doc["corrmamba_magsac"]["mean_selected"] == 200.0
 
 
 def _two_motions():

@@ -102,3 +102,41 @@ def test_extreme_outlier_ratio_and_side_channels():
 
 def test_bad_ranges_rejected(tmp_path):
     assert cli_main(["data", "synth", "--out", str(tmp_path / "x.h5"), "--pairs", "1", "--n-min", "5"]) == 1
+
+
+def test_data_card_makes_the_missing_files_with_the_cards_commands(tmp_path, monkeypatch, capsys):
+    """`corrmamba data card` runs a card's recorded data commands for missing files only (paths relative to
+    the working directory, as in the card), byte-identical to running the command itself, never overwriting."""
+    monkeypatch.chdir(tmp_path)
+    def synth(out: str, seed: int) -> str:
+        return f"corrmamba data synth --out {out} --pairs 3 --seed {seed} --n-min 40 --n-max 60"
+
+    cmd = synth("data/a.h5", 5)
+    card = {"data": [{"file": "data/a.h5", "command": cmd}, {"file": "data/b.h5", "command": synth("data/b.h5", 6)}]}
+    (tmp_path / "card.json").write_text(json.dumps(card))
+
+    def card_cmd(*extra: str) -> dict:
+        assert cli_main(["data", "card", "--card", "card.json", "--json", *extra]) == 0
+        return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+    assert [f["status"] for f in card_cmd("--dry-run")["files"]] == ["planned", "planned"]
+    assert not (tmp_path / "data").exists()
+    assert [f["status"] for f in card_cmd("--only", "data/a.h5")["files"]] == ["made"]
+    assert cli_main(synth("direct.h5", 5).split()[1:]) == 0
+    assert _datasets(tmp_path / "data/a.h5").keys() == _datasets(tmp_path / "direct.h5").keys()
+    for k, v in _datasets(tmp_path / "direct.h5").items():
+        np.testing.assert_array_equal(_datasets(tmp_path / "data/a.h5")[k], v)
+    before = (tmp_path / "data/a.h5").stat().st_mtime_ns
+    assert [f["status"] for f in card_cmd()["files"]] == ["kept", "made"]
+    assert (tmp_path / "data/a.h5").stat().st_mtime_ns == before
+    assert cli_main(["data", "card", "--card", "card.json", "--only", "data/c.h5"]) != 0  # not the card's
+
+
+def test_the_shipped_cards_data_commands_are_data_card_plans():
+    from model import checkpoint as ck
+    from model.commands.data_card import planned
+
+    card = json.loads(ck.DEFAULT_WEIGHTS.with_suffix(".json").read_text())
+    plan = planned(card)
+    assert [f for f, _, _ in plan] == [d["file"] for d in card["data"]]
+    assert all(argv[:2] in (["data", "synth"], ["data", "render"]) for _, argv, _ in plan)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -326,6 +327,12 @@ def test_eval_h5_corrmamba_methods_plumbing(tmp_path, capsys):
         assert set(m) == set(methods.split(","))
         assert doc["logit_threshold"] == float(thr)
         assert doc["model"]["params"] > 0 and "trained" in doc["model"]
+        if doc["model"]["sha256"] is not None:  # the shipped file, named relative to the working directory
+            from model import checkpoint as ck
+
+            w, shipped = Path(doc["model"]["weights"]), ck.DEFAULT_WEIGHTS.resolve()
+            assert (Path.cwd() / w).resolve() == shipped and doc["model"]["sha256"] == ck.file_sha256(shipped)
+            assert not w.is_absolute() or not shipped.is_relative_to(Path.cwd())
         for name in ("corrmamba", "corrmamba_coords_only"):
             assert m[name]["auc"] == m["ransac"]["auc"] and m[name]["precision"] == m["ransac"]["precision"]
             assert m[name]["mean_selected"] == 120.0

@@ -738,8 +738,9 @@ def spatial_knn(x: torch.Tensor, mask: torch.Tensor | None, k: int) -> torch.Ten
 
 class _LgplEdgesTrain(torch.autograd.Function):
     """relu(A_i − Σ_p Q_p[j_p]) over the grouped neighbours for training: the fused kernel forward and a
-    backward of one masked product plus one row-indexed ``index_add_`` per position, where autograd of the
-    twin scatters through an int64 index per element for each of the k/g gathers."""
+    backward of one masked product plus one scatter of its rows per position (``lgpl_edges_grad_q``; its
+    twin ``lgpl_grad_q_ref``), where autograd of the twin scatters through an int64 index per element for
+    each of the k/g gathers."""
 
     @staticmethod
     def forward(ctx, anchor, q, grouped):
@@ -754,12 +755,21 @@ class _LgplEdgesTrain(torch.autograd.Function):
         B, N, G, P = grouped.shape
         C = h.shape[-1] // G
         g = (gh.float() * (h > 0)).view(B, N, G, C)
-        flat = grouped + torch.arange(0, B * N, N, device=grouped.device).view(B, 1, 1, 1)
-        dq = torch.zeros(B * N, P, C)
-        src = g.reshape(B * N * G, C)
-        for p in range(P):
-            dq[:, p].index_add_(0, flat[..., p].reshape(-1), src, alpha=-1.0)
-        return g.sum(2).to(gh.dtype), dq.view(B, N, P * C).to(ctx.q_dtype), None
+        dq = _avx512_ext().lgpl_edges_grad_q(g, grouped)  # lgpl_grad_q_ref's sums, ~10x faster
+        return g.sum(2).to(gh.dtype), dq.to(ctx.q_dtype), None
+
+
+def lgpl_grad_q_ref(g: torch.Tensor, grouped: torch.Tensor) -> torch.Tensor:
+    """The plain twin of the kernel ``lgpl_edges_grad_q``: dq (B, N, P*C) fp32 from the masked gradient g
+    (B, N, G, C), one row-indexed ``index_add_`` per position (rows added in order, as the kernel does)."""
+    B, N, G, P = grouped.shape
+    C = g.shape[-1]
+    flat = grouped + torch.arange(0, B * N, N, device=grouped.device).view(B, 1, 1, 1)
+    dq = torch.zeros(B * N, P, C)
+    src = g.reshape(B * N * G, C)
+    for p in range(P):
+        dq[:, p].index_add_(0, flat[..., p].reshape(-1), src, alpha=-1.0)
+    return dq.view(B, N, P * C)
 
 
 class LGPL(nn.Module):

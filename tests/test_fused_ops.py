@@ -536,8 +536,32 @@ def test_conv_silu_training_gradients_match_plain_autograd(plain, dtype):
     assert results[1][1][..., blk.di :].abs().sum() == 0  # the other half of the projection gets nothing
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+def test_lgpl_grad_q_kernel_equals_its_index_add_twin(threads):
+    """The scatter of LGPL's backward against one index_add_ per position: the same sums bit for bit (each
+    destination adds its rows in order), with repeated, padded-out and never-used neighbours, any thread count."""
+    from model.network import lgpl_grad_q_ref
+
+    g = torch.Generator().manual_seed(11)
+    B, N, G, P, C = 3, 70, 3, 4, 32
+    grouped = torch.randint(0, 20, (B, N, G, P), generator=g)  # rows 20.. of each set receive nothing
+    grouped[1, :, :, 0] = 5  # one row takes every anchor's position 0
+    gm = torch.randn(B, N, G, C, generator=g) * (torch.rand(B, N, G, 1, generator=g) > 0.3)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        got = ext.lgpl_edges_grad_q(gm, grouped)
+    finally:
+        torch.set_num_threads(before)
+    want = lgpl_grad_q_ref(gm, grouped)
+    assert got.shape == want.shape == (B, N, P * C) and torch.equal(got, want)
+    assert got.view(B, N, P, C)[:, 20:].abs().sum() == 0
+    with pytest.raises(RuntimeError, match="out of range"):
+        ext.lgpl_edges_grad_q(gm, grouped + N)
+
+
 def test_lgpl_training_gradients_match_plain_autograd(plain):
-    """LGPL in training mode, fused edges (one GEMM, kernel forward, index_add backward) against autograd of
+    """LGPL in training mode, fused edges (one GEMM, kernel forward and backward) against autograd of
     the twin (a GEMM and a gather per position): output and every gradient. fp32: equal. bf16 autocast:
     the twin rounds after each bf16 subtraction and the kernel once, so a few ReLU gates flip; the fused
     result must be at least as close to fp32 as the twin's."""

@@ -818,6 +818,36 @@ at::Tensor lgpl_edges(const at::Tensor& A, const at::Tensor& Q, const at::Tensor
   return out;
 }
 
+// Backward of lgpl_edges with respect to Q: dq[b, j, p] = -sum of gm[b, i, g] over the (i, g) whose position p
+// holds j (grouped[b, i, g, p] = j); gm is dh masked by h > 0, fp32 (B, N, G, C). Returns fp32 (B, N, P*C).
+// One task per (set, position) writes rows no other task writes, and adds its rows in order: the sums are those
+// of a sequential index_add_ per position, whatever the thread count.
+at::Tensor lgpl_edges_grad_q(const at::Tensor& gm, const at::Tensor& grouped) {
+  TORCH_CHECK(gm.device().is_cpu() && gm.scalar_type() == at::kFloat && gm.dim() == 4 && gm.is_contiguous(),
+              "gm must be contiguous float32 (B, N, G, C)");
+  TORCH_CHECK(grouped.scalar_type() == at::kLong && grouped.dim() == 4 && grouped.is_contiguous(),
+              "grouped must be contiguous int64 (B, N, G, P)");
+  const int64_t B = gm.size(0), N = gm.size(1), G = gm.size(2), C = gm.size(3), P = grouped.size(3);
+  TORCH_CHECK(grouped.size(0) == B && grouped.size(1) == N && grouped.size(2) == G, "grouped must be (B, N, G, P)");
+  TORCH_CHECK(grouped.numel() == 0 || (grouped.min().item<int64_t>() >= 0 && grouped.max().item<int64_t>() < N),
+              "group index out of range");
+  auto dq = at::zeros({B, N, P * C}, gm.options());
+  const float* g = gm.data_ptr<float>();
+  const int64_t* idx = grouped.data_ptr<int64_t>();
+  float* out = dq.data_ptr<float>();
+  corrmamba::parallel_for(0, B * P, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t t = lo; t < hi; ++t) {
+      const int64_t b = t / P, p = t % P;
+      for (int64_t r = b * N * G; r < (b + 1) * N * G; ++r) {
+        float* d = out + ((b * N + idx[r * P + p]) * P + p) * C;
+        const float* src = g + r * C;
+        for (int64_t c = 0; c < C; ++c) d[c] -= src[c];
+      }
+    }
+  });
+  return dq;
+}
+
 void check_conv_args(const at::Tensor& x, const at::Tensor& w, const at::Tensor& bias) {
   TORCH_CHECK(x.device().is_cpu() && x.dim() == 3 && x.stride(2) == 1, "x must be (B, L, D) with unit stride");
   TORCH_CHECK(x.scalar_type() == at::kFloat || is_bf16(x), "x must be float32 or bfloat16");
@@ -1056,6 +1086,7 @@ void register_ops(pybind11::module& m) {
         "backward of affine_relu(x, a, s): dx with the moment paths (the ReLU's mask recomputed from x, a, s)");
   m.def("lgpl_group", &lgpl_group, "LGPL: neighbours sorted by feature distance, grouped");
   m.def("lgpl_edges", &lgpl_edges, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
+  m.def("lgpl_edges_grad_q", &lgpl_edges_grad_q, "backward of lgpl_edges for Q from the masked output gradient");
   m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");
   m.def("conv_silu_grad", &conv_silu_grad, "backward of conv_silu: dx, dw, dbias");
   m.def("eight_point_normal", &eight_point_normal, "weighted eight-point normal matrix per set, float64");

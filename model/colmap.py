@@ -33,7 +33,7 @@ import torch
 from model import geometry
 from model.matching import nn_match
 from model.pairs import GTPair, read_pairs
-from model.pipeline import POSE_RULES, PoseResult, pose_after_filter
+from model.pipeline import PoseResult, check_pose_rule, pose_after_filter
 
 # COLMAP's default minimum number of inliers for a verified pair (TwoViewGeometryOptions.min_num_inliers).
 MIN_INLIERS = 15
@@ -296,8 +296,7 @@ def verify_database(
 
     if pose_method not in geometry.POSE_METHODS:
         raise ValueError(f"unknown pose method {pose_method!r}; expected one of {geometry.POSE_METHODS}")
-    if pose_rule not in POSE_RULES:
-        raise ValueError(f"unknown pose rule {pose_rule!r}; expected one of {POSE_RULES}")
+    check_pose_rule(pose_rule)  # before the database is opened
     if not Path(database).is_file():
         raise FileNotFoundError(f"database not found: {database}")
     wanted = set(pairs) if pairs is not None else None

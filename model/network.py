@@ -755,7 +755,7 @@ class _LgplEdgesTrain(torch.autograd.Function):
         B, N, G, P = grouped.shape
         C = h.shape[-1] // G
         g = (gh.float() * (h > 0)).view(B, N, G, C)
-        dq = _avx512_ext().lgpl_edges_grad_q(g, grouped)  # lgpl_grad_q_ref's sums, ~10x faster
+        dq = _avx512_ext().lgpl_edges_grad_q(g, grouped)  # lgpl_grad_q_ref's sums, 7-9x faster
         return g.sum(2).to(gh.dtype), dq.to(ctx.q_dtype), None
 
 
@@ -1273,3 +1273,10 @@ def set_compute_dtype(model: CorrMamba, dtype: torch.dtype) -> CorrMamba:
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def cancelling_parameters(model: nn.Module) -> set[str]:
+    """Parameters that take no part in the computation and so get no gradient (nor Adam state): each
+    order-aware block's DiffPool bias, constant along every row of its softmax over the points. They stay
+    for the checkpoint format."""
+    return {f"{name}.pool.bias" for name, mod in model.named_modules() if isinstance(mod, OrderAwareBlock)}

@@ -34,8 +34,8 @@ if TYPE_CHECKING:  # torch is imported only when a predictor is used
     from model.predictor import Predictor
 
 __all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "POSE_RULES", "MatchResult", "PoseResult",
-           "agreeing_selection", "filter_then_pose", "match_pair", "pose_after_filter", "pose_by_agreement",
-           "pose_document", "precision_recall", "select_for_pose"]
+           "agreeing_selection", "check_pose_rule", "filter_then_pose", "match_pair", "pose_after_filter",
+           "pose_by_agreement", "pose_document", "precision_recall", "select_for_pose"]
 
 # The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
 # Also the smallest set a client may send (service request validation).
@@ -43,6 +43,13 @@ MIN_CORRESPONDENCES = geometry.EIGHT_POINT_MIN
 # What runs after the filter (the model card's ``pose_rule``, chosen on the validation sets): "filter" = the
 # estimator on the kept set; "pick" = ``pose_by_agreement`` with Lowe ratio + mutual NN as the second signal.
 POSE_RULES = ("filter", "pick")
+
+
+def check_pose_rule(rule: str, what: str = "pose rule") -> str:
+    """``rule`` if it is one of ``POSE_RULES``, else a ValueError naming ``what`` (a request, a card, a flag)."""
+    if rule not in POSE_RULES:
+        raise ValueError(f"{what} {rule!r} is unknown; expected one of {POSE_RULES}")
+    return rule
 
 
 @dataclass(frozen=True)
@@ -185,8 +192,7 @@ def pose_after_filter(
     second signal, and with a guessed focal length (``focal_known`` False: pseudo-intrinsics from the image
     size; or an estimator that estimates it, ``geometry.UNKNOWN_FOCAL_METHODS``) the Sampson error that
     compares the two poses is in the wrong units. Either way it falls back to "filter"."""
-    if rule not in POSE_RULES:
-        raise ValueError(f"pose rule must be one of {POSE_RULES}, got {rule!r}")
+    check_pose_rule(rule)
     calibrated = focal_known and method not in UNKNOWN_FOCAL_METHODS
     if rule == "pick" and ratios is not None and mutual is not None and calibrated:
         return pose_by_agreement(x, keep, ratio_mutual_mask(ratios, mutual), method=method, threshold=threshold,

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.pipeline import POSE_RULES
+from model.pipeline import check_pose_rule
 from model.runtime import forward_threads, team_threads
 
 log = logging.getLogger("corrmamba")
@@ -132,10 +132,9 @@ class Predictor:
             log.warning("no shipped weights at %s: running an UNTRAINED CorrMamba (random init)", path)
         if threshold is None:
             threshold = float(card.get("threshold", 0.0))
-        pose_rule = str(card.get("pose_rule", "filter"))
-        if pose_rule not in POSE_RULES:  # fail at start-up, not at the first /pose
-            raise ValueError(f"model card {path.with_suffix('.json')} names pose_rule {pose_rule!r}; "
-                             f"expected one of {POSE_RULES}")
+        # Checked at start-up, not at the first /pose.
+        pose_rule = check_pose_rule(str(card.get("pose_rule", "filter")),
+                                    f"model card {path.with_suffix('.json')}: pose_rule")
         info = ModelInfo(name="CorrMamba", version=version, params=count_parameters(model),
                          scan_impl=scan_implementation(), dtype=dtype, trained=trained, weights=where,
                          threshold=threshold, pose_rule=pose_rule, sha256=sha)

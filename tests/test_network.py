@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from model.network import LGPL, CorrMamba, CorrMambaConfig, count_parameters, spatial_knn
+from model.network import LGPL, CorrMamba, CorrMambaConfig, cancelling_parameters, count_parameters, spatial_knn
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,7 @@ def test_gradients_reach_every_parameter_including_cslb_scorer():
     loss.backward()
     # DiffPool's bias is constant along each row of its softmax over the points: it cancels, so it takes no
     # part in the computation (kept for the checkpoint format) and gets no gradient.
-    cancels = {n for n, _ in m.named_parameters() if n.endswith(".oa.pool.bias")}
+    cancels = cancelling_parameters(m)
     assert len(cancels) == m.config.layers
     assert all(p.grad is None for n, p in m.named_parameters() if n in cancels)
     missing = [n for n, p in m.named_parameters() if n not in cancels and (

@@ -15,6 +15,7 @@ from model.data.hdf5 import write_record
 from model.data.synth import make_pair
 from model.geometry import essential_from_pose, normalize_essential, sampson_epipolar_distance
 from model.loss import classification_loss, corrmamba_loss, virtual_correspondences
+from model.network import cancelling_parameters
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +95,7 @@ def test_resume_restores_model_optimizer_and_step(tiny_h5, tmp_path):
     model, _ = ck.load_model(tmp_path / "last.pt")
     opt_state = a["optimizer"]["state"]
     # Adam keeps a state for every parameter but DiffPool's biases, which cancel in its softmax (no gradient).
-    trained = [n for n, _ in model.named_parameters() if not n.endswith(".oa.pool.bias")]
+    trained = [n for n, _ in model.named_parameters() if n not in cancelling_parameters(model)]
     assert len(opt_state) == len(trained)
     with open(tmp_path / "log.csv", "a", newline="") as fh:  # rows of steps after last.pt (a crash)
         csv.writer(fh).writerow([5, 1.0] + [""] * 12)

@@ -95,7 +95,8 @@ def test_resume_restores_model_optimizer_and_step(tiny_h5, tmp_path):
     model, _ = ck.load_model(tmp_path / "last.pt")
     opt_state = a["optimizer"]["state"]
     # Adam keeps a state for every parameter but DiffPool's biases, which cancel in its softmax (no gradient).
-    trained = [n for n, _ in model.named_parameters() if n not in cancelling_parameters(model)]
+    cancels = cancelling_parameters(model)
+    trained = [n for n, _ in model.named_parameters() if n not in cancels]
     assert len(opt_state) == len(trained)
     with open(tmp_path / "log.csv", "a", newline="") as fh:  # rows of steps after last.pt (a crash)
         csv.writer(fh).writerow([5, 1.0] + [""] * 12)

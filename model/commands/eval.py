@@ -82,8 +82,8 @@ def _model_filter(args: argparse.Namespace):
 
     info = pred.info
     weights, here = info.weights, Path.cwd().resolve()
-    if info.sha256 is not None and Path(weights).resolve().is_relative_to(here):
-        weights = str(Path(weights).resolve().relative_to(here))  # a document to commit names no machine
+    if info.sha256 is not None and (path := Path(weights).resolve()).is_relative_to(here):
+        weights = str(path.relative_to(here))  # a document to commit names no machine
     model = {"name": info.name, "version": info.version, "trained": info.trained, "weights": weights,
              "sha256": info.sha256, "params": info.params, "scan_impl": info.scan_impl, "dtype": info.dtype}
     return filt, thr, model

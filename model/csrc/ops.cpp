@@ -784,8 +784,7 @@ at::Tensor lgpl_group(const at::Tensor& f, const at::Tensor& nbr, int64_t groups
               "nbr must be contiguous int64 (B, N, k)");
   const int64_t B = f.size(0), N = f.size(1), C = f.size(2), k = nbr.size(2);
   TORCH_CHECK(groups >= 1 && k % groups == 0 && k <= kMaxK, "k must be a multiple of groups and <= ", kMaxK);
-  TORCH_CHECK(nbr.numel() == 0 || (nbr.min().item<int64_t>() >= 0 && nbr.max().item<int64_t>() < N),
-              "neighbour index out of range");
+  check_row_indices(nbr.data_ptr<int64_t>(), nbr.numel(), N, "lgpl_group: neighbour");
   auto out = at::empty({B, N, groups, k / groups}, nbr.options());
   if (is_bf16(f))
     group_impl(cptr<uint16_t>(f), nbr.data_ptr<int64_t>(), B, N, C, k, out.data_ptr<int64_t>());
@@ -807,8 +806,7 @@ at::Tensor lgpl_edges(const at::Tensor& A, const at::Tensor& Q, const at::Tensor
   TORCH_CHECK(Q.size(0) == B && Q.size(1) == N && Q.size(2) == P * C && grouped.size(0) == B &&
                   grouped.size(1) == N,
               "Q must be (B, N, P*C) and grouped (B, N, G, P)");
-  TORCH_CHECK(grouped.numel() == 0 || (grouped.min().item<int64_t>() >= 0 && grouped.max().item<int64_t>() < N),
-              "group index out of range");
+  check_row_indices(grouped.data_ptr<int64_t>(), grouped.numel(), N, "lgpl_edges: group");
   auto out = at::empty({B, N, G * C}, A.options());
   if (is_bf16(A))
     edges_impl(cptr<uint16_t>(A), cptr<uint16_t>(Q), grouped.data_ptr<int64_t>(), B, N, C, G, P,
@@ -829,8 +827,7 @@ at::Tensor lgpl_edges_grad_q(const at::Tensor& gm, const at::Tensor& grouped) {
               "grouped must be contiguous int64 (B, N, G, P)");
   const int64_t B = gm.size(0), N = gm.size(1), G = gm.size(2), C = gm.size(3), P = grouped.size(3);
   TORCH_CHECK(grouped.size(0) == B && grouped.size(1) == N && grouped.size(2) == G, "grouped must be (B, N, G, P)");
-  TORCH_CHECK(grouped.numel() == 0 || (grouped.min().item<int64_t>() >= 0 && grouped.max().item<int64_t>() < N),
-              "group index out of range");
+  check_row_indices(grouped.data_ptr<int64_t>(), grouped.numel(), N, "lgpl_edges_grad_q: group");
   auto dq = at::zeros({B, N, P * C}, gm.options());
   const float* g = gm.data_ptr<float>();
   const int64_t* idx = grouped.data_ptr<int64_t>();

@@ -41,12 +41,20 @@ STAGES = ("knn", "cslb", "lgpl", "camf", "pointcn", "order_aware", "eight_point"
 stage_clock: dict[str, float] | None = None
 
 
-@contextlib.contextmanager
+_NO_STAGE = contextlib.nullcontext()
+
+
 def stage(name: str):
+    """The context of one stage of a forward: a shared no-op unless the stage clock or a profiler observes
+    (~35 stages a forward; a generator-based context costs a few µs each, a profiler range ~20 µs)."""
+    if stage_clock is None and not torch.autograd.profiler._is_profiler_enabled:
+        return _NO_STAGE
+    return _observed_stage(name)
+
+
+@contextlib.contextmanager
+def _observed_stage(name: str):
     if stage_clock is None:
-        if not torch.autograd.profiler._is_profiler_enabled:  # a profiler range costs ~20 µs even unobserved
-            yield
-            return
         with torch.profiler.record_function(f"stage:{name}"):
             yield
         return
@@ -241,7 +249,13 @@ def freeze(model: nn.Module) -> nn.Module:
     derived from them (packed weights, batch-norm affines) is built once and no longer re-checked against
     their versions on every call, ~2 µs each, ~170 a forward."""
     for mod in model.modules():
-        mod.__dict__["_frozen"] = True
+        d = mod.__dict__
+        d["_frozen"] = True
+        # Submodules, parameters and buffers as plain attributes: each ``self.l1`` or ``lin.bias`` then skips
+        # ``Module.__getattr__`` (~550 lookups a forward). ``Module.__setattr__`` drops such a copy when the
+        # name is assigned again; a frozen model's tensors are never replaced otherwise.
+        for table in ("_modules", "_parameters", "_buffers"):
+            d.update(d[table])
     return model
 
 
@@ -635,8 +649,13 @@ class PointCN(nn.Module):
         return norm_linear(self.n2, self.l2, h, m, lengths, residual=x, x_moments=hm, moments=True)
 
 
-def masked_mean(x: torch.Tensor, m: torch.Tensor | None) -> torch.Tensor:
-    """(B, N, C) → (B, 1, C) mean over valid points."""
+def masked_mean(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
+    """(B, N, C) → (B, 1, C) mean over valid points; a bf16 x's by the fused moments, in fp32
+    (torch's bf16 reduction costs ~35 µs at N = 64, most of it set-up), which a bf16 GEMM rounds as torch's
+    mean would. fp32 keeps torch's summation order: a last-bit change there can flip CSLB's order."""
+    ext = fused_ops(x) if x.dim() == 3 and x.dtype == torch.bfloat16 else None
+    if ext is not None:
+        return ext.masked_moments(x.contiguous(), lengths if lengths is not None or m is None else lengths_of(m))[0]
     if m is None:
         return x.mean(1, keepdim=True)
     return (x * m).sum(1, keepdim=True) / m.sum(1, keepdim=True).clamp_min(1.0)
@@ -940,7 +959,7 @@ class CAMF(nn.Module):
         take_rows(F_CA, rows) (F_CA taken back to the residual's order as it is added)."""
         fm, moments = self.mamba.run(f, lengths)
         fcn = self.norm(fm, m, lengths, moments)
-        w = torch.sigmoid(self.att2(F.relu(self.att1(masked_mean(fcn, m)))).float())
+        w = torch.sigmoid(self.att2(F.relu(self.att1(masked_mean(fcn, m, lengths)))).float())
         return fcn * w if residual is None else residual_add(residual, fcn, scale=w, rows=rows)
 
 
@@ -992,7 +1011,8 @@ class OAFilter(nn.Module):
             kp = tile_multiple(k)
             w2 = derived(self, "l2_padded", (self.l2.weight,), lambda: F.pad(self.l2.weight, (0, kp - k)).contiguous())
             b2 = derived(self, "l2_bias_rows", (self.l2.bias,), lambda: self.l2.bias.float()[:, None].contiguous())
-            return amx.amx_linear(w2, amx.amx_pack_t(g, kp), C, None, torch.add(h, b2), False)  # fp32 h + b₂
+            # fp32 out: (h + b₂ in fp32) + W₂·g, the sum h + b₂ made in the epilogue, never written
+            return amx.amx_linear(w2, amx.amx_pack_t(g, kp), C, None, h, False, add_row=b2)
         w = self.l2.weight.expand(h.shape[0], -1, -1)
         return residual_add(h.float(), torch.baddbmm(self.l2.bias[:, None], w, g))
 

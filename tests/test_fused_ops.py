@@ -253,6 +253,20 @@ def test_amx_linear_matches_float_products_with_tails_bias_and_residual(rows, k,
     scale_of_ref, scale = scale, torch.rand(1, rows, generator=g)
     scaled = ext.amx_linear(x, tiles, n_out, b, None, False, scale)
     assert (scaled - (ref * scale[..., None] + b)).abs().max().item() < 1e-5 * scale_of_ref + 1e-5
+    # add_row: a per-row value added to the addend first, the values of that fp32 sum made separately (the
+    # order-aware filter's h + b₂), for an fp32 or bf16 addend and either output dtype.
+    row = torch.randn(rows, generator=g)
+    for add in (torch.randn(1, rows, n_out, generator=g), torch.randn(1, rows, n_out, generator=g).bfloat16()):
+        for out_bf16 in (False, True):
+            summed = add.float() + row[:, None]
+            if add.dtype == torch.bfloat16 and out_bf16:  # a bf16 add of the rounded product: no fp32 sum
+                with pytest.raises(RuntimeError, match="needs fp32 out"):
+                    ext.amx_linear(x, tiles, n_out, b, add, out_bf16, add_row=row)
+                continue
+            assert torch.equal(ext.amx_linear(x, tiles, n_out, b, add, out_bf16, add_row=row),
+                               ext.amx_linear(x, tiles, n_out, b, summed, out_bf16))
+    with pytest.raises(RuntimeError, match="add_row"):
+        ext.amx_linear(x, tiles, n_out, b, None, False, add_row=row)
 
 
 @pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
@@ -428,6 +442,26 @@ def test_frozen_network_gives_the_checked_outputs():
             assert torch.equal(model(x, side, mask)["logits"][-1], checked)
     assert any(m.__dict__.get("_packed") for m in model.modules())
     assert any(m.__dict__.get("_affine_cache") for m in model.modules())
+    # Its submodules and tensors are plain attributes (no Module.__getattr__), and an assignment replaces them.
+    lin = model.layers[0].embed
+    assert model.__dict__["layers"] is model.layers and lin.__dict__["weight"] is lin._parameters["weight"]
+    lin.bias = torch.nn.Parameter(torch.zeros_like(lin.bias))
+    assert lin.bias is lin._parameters["bias"]
+
+
+def test_bf16_masked_mean_by_the_fused_moments_rounds_as_torch():
+    """CAMF's pooled mean of a bf16 map comes from the fused moments in fp32; rounded to bf16 (as the GEMM
+    after it stages it) it is torch's bf16 mean, on full and padded sets."""
+    x, m, lengths = _padded(3, 203, 128, seed=4)
+    x = x.bfloat16()
+    with torch.inference_mode():
+        got = network.masked_mean(x, m, lengths)
+        assert got.dtype == torch.float32 and got.shape == (3, 1, 128)
+        want = (x.float() * m).sum(1, keepdim=True) / m.sum(1, keepdim=True)
+        assert torch.allclose(got, want, rtol=1e-5, atol=1e-6)
+        assert torch.equal(network.masked_mean(x, m), got)  # lengths from the mask
+        full = x[:, :64].contiguous()
+        assert torch.equal(network.masked_mean(full, None).bfloat16(), full.mean(1, keepdim=True))
 
 
 def test_packed_lgpl_and_fuse_gemms_match_plain(plain):

@@ -190,8 +190,11 @@ void pack_cols(const uint16_t* src, int64_t R, int64_t D, int64_t K, uint16_t* d
 // - softmax_n >= 0: each output row is exp(v - max) of v = x Wᵀ + bias over its first softmax_n columns (the
 //   rest 0), unnormalized, and row_inv[r] = 1 / (the sum of the stored values), from the fp32 accumulators
 //   of a whole row block (32 x Np floats of scratch); add is unused. The consumer scales by row_inv.
+// - add_row: add's row r plus add_row[r] (fp32) is added, that sum rounded to fp32 first (a per-row bias on
+//   the residual, as a separate fp32 add would make it, without writing that sum).
 struct Epilogue {
   const float* row_scale = nullptr;
+  const float* add_row = nullptr;
   float* mom = nullptr;
   int64_t mom_rows = 0;
   int64_t softmax_n = -1;
@@ -268,8 +271,14 @@ void bf16_epilogue_pair(const float* acc, Bias bias, const AddT* add, uint16_t* 
         v0 = rounded(y, v0);
         v1 = rounded(y, v1);
       }
-      v0 = _mm512_add_ps(v0, ld(add + o, (__mmask16)0xFFFF));
-      v1 = _mm512_add_ps(v1, ld(add + o + 16, (__mmask16)0xFFFF));
+      __m512 a0 = ld(add + o, (__mmask16)0xFFFF), a1 = ld(add + o + 16, (__mmask16)0xFFFF);
+      if (ep.add_row != nullptr) {
+        const __m512 ar = _mm512_set1_ps(ep.add_row[r0 + r]);
+        a0 = _mm512_add_ps(a0, ar);
+        a1 = _mm512_add_ps(a1, ar);
+      }
+      v0 = _mm512_add_ps(v0, a0);
+      v1 = _mm512_add_ps(v1, a1);
     }
     const __m512i packed = bf16x32(v0, v1);
     if (ep.mom != nullptr && r0 + r < ep.mom_rows) {  // the values stored
@@ -351,7 +360,9 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
             // A bf16 sum of bf16 operands: the product as the layer stores it, then the add (a separate
             // bf16 add's values, without its pass over memory).
             if (std::is_same_v<AddT, uint16_t> && std::is_same_v<OutT, uint16_t>) v = rounded(y, v);
-            v = _mm512_add_ps(v, ld(add + o, m));
+            __m512 a = ld(add + o, m);
+            if (ep.add_row != nullptr) a = _mm512_add_ps(a, _mm512_set1_ps(ep.add_row[r0 + r]));
+            v = _mm512_add_ps(v, a);
           }
           if (mom != nullptr && r0 + r < mom_rows) {
             const __m512 q = rounded(y, v);  // the value stored
@@ -589,11 +600,12 @@ std::vector<at::Tensor> amx_grad_weight(const at::Tensor& gy_in, const at::Tenso
 // moments_lengths[b] rows of each set (all rows when absent), in masked_moments' layout: [y, mean, var].
 // softmax_lengths (one count per set): the unnormalized softmax epilogue, and [y, row_inv (sets, rows)].
 // row_scale (sets, rows): each output row's products scaled first (a row_inv of the GEMM that made x).
+// add_row (rows): a per-row value added to add (the same for every set).
 std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
                                         const OptT& bias, const OptT& add, bool out_bf16, const OptT& softmax_lengths,
                                         const OptT& pre_a, const OptT& pre_s, bool moments,
                                         const OptT& moments_lengths,
-                                        const OptT& row_scale) {
+                                        const OptT& row_scale, const OptT& add_row = c10::nullopt) {
   TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
   TORCH_CHECK(x.device().is_cpu() && (x.scalar_type() == at::kBFloat16 || x.scalar_type() == at::kFloat) &&
                   x.is_contiguous() && x.dim() >= 2, "x must be a contiguous bf16 or fp32 CPU tensor (..., K)");
@@ -631,6 +643,12 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
     TORCH_CHECK(add->is_contiguous() && add->numel() == sets * rows * n_out &&
                     (add->scalar_type() == at::kFloat || add->scalar_type() == at::kBFloat16),
                 "add must be a contiguous fp32 or bf16 tensor of the output's shape");
+  const bool row_added = add_row.has_value() && add_row->defined();
+  if (row_added)
+    TORCH_CHECK(has_add && add_row->scalar_type() == at::kFloat && add_row->is_contiguous() &&
+                    add_row->numel() == rows, "add_row must be contiguous fp32 with one value per output row, with add");
+  // (A bf16 addend into a bf16 output is a bf16 add of the rounded product: no fp32 sum to fold a row value into.)
+  TORCH_CHECK(!row_added || !out_bf16 || add->scalar_type() == at::kFloat, "add_row with a bf16 add needs fp32 out");
   std::vector<int64_t> sm_len;
   if (softmax) {
     TORCH_CHECK(!has_add, "amx_linear: softmax_lengths and add are exclusive");
@@ -683,6 +701,7 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
     ep.mom = moments ? mom.data() : nullptr;
     ep.mom_rows = moments ? mom_len[b] : 0;
     ep.row_scale = scaled ? row_scale->data_ptr<float>() + b * rows : nullptr;
+    ep.add_row = row_added ? add_row->data_ptr<float>() : nullptr;
     if (softmax) {
       ep.softmax_n = std::max<int64_t>(sm_len[b], 0);
       ep.row_inv = row_inv.data_ptr<float>() + b * rows;
@@ -722,9 +741,10 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
 }
 
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const OptT& bias,
-                      const OptT& add, bool out_bf16, const OptT& row_scale, const OptT& pre_a, const OptT& pre_s) {
+                      const OptT& add, bool out_bf16, const OptT& row_scale, const OptT& pre_a, const OptT& pre_s,
+                      const OptT& add_row) {
   return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, pre_a, pre_s, false, c10::nullopt,
-                         row_scale)[0];
+                         row_scale, add_row)[0];
 }
 
 std::vector<at::Tensor> amx_linear_softmax(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
@@ -756,11 +776,11 @@ void register_amx(pybind11::module& m) {
   m.def("amx_linear", &amx_linear,
         "x W^T + bias (+ add) on AMX tiles, x bf16 or fp32, bf16 or fp32 out; row_scale (one per output row): "
         "the products scaled per row first; pre_a, pre_s (per set of x, K each): relu(x pre_a + pre_s) in place "
-        "of x; per-set weights take x (B, M, K) or one shared (M, K)",
+        "of x; per-set weights take x (B, M, K) or one shared (M, K); add_row (one per output row): added to add first",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
         pybind11::arg("row_scale") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
-        pybind11::arg("pre_s") = pybind11::none());
+        pybind11::arg("pre_s") = pybind11::none(), pybind11::arg("add_row") = pybind11::none());
   m.def("amx_grad_weight", &amx_grad_weight,
         "[gy^T x (O, I), column sums of gy (O)] in fp32 for gy (R, O), x (R, I) fp32 or bf16: a linear layer's "
         "weight and bias gradients on AMX tiles");

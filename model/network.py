@@ -163,6 +163,17 @@ def inverse_permutation(order: torch.Tensor) -> torch.Tensor:
     return torch.empty_like(order).scatter_(1, order, ar)
 
 
+def sequence_graph(order: torch.Tensor, nbr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The kNN graph in sequence positions after CSLB's ``order`` (B, N): (inv, nbr_seq) with inv the inverse
+    permutation and nbr_seq[b, p] = inv[b, nbr[b, order[b, p]]] (B, N, k), by one extension call at inference."""
+    ext = _avx512_ext() if order.is_cpu and _fused_enabled() else None  # indices: no gradient to keep
+    if ext is not None:
+        return tuple(ext.sequence_graph(order.contiguous(), nbr.contiguous()))
+    inv = inverse_permutation(order)
+    seq = take_rows(nbr, order)
+    return inv, torch.gather(inv, 1, seq.reshape(order.shape[0], -1)).view_as(seq)
+
+
 def lengths_of(m: torch.Tensor | None) -> torch.Tensor | None:
     """(B,) int64 valid counts of a prefix mask (B, N, 1); the network only ever pads at the end."""
     return None if m is None else m.sum(1).view(-1).to(torch.int64)
@@ -681,7 +692,7 @@ class CSLB(nn.Module):
     def scores(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
         h, moments = norm_linear(None, self.l1, f, m, lengths, moments=True)
         s = norm_linear(self.norm, self.l2, h, m, lengths, x_moments=moments)
-        return torch.sigmoid(s.float())[..., 0]  # (B, N) in (0, 1)
+        return torch.sigmoid(cast(s, torch.float32))[..., 0]  # (B, N) in (0, 1)
 
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, order: torch.Tensor | None = None,
                 lengths: torch.Tensor | None = None):
@@ -906,6 +917,14 @@ class MambaBlock(nn.Module):
             return -torch.exp(self.A_log.float())
         return derived(self, "A", (self.A_log,), lambda: -torch.exp(self.A_log.float()))
 
+    def delta_projection(self) -> torch.Tensor:
+        """Δ's second projection (d_inner, dt_rank) for the scan; where no gradient flows, a view of a kept
+        (dt_rank, d_inner) copy, the layout the kernel reads (its transposed copy cost ~7 µs a call)."""
+        w = self.dt_proj.weight
+        if w.is_inference() or (w.requires_grad and torch.is_grad_enabled()):
+            return w
+        return derived(self, "dt_proj_t", (w,), lambda: w.t().contiguous()).t()
+
     def causal_conv(self, x: torch.Tensor) -> torch.Tensor:
         """Depthwise causal conv along the sequence, channel-last: y_t = b + Σ_j w_j x_{t−K+1+j}."""
         K = self.conv_w.shape[0]
@@ -938,7 +957,7 @@ class MambaBlock(nn.Module):
         # computes Δ's second projection (8 inputs a channel) per step instead of reading a (B, L, d) Δ.
         y = selective_scan_channels_last(
             x.contiguous(), dbc[..., : self.r], A, Bm, Cm, self.D.float(), z=z, delta_bias=self.dt_bias.float(),
-            delta_softplus=True, lengths=lengths, delta_proj=self.dt_proj.weight,
+            delta_softplus=True, lengths=lengths, delta_proj=self.delta_projection(),
         )
         return norm_linear(None, self.out_proj, y, None, lengths, residual=f, moments=True)
 
@@ -1158,13 +1177,9 @@ class CorrMambaLayer(nn.Module):
     def forward(self, f_prev, inputs, nbr_orig, m, lengths, trace: DecisionTrace | None = None):
         with stage("cslb"):
             f = self.embed(inputs, residual=f_prev)
-            B, N, C = f.shape
             f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None,
                                                 lengths)
-            inv = inverse_permutation(order)
-            # Neighbour indices in sequence positions: nbr_sorted[p] = inv[nbr_orig[order[p]]].
-            nbr = take_rows(nbr_orig, order)
-            nbr = torch.gather(inv, 1, nbr.reshape(B, -1)).view_as(nbr)
+            inv, nbr = sequence_graph(order, nbr_orig)
             m_sorted = None if m is None else take_rows(m, order)
         with stage("lgpl"):
             grouped = trace.replayed("groups") if trace is not None else None
@@ -1185,7 +1200,7 @@ class CorrMambaLayer(nn.Module):
         with stage("pointcn"):
             for blk in self.post:
                 f, moments = blk.run(f, m, lengths, moments)
-            logits = self.predictor(f).float()[..., 0]
+            logits = cast(self.predictor(f), torch.float32)[..., 0]
         return f, logits, order, scores
 
 

@@ -685,3 +685,18 @@ def test_amx_training_linear_gradients_match_fp32_autograd(n_out, residual, x_gr
         assert (a - t.grad).abs().max() <= 1e-2 * t.grad.abs().max(), (a - t.grad).abs().max()
     if not x_grad:
         assert x.grad is None
+
+
+def test_sequence_graph_matches_the_torch_twin(monkeypatch):
+    """The kNN graph in CSLB's sequence positions from one extension call, against the scatter and gathers
+    of the twin, on several sets; indices out of range are refused."""
+    g = torch.Generator().manual_seed(3)
+    order = torch.stack([torch.randperm(57, generator=g) for _ in range(3)])
+    nbr = torch.randint(0, 57, (3, 57, 9), generator=g)
+    inv, seq = network.sequence_graph(order, nbr)
+    monkeypatch.setenv("CORRMAMBA_FUSED", "0")
+    want_inv, want_seq = network.sequence_graph(order, nbr)
+    assert torch.equal(inv, want_inv) and torch.equal(seq, want_seq)
+    assert torch.equal(torch.gather(order, 1, inv), torch.arange(57).expand(3, -1))
+    with pytest.raises(RuntimeError, match="out of range"):
+        ext.sequence_graph(order, nbr + 57)

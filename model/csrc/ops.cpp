@@ -591,6 +591,34 @@ at::Tensor eight_point_solve(const at::Tensor& XwX) {
 // torch.sort(descending=True, stable=True) returns (NaN first, -0 equal to 0), by an LSD radix sort of the
 // keys' bits (three stable counting passes of 11 bits): O(N), where torch's comparison sort took ~150 µs
 // for N = 2000.
+// The kNN graph in sequence positions after CSLB's order: inv with inv[b, order[b, p]] = p, and
+// nbr_seq[b, p, j] = inv[b, nbr[b, order[b, p], j]]. One pass each, where the torch twin (a scatter for inv,
+// then a row gather and an index gather) makes five ops, ~30 µs a layer of dispatch at small N.
+std::vector<at::Tensor> sequence_graph(const at::Tensor& order, const at::Tensor& nbr) {
+  TORCH_CHECK(order.device().is_cpu() && order.scalar_type() == at::kLong && order.dim() == 2 && order.is_contiguous(),
+              "order must be contiguous int64 (B, N)");
+  TORCH_CHECK(nbr.scalar_type() == at::kLong && nbr.dim() == 3 && nbr.is_contiguous() && nbr.size(0) == order.size(0) &&
+                  nbr.size(1) == order.size(1), "nbr must be contiguous int64 (B, N, k) with order's B and N");
+  const int64_t B = order.size(0), N = order.size(1), k = nbr.size(2);
+  const int64_t* op = order.data_ptr<int64_t>();
+  const int64_t* np = nbr.data_ptr<int64_t>();
+  check_row_indices(op, B * N, N, "sequence_graph: order");
+  check_row_indices(np, B * N * k, N, "sequence_graph: nbr");
+  auto inv = at::empty({B, N}, order.options());
+  auto out = at::empty({B, N, k}, order.options());
+  int64_t* ip = inv.data_ptr<int64_t>();
+  int64_t* qp = out.data_ptr<int64_t>();
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t p = 0; p < N; ++p) ip[b * N + op[b * N + p]] = p;
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t p = 0; p < N; ++p) {
+      const int64_t* src = np + (b * N + op[b * N + p]) * k;
+      int64_t* dst = qp + (b * N + p) * k;
+      for (int64_t j = 0; j < k; ++j) dst[j] = ip[b * N + src[j]];
+    }
+  return {inv, out};
+}
+
 at::Tensor sort_desc(const at::Tensor& keys) {
   TORCH_CHECK(keys.device().is_cpu() && keys.scalar_type() == at::kFloat && keys.dim() == 2 && keys.is_contiguous(),
               "keys must be a contiguous float32 CPU tensor (B, N)");
@@ -1065,6 +1093,7 @@ void register_ops(pybind11::module& m) {
         pybind11::arg("scale") = pybind11::none(), pybind11::arg("b_rows") = pybind11::none());
   m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
   m.def("eight_point_solve", &eight_point_solve, "unit E from the smallest eigenvector of each 9x9 normal matrix");
+  m.def("sequence_graph", &sequence_graph, "[inv, nbr in sequence positions] for CSLB's order and the kNN graph");
   m.def("sort_desc", &sort_desc, "indices of each row's descending stable sort (torch.sort's), by radix");
   m.def("take_rows", &take_rows, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
   m.def("norm_coeffs", &norm_coeffs, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "

@@ -133,10 +133,23 @@ std::vector<at::Tensor> setup(ScanParams& p, const at::Tensor& u, const at::Tens
   want = std::max<int64_t>(1, std::min<int64_t>(want, p.nblocks));
   p.blocks_per_group = std::max<int64_t>(1, (p.nblocks + want - 1) / want);  // >= 1 even when d == 0
   p.ngroups = std::max<int64_t>(1, (p.nblocks + p.blocks_per_group - 1) / p.blocks_per_group);
-  at::Tensor At = A.t().contiguous();
-  at::Tensor A2 = At * 1.4426950408889634;
+  // Aᵀ (n, d) and Aᵀ·log2(e), written by one loop: as torch ops (a transposed copy and a multiply) they cost
+  // ~20 µs a call, most of it dispatch, which is most of the scan's time at L = 64. The same fp32 products.
+  at::Tensor At = at::empty({p.n, p.d}, A.options());
+  at::Tensor A2 = at::empty({p.n, p.d}, A.options());
   p.At = At.data_ptr<float>();
   p.A2 = A2.data_ptr<float>();
+  {
+    const float* a = A.data_ptr<float>();
+    float* at_ = At.data_ptr<float>();
+    float* a2 = A2.data_ptr<float>();
+    const float log2e = static_cast<float>(1.4426950408889634);
+    for (int64_t i = 0; i < p.d; ++i)
+      for (int64_t j = 0; j < p.n; ++j) {
+        at_[j * p.d + i] = a[i * p.n + j];
+        a2[j * p.d + i] = a[i * p.n + j] * log2e;
+      }
+  }
   return {At, A2};
 }
 

@@ -437,14 +437,21 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
         y = lin(x if norm is None else norm(x, m, lengths), residual=residual)
         return (y, None) if moments else y
     x = x.contiguous()
-    pre = (None, None) if norm is None else norm.affine(x, m, lengths, x_moments)
     # The epilogue adds the residual and stores the sum in the residual's dtype (a bf16 one to the product as
     # rounded to bf16: the values of the separate add).
     add = None if residual is None else residual.contiguous()
     out_bf16 = residual is None or residual.dtype == torch.bfloat16
+    if norm is not None:  # the unit's affine (NormAct.affine's) made inside the same call
+        if lengths is None and m is not None:
+            lengths = lengths_of(m)
+        scale, shift = norm.bn.eval_affine()
+        out = amx_ext().amx_norm_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, lengths, scale, shift,
+                                        CN_EPS, x_moments or [], moments)
+        return (out[0], out[1:]) if moments else out[0]
     if not moments:
-        return amx_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, *pre)
-    y, mean, var = amx_ext().amx_linear_moments(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, *pre, lengths)
+        return amx_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16)
+    y, mean, var = amx_ext().amx_linear_moments(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, None,
+                                                lengths)
     return y, [mean, var]
 
 

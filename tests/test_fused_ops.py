@@ -311,6 +311,19 @@ def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
         assert torch.equal(ext.amx_linear(h, tiles, 96, b, r16, True), ext.amx_linear(h, tiles, 96, b) + r16)
         assert torch.equal(ext.amx_linear(x, tiles, 96, b), ext.amx_linear(ext.cast(x, True) if dtype ==
                                                                           torch.float32 else x, tiles, 96, b))
+        # The unit's affine made inside the GEMM call (amx_norm_linear): the two calls' values, from x's own
+        # moments or given ones, with the output's moments too.
+        moments = list(ext.masked_moments(x, lengths))
+        for add, out_bf16 in ((None, True), (r, False)):
+            want = ext.amx_linear(x, tiles, 96, b, add, out_bf16, None, a, s)
+            for given in ([], moments):
+                got = ext.amx_norm_linear(x, tiles, 96, b, add, out_bf16, lengths, scale, shift, network.CN_EPS,
+                                          given, False)
+                assert len(got) == 1 and torch.equal(got[0], want)
+            both = ext.amx_norm_linear(x, tiles, 96, b, add, out_bf16, lengths, scale, shift, network.CN_EPS, [],
+                                       True)
+            for g_, w_ in zip(both, ext.amx_linear_moments(x, tiles, 96, b, add, out_bf16, a, s, lengths), strict=True):
+                assert torch.equal(g_, w_)
         # The same unit applied while a per-set operand is packed (DiffPool's W = h): the same tiles.
         assert torch.equal(ext.amx_pack(x, a, s), ext.amx_pack(h))
         assert torch.equal(ext.amx_pack(x), ext.amx_pack(x.bfloat16()))

@@ -22,6 +22,8 @@
 #include <type_traits>
 #include <vector>
 
+#include "ops.h"
+
 #include "amx.h"
 #include "pool.h"
 #include "simd.h"
@@ -761,6 +763,18 @@ std::vector<at::Tensor> amx_linear_moments(const at::Tensor& x, const at::Tensor
                          c10::nullopt);
 }
 
+// norm_linear's AMX path in one call: the norm unit's per-set affine (norm_coeffs, from x's moments or the
+// given [mean, var]) as the GEMM's prologue, and with ``moments`` the output's per-set moments:
+// [y] or [y, mean, var]. Values of norm_coeffs then amx_linear(_moments); one call instead of two.
+std::vector<at::Tensor> amx_norm_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
+                                        const OptT& bias, const OptT& add, bool out_bf16, const OptT& lengths,
+                                        const at::Tensor& bn_scale, const at::Tensor& bn_shift, double eps,
+                                        const std::vector<at::Tensor>& x_moments, bool moments) {
+  const auto as = norm_coeffs(x, lengths, {bn_scale}, {bn_shift}, eps, x_moments);
+  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, as[0], as[1], moments,
+                         moments ? lengths : OptT(c10::nullopt), c10::nullopt);
+}
+
 }  // namespace corrmamba
 
 #pragma GCC pop_options
@@ -781,6 +795,12 @@ void register_amx(pybind11::module& m) {
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
         pybind11::arg("row_scale") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none(), pybind11::arg("add_row") = pybind11::none());
+  m.def("amx_norm_linear", &amx_norm_linear,
+        "amx_linear with an eval-mode norm unit (bn_scale, bn_shift, eps; x_moments [mean, var] or []) as its "
+        "prologue; with moments also the output's per-set moments over lengths: [y] or [y, mean, var]",
+        pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias"),
+        pybind11::arg("add"), pybind11::arg("out_bf16"), pybind11::arg("lengths"), pybind11::arg("bn_scale"),
+        pybind11::arg("bn_shift"), pybind11::arg("eps"), pybind11::arg("x_moments"), pybind11::arg("moments"));
   m.def("amx_grad_weight", &amx_grad_weight,
         "[gy^T x (O, I), column sums of gy (O)] in fp32 for gy (R, O), x (R, I) fp32 or bf16: a linear layer's "
         "weight and bias gradients on AMX tiles");

@@ -441,7 +441,7 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     # rounded to bf16: the values of the separate add).
     add = None if residual is None else residual.contiguous()
     out_bf16 = residual is None or residual.dtype == torch.bfloat16
-    if norm is not None:  # the unit's affine (NormAct.affine's) made inside the same call
+    if norm is not None:  # the unit's eval-mode affine (norm_affines') made inside the same call
         if lengths is None and m is not None:
             lengths = lengths_of(m)
         scale, shift = norm.bn.eval_affine()
@@ -596,12 +596,6 @@ class NormAct(nn.Module):
         self.bn = MaskedBatchNorm(c, eps=1e-5)
         self.out_dtype = torch.float32  # bf16 when the layers it feeds run in bf16 (set by set_compute_dtype)
 
-    def affine(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None,
-               moments: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The unit in eval mode as one per-set affine, y = relu(a x + s): (a, s), (B, C) fp32 each (x on the
-        fused ops' path; ``moments``: x's, when the GEMM that made x took them)."""
-        return norm_affines(x, m, lengths, self, moments=moments)[0]
-
     def forward(self, x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None,
                 moments: list[torch.Tensor] | None = None) -> torch.Tensor:
         """``moments``: x's [mean, var] where the GEMM that made x took them (``norm_linear``), else None."""
@@ -636,8 +630,9 @@ class NormAct(nn.Module):
 
 def norm_affines(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None, *units: NormAct,
                  moments: list[torch.Tensor] | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """``NormAct.affine`` of several units that normalize the same x: one pass of moments for all of them
-    (none with ``moments``)."""
+    """Each unit's eval-mode affine, y = relu(a x + s): [(a, s)] with (B, C) fp32 each, for units that all
+    normalize x (on the fused ops' path): one pass of moments for all of them, none with ``moments`` (x's,
+    when the GEMM that made x took them)."""
     if lengths is None and m is not None:
         lengths = lengths_of(m)
     scales, shifts = [], []

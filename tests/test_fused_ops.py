@@ -300,7 +300,7 @@ def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
     tiles = ext.amx_pack(torch.randn(96, 128))
     b, r = torch.randn(96), torch.randn(3, 203, 96)
     with torch.inference_mode():
-        a, s = unit.affine(x, m, lengths)
+        (a, s), = network.norm_affines(x, m, lengths, unit)
         scale, shift = unit.bn.eval_affine()
         h = ext.norm_act(x, lengths, scale, shift, network.CN_EPS, True)
         for add, out_bf16 in ((None, True), (r, False), (r.bfloat16(), True)):
@@ -346,7 +346,8 @@ def test_gemm_epilogue_moments_match_the_moments_of_its_output():
             want_mean, want_var = ext.masked_moments(y, lengths)
             assert torch.allclose(mean, want_mean, atol=1e-6, rtol=1e-5)
             assert torch.allclose(var, want_var, atol=1e-6, rtol=1e-5)
-            for got, want in zip(unit.affine(y, m, lengths, [mean, var]), unit.affine(y, m, lengths), strict=True):
+            for got, want in zip(network.norm_affines(y, m, lengths, unit, moments=[mean, var])[0],
+                                 network.norm_affines(y, m, lengths, unit)[0], strict=True):
                 assert torch.allclose(got, want, atol=1e-5, rtol=1e-4)
         # Without lengths every row of every set counts.
         full = torch.full((3,), 203, dtype=torch.int64)

@@ -587,10 +587,6 @@ at::Tensor eight_point_solve(const at::Tensor& XwX) {
   return E;
 }
 
-// Indices that sort each row of keys (B, N) fp32 in descending order, equal keys in index order: what
-// torch.sort(descending=True, stable=True) returns (NaN first, -0 equal to 0), by an LSD radix sort of the
-// keys' bits (three stable counting passes of 11 bits): O(N), where torch's comparison sort took ~150 µs
-// for N = 2000.
 // The kNN graph in sequence positions after CSLB's order: inv with inv[b, order[b, p]] = p, and
 // nbr_seq[b, p, j] = inv[b, nbr[b, order[b, p], j]]. One pass each, where the torch twin (a scatter for inv,
 // then a row gather and an index gather) makes five ops, ~30 µs a layer of dispatch at small N.
@@ -619,6 +615,10 @@ std::vector<at::Tensor> sequence_graph(const at::Tensor& order, const at::Tensor
   return {inv, out};
 }
 
+// Indices that sort each row of keys (B, N) fp32 in descending order, equal keys in index order: what
+// torch.sort(descending=True, stable=True) returns (NaN first, -0 equal to 0), by an LSD radix sort of the
+// keys' bits (three stable counting passes of 11 bits): O(N), where torch's comparison sort took ~150 µs
+// for N = 2000.
 at::Tensor sort_desc(const at::Tensor& keys) {
   TORCH_CHECK(keys.device().is_cpu() && keys.scalar_type() == at::kFloat && keys.dim() == 2 && keys.is_contiguous(),
               "keys must be a contiguous float32 CPU tensor (B, N)");

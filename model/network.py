@@ -174,9 +174,12 @@ def sequence_graph(order: torch.Tensor, nbr: torch.Tensor) -> tuple[torch.Tensor
     return inv, torch.gather(inv, 1, seq.reshape(order.shape[0], -1)).view_as(seq)
 
 
-def lengths_of(m: torch.Tensor | None) -> torch.Tensor | None:
-    """(B,) int64 valid counts of a prefix mask (B, N, 1); the network only ever pads at the end."""
-    return None if m is None else m.sum(1).view(-1).to(torch.int64)
+def lengths_of(m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor | None:
+    """(B,) int64 valid counts of a prefix mask (B, N, 1), or ``lengths`` where the caller has them already;
+    the network only ever pads at the end."""
+    if lengths is not None or m is None:
+        return lengths
+    return m.sum(1).view(-1).to(torch.int64)
 
 
 def residual_add(x: torch.Tensor, y: torch.Tensor, scale: torch.Tensor | None = None,
@@ -442,8 +445,7 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     add = None if residual is None else residual.contiguous()
     out_bf16 = residual is None or residual.dtype == torch.bfloat16
     if norm is not None:  # the unit's eval-mode affine (norm_affines') made inside the same call
-        if lengths is None and m is not None:
-            lengths = lengths_of(m)
+        lengths = lengths_of(m, lengths)
         scale, shift = norm.bn.eval_affine()
         out = amx_ext().amx_norm_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, lengths, scale, shift,
                                         CN_EPS, x_moments or [], moments)
@@ -601,8 +603,7 @@ class NormAct(nn.Module):
         """``moments``: x's [mean, var] where the GEMM that made x took them (``norm_linear``), else None."""
         ext = None if self.training or self.bn.weight.dtype != torch.float32 else fused_ops(x)
         if ext is not None:
-            if lengths is None:
-                lengths = lengths_of(m)
+            lengths = lengths_of(m, lengths)
             scale, shift = self.bn.eval_affine()
             return ext.norm_act(x.contiguous(), lengths, scale, shift, CN_EPS, self.out_dtype == torch.bfloat16,
                                 moments or [])
@@ -633,8 +634,7 @@ def norm_affines(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor 
     """Each unit's eval-mode affine, y = relu(a x + s): [(a, s)] with (B, C) fp32 each, for units that all
     normalize x (on the fused ops' path): one pass of moments for all of them, none with ``moments`` (x's,
     when the GEMM that made x took them)."""
-    if lengths is None and m is not None:
-        lengths = lengths_of(m)
+    lengths = lengths_of(m, lengths)
     scales, shifts = [], []
     for u in units:
         scale, shift = u.bn.eval_affine()
@@ -668,7 +668,7 @@ def masked_mean(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor |
     mean would. fp32 keeps torch's summation order: a last-bit change there can flip CSLB's order."""
     ext = fused_ops(x) if x.dim() == 3 and x.dtype == torch.bfloat16 else None
     if ext is not None:
-        return ext.masked_moments(x.contiguous(), lengths if lengths is not None or m is None else lengths_of(m))[0]
+        return ext.masked_moments(x.contiguous(), lengths_of(m, lengths))[0]
     if m is None:
         return x.mean(1, keepdim=True)
     return (x * m).sum(1, keepdim=True) / m.sum(1, keepdim=True).clamp_min(1.0)

@@ -22,9 +22,8 @@
 #include <type_traits>
 #include <vector>
 
-#include "ops.h"
-
 #include "amx.h"
+#include "ops.h"
 #include "pool.h"
 #include "simd.h"
 
@@ -250,6 +249,14 @@ struct AOperand {
   }
 };
 
+// The addend's 16 lanes at o (masked by m), plus output row r's add_row value where one is given: the fp32
+// sum that a separate add of the row value would store.
+template <typename AddT>
+inline __m512 addend(const AddT* add, int64_t o, __mmask16 m, const Epilogue& ep, int64_t r) {
+  const __m512 a = ld(add + o, m);
+  return ep.add_row != nullptr ? _mm512_add_ps(a, _mm512_set1_ps(ep.add_row[r])) : a;
+}
+
 // The plain epilogue of one 32 x 32 output block with bf16 output and both 16-column halves inside the
 // output: each row's two halves rounded by one conversion and stored by one 64-byte store. The same values
 // as the per-half loop in gemm_blocks (same operations per lane, same rounding, same moment order).
@@ -273,14 +280,8 @@ void bf16_epilogue_pair(const float* acc, Bias bias, const AddT* add, uint16_t* 
         v0 = rounded(y, v0);
         v1 = rounded(y, v1);
       }
-      __m512 a0 = ld(add + o, (__mmask16)0xFFFF), a1 = ld(add + o + 16, (__mmask16)0xFFFF);
-      if (ep.add_row != nullptr) {
-        const __m512 ar = _mm512_set1_ps(ep.add_row[r0 + r]);
-        a0 = _mm512_add_ps(a0, ar);
-        a1 = _mm512_add_ps(a1, ar);
-      }
-      v0 = _mm512_add_ps(v0, a0);
-      v1 = _mm512_add_ps(v1, a1);
+      v0 = _mm512_add_ps(v0, addend(add, o, (__mmask16)0xFFFF, ep, r0 + r));
+      v1 = _mm512_add_ps(v1, addend(add, o + 16, (__mmask16)0xFFFF, ep, r0 + r));
     }
     const __m512i packed = bf16x32(v0, v1);
     if (ep.mom != nullptr && r0 + r < ep.mom_rows) {  // the values stored
@@ -362,9 +363,7 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
             // A bf16 sum of bf16 operands: the product as the layer stores it, then the add (a separate
             // bf16 add's values, without its pass over memory).
             if (std::is_same_v<AddT, uint16_t> && std::is_same_v<OutT, uint16_t>) v = rounded(y, v);
-            __m512 a = ld(add + o, m);
-            if (ep.add_row != nullptr) a = _mm512_add_ps(a, _mm512_set1_ps(ep.add_row[r0 + r]));
-            v = _mm512_add_ps(v, a);
+            v = _mm512_add_ps(v, addend(add, o, m, ep, r0 + r));
           }
           if (mom != nullptr && r0 + r < mom_rows) {
             const __m512 q = rounded(y, v);  // the value stored
@@ -771,8 +770,8 @@ std::vector<at::Tensor> amx_norm_linear(const at::Tensor& x, const at::Tensor& p
                                         const at::Tensor& bn_scale, const at::Tensor& bn_shift, double eps,
                                         const std::vector<at::Tensor>& x_moments, bool moments) {
   const auto as = norm_coeffs(x, lengths, {bn_scale}, {bn_shift}, eps, x_moments);
-  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, as[0], as[1], moments,
-                         moments ? lengths : OptT(c10::nullopt), c10::nullopt);
+  return amx_linear_impl(x, packed, n_out, bias, add, out_bf16, c10::nullopt, as[0], as[1], moments, lengths,
+                         c10::nullopt);
 }
 
 }  // namespace corrmamba

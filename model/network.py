@@ -393,6 +393,10 @@ class Linear(nn.Linear):
             self.__dict__["_amx_weight"] = packed
         return packed
 
+    def padded_t(self) -> torch.Tensor:
+        """The fp32 weight as ``linear_f32`` reads it (``_padded_t``), kept until the weight changes."""
+        return derived(self, "wt", (self.weight,), lambda: _padded_t(self.weight))
+
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         amx = self.amx_weight()
         if amx is not None and x.is_contiguous() and fused_ops(x) is not None:
@@ -407,9 +411,8 @@ class Linear(nn.Linear):
         if self.weight.dtype == torch.float32 and _skinny(self.weight) and not self.weight.is_inference():
             ext = fused_ops(x) if not (self.weight.requires_grad and torch.is_grad_enabled()) else None
             if ext is not None:
-                wt = derived(self, "wt", (self.weight,), lambda: _padded_t(self.weight))
                 bias = None if self.bias is None else self.bias.contiguous()
-                y = ext.linear_f32(x.reshape(-1, x.shape[-1]), wt, self.out_features, bias)
+                y = ext.linear_f32(x.reshape(-1, x.shape[-1]), self.padded_t(), self.out_features, bias)
                 y = y.view(*x.shape[:-1], self.out_features)
                 return y if residual is None else residual_add(residual, y)
         # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
@@ -842,19 +845,25 @@ class LGPL(nn.Module):
     def anchor_weight(self) -> torch.Tensor:
         return (self.w_anchor + self.w_diff).sum(0)  # Σ_p (W_a,p + W_b,p)
 
+    def packed_weights(self) -> tuple[torch.Tensor | AmxWeight | None, torch.Tensor | AmxWeight | None]:
+        """The inference GEMMs' packed weights (``packed_weight``; None where the plain GEMM runs): the anchor's
+        Σ_p (W_a,p + W_b,p), and every W_b,p stacked (p·C, C) for all positions in one GEMM."""
+        C = self.w_diff.shape[-1]
+        pa = packed_weight(self, "anchor", (self.w_anchor, self.w_diff), self.anchor_weight)
+        pq = packed_weight(self, "diff", (self.w_diff,), lambda: self.w_diff.reshape(self.p * C, C))
+        return pa, pq
+
     def forward(self, f: torch.Tensor, grouped: torch.Tensor, m: torch.Tensor | None,
                 lengths: torch.Tensor | None = None) -> torch.Tensor:
         B, N, C = f.shape
         w = self.w_diff.dtype
         fw = cast(f, w)
-        pa = packed_weight(self, "anchor", (self.w_anchor, self.w_diff), self.anchor_weight)
+        pa, pq = self.packed_weights()
         anchor = F.linear(fw, self.anchor_weight(), self.b1) if pa is None else packed_linear(fw, pa, self.b1)
         ext = fused_ops(anchor)
         if ext is not None:
             # W_b,p f_j for every point j and position p in one GEMM, (B, N, p·C); the kernel sums the rows.
-            w_all = self.w_diff.reshape(self.p * C, C)
-            pq = packed_weight(self, "diff", (self.w_diff,), lambda: w_all)
-            q = F.linear(fw, w_all) if pq is None else packed_linear(fw, pq, None)
+            q = F.linear(fw, self.w_diff.reshape(self.p * C, C)) if pq is None else packed_linear(fw, pq, None)
             h = ext.lgpl_edges(anchor.contiguous(), q, grouped.contiguous())
         elif self.training and _fused_training(anchor, self.w_diff):
             h = _LgplEdgesTrain.apply(anchor, F.linear(fw, self.w_diff.reshape(self.p * C, C)),
@@ -1020,6 +1029,15 @@ class OAFilter(nn.Module):
             h = self.mix_clusters(h)
         return norm_linear(self.n3, self.l3, h, None, None, residual=x)
 
+    def cluster_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``mix_clusters``' AMX operands, kept: W₂ (k, k_pad) with its columns zero-padded to a tile multiple,
+        and b₂ as an fp32 column (k, 1)."""
+        k = self.l2.out_features
+        kp = tile_multiple(k)
+        w2 = derived(self, "l2_padded", (self.l2.weight,), lambda: F.pad(self.l2.weight, (0, kp - k)).contiguous())
+        b2 = derived(self, "l2_bias_rows", (self.l2.bias,), lambda: self.l2.bias.float()[:, None].contiguous())
+        return w2, b2
+
     def mix_clusters(self, h: torch.Tensor) -> torch.Tensor:
         """The twin's cluster-wise step, h + W₂·ReLU(BN(h)) + b₂ over the k clusters, in the (B, k, C) layout
         as one batched GEMM: the twin's transposed (B, C, k) map costs three strided copies per layer."""
@@ -1028,12 +1046,9 @@ class OAFilter(nn.Module):
         g = fused_ops(h).row_affine_relu(h, scale.float(), shift.float(), self.l2.weight.dtype == torch.bfloat16)
         amx = amx_ext() if _packable(self.l2.weight) else None
         if amx is not None:  # W₂ (k × k, columns padded to 32) times g on AMX, h + b₂ added in its epilogue
-            B, k, C = h.shape
-            kp = tile_multiple(k)
-            w2 = derived(self, "l2_padded", (self.l2.weight,), lambda: F.pad(self.l2.weight, (0, kp - k)).contiguous())
-            b2 = derived(self, "l2_bias_rows", (self.l2.bias,), lambda: self.l2.bias.float()[:, None].contiguous())
+            w2, b2 = self.cluster_weights()
             # fp32 out: (h + b₂ in fp32) + W₂·g, the sum h + b₂ made in the epilogue, never written
-            return amx.amx_linear(w2, amx.amx_pack_t(g, kp), C, None, h, False, add_row=b2)
+            return amx.amx_linear(w2, amx.amx_pack_t(g, w2.shape[1]), h.shape[2], None, h, False, add_row=b2)
         w = self.l2.weight.expand(h.shape[0], -1, -1)
         return residual_add(h.float(), torch.baddbmm(self.l2.bias[:, None], w, g))
 
@@ -1086,6 +1101,26 @@ class OrderAwareBlock(nn.Module):
         up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
         return self.fuse_with_input(f, fw, up, lengths)
 
+    def fuse_weights(self) -> tuple[torch.Tensor | AmxWeight | None, torch.Tensor | AmxWeight | None]:
+        """The fuse GEMM's two halves packed (``packed_weight``; None where the plain GEMM runs): W_up for the
+        unpooled features, W_f for the block's input."""
+        wf = self.fuse.weight
+        C = wf.shape[0]
+        return (packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:]),
+                packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C]))
+
+    def unpool_weights(self) -> tuple[AmxWeight, torch.Tensor]:
+        """DiffUnpool's AMX operands, kept: the weight packed with zero rows up to k_pad outputs (the softmax
+        masks them), and its bias zero-padded to k_pad in fp32."""
+        amx = amx_ext()
+        k = self.pool.out_features
+        k_pad = tile_multiple(k)
+        pu = derived(self, "unpool_padded", (self.unpool.weight,),
+                     lambda: AmxWeight(amx.amx_pack(F.pad(self.unpool.weight, (0, 0, 0, k_pad - k))), k_pad))
+        bu = derived(self, "unpool_bias_padded", (self.unpool.bias,), lambda: F.pad(self.unpool.bias.float(),
+                                                                                      (0, k_pad - k)))
+        return pu, bu
+
     def fuse_with_input(self, f: torch.Tensor, fw: torch.Tensor, up: torch.Tensor, lengths: torch.Tensor | None
                         ) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
         """f + fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), each adding into
@@ -1093,11 +1128,10 @@ class OrderAwareBlock(nn.Module):
         moments from the last GEMM's epilogue on AMX tiles (else None)."""
         B, N, C = f.shape
         wf = self.fuse.weight
-        p_up = packed_weight(self, "fuse_up", (wf,), lambda: wf[:, C:])
+        p_up, p_f = self.fuse_weights()
         if p_up is None:
             t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
             return residual_add(f, t, bias=self.fuse.bias), None
-        p_f = packed_weight(self, "fuse_f", (wf,), lambda: wf[:, :C])
         t = packed_linear(up, p_up, self.fuse.bias, residual=f)
         if not isinstance(p_f, AmxWeight):
             return packed_linear(fw, p_f, None, residual=t), None
@@ -1123,10 +1157,7 @@ class OrderAwareBlock(nn.Module):
                                             valid_points)
         pooled = self.filter(amx.amx_linear(St, amx.amx_pack_t(fw, n_pad), C, None, None, False, st_inv))  # (B, k, C)
         # DiffUnpool: logits over k_pad clusters (zero weight rows past k, masked by the softmax).
-        pu = derived(self, "unpool_padded", (self.unpool.weight,),
-                     lambda: AmxWeight(amx.amx_pack(F.pad(self.unpool.weight, (0, 0, 0, k_pad - k))), k_pad))
-        bu = derived(self, "unpool_bias_padded", (self.unpool.bias,), lambda: F.pad(self.unpool.bias.float(),
-                                                                                      (0, k_pad - k)))
+        pu, bu = self.unpool_weights()
         S2, s2_inv = amx.amx_linear_softmax(f, pu.tiles, k_pad, bu, torch.full((B,), k, dtype=torch.int64),
                                             *unpool_affine)
         up = amx.amx_linear(S2, amx.amx_pack_t(cast(pooled, torch.bfloat16), k_pad), C, None, None, True, s2_inv)
@@ -1263,6 +1294,11 @@ class CorrMamba(nn.Module):
             m = mask[..., None].float()
         else:
             lengths, m = None, None
+        native = self.__dict__.get("_native")
+        if native is not None and trace is None and _native_applies(x):
+            out = native(x.contiguous(), inputs0.contiguous(), mask, lengths, *native_isas())
+            L = len(self.layers)
+            return {"logits": out[:L], "essentials": out[L : 2 * L], "order": out[2 * L], "scores": out[2 * L + 1]}
         nbr = trace.replayed("knn", advance=False) if trace is not None else None
         if nbr is None:
             with stage("knn"):
@@ -1306,6 +1342,113 @@ def set_compute_dtype(model: CorrMamba, dtype: torch.dtype) -> CorrMamba:
         layer.camf.mamba.x_proj.float()
         layer.camf.mamba.dt_proj.float()
     return model
+
+
+def _native_applies(x: torch.Tensor) -> bool:
+    """The native forward runs only what the Python fast path would run on AMX tiles: not with the plain twins
+    forced, the reference scan, the stage clock or a profiler (those observe the Python path's stages)."""
+    return (x.dtype == torch.float32 and x.is_cpu and not (x.requires_grad and torch.is_grad_enabled())
+            and _fused_enabled() and stage_clock is None
+            and not torch.autograd.profiler._is_profiler_enabled and kernel_isa() is not None)
+
+
+def native_isas() -> tuple[int, int]:
+    """(kNN isa, scan isa) as ``spatial_knn`` and ``selective_scan_channels_last`` pick them."""
+    isa = {"avx512": 2, "avx2": 1}[kernel_isa()]
+    return isa, isa
+
+
+def native_forward(model: CorrMamba) -> object | None:
+    """The frozen bf16 model's forward as one extension call (model/csrc/forward.cpp), attached to the model
+    (``CorrMamba._forward`` then calls it where ``_native_applies``), or None where the Python fast path would
+    not run on AMX tiles throughout (fp32, no AMX, the plain twins forced): then nothing is attached.
+
+    It runs the same kernels on the same operands as the Python fast path, which stays the reference
+    (tests/test_native_forward.py checks the two equal bit for bit); what it saves is the Python around ~230
+    kernel calls a forward. The operands come from the layers' own accessors, so both paths read one copy."""
+    amx = amx_ext()
+    if (amx is None or not _fused_enabled() or not model.__dict__.get("_frozen")
+            or not _packable(model.layers[0].cslb.l1.weight)):  # fp32, or inference tensors: no AMX GEMMs
+        return None
+
+    def lin(t: dict, i: dict, key: str, layer: Linear) -> bool:
+        w = layer.amx_weight()
+        if w is None:
+            return False
+        t[key], i[key + ".n"] = w.tiles, w.n_out
+        if layer.bias is not None:
+            t[key + ".b"] = layer.bias
+        return True
+
+    def packed(t: dict, i: dict, key: str, w) -> bool:
+        if not isinstance(w, AmxWeight):
+            return False
+        t[key], i[key + ".n"] = w.tiles, w.n_out
+        return True
+
+    def norm(t: dict, key: str, unit: NormAct | MaskedBatchNorm) -> None:
+        scale, shift = (unit.bn if isinstance(unit, NormAct) else unit).eval_affine()
+        t[key + ".scale"], t[key + ".shift"] = scale.float(), shift.float()
+
+    def skinny(t: dict, i: dict, key: str, layer: Linear) -> bool:
+        if layer.weight.dtype != torch.float32 or not _skinny(layer.weight):
+            return False
+        t[key], i[key + ".n"] = layer.padded_t(), layer.out_features
+        if layer.bias is not None:
+            t[key + ".b"] = layer.bias.contiguous()
+        return True
+
+    layers, ints = [], []
+    for layer in model.layers:
+        t, i = {}, {}
+        mb, oa = layer.camf.mamba, layer.oa
+        pa, pq = layer.lgpl.packed_weights()
+        up, pf = oa.fuse_weights()
+        ok = [skinny(t, i, "embed", layer.embed), lin(t, i, "cslb.l1", layer.cslb.l1),
+              lin(t, i, "cslb.l2", layer.cslb.l2), packed(t, i, "lgpl.anchor", pa), packed(t, i, "lgpl.diff", pq),
+              lin(t, i, "lgpl.conv2", layer.lgpl.conv2), lin(t, i, "mamba.in_proj", mb.in_proj),
+              skinny(t, i, "mamba.x_proj", mb.x_proj), lin(t, i, "mamba.out_proj", mb.out_proj),
+              lin(t, i, "camf.att1", layer.camf.att1), lin(t, i, "camf.att2", layer.camf.att2),
+              lin(t, i, "oa.filter.l1", oa.filter.l1), lin(t, i, "oa.filter.l3", oa.filter.l3),
+              _packable(oa.filter.l2.weight), packed(t, i, "oa.fuse_up", up), packed(t, i, "oa.fuse_f", pf),
+              lin(t, i, "predictor", layer.predictor), layer.lgpl.b1.dtype == torch.bfloat16]
+        for part in ("pre", "post"):
+            blocks = getattr(layer, part)
+            i[f"{part}.blocks"] = len(blocks)
+            for b, blk in enumerate(blocks):
+                ok += [lin(t, i, f"{part}.{b}.l1", blk.l1), lin(t, i, f"{part}.{b}.l2", blk.l2)]
+                norm(t, f"{part}.{b}.n1", blk.n1)
+                norm(t, f"{part}.{b}.n2", blk.n2)
+        units = [layer.cslb.norm, layer.lgpl.norm, layer.camf.norm, oa.pool_norm, oa.unpool_norm, oa.filter.n1,
+                 oa.filter.n3] + [u for blk in [*layer.pre, *layer.post] for u in (blk.n1, blk.n2)]
+        if not all(ok) or any(u.out_dtype != torch.bfloat16 for u in units):
+            return None
+        t["lgpl.anchor.b"] = layer.lgpl.b1
+        for key, unit in (("cslb.norm", layer.cslb.norm), ("lgpl.norm", layer.lgpl.norm),
+                          ("camf.norm", layer.camf.norm), ("oa.pool_norm", oa.pool_norm),
+                          ("oa.unpool_norm", oa.unpool_norm), ("oa.filter.n1", oa.filter.n1),
+                          ("oa.filter.n3", oa.filter.n3), ("oa.filter.bn2", oa.filter.bn2)):
+            norm(t, key, unit)
+        i["lgpl.groups"] = layer.lgpl.g
+        t["mamba.conv_w"], t["mamba.conv_b"] = mb.conv_w.float().contiguous(), mb.conv_b.float().contiguous()
+        t["mamba.A"], t["mamba.D"], t["mamba.dt_bias"] = mb.state_matrix(), mb.D.float(), mb.dt_bias.float()
+        t["mamba.dt_proj"] = mb.delta_projection().t().contiguous()  # (r, d): the kernel's layout, no copy
+        i["mamba.d_inner"], i["mamba.dt_rank"], i["mamba.d_state"] = mb.di, mb.r, mb.n
+        t["oa.pool"] = oa.pool.weight
+        w2, b2 = oa.filter.cluster_weights()
+        t["oa.filter.w2"], t["oa.filter.b2"], i["oa.filter.w2.k"] = w2, b2, w2.shape[1]
+        pu, bu = oa.unpool_weights()
+        t["oa.unpool"], t["oa.unpool.b"], i["oa.unpool.n"] = pu.tiles, bu, pu.n_out
+        if oa.fuse.bias is not None:
+            t["oa.fuse.b"] = oa.fuse.bias
+        i["oa.clusters"] = oa.pool.out_features
+        layers.append(t)
+        ints.append(i)
+    from model.scan import CHUNK
+
+    native = amx.NativeForward(layers, ints, {"knn": model.config.knn, "scan_chunk": CHUNK}, CN_EPS)
+    model.__dict__["_native"] = native
+    return native
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,12 +95,15 @@ class Predictor:
         self.threshold = float(threshold)
         self.dtype = info.dtype
         self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
-        from model.network import freeze, set_compute_dtype
+        from model.network import freeze, native_forward, set_compute_dtype
         from model.scan import load_kernel
 
         self._ext = load_kernel()  # its kernels' thread team (``model.runtime.team_threads``)
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
         freeze(self.model)  # the predictor's weights never change
+        # bf16 on AMX: the whole forward as one extension call (CORRMAMBA_NATIVE=0: the Python fast path).
+        if os.environ.get("CORRMAMBA_NATIVE", "1") != "0":
+            native_forward(self.model)
 
     @classmethod
     def load(cls, weights: str | Path | None = None, dtype: str = "fp32",
@@ -148,6 +152,12 @@ class Predictor:
             torch.set_num_threads(n)
         with self._team(hold=n == 1), torch.inference_mode():
             return self.model(x, side, mask, trace=trace)
+
+    @property
+    def forward_path(self) -> str:
+        """"native" where the whole forward is one extension call (``model.network.native_forward``), else
+        "python"."""
+        return "native" if "_native" in self.model.__dict__ else "python"
 
     @contextlib.contextmanager
     def _team(self, hold: bool):

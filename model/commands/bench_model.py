@@ -3,7 +3,9 @@
 Medians over repeated forwards of random inputs after warm-up; a benchmark, not a test (this machine is
 shared and noisy). Comma lists (``--n 1000,2000 --batch 1,8 --dtype fp32,bf16``) print a list of objects.
 ``--profile`` adds per-stage medians (kNN, CSLB, LGPL, CAMF, PointCN, order-aware, eight-point) and the top
-ops. The OpenMP wait policy is fixed at process start: compare ``OMP_WAIT_POLICY=PASSIVE`` (what
+ops; they come from the Python forward (the native one has no stages), while ``median_ms`` is what
+``forward`` names: "native" (bf16 on AMX, ``model.network.native_forward``; ``CORRMAMBA_NATIVE=0`` turns it
+off) or "python". The OpenMP wait policy is fixed at process start: compare ``OMP_WAIT_POLICY=PASSIVE`` (what
 ``corrmamba serve`` sets) with the default by running the command under each; the JSON records it, and
 ``threads_used`` (torch's threads: under the passive policy one below ``model.runtime.PARALLEL_MIN_POINTS``
 points, as in the service, ``model.runtime.forward_threads``) and ``team_threads`` (the extension kernels'
@@ -50,7 +52,7 @@ def bench_model(predictor, n: int, batch: int, repeats: int, profile: bool = Fal
     med = statistics.median(times)
     out = {"n": n, "batch": batch, "dtype": predictor.info.dtype, "median_ms": round(1000 * med, 3),
            "pairs_per_s": round(batch / med, 3), "params": predictor.info.params,
-           "scan_impl": predictor.info.scan_impl, "threads": predictor.max_threads,
+           "scan_impl": predictor.info.scan_impl, "forward": predictor.forward_path, "threads": predictor.max_threads,
            "threads_used": forward_threads(n * batch, predictor.max_threads, predictor.info.dtype),
            "team_threads": team_threads(predictor.max_threads),
            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")}

@@ -1,7 +1,29 @@
-// bf16 GEMMs on AMX tiles with a fused epilogue (amx.cpp), registered into the one extension module.
+// bf16 GEMMs on AMX tiles with a fused epilogue (amx.cpp), registered into the one extension module; the GEMMs
+// are declared here for the native forward (forward.cpp). Arguments as their bindings document them.
 #pragma once
 #include <torch/extension.h>
 
+#include <vector>
+
 namespace corrmamba {
 void register_amx(pybind11::module& m);
-}
+using OptTensor = c10::optional<at::Tensor>;
+bool amx_available();
+at::Tensor amx_pack(const at::Tensor& w, const OptTensor& pre_a, const OptTensor& pre_s);
+at::Tensor amx_pack_t(const at::Tensor& src, int64_t K);
+at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const OptTensor& bias,
+                      const OptTensor& add, bool out_bf16, const OptTensor& row_scale, const OptTensor& pre_a,
+                      const OptTensor& pre_s, const OptTensor& add_row);
+std::vector<at::Tensor> amx_linear_softmax(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
+                                           const OptTensor& bias, const at::Tensor& softmax_lengths,
+                                           const OptTensor& pre_a, const OptTensor& pre_s);
+std::vector<at::Tensor> amx_linear_moments(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
+                                           const OptTensor& bias, const OptTensor& add, bool out_bf16,
+                                           const OptTensor& pre_a, const OptTensor& pre_s,
+                                           const OptTensor& moments_lengths);
+std::vector<at::Tensor> amx_norm_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out,
+                                        const OptTensor& bias, const OptTensor& add, bool out_bf16,
+                                        const OptTensor& lengths, const at::Tensor& bn_scale,
+                                        const at::Tensor& bn_shift, double eps,
+                                        const std::vector<at::Tensor>& x_moments, bool moments);
+}  // namespace corrmamba

@@ -6,9 +6,11 @@
 #include <vector>
 
 #include "amx.h"
+#include "forward.h"
 #include "knn.h"
 #include "ops.h"
 #include "pool.h"
+#include "scan.h"
 #include "scan_params.h"
 
 namespace corrmamba_avx512 {
@@ -178,6 +180,10 @@ at::Tensor new_out(const at::Tensor& like, const ScanParams& p, at::IntArrayRef 
   return p.lengths ? at::zeros(shape, like.options()) : at::empty(shape, like.options());
 }
 
+}  // namespace
+
+namespace corrmamba {
+
 // Returns (out, checkpoints); checkpoints is empty unless save_checkpoints.
 std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
                                  const at::Tensor& B, const at::Tensor& C, const OptT& D, const OptT& z,
@@ -197,6 +203,12 @@ std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, c
   run(p, isa, false);
   return {out, ck};
 }
+
+}  // namespace corrmamba
+
+namespace {
+
+using corrmamba::scan_fwd;
 
 // Returns (du, ddelta, dA, dB, dC, dD, dz, dbias); dz/dD/dbias are empty when their input was absent.
 std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
@@ -255,4 +267,5 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   corrmamba::register_ops(m);
   corrmamba::register_amx(m);
   corrmamba::register_pool(m);
+  corrmamba::register_forward(m);
 }

@@ -1,0 +1,294 @@
+// The network's bf16 inference forward on AMX tiles as one call (model.network.native_forward builds it).
+//
+// Why: on a small set the kernels are a few µs each, and the Python around them (module calls, the fused
+// path's checks, argument conversion for ~230 kernel calls a forward) cost about as much as they do. This
+// runs the same kernels, in the same order, on the same arguments as the Python fast path of a frozen bf16
+// model (CorrMamba._forward → CorrMambaLayer.forward, each step below names its Python counterpart), so its
+// outputs are that path's bit for bit; tests/test_native_forward.py checks them equal. The Python path stays
+// the reference, and serves everything this does not: fp32, training, traces, the stage clock.
+#include <torch/extension.h>
+
+#include <map>
+#include <string>
+#include <vector>
+
+#include "amx.h"
+#include "knn.h"
+#include "ops.h"
+#include "scan.h"
+
+namespace corrmamba {
+namespace {
+
+using Tensors = std::map<std::string, at::Tensor>;
+using Ints = std::map<std::string, int64_t>;
+const OptTensor none;
+
+const at::Tensor& need(const Tensors& t, const std::string& k) {
+  const auto it = t.find(k);
+  TORCH_CHECK(it != t.end(), "native forward: no weight ", k);
+  return it->second;
+}
+
+OptTensor maybe(const Tensors& t, const std::string& k) {
+  const auto it = t.find(k);
+  return it == t.end() ? none : OptTensor(it->second);
+}
+
+int64_t need_int(const Ints& i, const std::string& k) {
+  const auto it = i.find(k);
+  TORCH_CHECK(it != i.end(), "native forward: no setting ", k);
+  return it->second;
+}
+
+// A GEMM weight: AMX tiles (or linear_f32's padded Wᵀ), its bias if any, its output width.
+struct Lin {
+  at::Tensor w;
+  OptTensor b;
+  int64_t n = 0;
+  Lin() = default;
+  Lin(const Tensors& t, const Ints& i, const std::string& k) : w(need(t, k)), b(maybe(t, k + ".b")), n(need_int(i, k + ".n")) {}
+  at::Tensor operator()(const at::Tensor& x, bool out_bf16 = true, const OptTensor& add = none) const {
+    return amx_linear(x, w, n, b, add, out_bf16, none, none, none, none);
+  }
+};
+
+// An eval-mode norm unit (batch norm's per-channel affine after the context norm).
+struct Norm {
+  at::Tensor scale, shift;
+  Norm() = default;
+  Norm(const Tensors& t, const std::string& k) : scale(need(t, k + ".scale")), shift(need(t, k + ".shift")) {}
+};
+
+struct PointCNW {
+  Norm n1, n2;
+  Lin l1, l2;
+};
+
+struct LayerW {
+  Lin embed, cslb_l1, cslb_l2, anchor, diff, conv2, in_proj, x_proj, out_proj, att1, att2, predictor;
+  Norm cslb_norm, lgpl_norm, camf_norm;
+  int64_t groups = 0, d_inner = 0, dt_rank = 0, d_state = 0;
+  at::Tensor conv_w, conv_b, A, D, dt_bias, dt_proj;
+  std::vector<PointCNW> pre, post;
+  // Order-aware block.
+  Norm pool_norm, unpool_norm, f_n1, f_n3;
+  at::Tensor pool_w, bn2_scale, bn2_shift, w2, b2, unpool_tiles, unpool_bias;
+  Lin f_l1, f_l3, fuse_up, fuse_f;
+  OptTensor fuse_b;
+  int64_t clusters = 0, clusters_pad = 0, unpool_pad = 0;
+
+  LayerW(const Tensors& t, const Ints& i) {
+    embed = Lin(t, i, "embed");
+    cslb_l1 = Lin(t, i, "cslb.l1");
+    cslb_l2 = Lin(t, i, "cslb.l2");
+    cslb_norm = Norm(t, "cslb.norm");
+    anchor = Lin(t, i, "lgpl.anchor");
+    diff = Lin(t, i, "lgpl.diff");
+    conv2 = Lin(t, i, "lgpl.conv2");
+    lgpl_norm = Norm(t, "lgpl.norm");
+    groups = need_int(i, "lgpl.groups");
+    in_proj = Lin(t, i, "mamba.in_proj");
+    x_proj = Lin(t, i, "mamba.x_proj");
+    out_proj = Lin(t, i, "mamba.out_proj");
+    conv_w = need(t, "mamba.conv_w");
+    conv_b = need(t, "mamba.conv_b");
+    A = need(t, "mamba.A");
+    D = need(t, "mamba.D");
+    dt_bias = need(t, "mamba.dt_bias");
+    dt_proj = need(t, "mamba.dt_proj");
+    d_inner = need_int(i, "mamba.d_inner");
+    dt_rank = need_int(i, "mamba.dt_rank");
+    d_state = need_int(i, "mamba.d_state");
+    camf_norm = Norm(t, "camf.norm");
+    att1 = Lin(t, i, "camf.att1");
+    att2 = Lin(t, i, "camf.att2");
+    for (const char* part : {"pre", "post"}) {
+      auto& blocks = std::string(part) == "pre" ? pre : post;
+      for (int64_t b = 0; b < need_int(i, std::string(part) + ".blocks"); ++b) {
+        const std::string k = std::string(part) + "." + std::to_string(b);
+        blocks.push_back({Norm(t, k + ".n1"), Norm(t, k + ".n2"), Lin(t, i, k + ".l1"), Lin(t, i, k + ".l2")});
+      }
+    }
+    pool_norm = Norm(t, "oa.pool_norm");
+    unpool_norm = Norm(t, "oa.unpool_norm");
+    pool_w = need(t, "oa.pool");
+    f_n1 = Norm(t, "oa.filter.n1");
+    f_l1 = Lin(t, i, "oa.filter.l1");
+    bn2_scale = need(t, "oa.filter.bn2.scale");
+    bn2_shift = need(t, "oa.filter.bn2.shift");
+    w2 = need(t, "oa.filter.w2");
+    b2 = need(t, "oa.filter.b2");
+    f_n3 = Norm(t, "oa.filter.n3");
+    f_l3 = Lin(t, i, "oa.filter.l3");
+    unpool_tiles = need(t, "oa.unpool");
+    unpool_bias = need(t, "oa.unpool.b");
+    fuse_up = Lin(t, i, "oa.fuse_up");
+    fuse_f = Lin(t, i, "oa.fuse_f");
+    fuse_b = maybe(t, "oa.fuse.b");
+    clusters = need_int(i, "oa.clusters");
+    clusters_pad = need_int(i, "oa.filter.w2.k");
+    unpool_pad = need_int(i, "oa.unpool.n");
+    predictor = Lin(t, i, "predictor");
+  }
+};
+
+int64_t tile_multiple(int64_t n) { return (n + 31) / 32 * 32; }
+
+class NativeForward {
+ public:
+  NativeForward(const std::vector<Tensors>& layers, const std::vector<Ints>& ints, const Ints& settings,
+                double eps)
+      : knn_k_(need_int(settings, "knn")), chunk_(need_int(settings, "scan_chunk")), eps_(eps) {
+    TORCH_CHECK(layers.size() == ints.size() && !layers.empty(), "native forward: one settings map per layer");
+    TORCH_CHECK(amx_available(), "native forward: this CPU (or kernel) does not run AMX-BF16");
+    for (size_t l = 0; l < layers.size(); ++l) layers_.emplace_back(layers[l], ints[l]);
+  }
+
+  // x (B, N, 4) and inputs0 (B, N, 4 + side) fp32 contiguous; mask (B, N) bool prefix mask with lengths (B,)
+  // its counts, or both None (nothing padded). Returns [logits of each layer (B, N), E of each layer (B, 3, 3),
+  // the first layer's order, its scores]: CorrMamba._forward's dict, in that order.
+  std::vector<at::Tensor> run(const at::Tensor& x, const at::Tensor& inputs0, const OptTensor& mask,
+                              const OptTensor& lengths, int64_t knn_isa, int64_t scan_isa) const {
+    TORCH_CHECK(x.scalar_type() == at::kFloat && x.is_contiguous() && x.dim() == 3 && x.size(2) == 4,
+                "native forward: x must be contiguous fp32 (B, N, 4)");
+    TORCH_CHECK(inputs0.scalar_type() == at::kFloat && inputs0.is_contiguous() && inputs0.size(0) == x.size(0) &&
+                    inputs0.size(1) == x.size(1), "native forward: inputs0 must be contiguous fp32 (B, N, C)");
+    TORCH_CHECK(mask.has_value() == lengths.has_value(), "native forward: mask and lengths go together");
+    const int64_t B = x.size(0), N = x.size(1);
+    const at::Tensor nbr = knn(x, lengths, knn_k_, knn_isa);  // spatial_knn: one graph for all layers
+    const at::Tensor valid = lengths.has_value() ? *lengths : at::full({B}, N, x.options().dtype(at::kLong));
+    const at::Tensor invalid = mask.has_value() ? mask->logical_not() : at::Tensor();
+    std::vector<at::Tensor> logits_all, essentials;
+    at::Tensor f, inputs = inputs0, order0, scores0;
+    for (const LayerW& L : layers_) {
+      at::Tensor logits;
+      f = layer(L, f, inputs, nbr, mask, lengths, valid, scan_isa, order0, scores0, logits);
+      // layer_geometry, then the padded logits set to -1e4 (CorrMamba._forward).
+      const at::Tensor w = at::relu(at::tanh(logits)).contiguous();
+      const at::Tensor E = eight_point_solve(eight_point_normal(x, w, lengths));
+      const at::Tensor extra = epipolar_features(x, E, w, lengths);
+      logits_all.push_back(mask.has_value() ? logits.masked_fill(invalid, -1e4) : logits);
+      essentials.push_back(E);
+      inputs = at::cat({inputs0, extra}, -1);
+    }
+    std::vector<at::Tensor> out = logits_all;
+    out.insert(out.end(), essentials.begin(), essentials.end());
+    out.push_back(order0);
+    out.push_back(scores0);
+    return out;
+  }
+
+ private:
+  // CorrMambaLayer.forward: returns f; the layer's logits in ``logits``; the first layer's order and scores.
+  at::Tensor layer(const LayerW& L, const at::Tensor& f_prev, const at::Tensor& inputs, const at::Tensor& nbr_orig,
+                   const OptTensor& mask, const OptTensor& lengths, const at::Tensor& valid, int64_t scan_isa,
+                   at::Tensor& order0, at::Tensor& scores0, at::Tensor& logits) const {
+    const int64_t B = inputs.size(0), N = inputs.size(1);
+    // embed (Linear, fp32 skinny) with the residual stream.
+    at::Tensor f = linear_f32(inputs.reshape({-1, inputs.size(2)}), L.embed.w, L.embed.n, L.embed.b)
+                       .view({B, N, L.embed.n});
+    if (f_prev.defined()) f = add_residual(f_prev, f, none, none, none);
+    // CSLB.scores and the order.
+    auto hm = amx_linear_moments(f, L.cslb_l1.w, L.cslb_l1.n, L.cslb_l1.b, none, true, none, none, lengths);
+    const at::Tensor s_raw = amx_norm_linear(hm[0], L.cslb_l2.w, L.cslb_l2.n, L.cslb_l2.b, none, true, lengths,
+                                             L.cslb_norm.scale, L.cslb_norm.shift, eps_, {hm[1], hm[2]}, false)[0];
+    const at::Tensor s = at::sigmoid(cast(s_raw, false)).select(-1, 0);
+    const at::Tensor key = mask.has_value() ? at::where(*mask, s, at::full_like(s, -1.0)) : s;
+    const at::Tensor order = sort_desc(key.contiguous());
+    const at::Tensor f_sorted = take_rows(f, order);
+    if (!order0.defined()) {
+      order0 = order;
+      scores0 = s;
+    }
+    const auto graph = sequence_graph(order, nbr_orig);  // [inv, nbr in sequence positions]
+    // LGPL.group and LGPL.forward.
+    const at::Tensor grouped = lgpl_group(f_sorted, graph[1], L.groups);
+    const at::Tensor fw = cast(f_sorted, true);
+    const at::Tensor edges = lgpl_edges(L.anchor(fw), L.diff(fw), grouped);
+    auto ym = amx_linear_moments(edges, L.conv2.w, L.conv2.n, L.conv2.b, none, true, none, none, lengths);
+    const at::Tensor h = norm_act(ym[0], lengths, L.lgpl_norm.scale, L.lgpl_norm.shift, eps_, true, {ym[1], ym[2]});
+    f = camf(L, h, f, graph[0], lengths, scan_isa);
+    std::vector<at::Tensor> moments;  // of f, from the GEMM that made it (norm_linear's x_moments)
+    for (const PointCNW& P : L.pre) f = pointcn(P, f, lengths, moments);
+    f = order_aware(L, f, lengths, valid, moments);
+    for (const PointCNW& P : L.post) f = pointcn(P, f, lengths, moments);
+    logits = cast(L.predictor(f), false).select(-1, 0);
+    return f;
+  }
+
+  // CAMF.forward with MambaBlock.run: residual + F_CA taken back to input order by ``inv``.
+  at::Tensor camf(const LayerW& L, const at::Tensor& h, const at::Tensor& residual, const at::Tensor& inv,
+                  const OptTensor& lengths, int64_t scan_isa) const {
+    const int64_t B = h.size(0), N = h.size(1), di = L.d_inner, r = L.dt_rank, n = L.d_state;
+    const at::Tensor xz = L.in_proj(h);
+    const at::Tensor u = conv_silu(xz.narrow(-1, 0, di), L.conv_w, L.conv_b);
+    const at::Tensor dbc = linear_f32(u.reshape({-1, di}), L.x_proj.w, L.x_proj.n, L.x_proj.b).view({B, N, L.x_proj.n});
+    const at::Tensor y = scan_fwd(u.contiguous(), dbc.narrow(-1, 0, r), L.A, dbc.narrow(-1, r, n), dbc.narrow(-1, r + n, n),
+                                  L.D, xz.narrow(-1, di, di), L.dt_bias, true, lengths, false, scan_isa, chunk_,
+                                  L.dt_proj)[0];
+    auto fm = amx_linear_moments(y, L.out_proj.w, L.out_proj.n, L.out_proj.b, h, true, none, none, lengths);
+    const at::Tensor fcn = norm_act(fm[0], lengths, L.camf_norm.scale, L.camf_norm.shift, eps_, true, {fm[1], fm[2]});
+    const at::Tensor pooled = masked_moments(fcn, lengths)[0];
+    const at::Tensor w = at::sigmoid(L.att2(at::relu(L.att1(pooled))).to(at::kFloat));
+    return add_residual(residual, fcn, none, w, inv);
+  }
+
+  // PointCN.run: the block, and the moments of its output into ``moments``.
+  at::Tensor pointcn(const PointCNW& P, const at::Tensor& x, const OptTensor& lengths,
+                     std::vector<at::Tensor>& moments) const {
+    auto h = amx_norm_linear(x, P.l1.w, P.l1.n, P.l1.b, none, true, lengths, P.n1.scale, P.n1.shift, eps_, moments,
+                             true);
+    auto y = amx_norm_linear(h[0], P.l2.w, P.l2.n, P.l2.b, x, false, lengths, P.n2.scale, P.n2.shift, eps_,
+                             {h[1], h[2]}, true);
+    moments = {y[1], y[2]};
+    return y[0];
+  }
+
+  // OrderAwareBlock._forward_amx, OAFilter.forward and fuse_with_input.
+  at::Tensor order_aware(const LayerW& L, const at::Tensor& f, const OptTensor& lengths, const at::Tensor& valid,
+                         std::vector<at::Tensor>& moments) const {
+    const int64_t B = f.size(0), N = f.size(1), C = f.size(2), n_pad = tile_multiple(N);
+    const at::Tensor fw = cast(f, true);
+    const auto aff = norm_coeffs(f, lengths, {L.pool_norm.scale, L.unpool_norm.scale},
+                                 {L.pool_norm.shift, L.unpool_norm.shift}, eps_, moments);
+    const auto st = amx_linear_softmax(L.pool_w, amx_pack(f, aff[0], aff[1]), n_pad, none, valid, none, none);
+    const at::Tensor pooled = amx_linear(st[0], amx_pack_t(fw, n_pad), C, none, none, false, st[1], none, none, none);
+    // OAFilter: point-wise, cluster-wise (mix_clusters), point-wise.
+    const at::Tensor h1 = amx_norm_linear(pooled, L.f_l1.w, L.f_l1.n, L.f_l1.b, none, true, none, L.f_n1.scale,
+                                          L.f_n1.shift, eps_, {}, false)[0];
+    const at::Tensor g = row_affine_relu(h1, L.bn2_scale, L.bn2_shift, true);
+    const at::Tensor h2 = amx_linear(L.w2, amx_pack_t(g, L.clusters_pad), C, none, h1, false, none, none, none, L.b2);
+    const at::Tensor filtered = amx_norm_linear(h2, L.f_l3.w, L.f_l3.n, L.f_l3.b, pooled, false, none, L.f_n3.scale,
+                                                L.f_n3.shift, eps_, {}, false)[0];
+    const at::Tensor k = at::full({B}, L.clusters, f.options().dtype(at::kLong));
+    const auto s2 = amx_linear_softmax(f, L.unpool_tiles, L.unpool_pad, L.unpool_bias, k, aff[2], aff[3]);
+    const at::Tensor up = amx_linear(s2[0], amx_pack_t(cast(filtered, true), L.unpool_pad), C, none, none, true, s2[1],
+                                     none, none, none);
+    const at::Tensor t = amx_linear(up, L.fuse_up.w, L.fuse_up.n, L.fuse_b, f, false, none, none, none, none);
+    auto y = amx_linear_moments(fw, L.fuse_f.w, L.fuse_f.n, none, t, false, none, none, lengths);
+    moments = {y[1], y[2]};
+    return y[0];
+  }
+
+  std::vector<LayerW> layers_;
+  int64_t knn_k_, chunk_;
+  double eps_;
+};
+
+}  // namespace
+
+void register_forward(pybind11::module& m) {
+  pybind11::class_<NativeForward>(m, "NativeForward",
+                                  "the frozen bf16 network's inference forward on AMX tiles, built by "
+                                  "model.network.native_forward")
+      .def(pybind11::init<const std::vector<Tensors>&, const std::vector<Ints>&, const Ints&, double>(),
+           pybind11::arg("layers"), pybind11::arg("ints"), pybind11::arg("settings"), pybind11::arg("eps"))
+      // Without the GIL: the service's event loop keeps answering while a forward runs in its executor
+      // (the Python path let it in between kernel calls); nothing here touches a Python object.
+      .def("__call__", &NativeForward::run, pybind11::arg("x"), pybind11::arg("inputs0"), pybind11::arg("mask"),
+           pybind11::arg("lengths"), pybind11::arg("knn_isa"), pybind11::arg("scan_isa"),
+           pybind11::call_guard<pybind11::gil_scoped_release>());
+}
+
+}  // namespace corrmamba

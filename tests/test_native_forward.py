@@ -1,0 +1,122 @@
+"""The native forward (model/csrc/forward.cpp) against the Python fast path it replaces: the same kernels on
+the same operands, so every output must be equal bit for bit, alone and padded into a batch."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import model.network as network
+from model.network import DecisionTrace, amx_ext
+from model.predictor import MatchInput, Predictor
+
+pytestmark = pytest.mark.skipif(amx_ext() is None, reason="the native forward needs AMX-BF16 and AVX-512")
+
+
+@pytest.fixture(scope="module")
+def bf16() -> Predictor:
+    return Predictor.load(dtype="bf16")
+
+
+def _set(rng: np.random.Generator, n: int, side: bool = True) -> MatchInput:
+    x = rng.uniform(-0.6, 0.6, (n, 4)).astype(np.float32)
+    return MatchInput(x, rng.uniform(0.3, 1.0, n) if side else None, (rng.random(n) < 0.5) if side else None)
+
+
+def _both(pred: Predictor, sets: list[MatchInput]) -> tuple[dict, dict]:
+    """(native outputs, Python fast path outputs) of one batch."""
+    native = pred.model.__dict__["_native"]
+    out = pred._forward(sets)
+    del pred.model.__dict__["_native"]
+    try:
+        ref = pred._forward(sets)
+    finally:
+        pred.model.__dict__["_native"] = native
+    return out, ref
+
+
+def _assert_equal(out: dict, ref: dict) -> None:
+    assert len(out["logits"]) == len(ref["logits"]) == len(out["essentials"])
+    for a, b in zip(out["logits"] + out["essentials"], ref["logits"] + ref["essentials"], strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert torch.equal(a, b)
+    assert torch.equal(out["order"], ref["order"])
+    assert torch.equal(out["scores"], ref["scores"])
+
+
+def test_attached_only_where_it_applies(monkeypatch):
+    assert "_native" in Predictor.load(dtype="bf16").model.__dict__
+    assert "_native" not in Predictor.load(dtype="fp32").model.__dict__  # fp32 keeps its own GEMMs
+    monkeypatch.setenv("CORRMAMBA_NATIVE", "0")
+    assert "_native" not in Predictor.load(dtype="bf16").model.__dict__
+
+
+@pytest.mark.parametrize("sizes", [[64], [5], [9], [700], [2000]])
+def test_alone_equals_python_path(bf16, sizes):
+    rng = np.random.default_rng(sum(sizes))
+    _assert_equal(*_both(bf16, [_set(rng, n) for n in sizes]))
+
+
+def test_padded_batch_equals_python_path(bf16):
+    rng = np.random.default_rng(3)
+    sets = [_set(rng, 300), _set(rng, 64), _set(rng, 1000, side=False), _set(rng, 7)]
+    out, ref = _both(bf16, sets)
+    _assert_equal(out, ref)
+    assert (out["logits"][-1][1, 64:] == -1e4).all()  # padded entries as the Python path sets them
+
+
+def test_without_side_information_equals_python_path(bf16):
+    _assert_equal(*_both(bf16, [_set(np.random.default_rng(4), 200, side=False)]))
+
+
+def test_observed_forwards_take_the_python_path(bf16, monkeypatch):
+    """Traces, the stage clock and forced twins need the Python path: the native call must not run then."""
+    calls = []
+    native = bf16.model.__dict__["_native"]
+    monkeypatch.setitem(bf16.model.__dict__, "_native", lambda *a: calls.append(1) or native(*a))
+    s = [_set(np.random.default_rng(5), 128)]
+    bf16.predict(s)
+    assert calls == [1]
+    trace = DecisionTrace()
+    bf16.predict(s, trace=trace)
+    assert len(trace.recorded["order"]) == len(bf16.model.layers)
+    monkeypatch.setattr(network, "stage_clock", {})
+    bf16.predict(s)
+    assert network.stage_clock  # the Python path's stages ran
+    monkeypatch.setattr(network, "stage_clock", None)
+    monkeypatch.setenv("CORRMAMBA_FUSED", "0")
+    bf16.predict(s)
+    assert calls == [1]
+
+
+def test_bad_input_is_refused(bf16):
+    native = bf16.model.__dict__["_native"]
+    x = torch.zeros(1, 8, 4, dtype=torch.float64)
+    with pytest.raises(RuntimeError, match="x must be contiguous fp32"):
+        native(x, torch.zeros(1, 8, 7), None, None, *network.native_isas())
+    with pytest.raises(RuntimeError, match="mask and lengths go together"):
+        native(x.float(), torch.zeros(1, 8, 7), torch.ones(1, 8, dtype=torch.bool), None, *network.native_isas())
+
+
+def test_runs_without_the_gil(bf16):
+    """The service's event loop keeps running while a forward runs in its executor thread."""
+    import threading
+
+    native = bf16.model.__dict__["_native"]
+    x = torch.from_numpy(np.random.default_rng(6).uniform(-0.6, 0.6, (1, 4000, 4)).astype(np.float32))
+    inputs0 = torch.cat([x, torch.zeros(1, 4000, 3)], dim=-1)
+    started = threading.Event()
+
+    def run():
+        started.set()
+        native(x, inputs0, None, None, *network.native_isas())
+
+    t = threading.Thread(target=run)
+    t.start()
+    started.wait()
+    spins = 0
+    while t.is_alive():  # with the GIL held through the forward, this loop could not run until it ended
+        spins += 1
+    t.join()
+    assert spins > 1000

@@ -70,8 +70,10 @@ def side_channels(n: int, ratios: np.ndarray | None, mutual: np.ndarray | None) 
 
 
 def pad_batch(sets: list[MatchInput]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Pads sets into x (B, Nmax, 4), side (B, Nmax, 3) and mask (B, Nmax)."""
-    nmax = max(len(s) for s in sets)
+    """Pads sets into x (B, Nmax, 4), side (B, Nmax, 3) and mask (B, Nmax). Nmax is at least 1: a batch of
+    empty sets runs as one padded point each (the kernels take no zero-row operands), as an empty set
+    padded beside others does, and gets empty outputs."""
+    nmax = max(1, max(len(s) for s in sets))
     B = len(sets)
     x = np.zeros((B, nmax, 4), dtype=np.float32)
     side = np.zeros((B, nmax, 3), dtype=np.float32)

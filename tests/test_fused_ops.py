@@ -714,3 +714,11 @@ def test_sequence_graph_matches_the_torch_twin(monkeypatch):
     assert torch.equal(torch.gather(order, 1, inv), torch.arange(57).expand(3, -1))
     with pytest.raises(RuntimeError, match="out of range"):
         ext.sequence_graph(order, nbr + 57)
+
+
+@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+def test_amx_linear_refuses_zero_rows():
+    """A GEMM without rows is a clear error, not a division by zero that kills the process."""
+    w = ext.amx_pack(torch.randn(32, 32).bfloat16())
+    with pytest.raises(RuntimeError, match="x has no rows"):
+        ext.amx_linear(torch.zeros(1, 0, 32, dtype=torch.bfloat16), w, 32)

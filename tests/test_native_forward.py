@@ -52,7 +52,7 @@ def test_attached_only_where_it_applies(monkeypatch):
     assert "_native" not in Predictor.load(dtype="bf16").model.__dict__
 
 
-@pytest.mark.parametrize("sizes", [[64], [5], [9], [700], [2000]])
+@pytest.mark.parametrize("sizes", [[64], [0], [1], [5], [9], [700], [2000]])
 def test_alone_equals_python_path(bf16, sizes):
     rng = np.random.default_rng(sum(sizes))
     _assert_equal(*_both(bf16, [_set(rng, n) for n in sizes]))
@@ -120,3 +120,15 @@ def test_runs_without_the_gil(bf16):
         spins += 1
     t.join()
     assert spins > 1000
+
+
+@pytest.mark.parametrize("dtype", ["bf16", "fp32"])
+def test_empty_sets_get_empty_outputs(bf16, dtype):
+    """A set without correspondences, alone or in a batch, gets empty outputs (it used to crash the process:
+    a zero-row GEMM divided by zero)."""
+    pred = bf16 if dtype == "bf16" else Predictor.load(dtype="fp32")
+    empty = MatchInput(np.zeros((0, 4), dtype=np.float32))
+    for sets in ([empty], [empty, empty], [empty, _set(np.random.default_rng(7), 20)]):
+        out = pred.predict(sets)
+        assert [len(o.logits) for o in out] == [len(s) for s in sets]
+        assert out[0].probabilities.shape == out[0].inliers.shape == (0,)

@@ -610,6 +610,7 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
   TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
   TORCH_CHECK(x.device().is_cpu() && (x.scalar_type() == at::kBFloat16 || x.scalar_type() == at::kFloat) &&
                   x.is_contiguous() && x.dim() >= 2, "x must be a contiguous bf16 or fp32 CPU tensor (..., K)");
+  TORCH_CHECK(x.size(-2) > 0, "amx_linear: x has no rows");  // (its sets are counted per row below)
   const int64_t K = x.size(-1), Np = round32(n_out);
   // One weight for all rows (packed (K/32, Np/16, 16, 32)), or one per set (B, ...): then x is (B, M, K), or
   // one (M, K) matrix shared by every set (a layer's weight times per-set operands), and y is (B, M, n_out).

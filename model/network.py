@@ -1412,23 +1412,20 @@ def native_forward(model: CorrMamba) -> object | None:
               lin(t, i, "oa.filter.l1", oa.filter.l1), lin(t, i, "oa.filter.l3", oa.filter.l3),
               _packable(oa.filter.l2.weight), packed(t, i, "oa.fuse_up", up), packed(t, i, "oa.fuse_f", pf),
               lin(t, i, "predictor", layer.predictor), layer.lgpl.b1.dtype == torch.bfloat16]
+        units = {"cslb.norm": layer.cslb.norm, "lgpl.norm": layer.lgpl.norm, "camf.norm": layer.camf.norm,
+                 "oa.pool_norm": oa.pool_norm, "oa.unpool_norm": oa.unpool_norm, "oa.filter.n1": oa.filter.n1,
+                 "oa.filter.n3": oa.filter.n3}
         for part in ("pre", "post"):
             blocks = getattr(layer, part)
             i[f"{part}.blocks"] = len(blocks)
             for b, blk in enumerate(blocks):
                 ok += [lin(t, i, f"{part}.{b}.l1", blk.l1), lin(t, i, f"{part}.{b}.l2", blk.l2)]
-                norm(t, f"{part}.{b}.n1", blk.n1)
-                norm(t, f"{part}.{b}.n2", blk.n2)
-        units = [layer.cslb.norm, layer.lgpl.norm, layer.camf.norm, oa.pool_norm, oa.unpool_norm, oa.filter.n1,
-                 oa.filter.n3] + [u for blk in [*layer.pre, *layer.post] for u in (blk.n1, blk.n2)]
-        if not all(ok) or any(u.out_dtype != torch.bfloat16 for u in units):
+                units.update({f"{part}.{b}.n1": blk.n1, f"{part}.{b}.n2": blk.n2})
+        if not all(ok) or any(u.out_dtype != torch.bfloat16 for u in units.values()):  # each feeds a bf16 GEMM
             return None
-        t["lgpl.anchor.b"] = layer.lgpl.b1
-        for key, unit in (("cslb.norm", layer.cslb.norm), ("lgpl.norm", layer.lgpl.norm),
-                          ("camf.norm", layer.camf.norm), ("oa.pool_norm", oa.pool_norm),
-                          ("oa.unpool_norm", oa.unpool_norm), ("oa.filter.n1", oa.filter.n1),
-                          ("oa.filter.n3", oa.filter.n3), ("oa.filter.bn2", oa.filter.bn2)):
+        for key, unit in [*units.items(), ("oa.filter.bn2", oa.filter.bn2)]:
             norm(t, key, unit)
+        t["lgpl.anchor.b"] = layer.lgpl.b1
         i["lgpl.groups"] = layer.lgpl.g
         t["mamba.conv_w"], t["mamba.conv_b"] = mb.conv_w.float().contiguous(), mb.conv_b.float().contiguous()
         t["mamba.A"], t["mamba.D"], t["mamba.dt_bias"] = mb.state_matrix(), mb.D.float(), mb.dt_bias.float()

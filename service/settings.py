@@ -126,7 +126,8 @@ def add_setting_flags(parser: argparse.ArgumentParser) -> None:
         default = f.default if f.default is not MISSING else None
         parser.add_argument(
             flag_name(f), dest=f.name, type=_base_type(f), default=None,
-            help=f"{f.metadata['help']} (env {ENV_PREFIX}{f.name.upper()}, default {default})",
+            # argparse formats help with %: a literal one ("80 %") must be doubled
+            help=f"{f.metadata['help']} (env {ENV_PREFIX}{f.name.upper()}, default {default})".replace("%", "%%"),
         )
 
 

@@ -160,3 +160,23 @@ def test_same_graph_as_the_previous_implementation_up_to_ties():
         assert bool((d_new <= d_old * (1 + 1e-6) + 1e-12).all()), name
         differ = (new.sort(-1).values != old.sort(-1).values).any(-1)
         assert float(differ.float().mean()) <= 0.05, f"{name}: {int(differ.sum())} neighbour sets differ"
+
+
+@pytest.mark.parametrize("n", [256, 1000])
+def test_swept_sets_match_the_reference_on_clustered_and_non_finite_points(ext, isas, n):
+    """Sets of 256 points or more are swept in the order of their first coordinate: correspondences near a
+    plane (inliers) among uniform outliers, points sharing a first coordinate, and non-finite points."""
+    g = torch.Generator().manual_seed(n)
+    x = torch.rand(1, n, 4, generator=g) * 2 - 1
+    inl = torch.arange(0, n, 4)
+    x[0, inl, 2:] = x[0, inl, :2] + 0.01 * torch.randn(len(inl), 2, generator=g)  # x2 ≈ x1: a 2-D sheet
+    x[0, 1::10, 0] = x[0, 0, 0]  # a tenth share one first coordinate: ties in the sort
+    x[0, 5, 0] = float("nan")
+    x[0, 6, 0] = float("inf")
+    x[0, 7, 3] = float("nan")
+    x[0, 8, 0] = 3e38  # finite first coordinate whose square overflows
+    ref = spatial_knn_ref(x, None, 16)
+    for isa in isas:
+        assert torch.equal(_kernel(ext, x, None, 16, isa), ref), f"isa {isa}"
+    for bad in (5, 6, 7, 8):
+        assert torch.equal(ref[0, bad], torch.full((16,), bad))

@@ -5,10 +5,18 @@
 //
 // Ties: candidates are visited in increasing index order and only a strictly smaller distance enters or moves
 // past an entry, so equal distances keep the lower index first, exactly like a stable sort of the row.
+//
+// Sets of kSweepMin points or more (AVX-512) are swept instead: the points sorted by their first coordinate,
+// each group of anchors scans its sorted neighbourhood outward in both directions and stops on a side once the
+// first coordinate's rounded square alone exceeds every anchor's k-th distance. Every distance is a sum of
+// non-negative rounded terms, so no point past that bound can enter: the result is the brute force's, with
+// ties by (distance, index) compared explicitly since candidates no longer come in index order. At N = 2000
+// a sweep reads a few per cent of the candidates on clustered (real) sets, a third on uniform ones.
 #include "knn.h"
 
 #include <immintrin.h>
 
+#include <algorithm>
 #include <atomic>
 #include <cmath>
 #include <limits>
@@ -23,6 +31,7 @@
 namespace {
 
 constexpr int64_t kAnchorsPerItem = 32;  // one work item = (set, 32 anchors): small enough to balance 2 threads
+constexpr int64_t kSweepMin = 256;       // points of a set from which the sorted sweep beats the brute force
 constexpr float kInf = std::numeric_limits<float>::infinity();
 
 // One anchor's sorted k-list (distances kd, indices ki), filled prefix first; d < kd[k-1] is required.
@@ -37,10 +46,28 @@ inline void klist_insert(float* kd, int32_t* ki, int64_t k, float d, int32_t j) 
   ki[p] = j;
 }
 
-// Candidate coordinates of one set, SoA: c[0..3] each hold n floats (zero-padded to a multiple of 16).
+// (d, j) comes before the k-list entry (kd, ki) in (distance, index) order.
+inline bool before(float d, int32_t j, float kd, int32_t ki) { return d < kd || (d == kd && j < ki); }
+
+// klist_insert for candidates offered in any index order: equal distances ordered by index. Empty slots hold
+// (inf, -1); the caller has checked that (d, j) comes before the last entry and that d is finite.
+inline void klist_insert_lex(float* kd, int32_t* ki, int64_t k, float d, int32_t j) {
+  int64_t p = k - 1;
+  while (p > 0 && (kd[p - 1] > d || (kd[p - 1] == d && ki[p - 1] > j))) {
+    kd[p] = kd[p - 1];
+    ki[p] = ki[p - 1];
+    --p;
+  }
+  kd[p] = d;
+  ki[p] = j;
+}
+
+// Candidate coordinates of one set, SoA: c[0..3] each hold n floats (zero-padded to a multiple of 16); idx,
+// for a sorted set, the original index of each position (nullptr: positions are indices).
 struct Set {
   const float* c[4];
   int64_t n;
+  const int32_t* idx = nullptr;
 };
 
 // Anchor rows a .. a+A-1 of the set; kd/ki are A consecutive k-lists. Candidate lanes are offered in index
@@ -158,6 +185,88 @@ void rows_avx512(const Set& s, int64_t a, int64_t count, float* kd, int32_t* ki,
   for (; r < count; ++r) group_avx512<1>(s, a + r, kd + r * k, ki + r * k, k);
 }
 
+// One block of sorted candidates [j0, j0 + 16) (lanes in `valid`) offered to A anchors.
+template <int A>
+inline void sweep_block(const Set& s, int64_t j0, __mmask16 valid, const __m512 (&ax)[A][4], __m512 (&thr)[A],
+                        float* kd, int32_t* ki, int64_t k) {
+  alignas(64) float dist[16];
+  __m512 cv[4];
+#pragma GCC unroll 4
+  for (int c = 0; c < 4; ++c) cv[c] = _mm512_maskz_loadu_ps(valid, s.c[c] + j0);
+#pragma GCC unroll 4
+  for (int r = 0; r < A; ++r) {
+    __m512 e = _mm512_sub_ps(cv[0], ax[r][0]);
+    __m512 d = _mm512_mul_ps(e, e);
+#pragma GCC unroll 4
+    for (int c = 1; c < 4; ++c) {
+      e = _mm512_sub_ps(cv[c], ax[r][c]);
+      d = _mm512_add_ps(d, _mm512_mul_ps(e, e));
+    }
+    __mmask16 m = _mm512_mask_cmp_ps_mask(valid, d, thr[r], _CMP_LE_OQ);  // ties decided by index below
+    if (!m) continue;
+    _mm512_store_ps(dist, d);
+    float* kr = kd + r * k;
+    int32_t* ir = ki + r * k;
+    while (m) {
+      const int lane = __builtin_ctz(m);
+      m &= m - 1;
+      const float dv = dist[lane];
+      const int32_t j = s.idx[j0 + lane];
+      if (dv < kInf && before(dv, j, kr[k - 1], ir[k - 1])) klist_insert_lex(kr, ir, k, dv, j);
+    }
+    thr[r] = _mm512_set1_ps(kr[k - 1]);
+  }
+}
+
+// Whether no sorted candidate at or beyond position j (on the side where |c0 - a0| grows) can enter any of
+// the A anchors' lists: the first coordinate's rounded square, a lower bound of every such distance, exceeds
+// each k-th distance.
+template <int A>
+inline bool side_done(const Set& s, int64_t j, const float (&a0)[A], const float* kd, int64_t k) {
+  for (int r = 0; r < A; ++r) {
+    const float e = s.c[0][j] - a0[r];
+    if (!(e * e > kd[r * k + k - 1])) return false;
+  }
+  return true;
+}
+
+// Anchors at sorted positions p0 .. p0 + A - 1: candidates from p0 rightwards and from p0 - 1 leftwards, a
+// block of 16 at a time on each side in turn, each side until side_done.
+template <int A>
+void sweep_avx512(const Set& s, int64_t p0, float* kd, int32_t* ki, int64_t k) {
+  __m512 ax[A][4], thr[A];
+  float a0[A];
+#pragma GCC unroll 4
+  for (int r = 0; r < A; ++r) {
+#pragma GCC unroll 4
+    for (int c = 0; c < 4; ++c) ax[r][c] = _mm512_set1_ps(s.c[c][p0 + r]);
+    a0[r] = s.c[0][p0 + r];
+    thr[r] = _mm512_set1_ps(kd[r * k + k - 1]);
+  }
+  int64_t right = p0, left = p0;  // next right block starts at `right`; next left block ends before `left`
+  bool go_right = right < s.n, go_left = left > 0;
+  while (go_right || go_left) {
+    if (go_right) {
+      const int64_t w = std::min<int64_t>(16, s.n - right);
+      sweep_block<A>(s, right, (__mmask16)((1u << w) - 1u), ax, thr, kd, ki, k);
+      right += w;
+      go_right = right < s.n && !side_done<A>(s, right, a0, kd, k);
+    }
+    if (go_left) {
+      const int64_t lo = std::max<int64_t>(0, left - 16);
+      sweep_block<A>(s, lo, (__mmask16)((1u << (left - lo)) - 1u), ax, thr, kd, ki, k);
+      left = lo;
+      go_left = left > 0 && !side_done<A>(s, left - 1, a0, kd, k);
+    }
+  }
+}
+
+void sweep_rows_avx512(const Set& s, int64_t p, int64_t count, float* kd, int32_t* ki, int64_t k) {
+  int64_t r = 0;
+  for (; r + 4 <= count; r += 4) sweep_avx512<4>(s, p + r, kd + r * k, ki + r * k, k);
+  for (; r < count; ++r) sweep_avx512<1>(s, p + r, kd + r * k, ki + r * k, k);
+}
+
 #pragma GCC pop_options
 
 int64_t resolve_isa(int64_t isa) {
@@ -206,6 +315,38 @@ at::Tensor knn(const at::Tensor& x, const c10::optional<at::Tensor>& lengths, in
       for (int64_t c = 0; c < 4; ++c) sp[(b * 4 + c) * Np + i] = xp[(b * N + i) * 4 + c];
 
   int64_t* op = out.data_ptr<int64_t>();
+  // Sets to sweep: their points with a finite first coordinate sorted by it (ties by index), SoA, with the
+  // original indices. The others (non-finite; every distance to them is non-finite) and padded anchors keep
+  // themselves in every slot.
+  std::vector<char> sweep(static_cast<size_t>(B), 0);
+  std::vector<int64_t> sorted_n(static_cast<size_t>(B), 0);
+  at::Tensor sorted_soa, sorted_idx;
+  float* ss = nullptr;
+  int32_t* si = nullptr;
+  for (int64_t b = 0; b < B; ++b) sweep[b] = use == 2 && len[b] >= kSweepMin;
+  if (std::find(sweep.begin(), sweep.end(), 1) != sweep.end()) {
+    sorted_soa = at::zeros({B, 4, Np}, x.options());
+    sorted_idx = at::empty({B, Np}, x.options().dtype(at::kInt));
+    ss = sorted_soa.data_ptr<float>();
+    si = sorted_idx.data_ptr<int32_t>();
+    corrmamba::parallel_for(0, B, 1, [&](int64_t lo, int64_t hi) {
+      for (int64_t b = lo; b < hi; ++b) {
+        if (!sweep[b]) continue;
+        int64_t* rows = op + b * N * k;
+        for (int64_t a = 0; a < N; ++a)
+          for (int64_t q = 0; q < k; ++q) rows[a * k + q] = a;
+        const float* c0 = sp + b * 4 * Np;
+        int32_t* order = si + b * Np;
+        int64_t m = 0;
+        for (int64_t i = 0; i < len[b]; ++i)
+          if (std::isfinite(c0[i])) order[m++] = static_cast<int32_t>(i);
+        std::sort(order, order + m, [&](int32_t u, int32_t v) { return c0[u] < c0[v] || (c0[u] == c0[v] && u < v); });
+        for (int64_t c = 0; c < 4; ++c)
+          for (int64_t p = 0; p < m; ++p) ss[(b * 4 + c) * Np + p] = sp[(b * 4 + c) * Np + order[p]];
+        sorted_n[b] = m;
+      }
+    });
+  }
   const int64_t per_set = (N + kAnchorsPerItem - 1) / kAnchorsPerItem;
   const int64_t items = B * per_set;
   const int64_t threads = std::max<int64_t>(1, std::min<int64_t>(corrmamba::pool_threads(), items));
@@ -218,6 +359,21 @@ at::Tensor knn(const at::Tensor& x, const c10::optional<at::Tensor>& lengths, in
       const int64_t b = it / per_set;
       const int64_t a0 = (it % per_set) * kAnchorsPerItem;
       const int64_t a1 = std::min(a0 + kAnchorsPerItem, N);
+      if (sweep[b]) {  // sorted positions a0 .. a1 of the set's swept points
+        const int64_t m = sorted_n[b], count = std::max<int64_t>(0, std::min(a1, m) - a0);
+        if (count == 0) continue;
+        std::fill(kd.begin(), kd.begin() + count * k, kInf);
+        std::fill(ki.begin(), ki.begin() + count * k, -1);
+        const float* base = ss + b * 4 * Np;
+        const Set s{{base, base + Np, base + 2 * Np, base + 3 * Np}, m, si + b * Np};
+        sweep_rows_avx512(s, a0, count, kd.data(), ki.data(), k);
+        for (int64_t r = 0; r < count; ++r) {
+          const int64_t a = s.idx[a0 + r];
+          int64_t* row = op + (b * N + a) * k;
+          for (int64_t q = 0; q < k; ++q) row[q] = ki[r * k + q] >= 0 ? ki[r * k + q] : a;
+        }
+        continue;
+      }
       const int64_t n = len[b];
       const int64_t count = std::max<int64_t>(0, std::min(a1, n) - a0);  // valid anchors in this item
       if (count > 0) {

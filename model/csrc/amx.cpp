@@ -31,8 +31,6 @@ namespace corrmamba {
 
 namespace {
 
-constexpr int64_t round32(int64_t n) { return (n + 31) / 32 * 32; }  // a padded K or output extent
-
 constexpr long kArchReqXcompPerm = 0x1023;  // arch_prctl: ask the kernel for an extended state component
 constexpr long kXfeatureXtiledata = 18;      // the AMX tile data
 

@@ -8,6 +8,8 @@
 namespace corrmamba {
 void register_amx(pybind11::module& m);
 using OptTensor = c10::optional<at::Tensor>;
+// n rounded up to the tiles' 32: a padded K or output extent (model.network.tile_multiple).
+constexpr int64_t round32(int64_t n) { return (n + 31) / 32 * 32; }
 bool amx_available();
 at::Tensor amx_pack(const at::Tensor& w, const OptTensor& pre_a, const OptTensor& pre_s);
 at::Tensor amx_pack_t(const at::Tensor& src, int64_t K);

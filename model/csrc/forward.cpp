@@ -133,8 +133,6 @@ struct LayerW {
   }
 };
 
-int64_t tile_multiple(int64_t n) { return (n + 31) / 32 * 32; }
-
 class NativeForward {
  public:
   NativeForward(const std::vector<Tensors>& layers, const std::vector<Ints>& ints, const Ints& settings,
@@ -248,7 +246,7 @@ class NativeForward {
   // OrderAwareBlock._forward_amx, OAFilter.forward and fuse_with_input.
   at::Tensor order_aware(const LayerW& L, const at::Tensor& f, const OptTensor& lengths, const at::Tensor& valid,
                          std::vector<at::Tensor>& moments) const {
-    const int64_t B = f.size(0), N = f.size(1), C = f.size(2), n_pad = tile_multiple(N);
+    const int64_t B = f.size(0), N = f.size(1), C = f.size(2), n_pad = round32(N);
     const at::Tensor fw = cast(f, true);
     const auto aff = norm_coeffs(f, lengths, {L.pool_norm.scale, L.unpool_norm.scale},
                                  {L.pool_norm.shift, L.unpool_norm.shift}, eps_, moments);

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import threading
 import time
@@ -119,6 +120,11 @@ class AppState:
                 self.on_fatal()
             return
         self.predictor = p
+        # What start-up made (torch, the network, the app: ~200k objects) lives as long as the service: moved
+        # out of the collector's reach, so a full collection no longer walks it, the GIL held, in the middle
+        # of requests (80-150 ms each time, about once a minute under load). ``close`` gives it back.
+        gc.collect()
+        gc.freeze()
         i = p.info
         self.metrics.set_model_info(i.version, i.scan_impl, i.dtype, i.trained)
         batcher = DynamicBatcher(p.predict, s, self.metrics, self.model_pool)
@@ -135,3 +141,4 @@ class AppState:
         for pool in (self.prep_pool, self.pose_pool, self.model_pool):
             if pool is not None:
                 pool.shutdown(wait=False, cancel_futures=True)
+        gc.unfreeze()  # what load_model froze may become garbage now (an app made and closed in one process)

@@ -595,3 +595,13 @@ def test_pose_with_image_sizes_only_estimates_the_focal_length(client):
     with_k = client.post("/pose", json={"correspondences": pix.tolist(), "K1": K1.tolist(), "K2": K2.tolist(),
                                         "ransac": {"method": "poselib"}}).json()["pose"]
     assert with_k["method"] == "poselib" and "focal_px" not in with_k  # known K: the calibrated estimator
+
+
+def test_start_up_objects_are_frozen_out_of_the_collector(predictor):
+    """Once the model is loaded, a full collection no longer walks start-up's objects; closing gives them back."""
+    import gc
+
+    with TestClient(create_app(Settings(), predictor=Recorder(predictor))) as c:
+        wait_ready(c.get)
+        assert gc.get_freeze_count() > 10000
+    assert gc.get_freeze_count() == 0

@@ -1295,7 +1295,7 @@ class CorrMamba(nn.Module):
         else:
             lengths, m = None, None
         native = self.__dict__.get("_native")
-        if native is not None and trace is None and _native_applies(x):
+        if native is not None and trace is None and not self.training and _native_applies(x):
             out = native(x.contiguous(), inputs0.contiguous(), mask, lengths, *native_isas())
             L = len(self.layers)
             return {"logits": out[:L], "essentials": out[L : 2 * L], "order": out[2 * L], "scores": out[2 * L + 1]}

@@ -90,6 +90,19 @@ def test_observed_forwards_take_the_python_path(bf16, monkeypatch):
     assert calls == [1]
 
 
+def test_training_mode_takes_the_python_path(monkeypatch):
+    """The native forward is the eval-mode network: a model put back into training mode runs its Python path
+    (on a predictor of its own: a training-mode forward updates the batch-norm statistics)."""
+    pred = Predictor.load(dtype="bf16")
+    native = pred.model.__dict__["_native"]
+    calls = []
+    monkeypatch.setitem(pred.model.__dict__, "_native", lambda *a: calls.append(1) or native(*a))
+    pred.model.train()
+    with torch.no_grad():
+        pred.model(torch.zeros(1, 16, 4))
+    assert calls == []
+
+
 def test_bad_input_is_refused(bf16):
     native = bf16.model.__dict__["_native"]
     x = torch.zeros(1, 8, 4, dtype=torch.float64)

@@ -145,15 +145,33 @@ void rows_avx2(const Set& s, int64_t a, int64_t count, float* kd, int32_t* ki, i
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx2,fma")
 
+// Anchors a .. a + A - 1 broadcast, and their lists' k-th distances as thresholds.
 template <int A>
-void group_avx512(const Set& s, int64_t a, float* kd, int32_t* ki, int64_t k) {
-  __m512 ax[A][4], thr[A];
+inline void load_anchors(const Set& s, int64_t a, const float* kd, int64_t k, __m512 (&ax)[A][4], __m512 (&thr)[A]) {
 #pragma GCC unroll 4
   for (int r = 0; r < A; ++r) {
 #pragma GCC unroll 4
     for (int c = 0; c < 4; ++c) ax[r][c] = _mm512_set1_ps(s.c[c][a + r]);
     thr[r] = _mm512_set1_ps(kd[r * k + k - 1]);
   }
+}
+
+// 16 candidates' squared distances to one anchor: ((e0² + e1²) + e2²) + e3², each term rounded (no fma).
+inline __m512 dist16(const __m512 (&cv)[4], const __m512 (&a)[4]) {
+  __m512 e = _mm512_sub_ps(cv[0], a[0]);
+  __m512 d = _mm512_mul_ps(e, e);
+#pragma GCC unroll 4
+  for (int c = 1; c < 4; ++c) {
+    e = _mm512_sub_ps(cv[c], a[c]);
+    d = _mm512_add_ps(d, _mm512_mul_ps(e, e));
+  }
+  return d;
+}
+
+template <int A>
+void group_avx512(const Set& s, int64_t a, float* kd, int32_t* ki, int64_t k) {
+  __m512 ax[A][4], thr[A];
+  load_anchors<A>(s, a, kd, k, ax, thr);
   alignas(64) float dist[16];
   for (int64_t j0 = 0; j0 < s.n; j0 += 16) {
     const __mmask16 valid = s.n - j0 >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << (s.n - j0)) - 1u);
@@ -162,13 +180,7 @@ void group_avx512(const Set& s, int64_t a, float* kd, int32_t* ki, int64_t k) {
     for (int c = 0; c < 4; ++c) cv[c] = _mm512_loadu_ps(s.c[c] + j0);
 #pragma GCC unroll 4
     for (int r = 0; r < A; ++r) {
-      __m512 e = _mm512_sub_ps(cv[0], ax[r][0]);
-      __m512 d = _mm512_mul_ps(e, e);
-#pragma GCC unroll 4
-      for (int c = 1; c < 4; ++c) {
-        e = _mm512_sub_ps(cv[c], ax[r][c]);
-        d = _mm512_add_ps(d, _mm512_mul_ps(e, e));
-      }
+      const __m512 d = dist16(cv, ax[r]);
       const __mmask16 m = _mm512_mask_cmp_ps_mask(valid, d, thr[r], _CMP_LT_OQ);
       if (m) {
         _mm512_store_ps(dist, d);
@@ -195,13 +207,7 @@ inline void sweep_block(const Set& s, int64_t j0, __mmask16 valid, const __m512 
   for (int c = 0; c < 4; ++c) cv[c] = _mm512_maskz_loadu_ps(valid, s.c[c] + j0);
 #pragma GCC unroll 4
   for (int r = 0; r < A; ++r) {
-    __m512 e = _mm512_sub_ps(cv[0], ax[r][0]);
-    __m512 d = _mm512_mul_ps(e, e);
-#pragma GCC unroll 4
-    for (int c = 1; c < 4; ++c) {
-      e = _mm512_sub_ps(cv[c], ax[r][c]);
-      d = _mm512_add_ps(d, _mm512_mul_ps(e, e));
-    }
+    const __m512 d = dist16(cv, ax[r]);
     __mmask16 m = _mm512_mask_cmp_ps_mask(valid, d, thr[r], _CMP_LE_OQ);  // ties decided by index below
     if (!m) continue;
     _mm512_store_ps(dist, d);
@@ -235,14 +241,9 @@ inline bool side_done(const Set& s, int64_t j, const float (&a0)[A], const float
 template <int A>
 void sweep_avx512(const Set& s, int64_t p0, float* kd, int32_t* ki, int64_t k) {
   __m512 ax[A][4], thr[A];
+  load_anchors<A>(s, p0, kd, k, ax, thr);
   float a0[A];
-#pragma GCC unroll 4
-  for (int r = 0; r < A; ++r) {
-#pragma GCC unroll 4
-    for (int c = 0; c < 4; ++c) ax[r][c] = _mm512_set1_ps(s.c[c][p0 + r]);
-    a0[r] = s.c[0][p0 + r];
-    thr[r] = _mm512_set1_ps(kd[r * k + k - 1]);
-  }
+  for (int r = 0; r < A; ++r) a0[r] = s.c[0][p0 + r];
   int64_t right = p0, left = p0;  // next right block starts at `right`; next left block ends before `left`
   bool go_right = right < s.n, go_left = left > 0;
   while (go_right || go_left) {

@@ -1287,18 +1287,18 @@ class CorrMamba(nn.Module):
             inputs0 = x
         if mask is not None and bool(mask.all()):
             mask = None  # nothing padded (a set alone): the unmasked path skips every masking op
+        lengths = None
         if mask is not None:
             mask = mask.bool()
             inputs0 = inputs0 * mask[..., None]
             lengths = mask.sum(1).to(torch.int64)
-            m = mask[..., None].float()
-        else:
-            lengths, m = None, None
         native = self.__dict__.get("_native")
-        if native is not None and trace is None and not self.training and _native_applies(x):
-            out = native(x.contiguous(), inputs0.contiguous(), mask, lengths, *native_isas())
+        isa = _native_isa(x) if native is not None and trace is None and not self.training else None
+        if isa is not None:
+            out = native(x.contiguous(), inputs0.contiguous(), mask, lengths, isa)
             L = len(self.layers)
             return {"logits": out[:L], "essentials": out[L : 2 * L], "order": out[2 * L], "scores": out[2 * L + 1]}
+        m = None if mask is None else mask[..., None].float()
         nbr = trace.replayed("knn", advance=False) if trace is not None else None
         if nbr is None:
             with stage("knn"):
@@ -1344,23 +1344,21 @@ def set_compute_dtype(model: CorrMamba, dtype: torch.dtype) -> CorrMamba:
     return model
 
 
-def _native_applies(x: torch.Tensor) -> bool:
-    """The native forward runs only what the Python fast path would run on AMX tiles: not with the plain twins
-    forced, the reference scan, the stage clock or a profiler (those observe the Python path's stages)."""
-    return (x.dtype == torch.float32 and x.is_cpu and not (x.requires_grad and torch.is_grad_enabled())
-            and _fused_enabled() and stage_clock is None
-            and not torch.autograd.profiler._is_profiler_enabled and kernel_isa() is not None)
-
-
-def native_isas() -> tuple[int, int]:
-    """(kNN isa, scan isa) as ``spatial_knn`` and ``selective_scan_channels_last`` pick them."""
-    isa = {"avx512": 2, "avx2": 1}[kernel_isa()]
-    return isa, isa
+def _native_isa(x: torch.Tensor) -> int | None:
+    """The vector ISA for the native forward (as ``spatial_knn`` and ``selective_scan_channels_last`` pick it:
+    2 = AVX-512, 1 = AVX2), or None where it must not run: it runs only what the Python fast path would run
+    on AMX tiles, so not with the plain twins forced, the reference scan, the stage clock or a profiler (those
+    observe the Python path's stages)."""
+    if not (x.dtype == torch.float32 and x.is_cpu and not (x.requires_grad and torch.is_grad_enabled())
+            and _fused_enabled() and stage_clock is None and not torch.autograd.profiler._is_profiler_enabled):
+        return None
+    isa = kernel_isa()
+    return None if isa is None else {"avx512": 2, "avx2": 1}[isa]
 
 
 def native_forward(model: CorrMamba) -> object | None:
     """The frozen bf16 model's forward as one extension call (model/csrc/forward.cpp), attached to the model
-    (``CorrMamba._forward`` then calls it where ``_native_applies``), or None where the Python fast path would
+    (``CorrMamba._forward`` then calls it where ``_native_isa`` allows), or None where the Python fast path would
     not run on AMX tiles throughout (fp32, no AMX, the plain twins forced): then nothing is attached.
 
     It runs the same kernels on the same operands as the Python fast path, which stays the reference
@@ -1430,15 +1428,12 @@ def native_forward(model: CorrMamba) -> object | None:
         t["mamba.conv_w"], t["mamba.conv_b"] = mb.conv_w.float().contiguous(), mb.conv_b.float().contiguous()
         t["mamba.A"], t["mamba.D"], t["mamba.dt_bias"] = mb.state_matrix(), mb.D.float(), mb.dt_bias.float()
         t["mamba.dt_proj"] = mb.delta_projection().t().contiguous()  # (r, d): the kernel's layout, no copy
-        i["mamba.d_inner"], i["mamba.dt_rank"], i["mamba.d_state"] = mb.di, mb.r, mb.n
         t["oa.pool"] = oa.pool.weight
-        w2, b2 = oa.filter.cluster_weights()
-        t["oa.filter.w2"], t["oa.filter.b2"], i["oa.filter.w2.k"] = w2, b2, w2.shape[1]
-        pu, bu = oa.unpool_weights()
-        t["oa.unpool"], t["oa.unpool.b"], i["oa.unpool.n"] = pu.tiles, bu, pu.n_out
-        if oa.fuse.bias is not None:
-            t["oa.fuse.b"] = oa.fuse.bias
-        i["oa.clusters"] = oa.pool.out_features
+        t["oa.filter.w2"], t["oa.filter.b2"] = oa.filter.cluster_weights()
+        pu, t["oa.unpool.b"] = oa.unpool_weights()
+        packed(t, i, "oa.unpool", pu)
+        if oa.fuse.bias is not None:  # the fuse GEMM's bias, added with its first half
+            t["oa.fuse_up.b"] = oa.fuse.bias
         layers.append(t)
         ints.append(i)
     from model.scan import CHUNK

@@ -12,6 +12,7 @@ from model.network import DecisionTrace, amx_ext
 from model.predictor import MatchInput, Predictor
 
 pytestmark = pytest.mark.skipif(amx_ext() is None, reason="the native forward needs AMX-BF16 and AVX-512")
+ISA = network._native_isa(torch.zeros(1, 1, 4))  # the vector ISA the predictor passes
 
 
 @pytest.fixture(scope="module")
@@ -107,9 +108,9 @@ def test_bad_input_is_refused(bf16):
     native = bf16.model.__dict__["_native"]
     x = torch.zeros(1, 8, 4, dtype=torch.float64)
     with pytest.raises(RuntimeError, match="x must be contiguous fp32"):
-        native(x, torch.zeros(1, 8, 7), None, None, *network.native_isas())
+        native(x, torch.zeros(1, 8, 7), None, None, ISA)
     with pytest.raises(RuntimeError, match="mask and lengths go together"):
-        native(x.float(), torch.zeros(1, 8, 7), torch.ones(1, 8, dtype=torch.bool), None, *network.native_isas())
+        native(x.float(), torch.zeros(1, 8, 7), torch.ones(1, 8, dtype=torch.bool), None, ISA)
 
 
 def test_runs_without_the_gil(bf16):
@@ -123,7 +124,7 @@ def test_runs_without_the_gil(bf16):
 
     def run():
         started.set()
-        native(x, inputs0, None, None, *network.native_isas())
+        native(x, inputs0, None, None, ISA)
 
     t = threading.Thread(target=run)
     t.start()

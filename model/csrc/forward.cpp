@@ -41,7 +41,15 @@ int64_t need_int(const Ints& i, const std::string& k) {
   return it->second;
 }
 
-// A GEMM weight: AMX tiles (or linear_f32's padded Wᵀ), its bias if any, its output width.
+// An eval-mode norm unit (batch norm's per-channel affine after the context norm).
+struct Norm {
+  at::Tensor scale, shift;
+  Norm() = default;
+  Norm(const Tensors& t, const std::string& k) : scale(need(t, k + ".scale")), shift(need(t, k + ".shift")) {}
+};
+
+// A GEMM weight: AMX tiles (or linear_f32's padded Wᵀ), its bias if any, its output width; called as
+// model.network.norm_linear calls the AMX GEMMs: ``add`` is the residual the epilogue adds.
 struct Lin {
   at::Tensor w;
   OptTensor b;
@@ -51,13 +59,17 @@ struct Lin {
   at::Tensor operator()(const at::Tensor& x, bool out_bf16 = true, const OptTensor& add = none) const {
     return amx_linear(x, w, n, b, add, out_bf16, none, none, none, none);
   }
-};
-
-// An eval-mode norm unit (batch norm's per-channel affine after the context norm).
-struct Norm {
-  at::Tensor scale, shift;
-  Norm() = default;
-  Norm(const Tensors& t, const std::string& k) : scale(need(t, k + ".scale")), shift(need(t, k + ".shift")) {}
+  // [y, mean, var]: the output's per-set moments over ``lengths`` from the epilogue.
+  std::vector<at::Tensor> with_moments(const at::Tensor& x, const OptTensor& lengths, bool out_bf16 = true,
+                                       const OptTensor& add = none) const {
+    return amx_linear_moments(x, w, n, b, add, out_bf16, none, none, lengths);
+  }
+  // The norm unit ``u`` as the GEMM's prologue (x's moments given, or read); [y], or [y, mean, var].
+  std::vector<at::Tensor> normed(const at::Tensor& x, const Norm& u, double eps, const OptTensor& lengths,
+                                 const std::vector<at::Tensor>& x_moments, bool moments, bool out_bf16 = true,
+                                 const OptTensor& add = none) const {
+    return amx_norm_linear(x, w, n, b, add, out_bf16, lengths, u.scale, u.shift, eps, x_moments, moments);
+  }
 };
 
 struct PointCNW {
@@ -68,15 +80,13 @@ struct PointCNW {
 struct LayerW {
   Lin embed, cslb_l1, cslb_l2, anchor, diff, conv2, in_proj, x_proj, out_proj, att1, att2, predictor;
   Norm cslb_norm, lgpl_norm, camf_norm;
-  int64_t groups = 0, d_inner = 0, dt_rank = 0, d_state = 0;
-  at::Tensor conv_w, conv_b, A, D, dt_bias, dt_proj;
+  int64_t groups = 0;
+  at::Tensor conv_w, conv_b, A, D, dt_bias, dt_proj;  // dt_proj (dt_rank, d_inner), A (d_inner, d_state)
   std::vector<PointCNW> pre, post;
-  // Order-aware block.
+  // Order-aware block: pool_w (clusters, C), w2 (clusters, clusters padded to the tiles).
   Norm pool_norm, unpool_norm, f_n1, f_n3;
-  at::Tensor pool_w, bn2_scale, bn2_shift, w2, b2, unpool_tiles, unpool_bias;
-  Lin f_l1, f_l3, fuse_up, fuse_f;
-  OptTensor fuse_b;
-  int64_t clusters = 0, clusters_pad = 0, unpool_pad = 0;
+  at::Tensor pool_w, bn2_scale, bn2_shift, w2, b2;
+  Lin f_l1, f_l3, unpool, fuse_up, fuse_f;
 
   LayerW(const Tensors& t, const Ints& i) {
     embed = Lin(t, i, "embed");
@@ -97,9 +107,6 @@ struct LayerW {
     D = need(t, "mamba.D");
     dt_bias = need(t, "mamba.dt_bias");
     dt_proj = need(t, "mamba.dt_proj");
-    d_inner = need_int(i, "mamba.d_inner");
-    dt_rank = need_int(i, "mamba.dt_rank");
-    d_state = need_int(i, "mamba.d_state");
     camf_norm = Norm(t, "camf.norm");
     att1 = Lin(t, i, "camf.att1");
     att2 = Lin(t, i, "camf.att2");
@@ -121,14 +128,9 @@ struct LayerW {
     b2 = need(t, "oa.filter.b2");
     f_n3 = Norm(t, "oa.filter.n3");
     f_l3 = Lin(t, i, "oa.filter.l3");
-    unpool_tiles = need(t, "oa.unpool");
-    unpool_bias = need(t, "oa.unpool.b");
+    unpool = Lin(t, i, "oa.unpool");
     fuse_up = Lin(t, i, "oa.fuse_up");
     fuse_f = Lin(t, i, "oa.fuse_f");
-    fuse_b = maybe(t, "oa.fuse.b");
-    clusters = need_int(i, "oa.clusters");
-    clusters_pad = need_int(i, "oa.filter.w2.k");
-    unpool_pad = need_int(i, "oa.unpool.n");
     predictor = Lin(t, i, "predictor");
   }
 };
@@ -146,22 +148,23 @@ class NativeForward {
   // x (B, N, 4) and inputs0 (B, N, 4 + side) fp32 contiguous; mask (B, N) bool prefix mask with lengths (B,)
   // its counts, or both None (nothing padded). Returns [logits of each layer (B, N), E of each layer (B, 3, 3),
   // the first layer's order, its scores]: CorrMamba._forward's dict, in that order.
+  // isa: the kNN's and the scan's vector ISA (2 = AVX-512, 1 = AVX2), as model.scan.kernel_isa picks it.
   std::vector<at::Tensor> run(const at::Tensor& x, const at::Tensor& inputs0, const OptTensor& mask,
-                              const OptTensor& lengths, int64_t knn_isa, int64_t scan_isa) const {
+                              const OptTensor& lengths, int64_t isa) const {
     TORCH_CHECK(x.scalar_type() == at::kFloat && x.is_contiguous() && x.dim() == 3 && x.size(2) == 4,
                 "native forward: x must be contiguous fp32 (B, N, 4)");
     TORCH_CHECK(inputs0.scalar_type() == at::kFloat && inputs0.is_contiguous() && inputs0.size(0) == x.size(0) &&
                     inputs0.size(1) == x.size(1), "native forward: inputs0 must be contiguous fp32 (B, N, C)");
     TORCH_CHECK(mask.has_value() == lengths.has_value(), "native forward: mask and lengths go together");
     const int64_t B = x.size(0), N = x.size(1);
-    const at::Tensor nbr = knn(x, lengths, knn_k_, knn_isa);  // spatial_knn: one graph for all layers
+    const at::Tensor nbr = knn(x, lengths, knn_k_, isa);  // spatial_knn: one graph for all layers
     const at::Tensor valid = lengths.has_value() ? *lengths : at::full({B}, N, x.options().dtype(at::kLong));
     const at::Tensor invalid = mask.has_value() ? mask->logical_not() : at::Tensor();
     std::vector<at::Tensor> logits_all, essentials;
     at::Tensor f, inputs = inputs0, order0, scores0;
     for (const LayerW& L : layers_) {
       at::Tensor logits;
-      f = layer(L, f, inputs, nbr, mask, lengths, valid, scan_isa, order0, scores0, logits);
+      f = layer(L, f, inputs, nbr, mask, lengths, valid, isa, order0, scores0, logits);
       // layer_geometry, then the padded logits set to -1e4 (CorrMamba._forward).
       const at::Tensor w = at::relu(at::tanh(logits)).contiguous();
       const at::Tensor E = eight_point_solve(eight_point_normal(x, w, lengths));
@@ -188,9 +191,8 @@ class NativeForward {
                        .view({B, N, L.embed.n});
     if (f_prev.defined()) f = add_residual(f_prev, f, none, none, none);
     // CSLB.scores and the order.
-    auto hm = amx_linear_moments(f, L.cslb_l1.w, L.cslb_l1.n, L.cslb_l1.b, none, true, none, none, lengths);
-    const at::Tensor s_raw = amx_norm_linear(hm[0], L.cslb_l2.w, L.cslb_l2.n, L.cslb_l2.b, none, true, lengths,
-                                             L.cslb_norm.scale, L.cslb_norm.shift, eps_, {hm[1], hm[2]}, false)[0];
+    const auto hm = L.cslb_l1.with_moments(f, lengths);
+    const at::Tensor s_raw = L.cslb_l2.normed(hm[0], L.cslb_norm, eps_, lengths, {hm[1], hm[2]}, false)[0];
     const at::Tensor s = at::sigmoid(cast(s_raw, false)).select(-1, 0);
     const at::Tensor key = mask.has_value() ? at::where(*mask, s, at::full_like(s, -1.0)) : s;
     const at::Tensor order = sort_desc(key.contiguous());
@@ -204,7 +206,7 @@ class NativeForward {
     const at::Tensor grouped = lgpl_group(f_sorted, graph[1], L.groups);
     const at::Tensor fw = cast(f_sorted, true);
     const at::Tensor edges = lgpl_edges(L.anchor(fw), L.diff(fw), grouped);
-    auto ym = amx_linear_moments(edges, L.conv2.w, L.conv2.n, L.conv2.b, none, true, none, none, lengths);
+    const auto ym = L.conv2.with_moments(edges, lengths);
     const at::Tensor h = norm_act(ym[0], lengths, L.lgpl_norm.scale, L.lgpl_norm.shift, eps_, true, {ym[1], ym[2]});
     f = camf(L, h, f, graph[0], lengths, scan_isa);
     std::vector<at::Tensor> moments;  // of f, from the GEMM that made it (norm_linear's x_moments)
@@ -218,14 +220,14 @@ class NativeForward {
   // CAMF.forward with MambaBlock.run: residual + F_CA taken back to input order by ``inv``.
   at::Tensor camf(const LayerW& L, const at::Tensor& h, const at::Tensor& residual, const at::Tensor& inv,
                   const OptTensor& lengths, int64_t scan_isa) const {
-    const int64_t B = h.size(0), N = h.size(1), di = L.d_inner, r = L.dt_rank, n = L.d_state;
+    const int64_t B = h.size(0), N = h.size(1), di = L.conv_w.size(1), r = L.dt_proj.size(0), n = L.A.size(1);
     const at::Tensor xz = L.in_proj(h);
     const at::Tensor u = conv_silu(xz.narrow(-1, 0, di), L.conv_w, L.conv_b);
     const at::Tensor dbc = linear_f32(u.reshape({-1, di}), L.x_proj.w, L.x_proj.n, L.x_proj.b).view({B, N, L.x_proj.n});
     const at::Tensor y = scan_fwd(u.contiguous(), dbc.narrow(-1, 0, r), L.A, dbc.narrow(-1, r, n), dbc.narrow(-1, r + n, n),
                                   L.D, xz.narrow(-1, di, di), L.dt_bias, true, lengths, false, scan_isa, chunk_,
                                   L.dt_proj)[0];
-    auto fm = amx_linear_moments(y, L.out_proj.w, L.out_proj.n, L.out_proj.b, h, true, none, none, lengths);
+    const auto fm = L.out_proj.with_moments(y, lengths, true, h);
     const at::Tensor fcn = norm_act(fm[0], lengths, L.camf_norm.scale, L.camf_norm.shift, eps_, true, {fm[1], fm[2]});
     const at::Tensor pooled = masked_moments(fcn, lengths)[0];
     const at::Tensor w = at::sigmoid(L.att2(at::relu(L.att1(pooled))).to(at::kFloat));
@@ -235,10 +237,8 @@ class NativeForward {
   // PointCN.run: the block, and the moments of its output into ``moments``.
   at::Tensor pointcn(const PointCNW& P, const at::Tensor& x, const OptTensor& lengths,
                      std::vector<at::Tensor>& moments) const {
-    auto h = amx_norm_linear(x, P.l1.w, P.l1.n, P.l1.b, none, true, lengths, P.n1.scale, P.n1.shift, eps_, moments,
-                             true);
-    auto y = amx_norm_linear(h[0], P.l2.w, P.l2.n, P.l2.b, x, false, lengths, P.n2.scale, P.n2.shift, eps_,
-                             {h[1], h[2]}, true);
+    const auto h = P.l1.normed(x, P.n1, eps_, lengths, moments, true);
+    const auto y = P.l2.normed(h[0], P.n2, eps_, lengths, {h[1], h[2]}, true, false, x);
     moments = {y[1], y[2]};
     return y[0];
   }
@@ -253,18 +253,17 @@ class NativeForward {
     const auto st = amx_linear_softmax(L.pool_w, amx_pack(f, aff[0], aff[1]), n_pad, none, valid, none, none);
     const at::Tensor pooled = amx_linear(st[0], amx_pack_t(fw, n_pad), C, none, none, false, st[1], none, none, none);
     // OAFilter: point-wise, cluster-wise (mix_clusters), point-wise.
-    const at::Tensor h1 = amx_norm_linear(pooled, L.f_l1.w, L.f_l1.n, L.f_l1.b, none, true, none, L.f_n1.scale,
-                                          L.f_n1.shift, eps_, {}, false)[0];
+    const at::Tensor h1 = L.f_l1.normed(pooled, L.f_n1, eps_, none, {}, false)[0];
     const at::Tensor g = row_affine_relu(h1, L.bn2_scale, L.bn2_shift, true);
-    const at::Tensor h2 = amx_linear(L.w2, amx_pack_t(g, L.clusters_pad), C, none, h1, false, none, none, none, L.b2);
-    const at::Tensor filtered = amx_norm_linear(h2, L.f_l3.w, L.f_l3.n, L.f_l3.b, pooled, false, none, L.f_n3.scale,
-                                                L.f_n3.shift, eps_, {}, false)[0];
-    const at::Tensor k = at::full({B}, L.clusters, f.options().dtype(at::kLong));
-    const auto s2 = amx_linear_softmax(f, L.unpool_tiles, L.unpool_pad, L.unpool_bias, k, aff[2], aff[3]);
-    const at::Tensor up = amx_linear(s2[0], amx_pack_t(cast(filtered, true), L.unpool_pad), C, none, none, true, s2[1],
+    const at::Tensor h2 = amx_linear(L.w2, amx_pack_t(g, L.w2.size(1)), C, none, h1, false, none, none, none, L.b2);
+    const at::Tensor filtered = L.f_l3.normed(h2, L.f_n3, eps_, none, {}, false, false, pooled)[0];
+    // DiffUnpool over the clusters (the unpool weight's outputs past them are zero rows the softmax masks).
+    const at::Tensor k = at::full({B}, L.pool_w.size(0), f.options().dtype(at::kLong));
+    const auto s2 = amx_linear_softmax(f, L.unpool.w, L.unpool.n, L.unpool.b, k, aff[2], aff[3]);
+    const at::Tensor up = amx_linear(s2[0], amx_pack_t(cast(filtered, true), L.unpool.n), C, none, none, true, s2[1],
                                      none, none, none);
-    const at::Tensor t = amx_linear(up, L.fuse_up.w, L.fuse_up.n, L.fuse_b, f, false, none, none, none, none);
-    auto y = amx_linear_moments(fw, L.fuse_f.w, L.fuse_f.n, none, t, false, none, none, lengths);
+    const at::Tensor t = L.fuse_up(up, false, f);
+    const auto y = L.fuse_f.with_moments(fw, lengths, false, t);
     moments = {y[1], y[2]};
     return y[0];
   }
@@ -285,7 +284,7 @@ void register_forward(pybind11::module& m) {
       // Without the GIL: the service's event loop keeps answering while a forward runs in its executor
       // (the Python path let it in between kernel calls); nothing here touches a Python object.
       .def("__call__", &NativeForward::run, pybind11::arg("x"), pybind11::arg("inputs0"), pybind11::arg("mask"),
-           pybind11::arg("lengths"), pybind11::arg("knn_isa"), pybind11::arg("scan_isa"),
+           pybind11::arg("lengths"), pybind11::arg("isa"),
            pybind11::call_guard<pybind11::gil_scoped_release>());
 }
 

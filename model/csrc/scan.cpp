@@ -208,8 +208,6 @@ std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, c
 
 namespace {
 
-using corrmamba::scan_fwd;
-
 // Returns (du, ddelta, dA, dB, dC, dD, dz, dbias); dz/dD/dbias are empty when their input was absent.
 std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
                                  const at::Tensor& B, const at::Tensor& C, const OptT& D, const OptT& z,
@@ -254,7 +252,7 @@ int64_t best_isa() { return cpu_has_avx512() ? 2 : (cpu_has_avx2() ? 1 : 0); }
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
-  m.def("fwd", &scan_fwd, "selective scan forward (channel-last, fp32); with delta_proj (r, d), delta is (b, l, r) "
+  m.def("fwd", &corrmamba::scan_fwd, "selective scan forward (channel-last, fp32); with delta_proj (r, d), delta is (b, l, r) "
         "and the kernel computes delta · delta_proj (inference)",
         pybind11::arg("u"), pybind11::arg("delta"), pybind11::arg("A"), pybind11::arg("B"), pybind11::arg("C"),
         pybind11::arg("D"), pybind11::arg("z"), pybind11::arg("delta_bias"), pybind11::arg("delta_softplus"),

@@ -1369,19 +1369,17 @@ def native_forward(model: CorrMamba) -> object | None:
             or not _packable(model.layers[0].cslb.l1.weight)):  # fp32, or inference tensors: no AMX GEMMs
         return None
 
-    def lin(t: dict, i: dict, key: str, layer: Linear) -> bool:
-        w = layer.amx_weight()
-        if w is None:
-            return False
-        t[key], i[key + ".n"] = w.tiles, w.n_out
-        if layer.bias is not None:
-            t[key + ".b"] = layer.bias
-        return True
-
     def packed(t: dict, i: dict, key: str, w) -> bool:
         if not isinstance(w, AmxWeight):
             return False
         t[key], i[key + ".n"] = w.tiles, w.n_out
+        return True
+
+    def lin(t: dict, i: dict, key: str, layer: Linear) -> bool:
+        if not packed(t, i, key, layer.amx_weight()):
+            return False
+        if layer.bias is not None:
+            t[key + ".b"] = layer.bias
         return True
 
     def norm(t: dict, key: str, unit: NormAct | MaskedBatchNorm) -> None:

@@ -403,8 +403,11 @@ template <typename AddT, typename OutT>
 void amx_gemm(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
               int64_t K, int64_t N, const Epilogue& ep = Epilogue()) {
   const int64_t blocks = (R + 31) / 32;
-  // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake).
-  const int64_t grain = std::max<int64_t>(1, (2 * 64 * 128 * 128) / std::max<int64_t>(1, 32 * K * N));
+  // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake). A row
+  // block costs at least a 128-wide one (its staging and tile loads do not shrink with N): the one-output
+  // heads at 2000 rows took 60-90 µs on one thread.
+  const int64_t width = std::max<int64_t>(N, 128);
+  const int64_t grain = std::max<int64_t>(1, (2 * 64 * 128 * 128) / std::max<int64_t>(1, 32 * K * width));
   corrmamba::parallel_for(0, blocks, grain, [&](int64_t b0, int64_t b1) {
     gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1, ep);
   });
@@ -720,16 +723,23 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
     else
       run(y.data_ptr<float>());
     if (moments) {  // the block partials in a fixed order, in double: independent of the thread count
+      // Blocks outer, channels inner: each channel still sums its blocks in order, but the channels' add
+      // chains run side by side (channels outer walked 1 KB strides one dependent add at a time: ~12 µs a
+      // call at 2000 rows, on one thread while the other waited).
       const double cnt = mom_len[b] > 1 ? static_cast<double>(mom_len[b]) : 1.0;
+      std::vector<double> s1(static_cast<size_t>(n_out), 0.0), s2(static_cast<size_t>(n_out), 0.0);
+      for (int64_t k = 0; k < blocks; ++k) {
+        const float* p1 = mom.data() + k * 2 * Np;
+        const float* p2 = p1 + Np;
+        for (int64_t c = 0; c < n_out; ++c) {
+          s1[c] += p1[c];
+          s2[c] += p2[c];
+        }
+      }
       float* mu = mean.data_ptr<float>() + b * n_out;
       float* va = var.data_ptr<float>() + b * n_out;
       for (int64_t c = 0; c < n_out; ++c) {
-        double s1 = 0.0, s2 = 0.0;
-        for (int64_t k = 0; k < blocks; ++k) {
-          s1 += mom[k * 2 * Np + c];
-          s2 += mom[(k * 2 + 1) * Np + c];
-        }
-        const double m1 = s1 / cnt, v = s2 / cnt - m1 * m1;
+        const double m1 = s1[c] / cnt, v = s2[c] / cnt - m1 * m1;
         mu[c] = static_cast<float>(m1);
         va[c] = static_cast<float>(v > 0.0 ? v : 0.0);
       }

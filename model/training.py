@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset
 
-from model.geometry import pose_auc, pose_error_deg
+from model.geometry import INLIER_THRESHOLD, pose_auc, pose_error_deg
 from model.network import CorrMamba
 from model.pipeline import filter_then_pose, precision_recall
 
@@ -84,14 +84,17 @@ def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: 
     return loss, parts
 
 
-def datasets(paths: str, max_n: int, seed: int, augment: bool = True) -> ConcatDataset:
+def datasets(paths: str, max_n: int, seed: int, augment: bool = True,
+             label_threshold: float = INLIER_THRESHOLD) -> ConcatDataset:
     """Comma-separated OANet HDF5 files as one dataset (a file listed twice is sampled twice as often; each
-    copy draws its own subsamples and augmentations)."""
+    copy draws its own subsamples and augmentations). ``label_threshold``: the squared symmetric epipolar
+    distance below which a training label is an inlier."""
     from model.data.dataset import CorrespondenceDataset
 
     files = [s for s in paths.split(",") if s]
     return ConcatDataset([CorrespondenceDataset(f, max_n=max_n, side_channels=True, seed=seed, stream=k,
-                                                augment=augment) for k, f in enumerate(files)])
+                                                augment=augment, label_threshold=label_threshold)
+                          for k, f in enumerate(files)])
 
 
 def set_epoch(ds: ConcatDataset, epoch: int) -> None:

@@ -136,3 +136,18 @@ def test_roll_augmentation_keeps_the_labels_exact(files):
     d = symmetric_epipolar_distance_np(it["x"].numpy().astype(np.float64), it["R"].numpy().astype(np.float64),
                                        it["t"].numpy().astype(np.float64))
     np.testing.assert_allclose(d, recs[3].ys, rtol=1e-3, atol=1e-6)
+
+
+def test_label_threshold_sets_the_training_labels(files):
+    """A tighter label threshold relabels only the points between the two thresholds as outliers."""
+    ours, _, recs = files
+    recs[0].ys[2] = 5e-5  # an inlier at 1e-4, an outlier at 2e-5
+    with h5py.File(ours, "a") as f:
+        f["ys"]["0"][...] = recs[0].ys.reshape(f["ys"]["0"].shape)
+    loose = CorrespondenceDataset(str(ours))[0]["labels"].numpy()
+    tight = CorrespondenceDataset(str(ours), label_threshold=2e-5)[0]["labels"].numpy()
+    np.testing.assert_array_equal(tight, (recs[0].ys < 2e-5).astype(np.float32))
+    assert loose[2] == 1 and tight[2] == 0 and tight[:2].sum() == 2
+    assert np.all(tight <= loose)
+    with pytest.raises(ValueError, match="label_threshold"):
+        CorrespondenceDataset(str(ours), label_threshold=0.0)

@@ -28,6 +28,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from model import checkpoint as ck
+from model.geometry import INLIER_THRESHOLD
 from model.network import CorrMamba, CorrMambaConfig, count_parameters
 from model.training import (
     LOG_COLUMNS,
@@ -66,6 +67,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="steps before the geometric loss is switched on (default: 4%% of --steps, "
                         "the paper's 20k of 500k)")
     p.add_argument("--beta", type=float, default=0.5)
+    p.add_argument("--label-threshold", type=float, default=INLIER_THRESHOLD,
+                   help="training labels: inlier where the squared symmetric epipolar distance (normalized "
+                        "coordinates) is below this (default: the reports' own threshold)")
     p.add_argument("--side-dropout", type=float, default=0.5, help="probability of withholding side info")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast (AMX)")
     p.add_argument("--threads", type=int, default=None)
@@ -94,7 +98,7 @@ def main(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     geo_after = geo_after_default(args.steps) if args.geo_after is None else args.geo_after
 
-    train_ds = datasets(args.data, args.max_n, args.seed)
+    train_ds = datasets(args.data, args.max_n, args.seed, label_threshold=args.label_threshold)
     val_pairs = validation_pairs(args.val, args.val_pairs, args.max_n)
     sampler = BucketBatchSampler(lengths(train_ds, args.max_n), args.batch, shuffle=True, seed=args.seed)
     loader = DataLoader(train_ds, batch_sampler=sampler, collate_fn=collate_padded, num_workers=0)
@@ -148,7 +152,7 @@ def main(args: argparse.Namespace) -> int:
             "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                        f"torch {torch.__version__}, threads {torch.get_num_threads()}",
             "bf16": args.bf16, "seed": args.seed, "max_n_train": args.max_n, "val_method": args.val_method,
-            "val_threshold": args.val_threshold}
+            "val_threshold": args.val_threshold, "label_threshold": args.label_threshold}
 
     def save(path: Path, metrics: dict) -> None:
         ck.save_checkpoint(path, model, version=f"0.1.0+step{step}", trained=True, step=step, best=best,

@@ -19,7 +19,8 @@ from model.geometry import INLIER_THRESHOLD, essential_from_pose
 
 class CorrespondenceDataset(Dataset):
     """One item per pair: ``x`` (N, 4), ``side`` (N, 3) = [ratio, mutual, available], ``ys`` (N,),
-    ``labels`` (N,) = ys < 1e-4, ``R`` (3, 3), ``t`` (3,), ``E`` (3, 3) = [t]ₓR, ``index``.
+    ``labels`` (N,) = ys < ``label_threshold`` (default ``geometry.INLIER_THRESHOLD``, 1e-4, what every
+    report counts as correct), ``R`` (3, 3), ``t`` (3,), ``E`` (3, 3) = [t]ₓR, ``index``.
 
     ``max_n``: sets larger than this are randomly subsampled, a different subset at every draw: the stream
     is seeded by (``seed``, ``stream``, ``set_epoch``'s epoch, item, the item's draw count), so a run is
@@ -36,9 +37,12 @@ class CorrespondenceDataset(Dataset):
 
     def __init__(
         self, path: str, max_n: int | None = None, side_channels: bool = True, seed: int = 0, stream: int = 0,
-        augment: bool = False,
+        augment: bool = False, label_threshold: float = INLIER_THRESHOLD,
     ) -> None:
+        if not label_threshold > 0:
+            raise ValueError(f"label_threshold must be > 0, got {label_threshold!r}")
         self.path, self.max_n, self.side_channels, self.seed = str(path), max_n, side_channels, seed
+        self.label_threshold = float(label_threshold)
         self.stream, self.augment, self.epoch = stream, augment, 0
         self._file: h5py.File | None = None
         with h5py.File(self.path, "r") as f:
@@ -95,7 +99,7 @@ class CorrespondenceDataset(Dataset):
             "x": torch.from_numpy(x),
             "side": torch.from_numpy(side),
             "ys": torch.from_numpy(ys),
-            "labels": torch.from_numpy((ys < INLIER_THRESHOLD).astype(np.float32)),
+            "labels": torch.from_numpy((ys < self.label_threshold).astype(np.float32)),
             "R": R,
             "t": t,
             "E": essential_from_pose(R, t),

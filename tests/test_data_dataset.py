@@ -138,16 +138,17 @@ def test_roll_augmentation_keeps_the_labels_exact(files):
     np.testing.assert_allclose(d, recs[3].ys, rtol=1e-3, atol=1e-6)
 
 
-def test_label_threshold_sets_the_training_labels(files):
+def test_label_threshold_sets_the_training_labels(tmp_path):
     """A tighter label threshold relabels only the points between the two thresholds as outliers."""
-    ours, _, recs = files
-    recs[0].ys[2] = 5e-5  # an inlier at 1e-4, an outlier at 2e-5
-    with h5py.File(ours, "a") as f:
-        f["ys"]["0"][...] = recs[0].ys.reshape(f["ys"]["0"].shape)
-    loose = CorrespondenceDataset(str(ours))[0]["labels"].numpy()
-    tight = CorrespondenceDataset(str(ours), label_threshold=2e-5)[0]["labels"].numpy()
-    np.testing.assert_array_equal(tight, (recs[0].ys < 2e-5).astype(np.float32))
+    rec = _record(np.random.default_rng(1), 12)
+    rec.ys[:3] = [1e-6, 1e-6, 5e-5]  # inliers at both thresholds; an inlier at 1e-4, an outlier at 2e-5
+    path = tmp_path / "labels.h5"
+    with h5py.File(path, "w") as f:
+        write_record(f, "0", rec)
+    loose = CorrespondenceDataset(str(path))[0]["labels"].numpy()
+    tight = CorrespondenceDataset(str(path), label_threshold=2e-5)[0]["labels"].numpy()
+    np.testing.assert_array_equal(tight, (rec.ys < 2e-5).astype(np.float32))
     assert loose[2] == 1 and tight[2] == 0 and tight[:2].sum() == 2
     assert np.all(tight <= loose)
     with pytest.raises(ValueError, match="label_threshold"):
-        CorrespondenceDataset(str(ours), label_threshold=0.0)
+        CorrespondenceDataset(str(path), label_threshold=0.0)

@@ -668,6 +668,7 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
   std::vector<int64_t> mom_len;
   at::Tensor mean, var;
   std::vector<float> mom;
+  std::vector<double> s1, s2;  // per-channel totals of one set's partials, reused set to set
   const int64_t blocks = (rows + 31) / 32;
   if (moments) {
     if (moments_lengths.has_value() && moments_lengths->defined()) {
@@ -727,7 +728,8 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
       // chains run side by side (channels outer walked 1 KB strides one dependent add at a time: ~12 µs a
       // call at 2000 rows, on one thread while the other waited).
       const double cnt = mom_len[b] > 1 ? static_cast<double>(mom_len[b]) : 1.0;
-      std::vector<double> s1(static_cast<size_t>(n_out), 0.0), s2(static_cast<size_t>(n_out), 0.0);
+      s1.assign(static_cast<size_t>(n_out), 0.0);
+      s2.assign(static_cast<size_t>(n_out), 0.0);
       for (int64_t k = 0; k < blocks; ++k) {
         const float* p1 = mom.data() + k * 2 * Np;
         const float* p2 = p1 + Np;

@@ -1276,9 +1276,26 @@ class CorrMamba(nn.Module):
         with fused_switch_pinned():
             return self._forward(x, side, mask, trace)
 
+    def native_outputs(self, x: torch.Tensor, side: torch.Tensor | None, mask: torch.Tensor | None) -> dict | None:
+        """``forward``'s outputs from the native forward (``native_forward``), or None where it must not run
+        (not attached, training mode, or what ``_native_isa`` rules out). No autograd graph is built either
+        way, so the predictor calls this without ``inference_mode`` and the module call around it: right
+        after a forward the caches are cold, and each of those Python steps then costs tens of µs."""
+        native = self.__dict__.get("_native")
+        isa = _native_isa(x) if native is not None and not self.training else None
+        if isa is None:
+            return None
+        # The inputs (the side channels, the mask's zeroing) are built there, in one pass.
+        side = None if side is None or not self.config.side_channels else side.float().contiguous()
+        out = native(x.contiguous(), side, None if mask is None else mask.bool().contiguous(), isa)
+        L = len(self.layers)
+        return {"logits": out[:L], "essentials": out[L : 2 * L], "order": out[2 * L], "scores": out[2 * L + 1]}
+
     def _forward(self, x, side, mask, trace):
         B, N, _ = x.shape
         cfg = self.config
+        if trace is None and (out := self.native_outputs(x, side, mask)) is not None:
+            return out
         if cfg.side_channels:
             if side is None:  # not available: zero values, available flag 0
                 side = x.new_zeros(B, N, cfg.side_channels)
@@ -1292,12 +1309,6 @@ class CorrMamba(nn.Module):
             mask = mask.bool()
             inputs0 = inputs0 * mask[..., None]
             lengths = mask.sum(1).to(torch.int64)
-        native = self.__dict__.get("_native")
-        isa = _native_isa(x) if native is not None and trace is None and not self.training else None
-        if isa is not None:
-            out = native(x.contiguous(), inputs0.contiguous(), mask, lengths, isa)
-            L = len(self.layers)
-            return {"logits": out[:L], "essentials": out[L : 2 * L], "order": out[2 * L], "scores": out[2 * L + 1]}
         m = None if mask is None else mask[..., None].float()
         nbr = trace.replayed("knn", advance=False) if trace is not None else None
         if nbr is None:
@@ -1436,7 +1447,8 @@ def native_forward(model: CorrMamba) -> object | None:
         ints.append(i)
     from model.scan import CHUNK
 
-    native = amx.NativeForward(layers, ints, {"knn": model.config.knn, "scan_chunk": CHUNK}, CN_EPS)
+    native = amx.NativeForward(layers, ints, {"knn": model.config.knn, "scan_chunk": CHUNK,
+                                                  "side_channels": model.config.side_channels}, CN_EPS)
     model.__dict__["_native"] = native
     return native
 

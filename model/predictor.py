@@ -97,12 +97,13 @@ class Predictor:
         self.threshold = float(threshold)
         self.dtype = info.dtype
         self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
-        from model.network import freeze, native_forward, set_compute_dtype
+        from model.network import freeze, fused_switch_pinned, native_forward, set_compute_dtype
         from model.scan import load_kernel
 
         self._ext = load_kernel()  # its kernels' thread team (``model.runtime.team_threads``)
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
         freeze(self.model)  # the predictor's weights never change
+        self._pinned = fused_switch_pinned
         # bf16 on AMX: the whole forward as one extension call (CORRMAMBA_NATIVE=0: the Python fast path).
         if os.environ.get("CORRMAMBA_NATIVE", "1") != "0":
             native_forward(self.model)
@@ -152,8 +153,15 @@ class Predictor:
         # Process-wide setting: fine, the predictor is used from one thread at a time (see the module doc).
         if torch.get_num_threads() != n:
             torch.set_num_threads(n)
-        with self._team(hold=n == 1), torch.inference_mode():
-            return self.model(x, side, mask, trace=trace)
+        with self._team(hold=n == 1):
+            if trace is None and self.forward_path == "native":
+                # The forward's own check inside the fused-switch pin, as the module call would run it.
+                with self._pinned():
+                    out = self.model.native_outputs(x, side, mask)
+                if out is not None:
+                    return out
+            with torch.inference_mode():
+                return self.model(x, side, mask, trace=trace)
 
     @property
     def forward_path(self) -> str:
@@ -188,15 +196,15 @@ class Predictor:
         if not sets:
             return []
         out = self._forward(sets, trace)
-        logits = out["logits"][-1].float().numpy()
-        E = out["essentials"][-1].to(torch.float64).numpy()
-        results = []
-        for i, s in enumerate(sets):
-            lg = logits[i, : len(s)].copy()
-            prob = (1.0 / (1.0 + np.exp(-np.clip(lg, -80.0, 80.0)))).astype(np.float32)
-            results.append(MatchOutput(logits=lg, probabilities=prob, inliers=lg > self.threshold,
-                                       essential=E[i].copy()))
-        return results
+        # Whole-batch passes, few ops: right after a forward the caches are cold, and each small op then
+        # costs tens of µs.
+        last = out["logits"][-1].float()
+        logits = last.numpy().copy()
+        prob = torch.sigmoid(last).numpy()
+        E = out["essentials"][-1].numpy().astype(np.float64)
+        inliers = logits > self.threshold
+        return [MatchOutput(logits=logits[i, :n], probabilities=prob[i, :n], inliers=inliers[i, :n],
+                            essential=E[i]) for i, n in enumerate(len(s) for s in sets)]
 
     def order(self, s: MatchInput) -> np.ndarray:
         """The first layer's learned CSLB sequence: input indices in sequence order."""

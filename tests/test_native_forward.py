@@ -67,6 +67,26 @@ def test_padded_batch_equals_python_path(bf16):
     assert (out["logits"][-1][1, 64:] == -1e4).all()  # padded entries as the Python path sets them
 
 
+def test_model_inputs_built_as_the_python_path_builds_them(bf16):
+    """Called as the model (not through the predictor's padding): values at padded points are zeroed as the
+    Python path zeroes them, an all-true mask counts as none, and side=None means zeros."""
+    rng = np.random.default_rng(8)
+    x = torch.from_numpy(rng.uniform(-0.6, 0.6, (2, 150, 4)).astype(np.float32))
+    side = torch.from_numpy(rng.uniform(0.0, 1.0, (2, 150, 3)).astype(np.float32))
+    mask = torch.zeros(2, 150, dtype=torch.bool)
+    mask[0, :150], mask[1, :90] = True, True  # set 1's padded rows keep their (nonzero) values
+    native = bf16.model.__dict__["_native"]
+    for args in [(x, side, mask), (x, side, torch.ones(2, 150, dtype=torch.bool)), (x, None, mask)]:
+        with torch.inference_mode():
+            out = bf16.model(*args)
+            del bf16.model.__dict__["_native"]
+            try:
+                ref = bf16.model(*args)
+            finally:
+                bf16.model.__dict__["_native"] = native
+        _assert_equal(out, ref)
+
+
 def test_without_side_information_equals_python_path(bf16):
     _assert_equal(*_both(bf16, [_set(np.random.default_rng(4), 200, side=False)]))
 
@@ -108,9 +128,11 @@ def test_bad_input_is_refused(bf16):
     native = bf16.model.__dict__["_native"]
     x = torch.zeros(1, 8, 4, dtype=torch.float64)
     with pytest.raises(RuntimeError, match="x must be contiguous fp32"):
-        native(x, torch.zeros(1, 8, 7), None, None, ISA)
-    with pytest.raises(RuntimeError, match="mask and lengths go together"):
-        native(x.float(), torch.zeros(1, 8, 7), torch.ones(1, 8, dtype=torch.bool), None, ISA)
+        native(x, torch.zeros(1, 8, 3), None, ISA)
+    with pytest.raises(RuntimeError, match=r"side must be contiguous fp32 \(B, N, 3\)"):
+        native(x.float(), torch.zeros(1, 8, 4), None, ISA)
+    with pytest.raises(RuntimeError, match="mask must be contiguous bool"):
+        native(x.float(), torch.zeros(1, 8, 3), torch.ones(1, 8), ISA)
 
 
 def test_runs_without_the_gil(bf16):
@@ -119,12 +141,11 @@ def test_runs_without_the_gil(bf16):
 
     native = bf16.model.__dict__["_native"]
     x = torch.from_numpy(np.random.default_rng(6).uniform(-0.6, 0.6, (1, 4000, 4)).astype(np.float32))
-    inputs0 = torch.cat([x, torch.zeros(1, 4000, 3)], dim=-1)
     started = threading.Event()
 
     def run():
         started.set()
-        native(x, inputs0, None, None, ISA)
+        native(x, None, None, ISA)
 
     t = threading.Thread(target=run)
     t.start()

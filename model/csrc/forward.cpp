@@ -8,6 +8,7 @@
 // the reference, and serves everything this does not: fp32, training, traces, the stage clock.
 #include <torch/extension.h>
 
+#include <cstring>
 #include <map>
 #include <string>
 #include <vector>
@@ -139,39 +140,93 @@ class NativeForward {
  public:
   NativeForward(const std::vector<Tensors>& layers, const std::vector<Ints>& ints, const Ints& settings,
                 double eps)
-      : knn_k_(need_int(settings, "knn")), chunk_(need_int(settings, "scan_chunk")), eps_(eps) {
+      : knn_k_(need_int(settings, "knn")), chunk_(need_int(settings, "scan_chunk")),
+        side_(need_int(settings, "side_channels")), eps_(eps) {
     TORCH_CHECK(layers.size() == ints.size() && !layers.empty(), "native forward: one settings map per layer");
     TORCH_CHECK(amx_available(), "native forward: this CPU (or kernel) does not run AMX-BF16");
     for (size_t l = 0; l < layers.size(); ++l) layers_.emplace_back(layers[l], ints[l]);
   }
 
-  // x (B, N, 4) and inputs0 (B, N, 4 + side) fp32 contiguous; mask (B, N) bool prefix mask with lengths (B,)
-  // its counts, or both None (nothing padded). Returns [logits of each layer (B, N), E of each layer (B, 3, 3),
-  // the first layer's order, its scores]: CorrMamba._forward's dict, in that order.
+  // x (B, N, 4) fp32 contiguous; side (B, N, side channels) fp32 contiguous, or None (not available: zeros);
+  // mask (B, N) bool, or None (nothing padded). What CorrMamba._forward does before its layers is done here
+  // (an all-true mask counts as none; padded points' inputs are zeroed; lengths are the mask's counts), and
+  // the next layer's inputs are written into one buffer instead of a concatenation per layer. Returns
+  // [logits of each layer (B, N), E of each layer (B, 3, 3), the first layer's order, its scores]:
+  // CorrMamba._forward's dict, in that order.
   // isa: the kNN's and the scan's vector ISA (2 = AVX-512, 1 = AVX2), as model.scan.kernel_isa picks it.
-  std::vector<at::Tensor> run(const at::Tensor& x, const at::Tensor& inputs0, const OptTensor& mask,
-                              const OptTensor& lengths, int64_t isa) const {
+  std::vector<at::Tensor> run(const at::Tensor& x, const OptTensor& side, const OptTensor& mask_in,
+                              int64_t isa) const {
     TORCH_CHECK(x.scalar_type() == at::kFloat && x.is_contiguous() && x.dim() == 3 && x.size(2) == 4,
                 "native forward: x must be contiguous fp32 (B, N, 4)");
-    TORCH_CHECK(inputs0.scalar_type() == at::kFloat && inputs0.is_contiguous() && inputs0.size(0) == x.size(0) &&
-                    inputs0.size(1) == x.size(1), "native forward: inputs0 must be contiguous fp32 (B, N, C)");
-    TORCH_CHECK(mask.has_value() == lengths.has_value(), "native forward: mask and lengths go together");
-    const int64_t B = x.size(0), N = x.size(1);
+    const int64_t B = x.size(0), N = x.size(1), S = side_, C0 = 4 + S;
+    const bool has_side = side.has_value() && side->defined() && S > 0;
+    if (has_side)
+      TORCH_CHECK(side->scalar_type() == at::kFloat && side->is_contiguous() && side->dim() == 3 &&
+                      side->size(0) == B && side->size(1) == N && side->size(2) == S,
+                  "native forward: side must be contiguous fp32 (B, N, ", S, ")");
+    OptTensor mask, lengths;
+    const bool* mp = nullptr;
+    if (mask_in.has_value() && mask_in->defined()) {
+      TORCH_CHECK(mask_in->scalar_type() == at::kBool && mask_in->is_contiguous() && mask_in->dim() == 2 &&
+                      mask_in->size(0) == B && mask_in->size(1) == N,
+                  "native forward: mask must be contiguous bool (B, N)");
+      const bool* m = mask_in->data_ptr<bool>();
+      at::Tensor len = at::empty({B}, x.options().dtype(at::kLong));
+      int64_t* lp = len.data_ptr<int64_t>();
+      bool padded = false;
+      for (int64_t b = 0; b < B; ++b) {
+        int64_t c = 0;
+        for (int64_t i = 0; i < N; ++i) c += m[b * N + i];
+        lp[b] = c;
+        padded |= c < N;
+      }
+      if (padded) {  // else a set alone: the unmasked path skips every masking op
+        mask = *mask_in;
+        lengths = len;
+        mp = m;
+      }
+    }
+    // inputs0 = [x, side] (zero at padded points), and the later layers' [inputs0, extra] beside it.
+    const at::Tensor inputs0 = at::empty({B, N, C0}, x.options());
+    const at::Tensor inputs = at::empty({B, N, C0 + 2}, x.options());
+    {
+      const float* xp = x.data_ptr<float>();
+      const float* sp = has_side ? side->data_ptr<float>() : nullptr;
+      float* i0 = inputs0.data_ptr<float>();
+      float* i1 = inputs.data_ptr<float>();
+      for (int64_t r = 0; r < B * N; ++r) {
+        float* a = i0 + r * C0;
+        for (int64_t c = 0; c < 4; ++c) a[c] = xp[r * 4 + c];
+        for (int64_t c = 0; c < S; ++c) a[4 + c] = sp ? sp[r * S + c] : 0.f;
+        if (mp) {
+          const float keep = mp[r] ? 1.f : 0.f;  // inputs0 * mask, as the Python path multiplies
+          for (int64_t c = 0; c < C0; ++c) a[c] *= keep;
+        }
+        std::memcpy(i1 + r * (C0 + 2), a, C0 * sizeof(float));
+      }
+    }
     const at::Tensor nbr = knn(x, lengths, knn_k_, isa);  // spatial_knn: one graph for all layers
     const at::Tensor valid = lengths.has_value() ? *lengths : at::full({B}, N, x.options().dtype(at::kLong));
     const at::Tensor invalid = mask.has_value() ? mask->logical_not() : at::Tensor();
     std::vector<at::Tensor> logits_all, essentials;
-    at::Tensor f, inputs = inputs0, order0, scores0;
-    for (const LayerW& L : layers_) {
+    at::Tensor f, order0, scores0;
+    for (size_t l = 0; l < layers_.size(); ++l) {
       at::Tensor logits;
-      f = layer(L, f, inputs, nbr, mask, lengths, valid, isa, order0, scores0, logits);
+      f = layer(layers_[l], f, l == 0 ? inputs0 : inputs, nbr, mask, lengths, valid, isa, order0, scores0, logits);
       // layer_geometry, then the padded logits set to -1e4 (CorrMamba._forward).
       const at::Tensor w = at::relu(at::tanh(logits)).contiguous();
       const at::Tensor E = eight_point_solve(eight_point_normal(x, w, lengths));
-      const at::Tensor extra = epipolar_features(x, E, w, lengths);
       logits_all.push_back(mask.has_value() ? logits.masked_fill(invalid, -1e4) : logits);
       essentials.push_back(E);
-      inputs = at::cat({inputs0, extra}, -1);
+      if (l + 1 < layers_.size()) {  // the next layer's inputs: [inputs0, extra]
+        const at::Tensor extra = epipolar_features(x, E, w, lengths);
+        const float* ep = extra.data_ptr<float>();
+        float* i1 = inputs.data_ptr<float>();
+        for (int64_t r = 0; r < B * N; ++r) {
+          i1[r * (C0 + 2) + C0] = ep[r * 2];
+          i1[r * (C0 + 2) + C0 + 1] = ep[r * 2 + 1];
+        }
+      }
     }
     std::vector<at::Tensor> out = logits_all;
     out.insert(out.end(), essentials.begin(), essentials.end());
@@ -269,7 +324,7 @@ class NativeForward {
   }
 
   std::vector<LayerW> layers_;
-  int64_t knn_k_, chunk_;
+  int64_t knn_k_, chunk_, side_;
   double eps_;
 };
 
@@ -283,8 +338,8 @@ void register_forward(pybind11::module& m) {
            pybind11::arg("layers"), pybind11::arg("ints"), pybind11::arg("settings"), pybind11::arg("eps"))
       // Without the GIL: the service's event loop keeps answering while a forward runs in its executor
       // (the Python path let it in between kernel calls); nothing here touches a Python object.
-      .def("__call__", &NativeForward::run, pybind11::arg("x"), pybind11::arg("inputs0"), pybind11::arg("mask"),
-           pybind11::arg("lengths"), pybind11::arg("isa"),
+      .def("__call__", &NativeForward::run, pybind11::arg("x"), pybind11::arg("side"), pybind11::arg("mask"),
+           pybind11::arg("isa"),
            pybind11::call_guard<pybind11::gil_scoped_release>());
 }
 

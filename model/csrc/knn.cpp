@@ -23,6 +23,7 @@
 #include <vector>
 
 #include "pool.h"
+#include "radix.h"
 
 // The distance must be the plain sum of rounded squares (the Python reference's arithmetic): never let the
 // compiler fuse a multiply into the following add.
@@ -321,14 +322,19 @@ at::Tensor knn(const at::Tensor& x, const c10::optional<at::Tensor>& lengths, in
         if (!sweep[b]) continue;
         const float* c0 = sp + b * 4 * Np;
         int32_t* order = si + b * Np;
+        std::vector<uint32_t> key(N), key2(N);
+        std::vector<int32_t> idx(N), idx2(N);
         int64_t m = 0;
         for (int64_t i = 0; i < N; ++i) {
-          if (i < len[b] && std::isfinite(c0[i]))
-            order[m++] = static_cast<int32_t>(i);
-          else
+          if (i < len[b] && std::isfinite(c0[i])) {
+            key[m] = float_order_key(c0[i]);
+            idx[m++] = static_cast<int32_t>(i);
+          } else {
             self_row(op + (b * N + i) * k, i, k);
+          }
         }
-        std::sort(order, order + m, [&](int32_t u, int32_t v) { return c0[u] < c0[v] || (c0[u] == c0[v] && u < v); });
+        radix_sort_stable(key, idx, key2, idx2, m);  // by c0, ties in index order
+        std::copy(idx.begin(), idx.begin() + m, order);
         for (int64_t c = 0; c < 4; ++c)
           for (int64_t p = 0; p < m; ++p) ss[(b * 4 + c) * Np + p] = sp[(b * 4 + c) * Np + order[p]];
         sorted_n[b] = m;

@@ -17,6 +17,7 @@
 
 #include "ops.h"
 #include "pool.h"
+#include "radix.h"
 #include "simd.h"
 
 namespace {
@@ -503,7 +504,12 @@ std::vector<at::Tensor> masked_moments(const at::Tensor& x, const OptT& lengths)
 }
 
 // Row indices into a set of N rows: each in [0, N), or a clear error naming ``what``.
+// A branch-free pass first (it vectorizes: ~2 µs for 18k indices, where a check per index took ~15 on the
+// caller alone), the offending index looked up only when there is one.
 static void check_row_indices(const int64_t* idx, int64_t count, int64_t N, const char* what) {
+  uint64_t bad = 0;
+  for (int64_t i = 0; i < count; ++i) bad |= static_cast<uint64_t>(idx[i]) >= static_cast<uint64_t>(N);
+  if (!bad) return;
   for (int64_t i = 0; i < count; ++i) TORCH_CHECK(idx[i] >= 0 && idx[i] < N, what, ": index ", idx[i], " out of range");
 }
 
@@ -606,12 +612,14 @@ std::vector<at::Tensor> sequence_graph(const at::Tensor& order, const at::Tensor
   int64_t* qp = out.data_ptr<int64_t>();
   for (int64_t b = 0; b < B; ++b)
     for (int64_t p = 0; p < N; ++p) ip[b * N + op[b * N + p]] = p;
-  for (int64_t b = 0; b < B; ++b)
-    for (int64_t p = 0; p < N; ++p) {
-      const int64_t* src = np + (b * N + op[b * N + p]) * k;
-      int64_t* dst = qp + (b * N + p) * k;
+  corrmamba::parallel_for(0, B * N, 512, [&](int64_t lo, int64_t hi) {
+    for (int64_t r = lo; r < hi; ++r) {
+      const int64_t b = r / N;
+      const int64_t* src = np + (b * N + op[r]) * k;
+      int64_t* dst = qp + r * k;
       for (int64_t j = 0; j < k; ++j) dst[j] = ip[b * N + src[j]];
     }
+  });
   return {inv, out};
 }
 
@@ -631,26 +639,10 @@ at::Tensor sort_desc(const at::Tensor& keys) {
     std::vector<int64_t> idx(N), idx2(N);
     for (int64_t b = lo; b < hi; ++b) {
       for (int64_t i = 0; i < N; ++i) {
-        float v = kp[b * N + i] + 0.0f;  // -0 -> +0
-        if (std::isnan(v)) v = std::numeric_limits<float>::quiet_NaN();
-        uint32_t u;
-        std::memcpy(&u, &v, 4);
-        u = (u & 0x80000000u) ? ~u : (u | 0x80000000u);  // unsigned order = float order
-        key[i] = ~u;                                      // descending
+        key[i] = ~float_order_key(kp[b * N + i]);  // descending
         idx[i] = i;
       }
-      for (int shift = 0; shift < 32; shift += 11) {
-        int64_t count[2049] = {0};
-        for (int64_t i = 0; i < N; ++i) ++count[((key[i] >> shift) & 2047u) + 1];
-        for (int d = 0; d < 2048; ++d) count[d + 1] += count[d];
-        for (int64_t i = 0; i < N; ++i) {
-          const int64_t at = count[(key[i] >> shift) & 2047u]++;
-          key2[at] = key[i];
-          idx2[at] = idx[i];
-        }
-        key.swap(key2);
-        idx.swap(idx2);
-      }
+      radix_sort_stable(key, idx, key2, idx2, N);
       std::memcpy(op + b * N, idx.data(), N * sizeof(int64_t));
     }
   });

@@ -989,8 +989,16 @@ class CAMF(nn.Module):
         take_rows(F_CA, rows) (F_CA taken back to the residual's order as it is added)."""
         fm, moments = self.mamba.run(f, lengths)
         fcn = self.norm(fm, m, lengths, moments)
-        w = torch.sigmoid(self.att2(F.relu(self.att1(masked_mean(fcn, m, lengths)))).float())
+        w = self.gate(masked_mean(fcn, m, lengths))
         return fcn * w if residual is None else residual_add(residual, fcn, scale=w, rows=rows)
+
+    def gate(self, pooled: torch.Tensor) -> torch.Tensor:
+        """σ(M(ReLU(M(pooled)))) (B, 1, C) fp32: one extension call where both GEMMs run on AMX tiles."""
+        a1, a2 = self.att1.amx_weight(), self.att2.amx_weight()
+        if a1 is not None and a2 is not None and pooled.is_contiguous() and fused_ops(pooled) is not None:
+            return amx_ext().channel_gate(pooled, a1.tiles, a1.n_out, self.att1.bias, a2.tiles, a2.n_out,
+                                          self.att2.bias)
+        return torch.sigmoid(self.att2(F.relu(self.att1(pooled))).float())
 
 
 # --------------------------------------------------------------------------- order-aware block
@@ -1243,12 +1251,11 @@ def layer_geometry(x: torch.Tensor, logits: torch.Tensor, mask: torch.Tensor | N
     the next layer (B, N, 2): the epipolar residual under E, log-scaled (raw values span 1e-8 … 1e2), and w,
     both detached as in OANet and zero at padded points."""
     x = x.float()
-    w = F.relu(torch.tanh(logits.float()))
-    ext = fused_ops(w)
+    ext = fused_ops(logits)
     if ext is not None:
-        w = w.contiguous()
-        E = ext.eight_point_solve(ext.eight_point_normal(x.contiguous(), w, lengths))
-        return E, ext.epipolar_features(x.contiguous(), E, w, lengths)
+        E, _, extra = ext.layer_geometry(x.contiguous(), logits.float().contiguous(), lengths)
+        return E, extra
+    w = F.relu(torch.tanh(logits.float()))
     E = weighted_eight_point(x, w, mask)
     r = torch.log1p(symmetric_epipolar_distance(x, E).detach() * 1e4).clamp(max=20.0) / 5.0
     extra = torch.stack([r, w.detach()], dim=-1)

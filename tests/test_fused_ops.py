@@ -168,6 +168,11 @@ def test_layer_geometry_matches_plain_on_padded_sets(plain):
     assert torch.allclose(f, f_ref, atol=1e-5, rtol=1e-5) and bool((f[~mask] == 0).all())
     assert float(f[0, :200, 0].max()) < 1e-3  # the inliers' residuals were exercised near 0
     w = torch.relu(torch.tanh(logits))
+    # The fused weights in one vector pass: torch's to ~1e-7 (tiny, large and negative logits), NaN kept.
+    lg = torch.cat([torch.linspace(-30, 30, 2001), torch.tensor([1e-6, -0.0, 1e-30, 88.0, float("nan")])])
+    _, w_fused = ext.layer_geometry(torch.zeros(1, lg.numel(), 4), lg[None].contiguous(), None, False)
+    want = torch.relu(torch.tanh(lg))
+    assert (w_fused[0, :-1] - want[:-1]).abs().max() < 3e-7 and torch.isnan(w_fused[0, -1])
     XwX = ext.eight_point_normal(x, w, lengths)
     from model.geometry import eight_point_normal_matrix
     assert torch.allclose(XwX, eight_point_normal_matrix(x, w, mask), rtol=1e-10, atol=1e-13)
@@ -496,6 +501,21 @@ def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
     assert {"anchor", "diff"} <= set(lg.__dict__["_packed"])
     assert torch.allclose(out_oa.float()[valid], ref_oa.float()[valid], atol=0.1, rtol=0.02)
     assert {"fuse_up", "fuse_f"} <= set(oa.__dict__["_packed"])
+
+
+@pytest.mark.skipif(network.amx_ext() is None, reason="the fused channel gate runs on AMX tiles")
+def test_channel_gate_matches_plain(plain):
+    torch.manual_seed(0)
+    model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50))).requires_grad_(False)
+    network.set_compute_dtype(model, torch.bfloat16)
+    camf = model.layers[0].camf
+    pooled = torch.randn(3, 1, 128) * 0.5
+    pooled[1] = -pooled[0]  # the ReLU both ways
+    with torch.inference_mode():
+        out = camf.gate(pooled)
+        ref = plain(camf.gate, pooled)
+    assert out.dtype == ref.dtype == torch.float32 and out.shape == ref.shape == (3, 1, 128)
+    assert (out - ref).abs().max() < 2e-3  # both round att1's output to bf16; the sigmoid's own ~2e-7
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])

@@ -785,6 +785,31 @@ std::vector<at::Tensor> amx_norm_linear(const at::Tensor& x, const at::Tensor& p
                          c10::nullopt);
 }
 
+// CAMF's channel gate sigmoid(att2(relu(att1(pooled)))) (model/network.py, CAMF.gate) in one call: the two
+// one-row GEMMs on the tiles, the ReLU on att1's bf16 output in place and the sigmoid of att2's in one pass,
+// where the module made five ops (~40 µs a layer, nearly all dispatch on the caller). pooled (B, 1, C) fp32;
+// returns fp32 (B, 1, C). sigmoid x = 1 / (1 + e^-x) with exp_ps (~2e-7 from torch.sigmoid).
+at::Tensor channel_gate(const at::Tensor& pooled, const at::Tensor& w1, int64_t n1, const OptT& b1,
+                        const at::Tensor& w2, int64_t n2, const OptT& b2) {
+  at::Tensor h = amx_linear(pooled, w1, n1, b1, c10::nullopt, true, c10::nullopt, c10::nullopt, c10::nullopt,
+                            c10::nullopt);
+  auto* hp = reinterpret_cast<uint16_t*>(h.data_ptr());
+  for (int64_t i = 0; i < h.numel(); ++i)  // ReLU of bf16 bits: negative (not NaN) -> +0
+    if ((hp[i] & 0x8000u) && (hp[i] & 0x7FFFu) <= 0x7F80u) hp[i] = 0;
+  const at::Tensor y = amx_linear(h, w2, n2, b2, c10::nullopt, true, c10::nullopt, c10::nullopt, c10::nullopt,
+                                  c10::nullopt);
+  auto out = at::empty(y.sizes(), y.options().dtype(at::kFloat));
+  const auto* yp = reinterpret_cast<const uint16_t*>(y.data_ptr());
+  float* op = out.data_ptr<float>();
+  const int64_t n = y.numel();
+  for (int64_t i = 0; i < n; i += 16) {
+    const __mmask16 m = tail(n - i);
+    const __m512 e = exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), ld(yp + i, m)));
+    st(op + i, _mm512_div_ps(_mm512_set1_ps(1.f), _mm512_add_ps(_mm512_set1_ps(1.f), e)), m);
+  }
+  return out;
+}
+
 }  // namespace corrmamba
 
 #pragma GCC pop_options
@@ -827,6 +852,9 @@ void register_amx(pybind11::module& m) {
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias"),
         pybind11::arg("add"), pybind11::arg("out_bf16"), pybind11::arg("pre_a"), pybind11::arg("pre_s"),
         pybind11::arg("moments_lengths") = pybind11::none());
+  m.def("channel_gate", &channel_gate, "CAMF's sigmoid(att2(relu(att1(pooled)))) on AMX tiles, fp32 (B, 1, C)",
+        pybind11::arg("pooled"), pybind11::arg("w1"), pybind11::arg("n1"), pybind11::arg("b1"), pybind11::arg("w2"),
+        pybind11::arg("n2"), pybind11::arg("b2"));
 }
 
 }  // namespace corrmamba

@@ -28,4 +28,6 @@ std::vector<at::Tensor> amx_norm_linear(const at::Tensor& x, const at::Tensor& p
                                         const OptTensor& lengths, const at::Tensor& bn_scale,
                                         const at::Tensor& bn_shift, double eps,
                                         const std::vector<at::Tensor>& x_moments, bool moments);
+at::Tensor channel_gate(const at::Tensor& pooled, const at::Tensor& w1, int64_t n1, const OptTensor& b1,
+                        const at::Tensor& w2, int64_t n2, const OptTensor& b2);
 }  // namespace corrmamba

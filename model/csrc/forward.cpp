@@ -214,13 +214,12 @@ class NativeForward {
       at::Tensor logits;
       f = layer(layers_[l], f, l == 0 ? inputs0 : inputs, nbr, mask, lengths, valid, isa, order0, scores0, logits);
       // layer_geometry, then the padded logits set to -1e4 (CorrMamba._forward).
-      const at::Tensor w = at::relu(at::tanh(logits)).contiguous();
-      const at::Tensor E = eight_point_solve(eight_point_normal(x, w, lengths));
+      const bool more = l + 1 < layers_.size();
+      const auto geo = layer_geometry(x, logits.contiguous(), lengths, more);  // [E, w(, extra)]
       logits_all.push_back(mask.has_value() ? logits.masked_fill(invalid, -1e4) : logits);
-      essentials.push_back(E);
-      if (l + 1 < layers_.size()) {  // the next layer's inputs: [inputs0, extra]
-        const at::Tensor extra = epipolar_features(x, E, w, lengths);
-        const float* ep = extra.data_ptr<float>();
+      essentials.push_back(geo[0]);
+      if (more) {  // the next layer's inputs: [inputs0, extra]
+        const float* ep = geo[2].data_ptr<float>();
         float* i1 = inputs.data_ptr<float>();
         for (int64_t r = 0; r < B * N; ++r) {
           i1[r * (C0 + 2) + C0] = ep[r * 2];
@@ -285,7 +284,7 @@ class NativeForward {
     const auto fm = L.out_proj.with_moments(y, lengths, true, h);
     const at::Tensor fcn = norm_act(fm[0], lengths, L.camf_norm.scale, L.camf_norm.shift, eps_, true, {fm[1], fm[2]});
     const at::Tensor pooled = masked_moments(fcn, lengths)[0];
-    const at::Tensor w = at::sigmoid(L.att2(at::relu(L.att1(pooled))).to(at::kFloat));
+    const at::Tensor w = channel_gate(pooled, L.att1.w, L.att1.n, L.att1.b, L.att2.w, L.att2.n, L.att2.b);
     return add_residual(residual, fcn, none, w, inv);
   }
 

@@ -465,6 +465,20 @@ void linear_rows(const float* x, int64_t sx, const float* wt, const float* bias,
 
 }  // namespace
 
+// layer_geometry's w = relu(tanh(logit)) over n values: tanh x = (1 - e^-2x) / (1 + e^-2x) for x > 0, 0 below,
+// NaN kept.
+static void inlier_weights_impl(const float* lp, float* wp, int64_t n) {
+  for (int64_t i = 0; i < n; i += 16) {
+    const __mmask16 m = tail(n - i);
+    const __m512 v = ld(lp + i, m);
+    const __m512 e = exp_ps(_mm512_mul_ps(v, _mm512_set1_ps(-2.f)));
+    const __m512 t = _mm512_div_ps(_mm512_sub_ps(_mm512_set1_ps(1.f), e), _mm512_add_ps(_mm512_set1_ps(1.f), e));
+    const __mmask16 pos = _mm512_cmp_ps_mask(v, _mm512_setzero_ps(), _CMP_GT_OQ);
+    const __mmask16 nan = _mm512_cmp_ps_mask(v, v, _CMP_UNORD_Q);
+    st(wp + i, _mm512_mask_mov_ps(_mm512_mask_mov_ps(_mm512_setzero_ps(), pos, t), nan, v), m);
+  }
+}
+
 #pragma GCC pop_options
 
 namespace {
@@ -1075,6 +1089,23 @@ at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at:
   return out;
 }
 
+// layer_geometry's fused path (model/network.py): the inlier weights w = relu(tanh(logits)), the weighted
+// eight-point E from them and, with ``features``, what the next layer reads (epipolar_features):
+// [E (B, 3, 3), w (B, N)] or [E, w, extra (B, N, 2)]. w in one vector pass, tanh x = (1 - e^-2x) / (1 + e^-2x)
+// for x > 0 (~1e-7 from torch.tanh; NaN stays NaN): as torch ops (tanh, relu, a copy) they cost ~30 µs a layer,
+// nearly all of it dispatch on the caller while the team waits.
+std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& logits, const OptT& lengths,
+                                       bool features) {
+  TORCH_CHECK(logits.scalar_type() == at::kFloat && logits.is_contiguous() && logits.dim() == 2 &&
+                  x.dim() == 3 && logits.size(0) == x.size(0) && logits.size(1) == x.size(1),
+              "logits must be contiguous float32 (B, N) with x's B and N");
+  auto w = at::empty_like(logits);
+  inlier_weights_impl(logits.data_ptr<float>(), w.data_ptr<float>(), logits.numel());
+  const at::Tensor E = eight_point_solve(eight_point_normal(x, w, lengths));
+  if (!features) return {E, w};
+  return {E, w, epipolar_features(x, E, w, lengths)};
+}
+
 void register_ops(pybind11::module& m) {
   m.def("linear_f32", &linear_f32, "x Wt (+ bias) in fp32 for skinny GEMMs, Wt (K, np) zero-padded",
         pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none());
@@ -1108,6 +1139,9 @@ void register_ops(pybind11::module& m) {
   m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");
   m.def("conv_silu_grad", &conv_silu_grad, "backward of conv_silu: dx, dw, dbias");
   m.def("eight_point_normal", &eight_point_normal, "weighted eight-point normal matrix per set, float64");
+  m.def("layer_geometry", &layer_geometry, "a layer's inlier weights, its weighted eight-point E and, with "
+        "features, the next layer's [epipolar residual, w]: [E, w(, extra)]", pybind11::arg("x"),
+        pybind11::arg("logits"), pybind11::arg("lengths"), pybind11::arg("features") = true);
   m.def("epipolar_features", &epipolar_features, "per point [log-scaled symmetric epipolar distance, w]");
 }
 

@@ -28,5 +28,7 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptTenso
 at::Tensor linear_f32(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptTensor& bias);
 at::Tensor cast(const at::Tensor& x, bool to_bf16);
 at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const OptTensor& lengths);
+std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& logits, const OptTensor& lengths,
+                                       bool features);
 at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at::Tensor& w, const OptTensor& lengths);
 }  // namespace corrmamba

@@ -694,20 +694,20 @@ class CSLB(nn.Module):
         self.norm = NormAct(c)
         self.l2 = Linear(c, 1)
 
-    def scores(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None) -> torch.Tensor:
-        h, moments = norm_linear(None, self.l1, f, m, lengths, moments=True)
-        s = norm_linear(self.norm, self.l2, h, m, lengths, x_moments=moments)
-        return torch.sigmoid(cast(s, torch.float32))[..., 0]  # (B, N) in (0, 1)
-
     def forward(self, f: torch.Tensor, m: torch.Tensor | None, order: torch.Tensor | None = None,
                 lengths: torch.Tensor | None = None):
-        s = self.scores(f, m, lengths)
-        if order is None:
-            key = s if m is None else torch.where(m[..., 0] > 0, s, torch.full_like(s, -1.0))
-            # Stable sort: equal scores (identical inputs) keep input order, so eval is deterministic.
-            ext = fused_ops(key)
-            order = (torch.sort(key, dim=1, descending=True, stable=True).indices if ext is None
-                     else ext.sort_desc(key.contiguous()))  # (B, N)
+        h, moments = norm_linear(None, self.l1, f, m, lengths, moments=True)
+        s = norm_linear(self.norm, self.l2, h, m, lengths, x_moments=moments)
+        ext = fused_ops(s) if not self.training else None
+        if ext is not None:  # the scores and their order in one call
+            own, s = ext.cslb_order(s.contiguous(), lengths_of(m, lengths))
+            order = own if order is None else order
+        else:
+            s = torch.sigmoid(cast(s, torch.float32))[..., 0]  # (B, N) in (0, 1)
+            if order is None:
+                key = s if m is None else torch.where(m[..., 0] > 0, s, torch.full_like(s, -1.0))
+                # Stable sort: equal scores (identical inputs) keep input order, so eval is deterministic.
+                order = torch.sort(key, dim=1, descending=True, stable=True).indices  # (B, N)
         f_sorted = take_rows(f, order)
         if self.training:
             logit = torch.log(s.clamp_min(1e-12))

@@ -173,6 +173,19 @@ def test_layer_geometry_matches_plain_on_padded_sets(plain):
     _, w_fused = ext.layer_geometry(torch.zeros(1, lg.numel(), 4), lg[None].contiguous(), None, False)
     want = torch.relu(torch.tanh(lg))
     assert (w_fused[0, :-1] - want[:-1]).abs().max() < 3e-7 and torch.isnan(w_fused[0, -1])
+    # The normal matrix in blocks on the team: the same sums on one thread or two, alone or padded.
+    gb = torch.Generator().manual_seed(9)
+    big, wb = torch.rand(2, 1500, 4, generator=gb) - 0.5, torch.rand(2, 1500, generator=gb)
+    lens = torch.tensor([1500, 1100])
+    before = ext.set_threads(1)
+    try:
+        one = ext.eight_point_normal(big, wb, lens)
+        ext.set_threads(2)
+        two = ext.eight_point_normal(big, wb, lens)
+    finally:
+        ext.set_threads(before)
+    alone = ext.eight_point_normal(big[1:, :1100].contiguous(), wb[1:, :1100].contiguous(), None)
+    assert torch.equal(one, two) and torch.equal(alone[0], two[1])
     XwX = ext.eight_point_normal(x, w, lengths)
     from model.geometry import eight_point_normal_matrix
     assert torch.allclose(XwX, eight_point_normal_matrix(x, w, mask), rtol=1e-10, atol=1e-13)
@@ -372,6 +385,24 @@ def test_radix_sort_gives_torch_stable_descending_order(n):
     if n > 4:
         k[2, 2], k[1, 3], k[1, 4] = float("nan"), float("inf"), -float("inf")
     assert torch.equal(ext.sort_desc(k), torch.sort(k, dim=1, descending=True, stable=True).indices)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_cslb_order_matches_the_torch_twin(dtype):
+    """CSLB's scores (sigmoid) and order in one call: torch's sigmoid to ~2e-7, and the order torch's stable
+    sort gives those scores with padded points keyed -1 (last, in index order); tied scores in index order."""
+    g = torch.Generator().manual_seed(1)
+    s = (torch.randn(3, 300, 1, generator=g) * 4).to(dtype)
+    s[0, ::4] = 0.25  # ties
+    lengths = torch.tensor([300, 120, 7])
+    order, scores = ext.cslb_order(s, lengths)
+    want = torch.sigmoid(s.float())[..., 0]
+    assert scores.dtype == torch.float32 and (scores - want).abs().max() < 3e-7
+    valid = torch.arange(300)[None] < lengths[:, None]
+    key = torch.where(valid, scores, torch.full_like(scores, -1.0))
+    assert torch.equal(order, torch.sort(key, dim=1, descending=True, stable=True).indices)
+    alone, _ = ext.cslb_order(s[:1].contiguous(), None)
+    assert torch.equal(alone, order[:1])
 
 
 def test_bf16_linear_takes_an_input_that_needs_a_gradient():

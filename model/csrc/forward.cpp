@@ -247,9 +247,8 @@ class NativeForward {
     // CSLB.scores and the order.
     const auto hm = L.cslb_l1.with_moments(f, lengths);
     const at::Tensor s_raw = L.cslb_l2.normed(hm[0], L.cslb_norm, eps_, lengths, {hm[1], hm[2]}, false)[0];
-    const at::Tensor s = at::sigmoid(cast(s_raw, false)).select(-1, 0);
-    const at::Tensor key = mask.has_value() ? at::where(*mask, s, at::full_like(s, -1.0)) : s;
-    const at::Tensor order = sort_desc(key.contiguous());
+    const auto os = cslb_order(s_raw, lengths);  // [order, scores]
+    const at::Tensor &order = os[0], &s = os[1];
     const at::Tensor f_sorted = take_rows(f, order);
     if (!order0.defined()) {
       order0 = order;

@@ -479,6 +479,16 @@ static void inlier_weights_impl(const float* lp, float* wp, int64_t n) {
   }
 }
 
+// CSLB's scores sigmoid(s) of the score head's output (bf16 or fp32, n values): 1 / (1 + e^-s) with exp_ps.
+template <class T>
+static void sigmoid_impl(const T* sp, float* out, int64_t n) {
+  for (int64_t i = 0; i < n; i += 16) {
+    const __mmask16 m = tail(n - i);
+    const __m512 e = exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), ld(sp + i, m)));
+    st(out + i, _mm512_div_ps(_mm512_set1_ps(1.f), _mm512_add_ps(_mm512_set1_ps(1.f), e)), m);
+  }
+}
+
 #pragma GCC pop_options
 
 namespace {
@@ -1015,8 +1025,12 @@ void check_points_and_weights(const at::Tensor& x, const at::Tensor& w) {
 
 // The weighted eight-point normal matrix (model/geometry.py, eight_point_normal_matrix): per set,
 // M = sum_i w_i r_i r_i^T / max(sum_i w_i, 1e-12) over its first lengths[b] points, with r_i the rows
-// [x2x1, x2y1, x2, y2x1, y2y1, y2, x1, y1, 1], in double and in point order (batch-invariant). One pass where
-// the twin builds the (N, 9) float64 rows and their weighted copy.
+// [x2x1, x2y1, x2, y2x1, y2y1, y2, x1, y1, 1], in double. One pass where the twin builds the (N, 9) float64
+// rows and their weighted copy. Each set's points are summed in blocks of kNormalBlock on the team, the
+// blocks' partials then in block order: the same sums whatever the thread count and alone or padded
+// (batch-invariant); one set of 2000 points took ~30 µs a layer on one thread.
+constexpr int64_t kNormalBlock = 512;
+
 at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const OptT& lengths) {
   check_points_and_weights(x, w);
   const int64_t B = x.size(0), N = x.size(1);
@@ -1025,28 +1039,36 @@ at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const Op
   const float* xp = x.data_ptr<float>();
   const float* wp = w.data_ptr<float>();
   double* op = out.data_ptr<double>();
-  corrmamba::parallel_for(0, B, 1, [&](int64_t lo, int64_t hi) {
-    for (int64_t b = lo; b < hi; ++b) {
-      double acc[45] = {0.0};
-      double sw = 0.0;
-      for (int64_t i = 0; i < len[b]; ++i) {
+  const int64_t per_set = std::max<int64_t>(1, (N + kNormalBlock - 1) / kNormalBlock);
+  std::vector<double> part(static_cast<size_t>(B * per_set * 46), 0.0);  // 45 sums and sum w per block
+  corrmamba::parallel_for(0, B * per_set, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t t = lo; t < hi; ++t) {
+      const int64_t b = t / per_set, i0 = (t % per_set) * kNormalBlock;
+      const int64_t i1 = std::min(len[b], i0 + kNormalBlock);
+      double* acc = part.data() + t * 46;
+      for (int64_t i = i0; i < i1; ++i) {
         const double wi = wp[b * N + i];
         if (wi == 0.0) continue;  // the twin's term is 0 too (finite rows)
         const float* q = xp + (b * N + i) * 4;
         const double x1 = q[0], y1 = q[1], x2 = q[2], y2 = q[3];
         const double r[9] = {x2 * x1, x2 * y1, x2, y2 * x1, y2 * y1, y2, x1, y1, 1.0};
-        sw += wi;
+        acc[45] += wi;
         for (int a = 0, k = 0; a < 9; ++a) {
           const double wa = wi * r[a];
           for (int c = 0; c <= a; ++c, ++k) acc[k] += wa * r[c];
         }
       }
-      const double inv = 1.0 / std::max(sw, 1e-12);
-      double* M = op + b * 81;
-      for (int a = 0, k = 0; a < 9; ++a)
-        for (int c = 0; c <= a; ++c, ++k) M[a * 9 + c] = M[c * 9 + a] = acc[k] * inv;
     }
   });
+  for (int64_t b = 0; b < B; ++b) {
+    double acc[46] = {0.0};
+    for (int64_t blk = 0; blk < per_set; ++blk)
+      for (int k = 0; k < 46; ++k) acc[k] += part[(b * per_set + blk) * 46 + k];
+    const double inv = 1.0 / std::max(acc[45], 1e-12);
+    double* M = op + b * 81;
+    for (int a = 0, k = 0; a < 9; ++a)
+      for (int c = 0; c <= a; ++c, ++k) M[a * 9 + c] = M[c * 9 + a] = acc[k] * inv;
+  }
   return out;
 }
 
@@ -1087,6 +1109,29 @@ at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at:
     }
   });
   return out;
+}
+
+// CSLB's inference step (model/network.py, CSLB.forward) in one call: the scores sigmoid(s) of the score head's
+// output s (B, N, 1) bf16 or fp32 (~2e-7 from torch.sigmoid, the same order of magnitude as its fp32 rounding),
+// and the sequence order: the valid points by descending score (ties in index order), then the padded ones
+// (key -1): [order (B, N) int64, scores (B, N) fp32]. As torch ops (a cast, the sigmoid, the key) ~28 µs a layer.
+std::vector<at::Tensor> cslb_order(const at::Tensor& s, const OptT& lengths) {
+  check_bnc(s, "s");
+  TORCH_CHECK(s.size(2) == 1, "s must be (B, N, 1)");
+  const int64_t B = s.size(0), N = s.size(1);
+  auto len = valid_lengths(lengths, B, N);
+  auto scores = at::empty({B, N}, s.options().dtype(at::kFloat));
+  float* sp = scores.data_ptr<float>();
+  if (is_bf16(s))
+    sigmoid_impl(cptr<uint16_t>(s), sp, B * N);
+  else
+    sigmoid_impl(cptr<float>(s), sp, B * N);
+  if (!lengths.has_value() || !lengths->defined()) return {sort_desc(scores), scores};
+  auto key = scores.clone();
+  float* kp = key.data_ptr<float>();
+  for (int64_t b = 0; b < B; ++b)
+    for (int64_t i = len[b]; i < N; ++i) kp[b * N + i] = -1.f;
+  return {sort_desc(key), scores};
 }
 
 // layer_geometry's fused path (model/network.py): the inlier weights w = relu(tanh(logits)), the weighted
@@ -1139,6 +1184,8 @@ void register_ops(pybind11::module& m) {
   m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");
   m.def("conv_silu_grad", &conv_silu_grad, "backward of conv_silu: dx, dw, dbias");
   m.def("eight_point_normal", &eight_point_normal, "weighted eight-point normal matrix per set, float64");
+  m.def("cslb_order", &cslb_order, "CSLB's scores sigmoid(s) (B, N) and the sequence order by them (padded "
+        "points last): [order, scores]", pybind11::arg("s"), pybind11::arg("lengths"));
   m.def("layer_geometry", &layer_geometry, "a layer's inlier weights, its weighted eight-point E and, with "
         "features, the next layer's [epipolar residual, w]: [E, w(, extra)]", pybind11::arg("x"),
         pybind11::arg("logits"), pybind11::arg("lengths"), pybind11::arg("features") = true);

@@ -17,6 +17,7 @@ at::Tensor take_rows(const at::Tensor& x, const at::Tensor& idx);
 at::Tensor eight_point_solve(const at::Tensor& XwX);
 std::vector<at::Tensor> sequence_graph(const at::Tensor& order, const at::Tensor& nbr);
 at::Tensor sort_desc(const at::Tensor& keys);
+std::vector<at::Tensor> cslb_order(const at::Tensor& s, const OptTensor& lengths);
 at::Tensor norm_act(const at::Tensor& x, const OptTensor& lengths, const at::Tensor& bn_scale,
                     const at::Tensor& bn_shift, double eps, bool out_bf16, const std::vector<at::Tensor>& moments);
 at::Tensor row_affine_relu(const at::Tensor& x, const at::Tensor& scale, const at::Tensor& shift, bool out_bf16);

@@ -69,10 +69,14 @@ def side_channels(n: int, ratios: np.ndarray | None, mutual: np.ndarray | None) 
     return side
 
 
-def pad_batch(sets: list[MatchInput]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Pads sets into x (B, Nmax, 4), side (B, Nmax, 3) and mask (B, Nmax). Nmax is at least 1: a batch of
-    empty sets runs as one padded point each (the kernels take no zero-row operands), as an empty set
-    padded beside others does, and gets empty outputs."""
+def pad_batch(sets: list[MatchInput]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Pads sets into x (B, Nmax, 4), side (B, Nmax, 3) and mask (B, Nmax), or None for one non-empty set
+    (nothing padded). Nmax is at least 1: a batch of empty sets runs as one padded point each (the kernels
+    take no zero-row operands), as an empty set padded beside others does, and gets empty outputs."""
+    if len(sets) == 1 and len(sets[0]) > 0:  # one set: nothing to pad (and no copies to make)
+        s, n = sets[0], len(sets[0])
+        x = np.ascontiguousarray(s.x, dtype=np.float32).reshape(1, n, 4)
+        return torch.from_numpy(x), torch.from_numpy(side_channels(n, s.ratios, s.mutual)[None]), None
     nmax = max(1, max(len(s) for s in sets))
     B = len(sets)
     x = np.zeros((B, nmax, 4), dtype=np.float32)
@@ -97,13 +101,12 @@ class Predictor:
         self.threshold = float(threshold)
         self.dtype = info.dtype
         self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
-        from model.network import freeze, fused_switch_pinned, native_forward, set_compute_dtype
+        from model.network import freeze, native_forward, set_compute_dtype
         from model.scan import load_kernel
 
         self._ext = load_kernel()  # its kernels' thread team (``model.runtime.team_threads``)
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
         freeze(self.model)  # the predictor's weights never change
-        self._pinned = fused_switch_pinned
         # bf16 on AMX: the whole forward as one extension call (CORRMAMBA_NATIVE=0: the Python fast path).
         if os.environ.get("CORRMAMBA_NATIVE", "1") != "0":
             native_forward(self.model)
@@ -154,12 +157,11 @@ class Predictor:
         if torch.get_num_threads() != n:
             torch.set_num_threads(n)
         with self._team(hold=n == 1):
-            if trace is None and self.forward_path == "native":
-                # The forward's own check inside the fused-switch pin, as the module call would run it.
-                with self._pinned():
-                    out = self.model.native_outputs(x, side, mask)
-                if out is not None:
-                    return out
+            # The native forward straight, not through the module call and inference mode (it builds no
+            # graph): right after a forward the caches are cold, and each Python step costs tens of µs.
+            out = self.model.native_outputs(x, side, mask) if trace is None else None
+            if out is not None:
+                return out
             with torch.inference_mode():
                 return self.model(x, side, mask, trace=trace)
 
@@ -197,9 +199,10 @@ class Predictor:
             return []
         out = self._forward(sets, trace)
         # Whole-batch passes, few ops: right after a forward the caches are cold, and each small op then
-        # costs tens of µs.
-        last = out["logits"][-1].float()
-        logits = last.numpy().copy()
+        # costs tens of µs. (The outputs are the forward's own fresh tensors: their arrays need no copy.)
+        last = out["logits"][-1]
+        last = last if last.dtype == torch.float32 else last.float()
+        logits = last.numpy()
         prob = torch.sigmoid(last).numpy()
         E = out["essentials"][-1].numpy().astype(np.float64)
         inliers = logits > self.threshold

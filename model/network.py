@@ -207,7 +207,9 @@ def cast(x: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
 
 @functools.cache
 def _mkldnn() -> bool:
-    return torch.backends.mkldnn.is_available()
+    """oneDNN's bf16 GEMMs: its weight reorder needs AVX-512 (BW, VL, DQ) or AVX-NE-CONVERT, which many
+    AVX2-only CPUs (AMD EPYC before Zen 4, say) lack; there bf16 runs PyTorch's plain bf16 GEMMs."""
+    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
 def _packable(w: torch.Tensor) -> bool:
@@ -837,7 +839,7 @@ class LGPL(nn.Module):
         if ext is not None:
             return ext.lgpl_group(f.detach().contiguous(), nbr.contiguous(), self.g)
         with torch.no_grad():  # grouping by feature similarity is a discrete choice: no gradient
-            fn = torch.gather(f, 1, nbr.reshape(B, N * self.k, 1).expand(-1, -1, C)).view(B, N, self.k, C)
+            fn = take_rows(f, nbr.reshape(B, N * self.k)).view(B, N, self.k, C)
             dist = (fn.float() - f[:, :, None].float()).pow(2).sum(-1)  # (B, N, k)
             rank = torch.sort(dist, dim=-1, stable=True).indices
             return torch.gather(nbr, 2, rank).view(B, N, self.g, self.p)
@@ -872,8 +874,7 @@ class LGPL(nn.Module):
             out = anchor[:, :, None, :].expand(B, N, self.g, C)
             for p in range(self.p):
                 q = F.linear(fw, self.w_diff[p])  # W_b,p f_j for every j
-                idx = grouped[..., p].reshape(B, N * self.g, 1).expand(-1, -1, C)
-                out = out - torch.gather(q, 1, idx).view(B, N, self.g, C)
+                out = out - take_rows(q, grouped[..., p].reshape(B, N * self.g)).view(B, N, self.g, C)
             h = F.relu(out).reshape(B, N, self.g * C)
         y, moments = norm_linear(None, self.conv2, h, m, lengths, moments=True)
         return self.norm(y, m, lengths, moments)
@@ -1285,9 +1286,8 @@ class CorrMamba(nn.Module):
 
     def native_outputs(self, x: torch.Tensor, side: torch.Tensor | None, mask: torch.Tensor | None) -> dict | None:
         """``forward``'s outputs from the native forward (``native_forward``), or None where it must not run
-        (not attached, training mode, or what ``_native_isa`` rules out). No autograd graph is built either
-        way, so the predictor calls this without ``inference_mode`` and the module call around it: right
-        after a forward the caches are cold, and each of those Python steps then costs tens of µs."""
+        (not attached, training mode, or what ``_native_isa`` rules out). It builds no autograd graph, so
+        the predictor calls this without ``inference_mode`` and the module call around it."""
         native = self.__dict__.get("_native")
         isa = _native_isa(x) if native is not None and not self.training else None
         if isa is None:

@@ -52,8 +52,16 @@ SAMPLING_PIN = {
     (5, 0, 5): "4606e701ce34de208334a8a0caf7df4dadd62a144994d0b718e435c02c441b78",
 }
 OUTPUT_PIN_CV2 = "5.1.0"
-RECORDS_PIN = "ed7de32f19a40fd88737eefaf123e234a08889c5e9e2461139932dcb63cc05da"  # scene_pairs(77, 3, train, 3)
-CLI_PIN = "94e674f1ae2ddb239746fed664e962a48e8bc8b48106cc0fffbf3fa09fd1bb15"  # the CLI test's file
+# The full outputs (renders, SIFT, matches) differ in their last bits between CPUs with and without AVX-512,
+# at the same OpenCV and NumPy: their SIMD kernels round differently. One pin per level.
+RECORDS_PINS = {  # scene_pairs(77, 3, train, 3)
+    "avx512": "ed7de32f19a40fd88737eefaf123e234a08889c5e9e2461139932dcb63cc05da",
+    "avx2": "c12f4db755803079a464335581ff282e41c8b888463f66da49a6e67a51a65c60",
+}
+CLI_PINS = {  # the CLI test's file
+    "avx512": "94e674f1ae2ddb239746fed664e962a48e8bc8b48106cc0fffbf3fa09fd1bb15",
+    "avx2": "03b5fa14139fdc9b4c5537f3de4f73f33158258ca53b892bdf850171ec7ccd20",
+}
 
 
 @pytest.fixture(scope="module")
@@ -125,10 +133,23 @@ def _h5_sha(path) -> str:
     return h.hexdigest()
 
 
-def _skip_unless_pinned_opencv() -> None:
+def _simd_level() -> str | None:
+    try:
+        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return None
+    return "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else None
+
+
+def _output_pin(pins: dict[str, str]) -> str:
+    """The pin for this OpenCV and CPU, or a skip where none was recorded."""
     if cv2.__version__ != OUTPUT_PIN_CV2:
         pytest.skip(f"full-output pins were recorded with OpenCV {OUTPUT_PIN_CV2}, this is {cv2.__version__} "
                     "(the machine-independent sampling pin still runs)")
+    level = _simd_level()
+    if level is None:
+        pytest.skip("full-output pins were recorded on AVX-512 and AVX2 CPUs only")
+    return pins[level]
 
 
 def _r6(a) -> bytes:
@@ -154,8 +175,7 @@ def test_default_profile_samples_as_before(seed, index, views):
 
 
 def test_default_profile_first_pairs_unchanged(pairs):
-    _skip_unless_pinned_opencv()
-    assert _records_sha(pairs) == RECORDS_PIN
+    assert _records_sha(pairs) == _output_pin(RECORDS_PINS)
 
 
 def test_same_seed_same_pairs(pairs):
@@ -198,8 +218,7 @@ def test_cli_render_writes_oanet_file(tmp_path, capsys):
     assert summary["pairs"] == 3 and summary["split"] == "test" and 0 < summary["mean_inlier_ratio"] < 1
     assert summary["profile"] == "default"
     _check_oanet_file(out, 3)
-    _skip_unless_pinned_opencv()
-    assert _h5_sha(out) == CLI_PIN  # the same file as before profiles existed
+    assert _h5_sha(out) == _output_pin(CLI_PINS)  # the same file as before profiles existed
 
 
 def test_cli_mixed_profile_writes_the_same_layout(tmp_path, capsys):

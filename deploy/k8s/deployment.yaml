@@ -38,6 +38,18 @@ spec:
       # The kernel is built for x86-64 (AVX2 / AVX-512); an arm64 node would pull an image that cannot start.
       nodeSelector:
         kubernetes.io/arch: amd64
+      # Nodes with AMX-BF16 run a forward several times faster than AVX2-only ones (docs/model.md, "CPUs without
+      # AVX-512"), so they are preferred where Node Feature Discovery labels them; any amd64 node still serves.
+      # Without NFD no node carries the label and the preference changes nothing.
+      affinity:
+        nodeAffinity:
+          preferredDuringSchedulingIgnoredDuringExecution:
+            - weight: 100
+              preference:
+                matchExpressions:
+                  - key: feature.node.kubernetes.io/cpu-cpuid.AMXBF16
+                    operator: In
+                    values: ["true"]
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001

@@ -14,7 +14,8 @@ from model.predictor import MatchInput, Predictor, pad_batch
 from model.scan import load_kernel
 
 ext = load_kernel()
-pytestmark = pytest.mark.skipif(ext is None or ext.best_isa() != 2, reason="needs the AVX-512 kernels")
+pytestmark = pytest.mark.skipif(ext is None, reason="needs the extension")
+avx512 = pytest.mark.skipif(ext is None or ext.best_isa() != 2, reason="needs the AVX-512 kernels")
 
 
 def _sets(seed: int = 0) -> list[MatchInput]:
@@ -76,6 +77,7 @@ def test_team_serves_two_calling_threads_at_once():
             assert np.array_equal(g, want[i])
 
 
+@avx512  # linear_f32 is AVX-512 code
 def test_team_runs_many_short_regions_in_a_row():
     """Regions back to back (the workers join some late, some not at all): every one exact."""
     rng = np.random.default_rng(0)

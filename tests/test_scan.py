@@ -447,3 +447,23 @@ def test_build_command_fails_when_the_kernel_cannot_be_built(monkeypatch, capsys
     monkeypatch.setattr(scan, "_load_error", "RuntimeError: no compiler")
     assert scan._main(["--build"]) == 1
     assert "kernel unavailable: RuntimeError: no compiler" in capsys.readouterr().out
+
+
+def test_isa_specific_ops_refuse_a_cpu_without_their_isa(kernel):
+    """The AVX-512 and AMX entry points check the CPU first: called where it lacks their ISA they raise,
+    where running them would kill the whole process with SIGILL; where it has the ISA they run."""
+    x, idx = torch.arange(24.0).view(2, 3, 4), torch.tensor([[2, 0], [1, 1]])
+    if kernel.best_isa() == 2:
+        assert torch.equal(kernel.take_rows(x, idx), x[torch.arange(2)[:, None], idx])
+    else:
+        for call in (lambda: kernel.take_rows(x, idx), lambda: kernel.linear_f32(x[0], torch.zeros(4, 16), 3)):
+            with pytest.raises(RuntimeError, match="AVX-512"):
+                call()
+    w = torch.zeros(32, 32, dtype=torch.bfloat16)
+    if kernel.amx_available():
+        assert kernel.amx_pack(w).numel() > 0
+    else:
+        with pytest.raises(RuntimeError, match="AMX"):
+            kernel.amx_pack(w)
+        with pytest.raises(RuntimeError, match="AMX"):
+            kernel.NativeForward([], [], {}, 1e-5)

@@ -23,6 +23,7 @@
 #include <vector>
 
 #include "amx.h"
+#include "isa_guard.h"
 #include "ops.h"
 #include "pool.h"
 #include "simd.h"
@@ -818,11 +819,11 @@ namespace corrmamba {
 
 void register_amx(pybind11::module& m) {
   m.def("amx_available", &amx_available, "AMX-BF16 tiles usable by this process");
-  m.def("amx_pack", &amx_pack, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0); "
+  m.def("amx_pack", amx_only<&amx_pack>, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0); "
         "pre_a, pre_s (one K-vector per matrix): relu(W pre_a + pre_s) in place of W",
         pybind11::arg("w"), pybind11::arg("pre_a") = pybind11::none(), pybind11::arg("pre_s") = pybind11::none());
-  m.def("amx_pack_t", &amx_pack_t, "pack W = src^T for src (R, D) or (B, R, D), K >= R rows (zero past R)");
-  m.def("amx_linear", &amx_linear,
+  m.def("amx_pack_t", amx_only<&amx_pack_t>, "pack W = src^T for src (R, D) or (B, R, D), K >= R rows (zero past R)");
+  m.def("amx_linear", amx_only<&amx_linear>,
         "x W^T + bias (+ add) on AMX tiles, x bf16 or fp32, bf16 or fp32 out; row_scale (one per output row): "
         "the products scaled per row first; pre_a, pre_s (per set of x, K each): relu(x pre_a + pre_s) in place "
         "of x; per-set weights take x (B, M, K) or one shared (M, K); add_row (one per output row): added to add first",
@@ -830,29 +831,29 @@ void register_amx(pybind11::module& m) {
         pybind11::arg("add") = pybind11::none(), pybind11::arg("out_bf16") = true,
         pybind11::arg("row_scale") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none(), pybind11::arg("add_row") = pybind11::none());
-  m.def("amx_norm_linear", &amx_norm_linear,
+  m.def("amx_norm_linear", amx_only<&amx_norm_linear>,
         "amx_linear with an eval-mode norm unit (bn_scale, bn_shift, eps; x_moments [mean, var] or []) as its "
         "prologue; with moments also the output's per-set moments over lengths: [y] or [y, mean, var]",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias"),
         pybind11::arg("add"), pybind11::arg("out_bf16"), pybind11::arg("lengths"), pybind11::arg("bn_scale"),
         pybind11::arg("bn_shift"), pybind11::arg("eps"), pybind11::arg("x_moments"), pybind11::arg("moments"));
-  m.def("amx_grad_weight", &amx_grad_weight,
+  m.def("amx_grad_weight", amx_only<&amx_grad_weight>,
         "[gy^T x (O, I), column sums of gy (O)] in fp32 for gy (R, O), x (R, I) fp32 or bf16: a linear layer's "
         "weight and bias gradients on AMX tiles");
-  m.def("amx_linear_softmax", &amx_linear_softmax,
+  m.def("amx_linear_softmax", amx_only<&amx_linear_softmax>,
         "the row softmax of x W^T + bias over the first softmax_lengths[b] columns, unnormalized: "
         "[exp(v - max) in bf16, 1 / row sums (sets, rows)], the sums to be applied by the consumer (row_scale)",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias"),
         pybind11::arg("softmax_lengths"), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none());
-  m.def("amx_linear_moments", &amx_linear_moments,
+  m.def("amx_linear_moments", amx_only<&amx_linear_moments>,
         "amx_linear, and the per-set mean and variance of its output over the first moments_lengths[b] rows "
         "(None: all) "
         "(as masked_moments returns them): [y, mean, var]",
         pybind11::arg("x"), pybind11::arg("packed"), pybind11::arg("n_out"), pybind11::arg("bias"),
         pybind11::arg("add"), pybind11::arg("out_bf16"), pybind11::arg("pre_a"), pybind11::arg("pre_s"),
         pybind11::arg("moments_lengths") = pybind11::none());
-  m.def("channel_gate", &channel_gate, "CAMF's sigmoid(att2(relu(att1(pooled)))) on AMX tiles, fp32 (B, 1, C)",
+  m.def("channel_gate", amx_only<&channel_gate>, "CAMF's sigmoid(att2(relu(att1(pooled)))) on AMX tiles, fp32 (B, 1, C)",
         pybind11::arg("pooled"), pybind11::arg("w1"), pybind11::arg("n1"), pybind11::arg("b1"), pybind11::arg("w2"),
         pybind11::arg("n2"), pybind11::arg("b2"));
 }

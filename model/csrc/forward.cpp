@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "amx.h"
+#include "isa_guard.h"
 #include "knn.h"
 #include "ops.h"
 #include "scan.h"
@@ -332,7 +333,11 @@ void register_forward(pybind11::module& m) {
   pybind11::class_<NativeForward>(m, "NativeForward",
                                   "the frozen bf16 network's inference forward on AMX tiles, built by "
                                   "model.network.native_forward")
-      .def(pybind11::init<const std::vector<Tensors>&, const std::vector<Ints>&, const Ints&, double>(),
+      .def(pybind11::init([](const std::vector<Tensors>& layers, const std::vector<Ints>& ints, const Ints& settings,
+                             double eps) {
+             require_isa(Isa::amx);
+             return std::make_unique<NativeForward>(layers, ints, settings, eps);
+           }),
            pybind11::arg("layers"), pybind11::arg("ints"), pybind11::arg("settings"), pybind11::arg("eps"))
       // Without the GIL: the service's event loop keeps answering while a forward runs in its executor
       // (the Python path let it in between kernel calls); nothing here touches a Python object.

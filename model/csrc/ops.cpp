@@ -16,6 +16,7 @@
 #include <vector>
 
 #include "ops.h"
+#include "isa_guard.h"
 #include "pool.h"
 #include "radix.h"
 #include "simd.h"
@@ -1152,44 +1153,44 @@ std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& lo
 }
 
 void register_ops(pybind11::module& m) {
-  m.def("linear_f32", &linear_f32, "x Wt (+ bias) in fp32 for skinny GEMMs, Wt (K, np) zero-padded",
+  m.def("linear_f32", avx512_only<&linear_f32>, "x Wt (+ bias) in fp32 for skinny GEMMs, Wt (K, np) zero-padded",
         pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none());
-  m.def("cast", &cast, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
-  m.def("softmax_rows", &softmax_rows, "row softmax with a per-set column count, fp32 statistics");
-  m.def("add_residual", &add_residual, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",
+  m.def("cast", avx512_only<&cast>, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
+  m.def("softmax_rows", avx512_only<&softmax_rows>, "row softmax with a per-set column count, fp32 statistics");
+  m.def("add_residual", avx512_only<&add_residual>, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",
         pybind11::arg("a"), pybind11::arg("b"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("scale") = pybind11::none(), pybind11::arg("b_rows") = pybind11::none());
-  m.def("masked_moments", &masked_moments, "per-set mean/var over the first lengths[b] rows");
-  m.def("eight_point_solve", &eight_point_solve, "unit E from the smallest eigenvector of each 9x9 normal matrix");
-  m.def("sequence_graph", &sequence_graph, "[inv, nbr in sequence positions] for CSLB's order and the kNN graph");
-  m.def("sort_desc", &sort_desc, "indices of each row's descending stable sort (torch.sort's), by radix");
-  m.def("take_rows", &take_rows, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
-  m.def("norm_coeffs", &norm_coeffs, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "
+  m.def("masked_moments", avx512_only<&masked_moments>, "per-set mean/var over the first lengths[b] rows");
+  m.def("eight_point_solve", avx512_only<&eight_point_solve>, "unit E from the smallest eigenvector of each 9x9 normal matrix");
+  m.def("sequence_graph", avx512_only<&sequence_graph>, "[inv, nbr in sequence positions] for CSLB's order and the kNN graph");
+  m.def("sort_desc", avx512_only<&sort_desc>, "indices of each row's descending stable sort (torch.sort's), by radix");
+  m.def("take_rows", avx512_only<&take_rows>, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
+  m.def("norm_coeffs", avx512_only<&norm_coeffs>, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "
         "(from moments [mean, var] when given)", pybind11::arg("x"), pybind11::arg("lengths"),
         pybind11::arg("bn_scales"), pybind11::arg("bn_shifts"), pybind11::arg("eps"),
         pybind11::arg("moments") = std::vector<at::Tensor>{});
-  m.def("norm_act", &norm_act, "eval-mode context norm + batch norm + ReLU, one pass after the moments (given, "
+  m.def("norm_act", avx512_only<&norm_act>, "eval-mode context norm + batch norm + ReLU, one pass after the moments (given, "
         "or read from x)", pybind11::arg("x"), pybind11::arg("lengths"), pybind11::arg("bn_scale"),
         pybind11::arg("bn_shift"), pybind11::arg("eps"), pybind11::arg("out_bf16"),
         pybind11::arg("moments") = std::vector<at::Tensor>{});
-  m.def("row_affine_relu", &row_affine_relu, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
-  m.def("affine_relu", &affine_relu, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
-  m.def("affine_relu_grad_sums", &affine_relu_grad_sums,
+  m.def("row_affine_relu", avx512_only<&row_affine_relu>, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
+  m.def("affine_relu", avx512_only<&affine_relu>, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
+  m.def("affine_relu_grad_sums", avx512_only<&affine_relu_grad_sums>,
         "backward of affine_relu(x, a, s): per-set sum g, sum g x (the ReLU's mask recomputed from x, a, s)");
-  m.def("affine_relu_grad_x", &affine_relu_grad_x,
+  m.def("affine_relu_grad_x", avx512_only<&affine_relu_grad_x>,
         "backward of affine_relu(x, a, s): dx with the moment paths (the ReLU's mask recomputed from x, a, s)");
-  m.def("lgpl_group", &lgpl_group, "LGPL: neighbours sorted by feature distance, grouped");
-  m.def("lgpl_edges", &lgpl_edges, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
-  m.def("lgpl_edges_grad_q", &lgpl_edges_grad_q, "backward of lgpl_edges for Q from the masked output gradient");
-  m.def("conv_silu", &conv_silu, "depthwise causal conv + SiLU, channel-last");
-  m.def("conv_silu_grad", &conv_silu_grad, "backward of conv_silu: dx, dw, dbias");
-  m.def("eight_point_normal", &eight_point_normal, "weighted eight-point normal matrix per set, float64");
-  m.def("cslb_order", &cslb_order, "CSLB's scores sigmoid(s) (B, N) and the sequence order by them (padded "
+  m.def("lgpl_group", avx512_only<&lgpl_group>, "LGPL: neighbours sorted by feature distance, grouped");
+  m.def("lgpl_edges", avx512_only<&lgpl_edges>, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
+  m.def("lgpl_edges_grad_q", avx512_only<&lgpl_edges_grad_q>, "backward of lgpl_edges for Q from the masked output gradient");
+  m.def("conv_silu", avx512_only<&conv_silu>, "depthwise causal conv + SiLU, channel-last");
+  m.def("conv_silu_grad", avx512_only<&conv_silu_grad>, "backward of conv_silu: dx, dw, dbias");
+  m.def("eight_point_normal", avx512_only<&eight_point_normal>, "weighted eight-point normal matrix per set, float64");
+  m.def("cslb_order", avx512_only<&cslb_order>, "CSLB's scores sigmoid(s) (B, N) and the sequence order by them (padded "
         "points last): [order, scores]", pybind11::arg("s"), pybind11::arg("lengths"));
-  m.def("layer_geometry", &layer_geometry, "a layer's inlier weights, its weighted eight-point E and, with "
+  m.def("layer_geometry", avx512_only<&layer_geometry>, "a layer's inlier weights, its weighted eight-point E and, with "
         "features, the next layer's [epipolar residual, w]: [E, w(, extra)]", pybind11::arg("x"),
         pybind11::arg("logits"), pybind11::arg("lengths"), pybind11::arg("features") = true);
-  m.def("epipolar_features", &epipolar_features, "per point [log-scaled symmetric epipolar distance, w]");
+  m.def("epipolar_features", avx512_only<&epipolar_features>, "per point [log-scaled symmetric epipolar distance, w]");
 }
 
 }  // namespace corrmamba

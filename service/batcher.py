@@ -9,6 +9,11 @@ a set above ``solo_correspondences`` runs alone; otherwise add queued requests o
 (power-of-two N ranges, so padding stays below half the slots) in arrival order while
 count <= ``max_batch_requests`` and count x largest N <= ``max_batch_correspondences``; wait at most
 ``max_delay_ms`` after the oldest request's arrival for the batch to fill.
+
+Admission: beyond the queue's bounds, a request whose deadline the queue cannot meet is refused at once
+(QueueFull: 503 + Retry-After), not left to wait for a 504. "Cannot" is judged optimistically: the queued
+correspondences at the lowest cost per correspondence of the recent batches (a slow CPU queues seconds of
+work within the same bounds that a fast one drains in a fraction of a second).
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import asyncio
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
@@ -88,6 +94,7 @@ class DynamicBatcher:
         self._task: asyncio.Task | None = None
         self._busy_since: float | None = None
         self.batches = 0
+        self._costs: deque[float] = deque(maxlen=32)  # seconds per padded correspondence, recent batches
 
     # ------------------------------------------------------------------ public API (event loop only)
 
@@ -111,8 +118,8 @@ class DynamicBatcher:
     async def submit(self, item, n: int, deadline: float):
         """Queues one set and waits for its output. ``deadline`` is on the event loop's clock; the caller
         bounds the wait (cancelling this removes a queued set); a set still queued at its deadline is
-        skipped, never computed. Raises QueueFull / ShuttingDown at once, DeadlineExceeded, or the model's
-        error for this set."""
+        skipped, never computed. Raises QueueFull (the bounds, or a deadline the queue cannot meet) or
+        ShuttingDown at once, DeadlineExceeded, or the model's error for this set."""
         if self._closing:
             raise ShuttingDown("server is shutting down")
         if self._task is None or self._task.done():
@@ -125,6 +132,12 @@ class DynamicBatcher:
         now = loop.time()
         if now >= deadline:
             raise DeadlineExceeded("deadline passed before queueing")
+        if self._queue and self._costs:
+            wait = (self._queued_corr + n) * min(self._costs)
+            if now + wait > deadline:
+                raise QueueFull(f"queue full for this deadline: {self._queued_corr} correspondences queued, "
+                                f"~{wait * 1000:.0f} ms of work at the recent rate, "
+                                f"{(deadline - now) * 1000:.0f} ms left")
         job = _Job(item, n, loop.create_future(), now, deadline, size_bucket(n))
         self._queue.append(job)
         self._queued_corr += n
@@ -293,6 +306,7 @@ class DynamicBatcher:
         self.m.batch_size.observe(len(jobs))
         self.m.batch_correspondences.observe(total)
         self.m.batch_padding.observe((slots - total) / slots)
+        self._costs.append(seconds / slots)
         self.batches += 1
 
     def _deliver(self, job: _Job, out) -> None:

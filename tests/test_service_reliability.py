@@ -270,6 +270,37 @@ def test_overload_is_refused_before_the_body_is_read(predictor):
             holder.join(60)
 
 
+def test_a_deadline_the_queue_cannot_meet_is_refused_at_once(gated):
+    """A request whose deadline the queued work cannot meet, even at the lowest cost per correspondence of
+    the recent batches, gets 503 + Retry-After at once (a 504 would come only at its deadline); the queue is
+    left as it was and every queued request is answered."""
+    r = httpx.post(gated.url + "/filter", json={"correspondences": _norm(2000, 7).tolist()}, timeout=120)
+    assert r.status_code == 200  # a batch of this size to judge the cost by
+    holder = _hold_model(gated)
+    socks = []
+    try:
+        body = json.dumps({"correspondences": _norm(2000, 8).tolist()}).encode()
+        socks = [gated.raw(_head("/filter", len(body)), body) for _ in range(10)]
+        gated.wait_for("10 queued", lambda: gated.queued() == 10)
+        before = gated.metrics()
+        r = httpx.post(gated.url + "/filter", json={"correspondences": _norm(24, 9).tolist()},
+                       headers={"X-Deadline-Ms": "50"}, timeout=30)
+        assert r.status_code == 503 and "Retry-After" in r.headers
+        assert r.json()["detail"].startswith("queue full for this deadline: 20000 correspondences queued")
+        after = gated.metrics()
+        assert (metric(after, "corrmamba_rejections_total", reason="queue_full")
+                - metric(before, "corrmamba_rejections_total", reason="queue_full")) == 1
+        assert metric(after, "corrmamba_queue_depth_requests") == 10
+    finally:
+        gated.rec.open.set()
+        holder.join(60)
+    try:
+        assert [_status(s)[0] for s in socks] == [200] * 10
+    finally:
+        for s in socks:
+            s.close()
+
+
 # --------------------------------------------------------------------------- 5, 6: deadlines, clients gone
 
 

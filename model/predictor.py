@@ -159,9 +159,10 @@ class Predictor:
         with self._team(hold=n == 1):
             # The native forward straight, not through the module call and inference mode (it builds no
             # graph): right after a forward the caches are cold, and each Python step costs tens of µs.
-            out = self.model.native_outputs(x, side, mask) if trace is None else None
-            if out is not None:
-                return out
+            if trace is None and self.forward_path == "native":
+                out = self.model.native_outputs(x, side, mask)
+                if out is not None:
+                    return out
             with torch.inference_mode():
                 return self.model(x, side, mask, trace=trace)
 
@@ -200,8 +201,7 @@ class Predictor:
         out = self._forward(sets, trace)
         # Whole-batch passes, few ops: right after a forward the caches are cold, and each small op then
         # costs tens of µs. (The outputs are the forward's own fresh tensors: their arrays need no copy.)
-        last = out["logits"][-1]
-        last = last if last.dtype == torch.float32 else last.float()
+        last = out["logits"][-1].float()  # the tensor itself where it is fp32 already
         logits = last.numpy()
         prob = torch.sigmoid(last).numpy()
         E = out["essentials"][-1].numpy().astype(np.float64)

@@ -42,6 +42,7 @@ from model.data.textures import (
 )
 from model.geometry import symmetric_epipolar_distance_np
 from model.matching import match_images
+from model.scan import load_kernel
 
 # Fingerprints of the default profile, recorded with the code before render profiles existed. SAMPLING
 # covers every random draw (scene, cameras, rng state afterwards) and is machine-independent; the full
@@ -134,11 +135,8 @@ def _h5_sha(path) -> str:
 
 
 def _simd_level() -> str | None:
-    try:
-        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
-    except (OSError, StopIteration):
-        return None
-    return "avx512" if "avx512f" in flags else "avx2" if "avx2" in flags else None
+    ext = load_kernel()  # the project's one CPU check (model/csrc/isa_guard.h)
+    return None if ext is None else {2: "avx512", 1: "avx2"}.get(int(ext.best_isa()))
 
 
 def _output_pin(pins: dict[str, str]) -> str:
@@ -148,7 +146,7 @@ def _output_pin(pins: dict[str, str]) -> str:
                     "(the machine-independent sampling pin still runs)")
     level = _simd_level()
     if level is None:
-        pytest.skip("full-output pins were recorded on AVX-512 and AVX2 CPUs only")
+        pytest.skip("full-output pins were recorded on AVX-512 and AVX2 CPUs only (or no extension to tell)")
     return pins[level]
 
 

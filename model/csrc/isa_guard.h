@@ -1,15 +1,19 @@
-// Python entry points of the AVX-512 and AMX code refuse to run where the CPU lacks it: called there, they
-// would kill the whole process with SIGILL. model.network calls them only where the CPU has the ISA; this
-// guards every other caller. The wrappers are compiled here, outside the files' target pragmas, so the check
-// itself runs on any x86-64 CPU.
+// The CPU's vector ISA, checked in one place: the kernels' dispatch (scan.cpp, knn.cpp) and the Python entry
+// points of the AVX-512 and AMX code, which refuse to run where the CPU lacks it (called there, they would kill
+// the whole process with SIGILL). model.network calls them only where the CPU has the ISA; the guard is for every
+// other caller. The wrappers are compiled here, outside the files' target pragmas, so the check itself runs on
+// any x86-64 CPU.
 #pragma once
 #include <torch/extension.h>
 
 #include <utility>
 
+#include "amx.h"
+
 namespace corrmamba {
 
-bool amx_available();  // amx.cpp: AMX-BF16 tiles usable by this process
+inline bool cpu_has_avx512() { return __builtin_cpu_supports("avx512f"); }
+inline bool cpu_has_avx2() { return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
 
 enum class Isa { avx512, amx };
 
@@ -18,8 +22,7 @@ inline void require_isa(Isa isa) {
     TORCH_CHECK(amx_available(), "this op runs on AMX-BF16 tiles, which this CPU (or process) lacks");
     return;
   }
-  static const bool avx512 = __builtin_cpu_supports("avx512f");
-  TORCH_CHECK(avx512, "this op is AVX-512 code, which this CPU lacks");
+  TORCH_CHECK(cpu_has_avx512(), "this op is AVX-512 code, which this CPU lacks");
 }
 
 template <auto F, Isa I>

@@ -22,6 +22,7 @@
 #include <limits>
 #include <vector>
 
+#include "isa_guard.h"
 #include "pool.h"
 #include "radix.h"
 
@@ -258,8 +259,7 @@ void sweep_rows_avx512(const Set& s, int64_t p, int64_t count, float* kd, int32_
 #pragma GCC pop_options
 
 int64_t resolve_isa(int64_t isa) {
-  const bool has512 = __builtin_cpu_supports("avx512f");
-  const bool has2 = __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+  const bool has512 = corrmamba::cpu_has_avx512(), has2 = corrmamba::cpu_has_avx2();
   if (isa < 0) return has512 ? 2 : (has2 ? 1 : 0);
   TORCH_CHECK(isa <= 2, "knn: unknown isa ", isa);
   TORCH_CHECK(isa != 2 || has512, "knn: CPU lacks AVX-512");

@@ -7,6 +7,7 @@
 
 #include "amx.h"
 #include "forward.h"
+#include "isa_guard.h"
 #include "knn.h"
 #include "ops.h"
 #include "pool.h"
@@ -25,8 +26,8 @@ namespace {
 using corrmamba::ScanParams;
 using OptT = c10::optional<at::Tensor>;
 
-bool cpu_has_avx512() { return __builtin_cpu_supports("avx512f"); }
-bool cpu_has_avx2() { return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
+using corrmamba::cpu_has_avx2;
+using corrmamba::cpu_has_avx512;
 
 // isa: 2 = AVX-512, 1 = AVX2 (validated here so a bad request cannot run illegal instructions).
 int64_t vector_width(int64_t isa) {

@@ -102,15 +102,15 @@ _FUSED_DTYPES = (torch.float32, torch.bfloat16)
 def fused_ops(x: torch.Tensor):
     """The C++ extension when ``x`` may take the fused inference ops (model/csrc/ops.cpp), else None.
 
-    These fused ops are AVX-512 code without a backward: they run only where no gradient is needed. The
-    norm unit, the causal conv and the LGPL edges also have training versions with their own backward
-    (``_NormActTrain``, ``_ConvSiluTrain``, ``_LgplEdgesTrain``, chosen by ``_fused_training``). The plain
-    PyTorch twins (the other branch at each call site) serve everything else and are what the tests compare
-    them with; ``CORRMAMBA_FUSED=0`` forces the twins."""
+    These fused ops are AVX-512 or AVX2 code (``_fused_ext``) without a backward: they run only where no
+    gradient is needed. The norm unit, the causal conv and the LGPL edges also have training versions with
+    their own backward (``_NormActTrain``, ``_ConvSiluTrain``, ``_LgplEdgesTrain``, chosen by
+    ``_fused_training``). The plain PyTorch twins (the other branch at each call site) serve everything else
+    and are what the tests compare them with; ``CORRMAMBA_FUSED=0`` forces the twins."""
     # ~400 checks a forward: the cheap tensor flags first (``is_cpu``, not a ``torch.device``).
     if not x.is_cpu or x.dtype not in _FUSED_DTYPES or (x.requires_grad and torch.is_grad_enabled()):
         return None
-    return _avx512_ext() if _fused_enabled() else None
+    return _fused_ext() if _fused_enabled() else None
 
 
 _pinned = threading.local()  # .fused: the switch as read at the start of this thread's current forward
@@ -138,10 +138,17 @@ def fused_switch_pinned():
 
 
 @functools.cache
-def _avx512_ext():
-    """The extension if this CPU runs its AVX-512 ops, looked up once: ``fused_ops`` runs ~300 times a
-    forward, and ``load_kernel`` takes a lock on every call."""
+def _fused_ext():
+    """The extension if this CPU runs its fused ops (AVX-512 or AVX2 + FMA: each kernel has both copies),
+    looked up once: ``fused_ops`` runs ~300 times a forward, and ``load_kernel`` takes a lock on every call."""
     ext = load_kernel()
+    return ext if ext is not None and ext.best_isa() >= 1 else None
+
+
+@functools.cache
+def _avx512_ext():
+    """The extension if this CPU also runs its AVX-512-only code: ``linear_f32`` and the AMX GEMMs."""
+    ext = _fused_ext()
     return ext if ext is not None and ext.best_isa() == 2 else None
 
 
@@ -150,7 +157,7 @@ def take_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     ``torch.gather`` with an expanded index reads an int64 per element (8× the data of an fp32 row)."""
     B, N = x.shape[:2]
     if x.is_cpu and x.is_contiguous() and not (x.requires_grad and torch.is_grad_enabled()) and _fused_enabled():
-        ext = _avx512_ext()
+        ext = _fused_ext()
         if ext is not None:
             return ext.take_rows(x, idx.contiguous())
     flat = idx if B == 1 else idx + torch.arange(0, B * N, N, device=idx.device)[:, None]
@@ -166,7 +173,7 @@ def inverse_permutation(order: torch.Tensor) -> torch.Tensor:
 def sequence_graph(order: torch.Tensor, nbr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The kNN graph in sequence positions after CSLB's ``order`` (B, N): (inv, nbr_seq) with inv the inverse
     permutation and nbr_seq[b, p] = inv[b, nbr[b, order[b, p]]] (B, N, k), by one extension call at inference."""
-    ext = _avx512_ext() if order.is_cpu and _fused_enabled() else None  # indices: no gradient to keep
+    ext = _fused_ext() if order.is_cpu and _fused_enabled() else None  # indices: no gradient to keep
     if ext is not None:
         return tuple(ext.sequence_graph(order.contiguous(), nbr.contiguous()))
     inv = inverse_permutation(order)
@@ -412,7 +419,7 @@ class Linear(nn.Linear):
         x = cast(x, self.weight.dtype)
         if self.weight.dtype == torch.float32 and _skinny(self.weight) and not self.weight.is_inference():
             ext = fused_ops(x) if not (self.weight.requires_grad and torch.is_grad_enabled()) else None
-            if ext is not None:
+            if ext is not None and _avx512_ext() is not None:  # linear_f32 is AVX-512 code
                 bias = None if self.bias is None else self.bias.contiguous()
                 y = ext.linear_f32(x.reshape(-1, x.shape[-1]), self.padded_t(), self.out_features, bias)
                 y = y.view(*x.shape[:-1], self.out_features)
@@ -544,7 +551,7 @@ class _NormActTrain(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, lengths, gamma, beta, eps_bn):
-        ext = _avx512_ext()
+        ext = _fused_ext()
         mean, var = ext.masked_moments(x, lengths)  # (B, 1, C) fp32
         cnt = lengths.to(torch.float32).clamp_min(1.0).view(-1, 1, 1)
         inv = torch.rsqrt(var + CN_EPS)
@@ -563,7 +570,7 @@ class _NormActTrain(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gy, _):
         x, lengths, mean, var, inv, a, s, gamma, r_bn, w, cnt = ctx.saved_tensors
-        ext = _avx512_ext()
+        ext = _fused_ext()
         B, _, C = mean.shape
         gy = gy.contiguous()
         G1, G2 = (t.view(B, 1, C) for t in ext.affine_relu_grad_sums(gy, x, a, s))
@@ -586,7 +593,7 @@ def _fused_training(x: torch.Tensor, param: torch.Tensor) -> bool:
     """The training versions take fp32/bf16 activations and fp32 parameters (a float64 model, as the
     gradient checks build, runs the twins)."""
     return (x.is_cpu and x.dtype in _FUSED_DTYPES and param.dtype == torch.float32 and torch.is_grad_enabled()
-            and _fused_enabled() and _avx512_ext() is not None)
+            and _fused_enabled() and _fused_ext() is not None)
 
 
 class NormAct(nn.Module):
@@ -645,7 +652,7 @@ def norm_affines(x: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor 
         scale, shift = u.bn.eval_affine()
         scales.append(scale)
         shifts.append(shift)
-    out = _avx512_ext().norm_coeffs(x.contiguous(), lengths, scales, shifts, CN_EPS, moments or [])
+    out = _fused_ext().norm_coeffs(x.contiguous(), lengths, scales, shifts, CN_EPS, moments or [])
     return [(out[i], out[i + 1]) for i in range(0, len(out), 2)]
 
 
@@ -781,7 +788,7 @@ class _LgplEdgesTrain(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, anchor, q, grouped):
-        h = _avx512_ext().lgpl_edges(anchor.contiguous(), q.contiguous(), grouped)
+        h = _fused_ext().lgpl_edges(anchor.contiguous(), q.contiguous(), grouped)
         ctx.save_for_backward(h, grouped)
         ctx.q_dtype = q.dtype
         return h
@@ -792,7 +799,7 @@ class _LgplEdgesTrain(torch.autograd.Function):
         B, N, G, P = grouped.shape
         C = h.shape[-1] // G
         g = (gh.float() * (h > 0)).view(B, N, G, C)
-        dq = _avx512_ext().lgpl_edges_grad_q(g, grouped)  # lgpl_grad_q_ref's sums, 7-9x faster
+        dq = _fused_ext().lgpl_edges_grad_q(g, grouped)  # lgpl_grad_q_ref's sums, 7-9x faster
         return g.sum(2).to(gh.dtype), dq.to(ctx.q_dtype), None
 
 
@@ -891,12 +898,12 @@ class _ConvSiluTrain(torch.autograd.Function):
     def forward(ctx, x, w, b):
         w, b = w.float().contiguous(), b.float().contiguous()
         ctx.save_for_backward(x, w, b)
-        return _avx512_ext().conv_silu(x, w, b)
+        return _fused_ext().conv_silu(x, w, b)
 
     @staticmethod
     def backward(ctx, gy):
         x, w, b = ctx.saved_tensors
-        dx, dw, db = _avx512_ext().conv_silu_grad(gy.float().contiguous(), x, w, b)
+        dx, dw, db = _fused_ext().conv_silu_grad(gy.float().contiguous(), x, w, b)
         return dx.to(x.dtype), dw, db
 
 

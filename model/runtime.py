@@ -75,10 +75,10 @@ def forward_threads(points: int, limit: int, dtype: str = "fp32") -> int:
 
 @functools.cache
 def fused_ops_available() -> bool:
-    """Whether this CPU runs the extension's AVX-512 fused inference ops (``model.network.fused_ops``)."""
-    from model.network import _avx512_ext
+    """Whether this CPU runs the extension's fused ops (``model.network.fused_ops``: AVX-512 or AVX2)."""
+    from model.network import _fused_ext
 
-    return _avx512_ext() is not None
+    return _fused_ext() is not None
 
 
 def team_threads(limit: int) -> int:

@@ -11,7 +11,11 @@ from model.network import LGPL, CorrMamba, DecisionTrace, MambaBlock, NormAct, O
 from model.scan import load_kernel
 
 ext = load_kernel()
-pytestmark = pytest.mark.skipif(ext is None or ext.best_isa() != 2, reason="fused ops need the AVX-512 kernel")
+pytestmark = pytest.mark.skipif(ext is None or ext.best_isa() < 1, reason="fused ops need the AVX2 or AVX-512 kernel")
+
+# Pre-packed bf16 weights: AMX tiles or oneDNN's layout, which needs oneDNN's bf16 (AVX-512 BF16 or AMX).
+packed_bf16 = pytest.mark.skipif(not network._mkldnn() and network.amx_ext() is None,
+                                 reason="no packed bf16 GEMMs on this CPU")
 
 
 @pytest.fixture
@@ -208,6 +212,7 @@ def test_whole_network_fused_equals_plain_with_the_same_choices(plain):
     assert np.isfinite(out["essentials"][-1].numpy()).all()
 
 
+@packed_bf16
 def test_packed_bf16_gemms_match_plain_and_follow_parameter_changes(plain):
     """Pre-packed weights (AMX tiles, or oneDNN's layout): same products as F.linear in bf16, re-packed after
     the weights change in place (load_state_dict, a training step), never served stale."""
@@ -514,6 +519,7 @@ def test_bf16_masked_mean_by_the_fused_moments_rounds_as_torch():
         assert torch.equal(network.masked_mean(full, None).bfloat16(), full.mean(1, keepdim=True))
 
 
+@packed_bf16
 def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
     torch.manual_seed(0)  # parameters made outside inference mode: inference tensors are never packed
     model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50))).requires_grad_(False)

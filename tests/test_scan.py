@@ -450,15 +450,19 @@ def test_build_command_fails_when_the_kernel_cannot_be_built(monkeypatch, capsys
 
 
 def test_isa_specific_ops_refuse_a_cpu_without_their_isa(kernel):
-    """The AVX-512 and AMX entry points check the CPU first: called where it lacks their ISA they raise,
-    where running them would kill the whole process with SIGILL; where it has the ISA they run."""
+    """The SIMD (AVX2 or AVX-512), AVX-512 and AMX entry points check the CPU first: called where it lacks
+    their ISA they raise, where running them would kill the whole process with SIGILL; where it has the ISA
+    they run."""
     x, idx = torch.arange(24.0).view(2, 3, 4), torch.tensor([[2, 0], [1, 1]])
-    if kernel.best_isa() == 2:
-        assert torch.equal(kernel.take_rows(x, idx), x[torch.arange(2)[:, None], idx])
+    assert kernel.best_isa() >= 1  # the extension loads only on AVX2 or AVX-512 CPUs
+    torch.testing.assert_close(kernel.softmax_rows(x, None, False), torch.softmax(x, -1))
+    assert torch.equal(kernel.take_rows(x, idx), x[torch.arange(2)[:, None], idx])
+    y = kernel.linear_f32(x[0], torch.ones(4, 16), 3) if kernel.best_isa() == 2 else None
+    if y is not None:
+        assert torch.equal(y, x[0].sum(1, keepdim=True).expand(3, 3))
     else:
-        for call in (lambda: kernel.take_rows(x, idx), lambda: kernel.linear_f32(x[0], torch.zeros(4, 16), 3)):
-            with pytest.raises(RuntimeError, match="AVX-512"):
-                call()
+        with pytest.raises(RuntimeError, match="AVX-512"):
+            kernel.linear_f32(x[0], torch.ones(4, 16), 3)
     w = torch.zeros(32, 32, dtype=torch.bfloat16)
     if kernel.amx_available():
         assert kernel.amx_pack(w).numel() > 0

@@ -1,7 +1,8 @@
 // Fused ops of the network, channel-last (B, N, C): one memory pass where PyTorch needs several.
 // Each has a plain PyTorch twin at its call site in model/network.py; the tests compare the two.
 //
-// AVX-512 only: the Python side calls these when best_isa() == 2 and uses the twins otherwise.
+// Each kernel has an AVX-512 and an AVX2 copy (ops_kernels.h, below); linear_f32 is AVX-512 only. The Python
+// side calls these where best_isa() >= 1 (linear_f32: 2) and uses the twins otherwise.
 // Reductions over the N points run in fixed chunks summed in a fixed order (double accumulators), so a set's
 // statistics do not depend on the thread count or on the batch it is padded into. Valid points of a set are
 // its first lengths[b] rows (the callers' padding is always a suffix).
@@ -20,6 +21,7 @@
 #include "pool.h"
 #include "radix.h"
 #include "simd.h"
+#include "simd_avx2.h"
 
 namespace {
 
@@ -49,371 +51,16 @@ std::vector<int64_t> valid_lengths(const OptT& lengths, int64_t B, int64_t N) {
 
 }  // namespace
 
-// Everything below runs only on AVX-512 CPUs (checked by the caller) and uses no std containers, so no
-// AVX-512 instantiation of a shared template can leak into code run elsewhere.
+// The kernels (ops_kernels.h), compiled twice: for AVX-512 and for AVX2 + FMA, each copy in its own namespace
+// under its own target pragma. They use no std containers, so no instantiation of a shared template for one
+// ISA can leak into code run on a CPU without it; the ops pick the copy for this CPU (SIMD below).
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512bw,avx512dq,avx512vl,avx512bf16,fma,avx2")
 
 namespace {
-
-using namespace corrmamba::simd;  // tail, ld, st, exp_ps, softmax_row (simd.h)
-
-// Lanes c0.. of two fp32 partial sums into double arrays (the chunk partials summed in a fixed order later).
-inline void store_pair(__m512 a, __m512 q, int64_t c0, int64_t C, double* s1, double* s2) {
-  alignas(64) float fa[16], fq[16];
-  _mm512_store_ps(fa, a);
-  _mm512_store_ps(fq, q);
-  for (int64_t i = 0; i < 16 && c0 + i < C; ++i) {
-    s1[c0 + i] = fa[i];
-    s2[c0 + i] = fq[i];
-  }
-}
-
-// Per-set totals of the chunk partials part (B * nchunk, 2, C), chunks summed in order: (B, C) each.
-inline void sum_chunks(const double* part, int64_t B, int64_t nchunk, int64_t C, double* t1, double* t2) {
-  for (int64_t b = 0; b < B; ++b)
-    for (int64_t c = 0; c < C; ++c) {
-      double a = 0.0, q = 0.0;
-      for (int64_t ch = 0; ch < nchunk; ++ch) {
-        a += part[(b * nchunk + ch) * 2 * C + c];
-        q += part[(b * nchunk + ch) * 2 * C + C + c];
-      }
-      t1[b * C + c] = a;
-      t2[b * C + c] = q;
-    }
-}
-
-// Per-set, per-channel sums of x and x^2 over rows [r0, r1) of one set, in fp32 lanes, into double.
-template <typename T>
-void chunk_sums(const T* x, int64_t r0, int64_t r1, int64_t C, double* s1, double* s2) {
-  // Rows outer, up to 8 vectors (128 channels) of accumulators inner: independent add chains and sequential
-  // reads. Each lane still sums its rows in row order, so the partials do not change.
-  constexpr int64_t kV = 8;
-  for (int64_t cb = 0; cb < C; cb += 16 * kV) {
-    const int64_t nv = std::min<int64_t>(kV, (C - cb + 15) / 16);
-    __m512 a[kV], q[kV];
-    __mmask16 m[kV];
-    for (int64_t v = 0; v < kV; ++v) {
-      a[v] = q[v] = _mm512_setzero_ps();
-      m[v] = v < nv ? tail(C - cb - 16 * v) : (__mmask16)0;
-    }
-    for (int64_t r = r0; r < r1; ++r) {
-      const T* row = x + r * C + cb;
-      for (int64_t v = 0; v < nv; ++v) {
-        const __m512 e = ld(row + 16 * v, m[v]);
-        a[v] = _mm512_add_ps(a[v], e);
-        q[v] = _mm512_fmadd_ps(e, e, q[v]);
-      }
-    }
-    for (int64_t v = 0; v < nv; ++v) store_pair(a[v], q[v], cb + 16 * v, C, s1, s2);
-  }
-}
-
-template <typename T>
-void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t C, double* part, float* mean,
-                  float* var) {
-  const int64_t nchunk = (N + kChunk - 1) / kChunk;
-  corrmamba::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
-    for (int64_t w = lo; w < hi; ++w) {
-      const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
-      const int64_t r1 = r0 + kChunk < len[b] ? r0 + kChunk : len[b];
-      chunk_sums(x + b * N * C, r0, r1 > r0 ? r1 : r0, C, part + w * 2 * C, part + w * 2 * C + C);
-    }
-  });
-  // The per-set totals go after the partials (the callers allocate 2 * B * C doubles more).
-  double* tot = part + B * nchunk * 2 * C;
-  sum_chunks(part, B, nchunk, C, tot, tot + B * C);
-  for (int64_t b = 0; b < B; ++b) {
-    const double cnt = len[b] > 1 ? static_cast<double>(len[b]) : 1.0;
-    for (int64_t c = 0; c < C; ++c) {
-      const double mu = tot[b * C + c] / cnt;
-      const double v = tot[B * C + b * C + c] / cnt - mu * mu;
-      mean[b * C + c] = static_cast<float>(mu);
-      var[b * C + c] = static_cast<float>(v > 0.0 ? v : 0.0);
-    }
-  }
-}
-
-// y = relu(x * a[b] + s[b]) for every row (padded rows too: finite, masked downstream).
-template <typename T, typename U>
-void affine_relu_impl(const T* x, const float* a, const float* s, int64_t B, int64_t N, int64_t C, U* y) {
-  corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
-    for (int64_t r = lo; r < hi; ++r) {
-      const float* ab = a + (r / N) * C;
-      const float* sb = s + (r / N) * C;
-      for (int64_t c0 = 0; c0 < C; c0 += 16) {
-        const __mmask16 m = tail(C - c0);
-        st(y + r * C + c0, affine_relu(ld(x + r * C + c0, m), ld(ab + c0, m), ld(sb + c0, m)), m);
-      }
-    }
-  });
-}
-
-template <typename T, typename U>
-void row_affine_relu_impl(const T* x, const float* sc, const float* sh, int64_t B, int64_t R, int64_t C, U* y) {
-  corrmamba::parallel_for(0, B * R, 64, [&](int64_t lo, int64_t hi) {
-    const __m512 zero = _mm512_setzero_ps();
-    for (int64_t r = lo; r < hi; ++r) {
-      const __m512 a = _mm512_set1_ps(sc[r % R]), b = _mm512_set1_ps(sh[r % R]);
-      for (int64_t c0 = 0; c0 < C; c0 += 16) {
-        const __mmask16 m = tail(C - c0);
-        st(y + r * C + c0, _mm512_max_ps(_mm512_fmadd_ps(ld(x + r * C + c0, m), a, b), zero), m);
-      }
-    }
-  });
-}
-
-// Where y = relu(x af + sf) > 0, recomputed from x by the forward's own affine_relu (the same predicate as
-// reading y back, without its pass over memory).
-inline __mmask16 relu_on(__m512 xv, __m512 af, __m512 sf, __mmask16 m) {
-  return _mm512_mask_cmp_ps_mask(m, affine_relu(xv, af, sf), _mm512_setzero_ps(), _CMP_GT_OQ);
-}
-
-// Backward of y = relu(a x + s), per-set sums over ALL rows of one chunk: G1 = sum g, G2 = sum g x, where
-// g = gy * [y > 0] (padded rows count: their y depends on a and s like any other row); af, sf: the set's a, s.
-template <typename T>
-void grad_chunk_sums(const float* gy, const T* x, const float* af, const float* sf, int64_t r0, int64_t r1,
-                     int64_t C, double* s1, double* s2) {
-  const __m512 zero = _mm512_setzero_ps();
-  for (int64_t c0 = 0; c0 < C; c0 += 16) {
-    const __mmask16 m = tail(C - c0);
-    const __m512 av = ld(af + c0, m), sv = ld(sf + c0, m);
-    __m512 a = zero, q = zero;
-    for (int64_t r = r0; r < r1; ++r) {
-      const __m512 xv = ld(x + r * C + c0, m);
-      const __m512 g = _mm512_maskz_loadu_ps(relu_on(xv, av, sv, m), gy + r * C + c0);
-      a = _mm512_add_ps(a, g);
-      q = _mm512_fmadd_ps(g, xv, q);
-    }
-    store_pair(a, q, c0, C, s1, s2);
-  }
-}
-
-template <typename T>
-void grad_sums_impl(const float* gy, const T* x, const float* af, const float* sf, int64_t B, int64_t N, int64_t C,
-                    double* part, float* G1, float* G2) {
-  const int64_t nchunk = (N + kChunk - 1) / kChunk;
-  corrmamba::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
-    for (int64_t w = lo; w < hi; ++w) {
-      const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
-      const int64_t r1 = r0 + kChunk < N ? r0 + kChunk : N;
-      const int64_t off = b * N * C;
-      grad_chunk_sums(gy + off, x + off, af + b * C, sf + b * C, r0, r1, C, part + w * 2 * C,
-                      part + w * 2 * C + C);
-    }
-  });
-  double* tot = part + B * nchunk * 2 * C;
-  sum_chunks(part, B, nchunk, C, tot, tot + B * C);
-  for (int64_t i = 0; i < B * C; ++i) {
-    G1[i] = static_cast<float>(tot[i]);
-    G2[i] = static_cast<float>(tot[B * C + i]);
-  }
-}
-
-// dx = g a[b] + [row valid] (alpha[b] + beta[b] x): the direct path plus the paths through the set's moments.
-template <typename T>
-void grad_x_impl(const float* gy, const T* x, const float* a, const float* s, const float* al, const float* be,
-                 const int64_t* len, int64_t B, int64_t N, int64_t C, float* dx) {
-  corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
-    for (int64_t r = lo; r < hi; ++r) {
-      const int64_t b = r / N;
-      const bool valid = r % N < len[b];
-      for (int64_t c0 = 0; c0 < C; c0 += 16) {
-        const __mmask16 m = tail(C - c0);
-        const __m512 xv = ld(x + r * C + c0, m), av = ld(a + b * C + c0, m);
-        const __mmask16 on = relu_on(xv, av, ld(s + b * C + c0, m), m);
-        __m512 v = _mm512_mul_ps(_mm512_maskz_loadu_ps(on, gy + r * C + c0), av);
-        if (valid) v = _mm512_add_ps(v, _mm512_fmadd_ps(ld(be + b * C + c0, m), xv, ld(al + b * C + c0, m)));
-        st(dx + r * C + c0, v, m);
-      }
-    }
-  });
-}
-
-template <typename T>
-void group_impl(const T* f, const int64_t* nb, int64_t B, int64_t N, int64_t C, int64_t k, int64_t* out) {
-  corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
-    float dist[kMaxK];
-    int64_t idx[kMaxK];
-    for (int64_t r = lo; r < hi; ++r) {
-      const T* anchor = f + r * C;
-      const T* set = f + (r / N) * N * C;
-      // All distances first (independent, so the CPU overlaps them), then the sort.
-      float dall[kMaxK];
-      for (int64_t j = 0; j < k; ++j) {
-        const T* other = set + nb[r * k + j] * C;
-        __m512 acc0 = _mm512_setzero_ps(), acc1 = _mm512_setzero_ps();
-        int64_t c0 = 0;
-        for (; c0 + 32 <= C; c0 += 32) {
-          const __m512 d0 = _mm512_sub_ps(ld(other + c0, 0xFFFF), ld(anchor + c0, 0xFFFF));
-          const __m512 d1 = _mm512_sub_ps(ld(other + c0 + 16, 0xFFFF), ld(anchor + c0 + 16, 0xFFFF));
-          acc0 = _mm512_fmadd_ps(d0, d0, acc0);
-          acc1 = _mm512_fmadd_ps(d1, d1, acc1);
-        }
-        for (; c0 < C; c0 += 16) {
-          const __mmask16 m = tail(C - c0);
-          const __m512 d = _mm512_sub_ps(ld(other + c0, m), ld(anchor + c0, m));
-          acc0 = _mm512_fmadd_ps(d, d, acc0);
-        }
-        dall[j] = _mm512_reduce_add_ps(_mm512_add_ps(acc0, acc1));
-      }
-      for (int64_t j = 0; j < k; ++j) {
-        const int64_t n = nb[r * k + j];
-        // Stable insertion by distance: ties keep the kNN order.
-        const float dj = dall[j];
-        int64_t p = j;
-        while (p > 0 && dist[p - 1] > dj) {
-          dist[p] = dist[p - 1];
-          idx[p] = idx[p - 1];
-          --p;
-        }
-        dist[p] = dj;
-        idx[p] = n;
-      }
-      for (int64_t j = 0; j < k; ++j) out[r * k + j] = idx[j];
-    }
-  });
-}
-
-template <typename T>
-void edges_impl(const T* A, const T* Q, const int64_t* gi, int64_t B, int64_t N, int64_t C, int64_t G, int64_t P,
-                T* out) {
-  corrmamba::parallel_for(0, B * N, 64, [&](int64_t lo, int64_t hi) {
-    const __m512 zero = _mm512_setzero_ps();
-    for (int64_t r = lo; r < hi; ++r) {
-      const T* qset = Q + (r / N) * N * P * C;
-      for (int64_t g = 0; g < G; ++g) {
-        const int64_t* js = gi + (r * G + g) * P;
-        for (int64_t c0 = 0; c0 < C; c0 += 16) {
-          const __mmask16 m = tail(C - c0);
-          __m512 acc = ld(A + r * C + c0, m);
-          for (int64_t p = 0; p < P; ++p) acc = _mm512_sub_ps(acc, ld(qset + (js[p] * P + p) * C + c0, m));
-          st(out + (r * G + g) * C + c0, _mm512_max_ps(acc, zero), m);
-        }
-      }
-    }
-  });
-}
-
-inline __m512 sigmoid_ps(__m512 v) {
-  const __m512 one = _mm512_set1_ps(1.f);
-  return _mm512_div_ps(one, _mm512_add_ps(one, exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), v))));
-}
-
-// Causal depthwise conv at step t of one set (rows sl apart), channels c0..c0+15: bias + sum_j w_j x_{t-K+1+j}.
-template <typename T>
-inline __m512 conv_pre(const T* xs, int64_t sl, const float* w, const float* bias, int64_t t, int64_t K,
-                       int64_t D, int64_t c0, __mmask16 m) {
-  __m512 acc = ld(bias + c0, m);
-  for (int64_t j = 0; j < K; ++j) {
-    const int64_t src = t - (K - 1) + j;
-    if (src >= 0) acc = _mm512_fmadd_ps(ld(xs + src * sl + c0, m), ld(w + j * D + c0, m), acc);
-  }
-  return acc;
-}
-
-template <typename T>
-void conv_silu_impl(const T* x, int64_t sb, int64_t sl, const float* w, const float* bias, int64_t B, int64_t L,
-                    int64_t D, int64_t K, float* y) {
-  corrmamba::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
-    for (int64_t r = lo; r < hi; ++r) {
-      const int64_t b = r / L, t = r % L;
-      for (int64_t c0 = 0; c0 < D; c0 += 16) {
-        const __mmask16 m = tail(D - c0);
-        const __m512 acc = conv_pre(x + b * sb, sl, w, bias, t, K, D, c0, m);
-        st(y + r * D + c0, _mm512_mul_ps(acc, sigmoid_ps(acc)), m);
-      }
-    }
-  });
-}
-
-// Backward of conv_silu. Pass 1 (per row): dpre = gy * silu'(pre), pre recomputed. Pass 2 (fixed chunks of
-// rows, so the weight gradients do not depend on the thread count): dx_s = sum_j w_j dpre_{s+K-1-j} within the
-// set, and per-chunk partials of dw_j = sum_t x_{t-K+1+j} dpre_t and db = sum_t dpre_t.
-template <typename T>
-void conv_silu_grad_impl(const float* gy, const T* x, int64_t sb, int64_t sl, const float* w, const float* bias,
-                         int64_t B, int64_t L, int64_t D, int64_t K, float* dpre, float* dx, float* part) {
-  corrmamba::parallel_for(0, B * L, 64, [&](int64_t lo, int64_t hi) {
-    const __m512 one = _mm512_set1_ps(1.f);
-    for (int64_t r = lo; r < hi; ++r) {
-      const int64_t b = r / L, t = r % L;
-      for (int64_t c0 = 0; c0 < D; c0 += 16) {
-        const __mmask16 m = tail(D - c0);
-        const __m512 acc = conv_pre(x + b * sb, sl, w, bias, t, K, D, c0, m);
-        const __m512 sig = sigmoid_ps(acc);
-        // silu'(p) = s (1 + p (1 - s))
-        const __m512 d = _mm512_mul_ps(sig, _mm512_fmadd_ps(acc, _mm512_sub_ps(one, sig), one));
-        st(dpre + r * D + c0, _mm512_mul_ps(ld(gy + r * D + c0, m), d), m);
-      }
-    }
-  });
-  const int64_t nchunk = (B * L + kChunk - 1) / kChunk;
-  corrmamba::parallel_for(0, nchunk, 1, [&](int64_t lo, int64_t hi) {
-    for (int64_t ch = lo; ch < hi; ++ch) {
-      float* pw = part + ch * (K + 1) * D;  // (K + 1, D): dw rows, then db
-      for (int64_t i = 0; i < (K + 1) * D; ++i) pw[i] = 0.f;
-      const int64_t r1 = (ch + 1) * kChunk < B * L ? (ch + 1) * kChunk : B * L;
-      for (int64_t r = ch * kChunk; r < r1; ++r) {
-        const int64_t b = r / L, t = r % L;
-        for (int64_t c0 = 0; c0 < D; c0 += 16) {
-          const __mmask16 m = tail(D - c0);
-          const __m512 g = ld(dpre + r * D + c0, m);
-          __m512 acc = _mm512_setzero_ps();
-          for (int64_t j = 0; j < K; ++j) {
-            const int64_t src = t - (K - 1) + j;  // input feeding output t through tap j
-            if (src >= 0)
-              st(pw + j * D + c0, _mm512_fmadd_ps(ld(x + b * sb + src * sl + c0, m), g, ld(pw + j * D + c0, m)), m);
-            const int64_t dst = t + (K - 1) - j;  // output that input t feeds through tap j
-            if (dst < L) acc = _mm512_fmadd_ps(ld(w + j * D + c0, m), ld(dpre + (b * L + dst) * D + c0, m), acc);
-          }
-          st(pw + K * D + c0, _mm512_add_ps(ld(pw + K * D + c0, m), g), m);
-          st(dx + r * D + c0, acc, m);
-        }
-      }
-    }
-  });
-}
-
-// Softmax over the last axis of each row (fp32 statistics); columns >= len[b] are masked out (0).
-template <typename T, typename U>
-void softmax_impl(const T* x, const int64_t* len, int64_t B, int64_t R, int64_t L, U* y) {
-  corrmamba::parallel_for(0, B * R, 16, [&](int64_t lo, int64_t hi) {
-    for (int64_t r = lo; r < hi; ++r) softmax_row(x + r * L, len[r / R], L, y + r * L);
-  });
-}
-
-// a + b (+ bias over the last axis) into fp32, b in fp32 or bf16: the residual stream stays fp32 while
-// the GEMMs that feed it run in bf16 (PyTorch's mixed-dtype add is a slow generic loop).
-template <typename T>
-void add_impl(const float* a, const T* b, const float* bias, const float* scale, int64_t N, int64_t rows,
-              int64_t C, float* y, const int64_t* b_rows = nullptr) {
-  corrmamba::parallel_for(0, rows, 64, [&](int64_t lo, int64_t hi) {
-    for (int64_t r = lo; r < hi; ++r)
-      for (int64_t c0 = 0; c0 < C; c0 += 16) {
-        const __mmask16 m = tail(C - c0);
-        const int64_t rb = b_rows ? (r / N) * N + b_rows[r] : r;  // the branch's row (same set)
-        __m512 bv = ld(b + rb * C + c0, m);
-        if (scale) bv = _mm512_mul_ps(bv, ld(scale + (r / N) * C + c0, m));
-        __m512 v = _mm512_add_ps(ld(a + r * C + c0, m), bv);
-        if (bias) v = _mm512_add_ps(v, ld(bias + c0, m));
-        st(y + r * C + c0, v, m);
-      }
-  });
-}
-
-// fp32 <-> bf16 of a (B, L, D) tensor whose rows may be strided (a column slice), into contiguous rows.
-template <typename T, typename U>
-void cast_impl(const T* x, int64_t sb, int64_t sl, int64_t B, int64_t L, int64_t D, U* y) {
-  corrmamba::parallel_for(0, B * L, 256, [&](int64_t lo, int64_t hi) {
-    for (int64_t r = lo; r < hi; ++r) {
-      const T* xr = x + (r / L) * sb + (r % L) * sl;
-      for (int64_t c0 = 0; c0 < D; c0 += 16) {
-        const __mmask16 m = tail(D - c0);
-        st(y + r * D + c0, ld(xr + c0, m), m);
-      }
-    }
-  });
-}
+namespace k512 {
+using namespace corrmamba::simd;
+#include "ops_kernels.h"
 
 // y = x Wᵀ (+ bias) in fp32 for rows r0..r1 of x (row stride sx), with wt = Wᵀ (K, np) zero-padded to np, a
 // multiple of 16. Four rows at a time share each load of wt, NV 16-column vectors per pass (compile-time, so
@@ -421,31 +68,31 @@ void cast_impl(const T* x, int64_t sb, int64_t sl, int64_t B, int64_t L, int64_t
 template <int NV>
 void linear_block(const float* x, int64_t sx, const float* wt, const float* bias, float* y, int64_t K,
                   int64_t n, int64_t np, int64_t r, int64_t rows, int64_t c0) {
-  __m512 acc[4][NV];
+  vf acc[4][NV];
   for (int i = 0; i < 4; ++i)
-    for (int v = 0; v < NV; ++v) acc[i][v] = _mm512_setzero_ps();
+    for (int v = 0; v < NV; ++v) acc[i][v] = vzero();
   const float* x0 = x + r * sx;
   const float* x1 = x0 + (rows > 1 ? sx : 0);  // missing rows repeat row 0 and are not stored
   const float* x2 = x0 + (rows > 2 ? 2 * sx : 0);
   const float* x3 = x0 + (rows > 3 ? 3 * sx : 0);
   for (int64_t k = 0; k < K; ++k) {
     const float* wk = wt + k * np + c0;
-    const __m512 b0 = _mm512_set1_ps(x0[k]), b1 = _mm512_set1_ps(x1[k]);
-    const __m512 b2 = _mm512_set1_ps(x2[k]), b3 = _mm512_set1_ps(x3[k]);
+    const vf b0 = vset(x0[k]), b1 = vset(x1[k]);
+    const vf b2 = vset(x2[k]), b3 = vset(x3[k]);
     for (int v = 0; v < NV; ++v) {
-      const __m512 w = _mm512_loadu_ps(wk + 16 * v);
-      acc[0][v] = _mm512_fmadd_ps(b0, w, acc[0][v]);
-      acc[1][v] = _mm512_fmadd_ps(b1, w, acc[1][v]);
-      acc[2][v] = _mm512_fmadd_ps(b2, w, acc[2][v]);
-      acc[3][v] = _mm512_fmadd_ps(b3, w, acc[3][v]);
+      const vf w = _mm512_loadu_ps(wk + 16 * v);
+      acc[0][v] = vfma(b0, w, acc[0][v]);
+      acc[1][v] = vfma(b1, w, acc[1][v]);
+      acc[2][v] = vfma(b2, w, acc[2][v]);
+      acc[3][v] = vfma(b3, w, acc[3][v]);
     }
   }
   for (int v = 0; v < NV; ++v) {
     const int64_t c = c0 + 16 * v;
     if (c >= n) break;
-    const __mmask16 m = tail(n - c);
-    const __m512 b = bias ? _mm512_maskz_loadu_ps(m, bias + c) : _mm512_setzero_ps();
-    for (int i = 0; i < rows; ++i) _mm512_mask_storeu_ps(y + (r + i) * n + c, m, _mm512_add_ps(acc[i][v], b));
+    const vm m = tail(n - c);
+    const vf b = bias ? _mm512_maskz_loadu_ps(m, bias + c) : vzero();
+    for (int i = 0; i < rows; ++i) _mm512_mask_storeu_ps(y + (r + i) * n + c, m, vadd(acc[i][v], b));
   }
 }
 
@@ -464,35 +111,29 @@ void linear_rows(const float* x, int64_t sx, const float* wt, const float* bias,
   }
 }
 
+}  // namespace k512
 }  // namespace
 
-// layer_geometry's w = relu(tanh(logit)) over n values: tanh x = (1 - e^-2x) / (1 + e^-2x) for x > 0, 0 below,
-// NaN kept.
-static void inlier_weights_impl(const float* lp, float* wp, int64_t n) {
-  for (int64_t i = 0; i < n; i += 16) {
-    const __mmask16 m = tail(n - i);
-    const __m512 v = ld(lp + i, m);
-    const __m512 e = exp_ps(_mm512_mul_ps(v, _mm512_set1_ps(-2.f)));
-    const __m512 t = _mm512_div_ps(_mm512_sub_ps(_mm512_set1_ps(1.f), e), _mm512_add_ps(_mm512_set1_ps(1.f), e));
-    const __mmask16 pos = _mm512_cmp_ps_mask(v, _mm512_setzero_ps(), _CMP_GT_OQ);
-    const __mmask16 nan = _mm512_cmp_ps_mask(v, v, _CMP_UNORD_Q);
-    st(wp + i, _mm512_mask_mov_ps(_mm512_mask_mov_ps(_mm512_setzero_ps(), pos, t), nan, v), m);
-  }
-}
+#pragma GCC pop_options
 
-// CSLB's scores sigmoid(s) of the score head's output (bf16 or fp32, n values): 1 / (1 + e^-s) with exp_ps.
-template <class T>
-static void sigmoid_impl(const T* sp, float* out, int64_t n) {
-  for (int64_t i = 0; i < n; i += 16) {
-    const __mmask16 m = tail(n - i);
-    const __m512 e = exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), ld(sp + i, m)));
-    st(out + i, _mm512_div_ps(_mm512_set1_ps(1.f), _mm512_add_ps(_mm512_set1_ps(1.f), e)), m);
-  }
-}
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+
+namespace {
+namespace k2 {
+using namespace corrmamba::simd2;
+#include "ops_kernels.h"
+}  // namespace k2
+}  // namespace
 
 #pragma GCC pop_options
 
 namespace {
+
+// A kernel call on this CPU's copy: AVX-512 where it has it, else AVX2 (the entry points check for AVX2).
+const bool kAvx512 = corrmamba::cpu_has_avx512();
+#define SIMD(fn, ...) (kAvx512 ? k512::fn(__VA_ARGS__) : k2::fn(__VA_ARGS__))
+
 
 template <typename T>
 const T* cptr(const at::Tensor& t) {
@@ -522,9 +163,9 @@ std::vector<at::Tensor> masked_moments(const at::Tensor& x, const OptT& lengths)
   auto var = at::empty({B, 1, C}, x.options().dtype(at::kFloat));
   std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 2 * B * C + 1), 0.0);
   if (is_bf16(x))
-    moments_impl(cptr<uint16_t>(x), len.data(), B, N, C, part.data(), mptr<float>(mean), mptr<float>(var));
+    SIMD(moments_impl, cptr<uint16_t>(x), len.data(), B, N, C, part.data(), mptr<float>(mean), mptr<float>(var));
   else
-    moments_impl(cptr<float>(x), len.data(), B, N, C, part.data(), mptr<float>(mean), mptr<float>(var));
+    SIMD(moments_impl, cptr<float>(x), len.data(), B, N, C, part.data(), mptr<float>(mean), mptr<float>(var));
   return {mean, var};
 }
 
@@ -725,14 +366,14 @@ at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& 
   auto y = at::empty({B, N, C}, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
   if (is_bf16(x)) {
     if (out_bf16)
-      affine_relu_impl(cptr<uint16_t>(x), a, s, B, N, C, mptr<uint16_t>(y));
+      SIMD(affine_relu_impl, cptr<uint16_t>(x), a, s, B, N, C, mptr<uint16_t>(y));
     else
-      affine_relu_impl(cptr<uint16_t>(x), a, s, B, N, C, mptr<float>(y));
+      SIMD(affine_relu_impl, cptr<uint16_t>(x), a, s, B, N, C, mptr<float>(y));
   } else {
     if (out_bf16)
-      affine_relu_impl(cptr<float>(x), a, s, B, N, C, mptr<uint16_t>(y));
+      SIMD(affine_relu_impl, cptr<float>(x), a, s, B, N, C, mptr<uint16_t>(y));
     else
-      affine_relu_impl(cptr<float>(x), a, s, B, N, C, mptr<float>(y));
+      SIMD(affine_relu_impl, cptr<float>(x), a, s, B, N, C, mptr<float>(y));
   }
   return y;
 }
@@ -747,9 +388,9 @@ at::Tensor affine_relu(const at::Tensor& x, const at::Tensor& a, const at::Tenso
               "a and s must be contiguous float32 with B*C elements");
   auto y = at::empty({B, N, C}, x.options().dtype(at::kFloat));
   if (is_bf16(x))
-    affine_relu_impl(cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, mptr<float>(y));
+    SIMD(affine_relu_impl, cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, mptr<float>(y));
   else
-    affine_relu_impl(cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, mptr<float>(y));
+    SIMD(affine_relu_impl, cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, mptr<float>(y));
   return y;
 }
 
@@ -765,11 +406,11 @@ at::Tensor row_affine_relu(const at::Tensor& x, const at::Tensor& scale, const a
   const float* sc = scale.data_ptr<float>();
   const float* sh = shift.data_ptr<float>();
   if (is_bf16(x)) {
-    if (out_bf16) row_affine_relu_impl(cptr<uint16_t>(x), sc, sh, B, R, C, mptr<uint16_t>(y));
-    else row_affine_relu_impl(cptr<uint16_t>(x), sc, sh, B, R, C, mptr<float>(y));
+    if (out_bf16) SIMD(row_affine_relu_impl, cptr<uint16_t>(x), sc, sh, B, R, C, mptr<uint16_t>(y));
+    else SIMD(row_affine_relu_impl, cptr<uint16_t>(x), sc, sh, B, R, C, mptr<float>(y));
   } else {
-    if (out_bf16) row_affine_relu_impl(cptr<float>(x), sc, sh, B, R, C, mptr<uint16_t>(y));
-    else row_affine_relu_impl(cptr<float>(x), sc, sh, B, R, C, mptr<float>(y));
+    if (out_bf16) SIMD(row_affine_relu_impl, cptr<float>(x), sc, sh, B, R, C, mptr<uint16_t>(y));
+    else SIMD(row_affine_relu_impl, cptr<float>(x), sc, sh, B, R, C, mptr<float>(y));
   }
   return y;
 }
@@ -793,10 +434,10 @@ std::vector<at::Tensor> affine_relu_grad_sums(const at::Tensor& gy, const at::Te
   auto G2 = at::empty({B, C}, x.options().dtype(at::kFloat));
   std::vector<double> part(static_cast<size_t>(B * ((N + kChunk - 1) / kChunk) * 2 * C + 2 * B * C + 1), 0.0);
   if (is_bf16(x))
-    grad_sums_impl(gy.data_ptr<float>(), cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C,
+    SIMD(grad_sums_impl, gy.data_ptr<float>(), cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C,
                    part.data(), mptr<float>(G1), mptr<float>(G2));
   else
-    grad_sums_impl(gy.data_ptr<float>(), cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C,
+    SIMD(grad_sums_impl, gy.data_ptr<float>(), cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C,
                    part.data(), mptr<float>(G1), mptr<float>(G2));
   return {G1, G2};
 }
@@ -812,10 +453,10 @@ at::Tensor affine_relu_grad_x(const at::Tensor& gy, const at::Tensor& x, const a
   auto len = valid_lengths(lengths, B, N);
   auto dx = at::empty({B, N, C}, x.options().dtype(at::kFloat));
   if (is_bf16(x))
-    grad_x_impl(gy.data_ptr<float>(), cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(),
+    SIMD(grad_x_impl, gy.data_ptr<float>(), cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(),
                 alpha.data_ptr<float>(), beta.data_ptr<float>(), len.data(), B, N, C, mptr<float>(dx));
   else
-    grad_x_impl(gy.data_ptr<float>(), cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(),
+    SIMD(grad_x_impl, gy.data_ptr<float>(), cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(),
                 alpha.data_ptr<float>(), beta.data_ptr<float>(), len.data(), B, N, C, mptr<float>(dx));
   return dx;
 }
@@ -832,9 +473,9 @@ at::Tensor lgpl_group(const at::Tensor& f, const at::Tensor& nbr, int64_t groups
   check_row_indices(nbr.data_ptr<int64_t>(), nbr.numel(), N, "lgpl_group: neighbour");
   auto out = at::empty({B, N, groups, k / groups}, nbr.options());
   if (is_bf16(f))
-    group_impl(cptr<uint16_t>(f), nbr.data_ptr<int64_t>(), B, N, C, k, out.data_ptr<int64_t>());
+    SIMD(group_impl, cptr<uint16_t>(f), nbr.data_ptr<int64_t>(), B, N, C, k, out.data_ptr<int64_t>());
   else
-    group_impl(cptr<float>(f), nbr.data_ptr<int64_t>(), B, N, C, k, out.data_ptr<int64_t>());
+    SIMD(group_impl, cptr<float>(f), nbr.data_ptr<int64_t>(), B, N, C, k, out.data_ptr<int64_t>());
   return out;
 }
 
@@ -854,10 +495,10 @@ at::Tensor lgpl_edges(const at::Tensor& A, const at::Tensor& Q, const at::Tensor
   check_row_indices(grouped.data_ptr<int64_t>(), grouped.numel(), N, "lgpl_edges: group");
   auto out = at::empty({B, N, G * C}, A.options());
   if (is_bf16(A))
-    edges_impl(cptr<uint16_t>(A), cptr<uint16_t>(Q), grouped.data_ptr<int64_t>(), B, N, C, G, P,
+    SIMD(edges_impl, cptr<uint16_t>(A), cptr<uint16_t>(Q), grouped.data_ptr<int64_t>(), B, N, C, G, P,
                mptr<uint16_t>(out));
   else
-    edges_impl(cptr<float>(A), cptr<float>(Q), grouped.data_ptr<int64_t>(), B, N, C, G, P, mptr<float>(out));
+    SIMD(edges_impl, cptr<float>(A), cptr<float>(Q), grouped.data_ptr<int64_t>(), B, N, C, G, P, mptr<float>(out));
   return out;
 }
 
@@ -905,10 +546,10 @@ at::Tensor conv_silu(const at::Tensor& x, const at::Tensor& w, const at::Tensor&
   const int64_t B = x.size(0), L = x.size(1), D = x.size(2), K = w.size(0);
   auto y = at::empty({B, L, D}, x.options().dtype(at::kFloat));
   if (is_bf16(x))
-    conv_silu_impl(cptr<uint16_t>(x), x.stride(0), x.stride(1), w.data_ptr<float>(), bias.data_ptr<float>(), B, L,
+    SIMD(conv_silu_impl, cptr<uint16_t>(x), x.stride(0), x.stride(1), w.data_ptr<float>(), bias.data_ptr<float>(), B, L,
                    D, K, y.data_ptr<float>());
   else
-    conv_silu_impl(cptr<float>(x), x.stride(0), x.stride(1), w.data_ptr<float>(), bias.data_ptr<float>(), B, L, D,
+    SIMD(conv_silu_impl, cptr<float>(x), x.stride(0), x.stride(1), w.data_ptr<float>(), bias.data_ptr<float>(), B, L, D,
                    K, y.data_ptr<float>());
   return y;
 }
@@ -925,11 +566,11 @@ std::vector<at::Tensor> conv_silu_grad(const at::Tensor& gy, const at::Tensor& x
   const int64_t nchunk = (B * L + kChunk - 1) / kChunk;
   auto part = at::empty({std::max<int64_t>(nchunk, 1), K + 1, D}, x.options().dtype(at::kFloat));
   if (is_bf16(x))
-    conv_silu_grad_impl(gy.data_ptr<float>(), cptr<uint16_t>(x), x.stride(0), x.stride(1), w.data_ptr<float>(),
+    SIMD(conv_silu_grad_impl, gy.data_ptr<float>(), cptr<uint16_t>(x), x.stride(0), x.stride(1), w.data_ptr<float>(),
                         bias.data_ptr<float>(), B, L, D, K, dpre.data_ptr<float>(), dx.data_ptr<float>(),
                         part.data_ptr<float>());
   else
-    conv_silu_grad_impl(gy.data_ptr<float>(), cptr<float>(x), x.stride(0), x.stride(1), w.data_ptr<float>(),
+    SIMD(conv_silu_grad_impl, gy.data_ptr<float>(), cptr<float>(x), x.stride(0), x.stride(1), w.data_ptr<float>(),
                         bias.data_ptr<float>(), B, L, D, K, dpre.data_ptr<float>(), dx.data_ptr<float>(),
                         part.data_ptr<float>());
   auto sums = nchunk > 0 ? part.narrow(0, 0, nchunk).to(at::kDouble).sum(0).to(at::kFloat) : part[0].zero_();
@@ -943,11 +584,11 @@ at::Tensor softmax_rows(const at::Tensor& x, const OptT& lengths, bool out_bf16)
   auto len = valid_lengths(lengths, B, L);
   auto y = at::empty_like(x, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
   if (is_bf16(x)) {
-    if (out_bf16) softmax_impl(cptr<uint16_t>(x), len.data(), B, R, L, mptr<uint16_t>(y));
-    else softmax_impl(cptr<uint16_t>(x), len.data(), B, R, L, mptr<float>(y));
+    if (out_bf16) SIMD(softmax_impl, cptr<uint16_t>(x), len.data(), B, R, L, mptr<uint16_t>(y));
+    else SIMD(softmax_impl, cptr<uint16_t>(x), len.data(), B, R, L, mptr<float>(y));
   } else {
-    if (out_bf16) softmax_impl(cptr<float>(x), len.data(), B, R, L, mptr<uint16_t>(y));
-    else softmax_impl(cptr<float>(x), len.data(), B, R, L, mptr<float>(y));
+    if (out_bf16) SIMD(softmax_impl, cptr<float>(x), len.data(), B, R, L, mptr<uint16_t>(y));
+    else SIMD(softmax_impl, cptr<float>(x), len.data(), B, R, L, mptr<float>(y));
   }
   return y;
 }
@@ -971,8 +612,8 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bi
     check_row_indices(rp, rows, N, "b_rows");
   }
   auto y = at::empty_like(a);
-  if (is_bf16(b)) add_impl(a.data_ptr<float>(), cptr<uint16_t>(b), bp, sp, N, rows, C, y.data_ptr<float>(), rp);
-  else add_impl(a.data_ptr<float>(), cptr<float>(b), bp, sp, N, rows, C, y.data_ptr<float>(), rp);
+  if (is_bf16(b)) SIMD(add_impl, a.data_ptr<float>(), cptr<uint16_t>(b), bp, sp, N, rows, C, y.data_ptr<float>(), rp);
+  else SIMD(add_impl, a.data_ptr<float>(), cptr<float>(b), bp, sp, N, rows, C, y.data_ptr<float>(), rp);
   return y;
 }
 
@@ -995,7 +636,7 @@ at::Tensor linear_f32(const at::Tensor& x, const at::Tensor& wt, int64_t n, cons
   // ~64k multiply-adds per grain: small products stay on one thread.
   const int64_t grain = std::max<int64_t>(4, (65536 / std::max<int64_t>(1, K * np)) / 4 * 4);
   corrmamba::parallel_for(0, (R + 3) / 4, std::max<int64_t>(1, grain / 4), [&](int64_t lo, int64_t hi) {
-    linear_rows(xp, sx, wp, b, yp, K, n, np, 4 * lo, std::min(R, 4 * hi));
+    k512::linear_rows(xp, sx, wp, b, yp, K, n, np, 4 * lo, std::min(R, 4 * hi));
   });
   return y;
 }
@@ -1007,11 +648,11 @@ at::Tensor cast(const at::Tensor& x, bool to_bf16) {
   const int64_t B = x.size(0), L = x.size(1), D = x.size(2);
   auto y = at::empty({B, L, D}, x.options().dtype(to_bf16 ? at::kBFloat16 : at::kFloat));
   if (is_bf16(x)) {
-    if (to_bf16) cast_impl(cptr<uint16_t>(x), x.stride(0), x.stride(1), B, L, D, mptr<uint16_t>(y));
-    else cast_impl(cptr<uint16_t>(x), x.stride(0), x.stride(1), B, L, D, mptr<float>(y));
+    if (to_bf16) SIMD(cast_impl, cptr<uint16_t>(x), x.stride(0), x.stride(1), B, L, D, mptr<uint16_t>(y));
+    else SIMD(cast_impl, cptr<uint16_t>(x), x.stride(0), x.stride(1), B, L, D, mptr<float>(y));
   } else {
-    if (to_bf16) cast_impl(cptr<float>(x), x.stride(0), x.stride(1), B, L, D, mptr<uint16_t>(y));
-    else cast_impl(cptr<float>(x), x.stride(0), x.stride(1), B, L, D, mptr<float>(y));
+    if (to_bf16) SIMD(cast_impl, cptr<float>(x), x.stride(0), x.stride(1), B, L, D, mptr<uint16_t>(y));
+    else SIMD(cast_impl, cptr<float>(x), x.stride(0), x.stride(1), B, L, D, mptr<float>(y));
   }
   return y;
 }
@@ -1124,9 +765,9 @@ std::vector<at::Tensor> cslb_order(const at::Tensor& s, const OptT& lengths) {
   auto scores = at::empty({B, N}, s.options().dtype(at::kFloat));
   float* sp = scores.data_ptr<float>();
   if (is_bf16(s))
-    sigmoid_impl(cptr<uint16_t>(s), sp, B * N);
+    SIMD(sigmoid_impl, cptr<uint16_t>(s), sp, B * N);
   else
-    sigmoid_impl(cptr<float>(s), sp, B * N);
+    SIMD(sigmoid_impl, cptr<float>(s), sp, B * N);
   if (!lengths.has_value() || !lengths->defined()) return {sort_desc(scores), scores};
   auto key = scores.clone();
   float* kp = key.data_ptr<float>();
@@ -1146,7 +787,7 @@ std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& lo
                   x.dim() == 3 && logits.size(0) == x.size(0) && logits.size(1) == x.size(1),
               "logits must be contiguous float32 (B, N) with x's B and N");
   auto w = at::empty_like(logits);
-  inlier_weights_impl(logits.data_ptr<float>(), w.data_ptr<float>(), logits.numel());
+  SIMD(inlier_weights_impl, logits.data_ptr<float>(), w.data_ptr<float>(), logits.numel());
   const at::Tensor E = eight_point_solve(eight_point_normal(x, w, lengths));
   if (!features) return {E, w};
   return {E, w, epipolar_features(x, E, w, lengths)};
@@ -1155,42 +796,42 @@ std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& lo
 void register_ops(pybind11::module& m) {
   m.def("linear_f32", avx512_only<&linear_f32>, "x Wt (+ bias) in fp32 for skinny GEMMs, Wt (K, np) zero-padded",
         pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none());
-  m.def("cast", avx512_only<&cast>, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
-  m.def("softmax_rows", avx512_only<&softmax_rows>, "row softmax with a per-set column count, fp32 statistics");
-  m.def("add_residual", avx512_only<&add_residual>, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",
+  m.def("cast", simd_only<&cast>, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
+  m.def("softmax_rows", simd_only<&softmax_rows>, "row softmax with a per-set column count, fp32 statistics");
+  m.def("add_residual", simd_only<&add_residual>, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",
         pybind11::arg("a"), pybind11::arg("b"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("scale") = pybind11::none(), pybind11::arg("b_rows") = pybind11::none());
-  m.def("masked_moments", avx512_only<&masked_moments>, "per-set mean/var over the first lengths[b] rows");
-  m.def("eight_point_solve", avx512_only<&eight_point_solve>, "unit E from the smallest eigenvector of each 9x9 normal matrix");
-  m.def("sequence_graph", avx512_only<&sequence_graph>, "[inv, nbr in sequence positions] for CSLB's order and the kNN graph");
-  m.def("sort_desc", avx512_only<&sort_desc>, "indices of each row's descending stable sort (torch.sort's), by radix");
-  m.def("take_rows", avx512_only<&take_rows>, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
-  m.def("norm_coeffs", avx512_only<&norm_coeffs>, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "
+  m.def("masked_moments", simd_only<&masked_moments>, "per-set mean/var over the first lengths[b] rows");
+  m.def("eight_point_solve", simd_only<&eight_point_solve>, "unit E from the smallest eigenvector of each 9x9 normal matrix");
+  m.def("sequence_graph", simd_only<&sequence_graph>, "[inv, nbr in sequence positions] for CSLB's order and the kNN graph");
+  m.def("sort_desc", simd_only<&sort_desc>, "indices of each row's descending stable sort (torch.sort's), by radix");
+  m.def("take_rows", simd_only<&take_rows>, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
+  m.def("norm_coeffs", simd_only<&norm_coeffs>, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "
         "(from moments [mean, var] when given)", pybind11::arg("x"), pybind11::arg("lengths"),
         pybind11::arg("bn_scales"), pybind11::arg("bn_shifts"), pybind11::arg("eps"),
         pybind11::arg("moments") = std::vector<at::Tensor>{});
-  m.def("norm_act", avx512_only<&norm_act>, "eval-mode context norm + batch norm + ReLU, one pass after the moments (given, "
+  m.def("norm_act", simd_only<&norm_act>, "eval-mode context norm + batch norm + ReLU, one pass after the moments (given, "
         "or read from x)", pybind11::arg("x"), pybind11::arg("lengths"), pybind11::arg("bn_scale"),
         pybind11::arg("bn_shift"), pybind11::arg("eps"), pybind11::arg("out_bf16"),
         pybind11::arg("moments") = std::vector<at::Tensor>{});
-  m.def("row_affine_relu", avx512_only<&row_affine_relu>, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
-  m.def("affine_relu", avx512_only<&affine_relu>, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
-  m.def("affine_relu_grad_sums", avx512_only<&affine_relu_grad_sums>,
+  m.def("row_affine_relu", simd_only<&row_affine_relu>, "relu(x scale[r] + shift[r]) per row r, fp32|bf16 out");
+  m.def("affine_relu", simd_only<&affine_relu>, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
+  m.def("affine_relu_grad_sums", simd_only<&affine_relu_grad_sums>,
         "backward of affine_relu(x, a, s): per-set sum g, sum g x (the ReLU's mask recomputed from x, a, s)");
-  m.def("affine_relu_grad_x", avx512_only<&affine_relu_grad_x>,
+  m.def("affine_relu_grad_x", simd_only<&affine_relu_grad_x>,
         "backward of affine_relu(x, a, s): dx with the moment paths (the ReLU's mask recomputed from x, a, s)");
-  m.def("lgpl_group", avx512_only<&lgpl_group>, "LGPL: neighbours sorted by feature distance, grouped");
-  m.def("lgpl_edges", avx512_only<&lgpl_edges>, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
-  m.def("lgpl_edges_grad_q", avx512_only<&lgpl_edges_grad_q>, "backward of lgpl_edges for Q from the masked output gradient");
-  m.def("conv_silu", avx512_only<&conv_silu>, "depthwise causal conv + SiLU, channel-last");
-  m.def("conv_silu_grad", avx512_only<&conv_silu_grad>, "backward of conv_silu: dx, dw, dbias");
-  m.def("eight_point_normal", avx512_only<&eight_point_normal>, "weighted eight-point normal matrix per set, float64");
-  m.def("cslb_order", avx512_only<&cslb_order>, "CSLB's scores sigmoid(s) (B, N) and the sequence order by them (padded "
+  m.def("lgpl_group", simd_only<&lgpl_group>, "LGPL: neighbours sorted by feature distance, grouped");
+  m.def("lgpl_edges", simd_only<&lgpl_edges>, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
+  m.def("lgpl_edges_grad_q", simd_only<&lgpl_edges_grad_q>, "backward of lgpl_edges for Q from the masked output gradient");
+  m.def("conv_silu", simd_only<&conv_silu>, "depthwise causal conv + SiLU, channel-last");
+  m.def("conv_silu_grad", simd_only<&conv_silu_grad>, "backward of conv_silu: dx, dw, dbias");
+  m.def("eight_point_normal", simd_only<&eight_point_normal>, "weighted eight-point normal matrix per set, float64");
+  m.def("cslb_order", simd_only<&cslb_order>, "CSLB's scores sigmoid(s) (B, N) and the sequence order by them (padded "
         "points last): [order, scores]", pybind11::arg("s"), pybind11::arg("lengths"));
-  m.def("layer_geometry", avx512_only<&layer_geometry>, "a layer's inlier weights, its weighted eight-point E and, with "
+  m.def("layer_geometry", simd_only<&layer_geometry>, "a layer's inlier weights, its weighted eight-point E and, with "
         "features, the next layer's [epipolar residual, w]: [E, w(, extra)]", pybind11::arg("x"),
         pybind11::arg("logits"), pybind11::arg("lengths"), pybind11::arg("features") = true);
-  m.def("epipolar_features", avx512_only<&epipolar_features>, "per point [log-scaled symmetric epipolar distance, w]");
+  m.def("epipolar_features", simd_only<&epipolar_features>, "per point [log-scaled symmetric epipolar distance, w]");
 }
 
 }  // namespace corrmamba

@@ -1,5 +1,6 @@
-// AVX-512 helpers shared by the fused ops (ops.cpp) and the AMX GEMM epilogues (amx.cpp). Include it where
-// avx512f/bw/dq/vl/bf16 code may be compiled; callers run these only on AVX-512 CPUs.
+// AVX-512 vectors for the fused ops (ops.cpp) and the AMX GEMM epilogues (amx.cpp): 16 fp32 lanes (vf) and a
+// 16-bit lane mask (vm), with the vocabulary that simd_common.h and ops_kernels.h are written in; simd_avx2.h
+// gives the same vocabulary on AVX2. Callers run these only on AVX-512 CPUs.
 #pragma once
 #include <immintrin.h>
 
@@ -38,32 +39,34 @@ inline void st(uint16_t* p, __m512 v, __mmask16 m) {  // round to nearest even (
   _mm256_mask_storeu_epi16(p, m, _mm512_cvtepi32_epi16(_mm512_srli_epi32(u, 16)));
 }
 
-// relu(v a + s): a norm unit's per-channel affine and ReLU (the same fma everywhere, so fused and separate
-// ops store the same values).
-inline __m512 affine_relu(__m512 v, __m512 a, __m512 s) {
-  return _mm512_max_ps(_mm512_fmadd_ps(v, a, s), _mm512_setzero_ps());
-}
-
-// e^x, |error| ~2e-7 relative: range reduction to 2^n e^r, degree-6 polynomial.
-inline __m512 exp_ps(__m512 x) {
-  x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.f)), _mm512_set1_ps(87.f));
-  __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504088896341f)),
-                                  _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693145751953125f), x);
-  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(1.428606765330187e-06f), r);
-  __m512 p = _mm512_set1_ps(1.f / 720.f);
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 120.f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 24.f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f / 6.f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.f));
-  return _mm512_scalef_ps(p, n);  // p * 2^n, exact
-}
+// The vocabulary (simd_avx2.h has the same names): each is the one AVX-512 instruction it names.
+using vf = __m512;
+using vm = __mmask16;
+constexpr vm kFull = 0xFFFF;
+constexpr int kVfRegs = 32;  // vf values the register file holds
+inline vf vzero() { return _mm512_setzero_ps(); }
+inline vf vset(float x) { return _mm512_set1_ps(x); }
+inline vf vadd(vf a, vf b) { return _mm512_add_ps(a, b); }
+inline vf vsub(vf a, vf b) { return _mm512_sub_ps(a, b); }
+inline vf vmul(vf a, vf b) { return _mm512_mul_ps(a, b); }
+inline vf vdiv(vf a, vf b) { return _mm512_div_ps(a, b); }
+inline vf vmax(vf a, vf b) { return _mm512_max_ps(a, b); }
+inline vf vmin(vf a, vf b) { return _mm512_min_ps(a, b); }
+inline vf vfma(vf a, vf b, vf c) { return _mm512_fmadd_ps(a, b, c); }    // a b + c
+inline vf vfnma(vf a, vf b, vf c) { return _mm512_fnmadd_ps(a, b, c); }  // c - a b
+inline vf vmaskz(vm m, vf a) { return _mm512_maskz_mov_ps(m, a); }      // a where m, else 0
+inline vf vblend(vf src, vm m, vf a) { return _mm512_mask_mov_ps(src, m, a); }  // a where m, else src
+inline vf vmax_masked(vf acc, vm m, vf a) { return _mm512_mask_max_ps(acc, m, acc, a); }
+inline vm vgt(vm m, vf a, vf b) { return _mm512_mask_cmp_ps_mask(m, a, b, _CMP_GT_OQ); }  // a > b, within m
+inline vm visnan(vf a) { return _mm512_cmp_ps_mask(a, a, _CMP_UNORD_Q); }
+inline float vsum(vf a) { return _mm512_reduce_add_ps(a); }
+inline float vhmax(vf a) { return _mm512_reduce_max_ps(a); }
+inline vf vround(vf a) { return _mm512_roundscale_ps(a, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC); }
+inline vf vscale2(vf p, vf n) { return _mm512_scalef_ps(p, n); }  // p 2^n, n integral
 
 // v as st(U*, v) rounds it, in fp32 lanes: the identity for fp32, round to nearest even for bf16.
-inline __m512 rounded(const float*, __m512 v) { return v; }
-inline __m512 rounded(const uint16_t*, __m512 v) {
+inline vf rounded(const float*, vf v) { return v; }
+inline vf rounded(const uint16_t*, vf v) {
   __m256i h;
   if (kNativeBf16) {
     h = (__m256i)_mm512_cvtneps_pbh(v);
@@ -76,49 +79,7 @@ inline __m512 rounded(const uint16_t*, __m512 v) {
   return widen_bf16(h);
 }
 
-// The unnormalized softmax of a row whose maximum over its first n values is known: y = e^(x - max) over
-// those (rounded to U), 0 after; returns 1 / the sum of the stored values (0 for an empty row).
-template <typename U>
-inline float exp_row(const float* row, float max, int64_t n, int64_t L, U* yr) {
-  const __m512 vmax = _mm512_set1_ps(max);
-  __m512 sum = _mm512_setzero_ps();
-  for (int64_t c0 = 0; c0 < L; c0 += 16) {
-    const __mmask16 m = tail(L - c0);
-    const __mmask16 valid = c0 < n ? tail(n - c0) & m : (__mmask16)0;
-    const __m512 e = rounded(yr, _mm512_maskz_mov_ps(valid, exp_ps(_mm512_sub_ps(ld(row + c0, m), vmax))));
-    st(yr + c0, e, m);
-    sum = _mm512_add_ps(sum, e);
-  }
-  const float total = _mm512_reduce_add_ps(sum);
-  return total > 0.f ? 1.f / total : 0.f;
-}
-
-// Softmax of one row of L values over its first n (fp32 statistics; the rest, and the whole row when n = 0,
-// get 0). When U is bf16 the sum is of the rounded values, so what is stored sums to 1 as closely as it can.
-template <typename T, typename U>
-inline void softmax_row(const T* xr, int64_t n, int64_t L, U* yr) {
-  __m512 mx = _mm512_set1_ps(-INFINITY);
-  for (int64_t c0 = 0; c0 < n; c0 += 16) {
-    const __mmask16 m = tail(n - c0);
-    mx = _mm512_mask_max_ps(mx, m, mx, ld(xr + c0, m));
-  }
-  const __m512 vmax = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
-  __m512 sum = _mm512_setzero_ps();
-  // First pass writes e^(x - max) (rounded to U when U is bf16: the sum then matches what is stored).
-  for (int64_t c0 = 0; c0 < L; c0 += 16) {
-    const __mmask16 m = tail(L - c0);
-    const __mmask16 valid = c0 < n ? tail(n - c0) & m : (__mmask16)0;
-    __m512 e = _mm512_maskz_mov_ps(valid, exp_ps(_mm512_sub_ps(ld(xr + c0, m), vmax)));
-    st(yr + c0, e, m);
-    sum = _mm512_add_ps(sum, ld(yr + c0, m));
-  }
-  const float total = _mm512_reduce_add_ps(sum);
-  const __m512 inv = _mm512_set1_ps(total > 0.f ? 1.f / total : 0.f);
-  for (int64_t c0 = 0; c0 < L; c0 += 16) {
-    const __mmask16 m = tail(L - c0);
-    st(yr + c0, _mm512_mul_ps(ld(yr + c0, m), inv), m);
-  }
-}
+#include "simd_common.h"
 
 }  // namespace corrmamba::simd
 

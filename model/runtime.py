@@ -33,12 +33,10 @@ _HEAP_BLOCKS = 1 << 30  # blocks up to 1 GiB come from the heap; the heap keeps 
 # Points per forward from which two torch (OpenMP) threads beat one under the passive wait policy. bf16's
 # GEMMs run in the extension's team, so torch's ops stay on one thread (see above; without AMX, an explicit
 # bf16 runs oneDNN on that one thread too: the default there is fp32).
-# Without the AVX-512 fused ops (AVX2-only CPUs) fp32 runs PyTorch's own ops throughout, whose passes gain
-# from two threads much earlier (AMD EPYC, 2 cores: N = 750 in 108-124 ms on two against 129-163 on one;
-# N = 500 even).
-PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": None, "fp32_plain": 600}
-
-
+# On CPUs without AVX-512 (AVX2 only) fp32's GEMMs, torch's at about 100 GFLOP/s on two cores, are most of a
+# forward and gain from two threads much earlier (AMD EPYC, 2 cores, in one process, alternating: N = 500
+# 63-73 ms on two against 69-82 on one, N = 750 82-84 against 98-105, N = 256 43-51 against 39-44).
+PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": None, "fp32_avx2": 500}
 @functools.cache
 def tune_allocator() -> bool:
     """Serve large blocks from the heap and keep freed memory for reuse (no mmap/munmap per activation).
@@ -67,18 +65,18 @@ def omp_passive() -> bool:
 def forward_threads(points: int, limit: int, dtype: str = "fp32") -> int:
     """Torch's threads for one forward over ``points`` correspondences (all sets of the padded batch) in
     ``dtype`` with ``limit`` available: one below ``PARALLEL_MIN_POINTS`` when waiters sleep, else ``limit``."""
-    least = PARALLEL_MIN_POINTS["fp32_plain" if dtype == "fp32" and not fused_ops_available() else dtype]
+    least = PARALLEL_MIN_POINTS["fp32_avx2" if dtype == "fp32" and not avx512_available() else dtype]
     if limit > 1 and omp_passive() and (least is None or points < least):
         return 1
     return limit
 
 
 @functools.cache
-def fused_ops_available() -> bool:
-    """Whether this CPU runs the extension's fused ops (``model.network.fused_ops``: AVX-512 or AVX2)."""
-    from model.network import _fused_ext
+def avx512_available() -> bool:
+    """Whether the extension runs its AVX-512 code on this CPU (else its AVX2 copies, or no extension)."""
+    from model.network import _avx512_ext
 
-    return _fused_ext() is not None
+    return _avx512_ext() is not None
 
 
 def team_threads(limit: int) -> int:

@@ -24,16 +24,17 @@ def test_tune_allocator_applies_on_glibc():
     ("", "fp32", 64, 2), ("ACTIVE", "bf16", 64, 2)])
 def test_forward_threads_rule(monkeypatch, policy, dtype, points, want):
     monkeypatch.setenv("OMP_WAIT_POLICY", policy)
-    monkeypatch.setattr(runtime, "fused_ops_available", lambda: True)
+    monkeypatch.setattr(runtime, "avx512_available", lambda: True)
     assert runtime.forward_threads(points, 2, dtype) == want
     assert runtime.forward_threads(points, 1, dtype) == 1
 
 
-@pytest.mark.parametrize("points, want", [(599, 1), (600, 2), (1499, 2)])
-def test_forward_threads_without_the_fused_ops(monkeypatch, points, want):
-    """fp32 on PyTorch's own ops throughout (no AVX-512) goes parallel from fewer points; bf16 does not."""
+@pytest.mark.parametrize("points, want", [(499, 1), (500, 2), (1499, 2)])
+def test_forward_threads_without_avx512(monkeypatch, points, want):
+    """fp32 on an AVX2-only CPU (torch's GEMMs most of the time) goes parallel from fewer points; bf16 does
+    not."""
     monkeypatch.setenv("OMP_WAIT_POLICY", "PASSIVE")
-    monkeypatch.setattr(runtime, "fused_ops_available", lambda: False)
+    monkeypatch.setattr(runtime, "avx512_available", lambda: False)
     assert runtime.forward_threads(points, 2, "fp32") == want
     assert runtime.forward_threads(points, 2, "bf16") == 1
 

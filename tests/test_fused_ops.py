@@ -124,6 +124,43 @@ def test_softmax_rows_and_residual_add_match_torch():
     assert torch.equal(ext.cast(sliced.bfloat16(), False), sliced.bfloat16().float())
 
 
+@pytest.mark.parametrize("c", [1, 20, 37, 130])
+def test_kernels_handle_channel_tails_in_fp32_and_bf16(c):
+    """Channel counts that are no multiple of 16 take the vectors' partial masks (on AVX2: masked fp32 moves
+    and a buffered bf16 path): lanes past C must read as 0 (the statistics) and the values in them must
+    not reach the outputs, in fp32 and bf16 alike."""
+    g = torch.Generator().manual_seed(c)
+    x = (torch.randn(2, 40, c + 11, generator=g) * 3)[..., 5:5 + c]  # strided rows, for cast
+    xc = x.contiguous()
+    lengths = torch.tensor([40, 23])
+    valid = torch.arange(40)[None, :, None] < lengths[:, None, None]
+    cnt = lengths.view(2, 1, 1).float()
+    cols = torch.tensor([c, max(1, c // 2)])
+    for src in (xc, xc.bfloat16()):
+        xf = src.float()
+        mean, var = ext.masked_moments(src, lengths)
+        ref_mean = (xf * valid).sum(1, keepdim=True) / cnt
+        torch.testing.assert_close(mean, ref_mean, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(var, ((xf - ref_mean) ** 2 * valid).sum(1, keepdim=True) / cnt, atol=1e-4,
+                                   rtol=1e-4)
+        a, s = torch.rand(2, c, generator=g) + 0.5, torch.randn(2, c, generator=g)
+        torch.testing.assert_close(ext.affine_relu(src, a, s), torch.relu(xf * a[:, None] + s[:, None]))
+        scale, shift = torch.rand(c, generator=g) + 0.5, torch.randn(c, generator=g)
+        inv = torch.rsqrt(var + 1e-5) * scale
+        ref = torch.relu(xf * inv + (shift - mean * inv))
+        torch.testing.assert_close(ext.norm_act(src, lengths, scale, shift, 1e-5, False, []), ref, atol=2e-5,
+                                   rtol=1e-5)
+        torch.testing.assert_close(ext.norm_act(src, lengths, scale, shift, 1e-5, True, []).float(),
+                                   ref.bfloat16().float(), atol=2e-5, rtol=8e-3)
+        ref_soft = torch.softmax(xf.masked_fill(torch.arange(c) >= cols.view(2, 1, 1), -torch.inf), -1)
+        torch.testing.assert_close(ext.softmax_rows(src, cols, False), ref_soft, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(ext.softmax_rows(src, cols, True).float(), ref_soft, atol=4e-3, rtol=8e-3)
+        b = torch.randn(2, 40, c, generator=g)
+        torch.testing.assert_close(ext.add_residual(b, src, None, None, None), b + xf, atol=1e-6, rtol=1e-6)
+    assert torch.equal(ext.cast(x, True), x.bfloat16())
+    assert torch.equal(ext.cast(x.bfloat16(), False), x.bfloat16().float())
+
+
 def test_eight_point_solve_matches_eigh():
     """The Jacobi solve of the 9 x 9 normal matrix against geometry.solve_eight_point (LAPACK's eigh), up to
     E's arbitrary sign, for well-posed and rank-deficient (fewer than 8 points) matrices."""

@@ -62,6 +62,7 @@ namespace k512 {
 using namespace corrmamba::simd;
 #include "ops_kernels.h"
 
+// AVX-512 only (4 × NV accumulators, up to 16 vectors, would spill AVX2's 16 registers held in pairs):
 // y = x Wᵀ (+ bias) in fp32 for rows r0..r1 of x (row stride sx), with wt = Wᵀ (K, np) zero-padded to np, a
 // multiple of 16. Four rows at a time share each load of wt, NV 16-column vectors per pass (compile-time, so
 // the 4 NV accumulators stay in registers).
@@ -80,7 +81,7 @@ void linear_block(const float* x, int64_t sx, const float* wt, const float* bias
     const vf b0 = vset(x0[k]), b1 = vset(x1[k]);
     const vf b2 = vset(x2[k]), b3 = vset(x3[k]);
     for (int v = 0; v < NV; ++v) {
-      const vf w = _mm512_loadu_ps(wk + 16 * v);
+      const vf w = ld(wk + 16 * v, kFull);
       acc[0][v] = vfma(b0, w, acc[0][v]);
       acc[1][v] = vfma(b1, w, acc[1][v]);
       acc[2][v] = vfma(b2, w, acc[2][v]);
@@ -91,8 +92,8 @@ void linear_block(const float* x, int64_t sx, const float* wt, const float* bias
     const int64_t c = c0 + 16 * v;
     if (c >= n) break;
     const vm m = tail(n - c);
-    const vf b = bias ? _mm512_maskz_loadu_ps(m, bias + c) : vzero();
-    for (int i = 0; i < rows; ++i) _mm512_mask_storeu_ps(y + (r + i) * n + c, m, vadd(acc[i][v], b));
+    const vf b = bias ? ld(bias + c, m) : vzero();
+    for (int i = 0; i < rows; ++i) st(y + (r + i) * n + c, vadd(acc[i][v], b), m);
   }
 }
 
@@ -133,7 +134,6 @@ namespace {
 // A kernel call on this CPU's copy: AVX-512 where it has it, else AVX2 (the entry points check for AVX2).
 const bool kAvx512 = corrmamba::cpu_has_avx512();
 #define SIMD(fn, ...) (kAvx512 ? k512::fn(__VA_ARGS__) : k2::fn(__VA_ARGS__))
-
 
 template <typename T>
 const T* cptr(const at::Tensor& t) {

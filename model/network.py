@@ -231,6 +231,12 @@ def amx_ext():
     return ext if ext is not None and ext.amx_available() else None
 
 
+def bf16_gemms_native() -> bool:
+    """Whether bf16 GEMMs run on bf16 hardware here: the extension's AMX tiles or oneDNN's bf16 (AVX-512 BF16,
+    AMX). Elsewhere PyTorch's plain bf16 GEMMs run, 6-10x slower than fp32 (an AVX2 EPYC, docs/model.md)."""
+    return amx_ext() is not None or _mkldnn()
+
+
 def tile_multiple(n: int) -> int:
     """n rounded up to the AMX tiles' 32 (a K or output extent); the padding is zeros that callers mask."""
     return -(-n // 32) * 32

@@ -117,12 +117,15 @@ class Predictor:
         """``weights`` None = the shipped checkpoint; when none is shipped, an untrained (random, seed 0)
         network with ``info.trained`` False — said loudly, never silently."""
         from model import checkpoint as ck
-        from model.network import CorrMamba, count_parameters
+        from model.network import CorrMamba, bf16_gemms_native, count_parameters
         from model.runtime import resolve_dtype
         from model.scan import load_kernel, scan_implementation
 
         dtype = resolve_dtype(dtype)
         load_kernel()
+        if dtype == "bf16" and not bf16_gemms_native():
+            log.warning("bf16 on a CPU without bf16 GEMMs (no AMX, no AVX-512 BF16): PyTorch's plain bf16 GEMMs "
+                        "run 6-10x slower than fp32 here; --dtype auto picks fp32")
         path = Path(weights) if weights is not None else ck.DEFAULT_WEIGHTS
         card: dict = {}
         sha = None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 import torch
@@ -66,3 +68,15 @@ def test_auto_dtype_is_bf16_exactly_where_the_amx_gemms_run():
     with pytest.raises(ValueError, match="dtype must be one of"):
         runtime.resolve_dtype("fp16")
     assert Predictor.load(dtype="auto").info.dtype == runtime.resolve_dtype("auto")
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_bf16_without_bf16_gemms_is_said_at_load(monkeypatch, caplog, native):
+    """An explicit bf16 where no bf16 hardware runs the GEMMs loads (it works) but says it is the slow choice."""
+    from model import network
+
+    monkeypatch.setattr(network, "bf16_gemms_native", lambda: native)
+    with caplog.at_level(logging.WARNING, logger="corrmamba"):
+        assert Predictor.load(dtype="bf16").info.dtype == "bf16"
+    slow = [r for r in caplog.records if "without bf16 GEMMs" in r.getMessage()]
+    assert len(slow) == (0 if native else 1)

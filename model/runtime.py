@@ -37,6 +37,8 @@ _HEAP_BLOCKS = 1 << 30  # blocks up to 1 GiB come from the heap; the heap keeps 
 # forward and gain from two threads much earlier (AMD EPYC, 2 cores, in one process, alternating: N = 500
 # 63-73 ms on two against 69-82 on one, N = 750 82-84 against 98-105, N = 256 43-51 against 39-44).
 PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": None, "fp32_avx2": 500}
+
+
 @functools.cache
 def tune_allocator() -> bool:
     """Serve large blocks from the heap and keep freed memory for reuse (no mmap/munmap per activation).

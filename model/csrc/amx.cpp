@@ -789,7 +789,7 @@ std::vector<at::Tensor> amx_norm_linear(const at::Tensor& x, const at::Tensor& p
 // CAMF's channel gate sigmoid(att2(relu(att1(pooled)))) (model/network.py, CAMF.gate) in one call: the two
 // one-row GEMMs on the tiles, the ReLU on att1's bf16 output in place and the sigmoid of att2's in one pass,
 // where the module made five ops (~40 µs a layer, nearly all dispatch on the caller). pooled (B, 1, C) fp32;
-// returns fp32 (B, 1, C). sigmoid x = 1 / (1 + e^-x) with exp_ps (~2e-7 from torch.sigmoid).
+// returns fp32 (B, 1, C). sigmoid_ps (simd_common.h): 1 / (1 + e^-x) with exp_ps (~2e-7 from torch.sigmoid).
 at::Tensor channel_gate(const at::Tensor& pooled, const at::Tensor& w1, int64_t n1, const OptT& b1,
                         const at::Tensor& w2, int64_t n2, const OptT& b2) {
   at::Tensor h = amx_linear(pooled, w1, n1, b1, c10::nullopt, true, c10::nullopt, c10::nullopt, c10::nullopt,
@@ -805,8 +805,7 @@ at::Tensor channel_gate(const at::Tensor& pooled, const at::Tensor& w1, int64_t 
   const int64_t n = y.numel();
   for (int64_t i = 0; i < n; i += 16) {
     const __mmask16 m = tail(n - i);
-    const __m512 e = exp_ps(_mm512_sub_ps(_mm512_setzero_ps(), ld(yp + i, m)));
-    st(op + i, _mm512_div_ps(_mm512_set1_ps(1.f), _mm512_add_ps(_mm512_set1_ps(1.f), e)), m);
+    st(op + i, sigmoid_ps(ld(yp + i, m)), m);
   }
   return out;
 }

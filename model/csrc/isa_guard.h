@@ -1,8 +1,8 @@
-// The CPU's vector ISA, checked in one place: the kernels' dispatch (scan.cpp, knn.cpp, ops.cpp) and the Python
-// entry points of the SIMD, AVX-512 and AMX code, which refuse to run where the CPU lacks their ISA (called there, they would kill
-// the whole process with SIGILL). model.network calls them only where the CPU has the ISA; the guard is for every
-// other caller. The wrappers are compiled here, outside the files' target pragmas, so the check itself runs on
-// any x86-64 CPU.
+// The CPU's vector ISA, checked in one place: the kernels' dispatch (scan.cpp, knn.cpp, ops.cpp) and the
+// Python entry points of the SIMD, AVX-512 and AMX code, which refuse to run where the CPU lacks their ISA
+// (called there, they would kill the whole process with SIGILL). model.network calls them only where the CPU
+// has the ISA; the guard is for every other caller. The wrappers are compiled here, outside the files' target
+// pragmas, so the check itself runs on any x86-64 CPU. Scalar entry points (no vector code) have no guard.
 #pragma once
 #include <torch/extension.h>
 

@@ -802,10 +802,10 @@ void register_ops(pybind11::module& m) {
         pybind11::arg("a"), pybind11::arg("b"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("scale") = pybind11::none(), pybind11::arg("b_rows") = pybind11::none());
   m.def("masked_moments", simd_only<&masked_moments>, "per-set mean/var over the first lengths[b] rows");
-  m.def("eight_point_solve", simd_only<&eight_point_solve>, "unit E from the smallest eigenvector of each 9x9 normal matrix");
-  m.def("sequence_graph", simd_only<&sequence_graph>, "[inv, nbr in sequence positions] for CSLB's order and the kNN graph");
-  m.def("sort_desc", simd_only<&sort_desc>, "indices of each row's descending stable sort (torch.sort's), by radix");
-  m.def("take_rows", simd_only<&take_rows>, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
+  m.def("eight_point_solve", &eight_point_solve, "unit E from the smallest eigenvector of each 9x9 normal matrix");
+  m.def("sequence_graph", &sequence_graph, "[inv, nbr in sequence positions] for CSLB's order and the kNN graph");
+  m.def("sort_desc", &sort_desc, "indices of each row's descending stable sort (torch.sort's), by radix");
+  m.def("take_rows", &take_rows, "y[b, i] = x[b, idx[b, i]], rows of any dtype");
   m.def("norm_coeffs", simd_only<&norm_coeffs>, "eval-mode context norm + batch norm as per-set affines [a, s] of each unit "
         "(from moments [mean, var] when given)", pybind11::arg("x"), pybind11::arg("lengths"),
         pybind11::arg("bn_scales"), pybind11::arg("bn_shifts"), pybind11::arg("eps"),
@@ -822,16 +822,16 @@ void register_ops(pybind11::module& m) {
         "backward of affine_relu(x, a, s): dx with the moment paths (the ReLU's mask recomputed from x, a, s)");
   m.def("lgpl_group", simd_only<&lgpl_group>, "LGPL: neighbours sorted by feature distance, grouped");
   m.def("lgpl_edges", simd_only<&lgpl_edges>, "LGPL: relu(A_i - sum_p Q_p[j]) over grouped neighbours");
-  m.def("lgpl_edges_grad_q", simd_only<&lgpl_edges_grad_q>, "backward of lgpl_edges for Q from the masked output gradient");
+  m.def("lgpl_edges_grad_q", &lgpl_edges_grad_q, "backward of lgpl_edges for Q from the masked output gradient");
   m.def("conv_silu", simd_only<&conv_silu>, "depthwise causal conv + SiLU, channel-last");
   m.def("conv_silu_grad", simd_only<&conv_silu_grad>, "backward of conv_silu: dx, dw, dbias");
-  m.def("eight_point_normal", simd_only<&eight_point_normal>, "weighted eight-point normal matrix per set, float64");
+  m.def("eight_point_normal", &eight_point_normal, "weighted eight-point normal matrix per set, float64");
   m.def("cslb_order", simd_only<&cslb_order>, "CSLB's scores sigmoid(s) (B, N) and the sequence order by them (padded "
         "points last): [order, scores]", pybind11::arg("s"), pybind11::arg("lengths"));
   m.def("layer_geometry", simd_only<&layer_geometry>, "a layer's inlier weights, its weighted eight-point E and, with "
         "features, the next layer's [epipolar residual, w]: [E, w(, extra)]", pybind11::arg("x"),
         pybind11::arg("logits"), pybind11::arg("lengths"), pybind11::arg("features") = true);
-  m.def("epipolar_features", simd_only<&epipolar_features>, "per point [log-scaled symmetric epipolar distance, w]");
+  m.def("epipolar_features", &epipolar_features, "per point [log-scaled symmetric epipolar distance, w]");
 }
 
 }  // namespace corrmamba

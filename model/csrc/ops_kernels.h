@@ -370,13 +370,12 @@ void inlier_weights_impl(const float* lp, float* wp, int64_t n) {
   }
 }
 
-// CSLB's scores sigmoid(s) of the score head's output (bf16 or fp32, n values): 1 / (1 + e^-s) with exp_ps.
+// CSLB's scores sigmoid(s) of the score head's output (bf16 or fp32, n values), by sigmoid_ps.
 template <class T>
 void sigmoid_impl(const T* sp, float* out, int64_t n) {
   for (int64_t i = 0; i < n; i += 16) {
     const vm m = tail(n - i);
-    const vf e = exp_ps(vsub(vzero(), ld(sp + i, m)));
-    st(out + i, vdiv(vset(1.f), vadd(vset(1.f), e)), m);
+    st(out + i, sigmoid_ps(ld(sp + i, m)), m);
   }
 }
 

@@ -2,6 +2,7 @@
 #include <immintrin.h>
 
 #include "scan_params.h"
+#include "simd_avx2.h"
 
 #pragma GCC push_options
 #pragma GCC target("avx2,fma")
@@ -26,7 +27,7 @@ struct V {
     alignas(16) uint16_t tmp[8] = {0, 0, 0, 0, 0, 0, 0, 0};
     for (int64_t i = 0; i < cnt; ++i) tmp[i] = p[i];
     const __m128i h = _mm_load_si128(reinterpret_cast<const __m128i*>(tmp));
-    return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_cvtepu16_epi32(h), 16));
+    return corrmamba::simd2::widen8(h);
   }
   static inline R add(R a, R b) { return _mm256_add_ps(a, b); }
   static inline R sub(R a, R b) { return _mm256_sub_ps(a, b); }
@@ -42,12 +43,7 @@ struct V {
   static inline R select_ge0(R x, R a, R b) {
     return _mm256_blendv_ps(b, a, _mm256_cmp_ps(x, _mm256_setzero_ps(), _CMP_GE_OQ));
   }
-  static inline float hsum(R v) {
-    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    s = _mm_add_ss(s, _mm_movehdup_ps(s));
-    return _mm_cvtss_f32(s);
-  }
+  static inline float hsum(R v) { return corrmamba::simd2::hsum8(v); }
   static inline void reduce_rows(const float* src, int64_t rows, float* dst) {
     for (int64_t k = 0; k < rows; ++k) dst[k] = hsum(_mm256_loadu_ps(src + k * 8));
   }
@@ -63,8 +59,7 @@ struct V {
     p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(0.24022242426872253f));
     p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(0.6931470036506653f));
     p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.f));
-    const __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(k), _mm256_set1_epi32(127)), 23);
-    return _mm256_mul_ps(p, _mm256_castsi256_ps(e));
+    return _mm256_mul_ps(p, corrmamba::simd2::pow2(k));
   }
 };
 

@@ -73,8 +73,8 @@ inline vf vround(vf a) {
   return {_mm256_round_ps(a.lo, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC),
           _mm256_round_ps(a.hi, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC)};
 }
-// p 2^n for integral n in [-126, 127] (exp_ps keeps it there): 2^n built in the exponent bits, one exact
-// multiply (AVX-512's scalef, without its wider range).
+// p 2^n for integral n in [-126, 127] (exp_ps and the scan's exp2 keep it there): 2^n built in the exponent
+// bits, one exact multiply (AVX-512's scalef, without its wider range).
 inline __m256 pow2(__m256 n) {
   return _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23));
 }

@@ -249,17 +249,45 @@ class AmxWeight(NamedTuple):
     n_out: int
 
 
+class F32Weight(NamedTuple):
+    """An fp32 weight as the extension's fp32 GEMM (``linear_f32``) reads it: Wᵀ zero-padded (``_padded_t``),
+    with its output width."""
+
+    wt: torch.Tensor
+    n_out: int
+
+
+def _f32_packable(w: torch.Tensor) -> bool:
+    return (w.dtype == torch.float32 and w.is_cpu and not (w.requires_grad and torch.is_grad_enabled())
+            and not w.is_inference() and _fused_ext() is not None)
+
+
+def _f32_weight(w: torch.Tensor) -> F32Weight | None:
+    """``linear_f32``'s operand for W where that kernel runs W's GEMM: every fp32 GEMM on CPUs without AVX-512,
+    the skinny ones (``_skinny``) with it. Without AVX-512, torch's BLAS call is most of the cost of fp32
+    (~100 GFLOP/s on two cores), but around it come addmm's copy of the broadcast bias, a pass for each
+    residual add and norm unit, and an OpenMP wake-up for each; here those run inside the GEMM, on the
+    kernels' team. With AVX-512 the network runs bf16 by default, and fp32 keeps BLAS for the wide GEMMs."""
+    if _avx512_ext() is not None and not _skinny(w):
+        return None
+    return F32Weight(_padded_t(w), w.shape[0])
+
+
 def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...], make
                   ) -> torch.Tensor | AmxWeight | None:
-    """The pre-packed copy of the bf16 GEMM weight ``make()``, built from ``sources`` and cached on ``owner``
-    until a source changes; None where the plain GEMM must run (training, fp32, no oneDNN).
+    """The pre-packed copy of the GEMM weight ``make()``, built from ``sources`` and cached on ``owner`` until a
+    source changes; None where the plain GEMM must run (training, no oneDNN for bf16). fp32: ``_f32_weight``.
 
     On AMX CPUs with K % 32 == 0, the project's AMX tiles (one call costs ~2 µs of set-up against oneDNN's
     ~20, and the residual add is fused); else oneDNN's blocked layout (F.linear re-packs an unpacked bf16
     weight on every call: 25-30 % of each GEMM)."""
+    if sources[0].dtype == torch.float32 and (not _fused_enabled() or torch.is_autocast_enabled("cpu")):
+        return None  # CORRMAMBA_FUSED=0 (the plain twins' BLAS GEMMs, also on a frozen model), or autocast's
     hit = _frozen_hit(owner, slot)
     if hit is not None:
         return hit
+    if all(_f32_packable(t) for t in sources):
+        return derived(owner, slot, sources, lambda: _f32_weight(make().detach()))
     if not all(_packable(t) for t in sources):
         return None
 
@@ -313,15 +341,37 @@ def derived(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...], make
     return hit[1]
 
 
-def packed_linear(x: torch.Tensor, packed: torch.Tensor | AmxWeight, bias: torch.Tensor | None,
+def packed_linear(x: torch.Tensor, packed: torch.Tensor | AmxWeight | F32Weight, bias: torch.Tensor | None,
                   residual: torch.Tensor | None = None) -> torch.Tensor:
-    """x·Wᵀ + bias with a ``packed_weight``, in bf16; with an fp32 ``residual``, residual + x·Wᵀ + bias in fp32
-    (fused into the AMX epilogue, before any rounding)."""
+    """x·Wᵀ + bias with a ``packed_weight``, in bf16 (fp32 for an ``F32Weight``); with an fp32 ``residual``,
+    residual + x·Wᵀ + bias in fp32 (fused into the GEMM's epilogue, before any rounding)."""
+    if isinstance(packed, F32Weight):
+        add = residual if residual is not None and residual.dtype == torch.float32 else None
+        y = f32_linear(x, packed, bias, add)
+        return y if residual is None or add is not None else residual_add(residual, y)
     if isinstance(packed, AmxWeight):
         add = None if residual is None else residual.contiguous()
         return amx_ext().amx_linear(x.contiguous(), packed.tiles, packed.n_out, bias, add, residual is None)
     y = torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
     return y if residual is None else residual_add(residual, y)
+
+
+def f32_linear(x: torch.Tensor, packed: F32Weight, bias: torch.Tensor | None, residual: torch.Tensor | None = None,
+               pre: tuple[torch.Tensor, torch.Tensor] | None = None, moments: bool = False,
+               lengths: torch.Tensor | None = None):
+    """residual + pre(x)·Wᵀ + bias in fp32 by ``linear_f32``, x (..., K) fp32; ``pre`` (a, s) (B, K) each:
+    relu(x a + s) read in place of x (a norm unit, ``norm_affines``; x (B, N, K)). With ``moments``, returns
+    (y, [mean, var] of y over each set's first ``lengths`` rows)."""
+    lead = x.shape[:-1]
+    x = x.contiguous() if x.dim() == 3 else x.reshape(-1, x.shape[-1]) if x.dim() != 2 else x
+    if x.stride(-1) != 1:
+        x = x.contiguous()
+    add = None if residual is None else residual.contiguous().view(*x.shape[:-1], packed.n_out)
+    b = None if bias is None else bias.float().contiguous()
+    a, s = pre if pre is not None else (None, None)
+    out = _fused_ext().linear_f32(x, packed.wt, packed.n_out, b, add, a, s, moments, lengths)
+    y = out[0].view(*lead, packed.n_out)
+    return (y, out[1:]) if moments else y
 
 
 _FEW_ROWS = 16
@@ -423,13 +473,6 @@ class Linear(nn.Linear):
                 return _AmxLinearTrain.apply(x, self.weight, self.bias, residual)
             return residual + _AmxLinearTrain.apply(x, self.weight, self.bias, None)
         x = cast(x, self.weight.dtype)
-        if self.weight.dtype == torch.float32 and _skinny(self.weight) and not self.weight.is_inference():
-            ext = fused_ops(x) if not (self.weight.requires_grad and torch.is_grad_enabled()) else None
-            if ext is not None and _avx512_ext() is not None:  # linear_f32 is AVX-512 code
-                bias = None if self.bias is None else self.bias.contiguous()
-                y = ext.linear_f32(x.reshape(-1, x.shape[-1]), self.padded_t(), self.out_features, bias)
-                y = y.view(*x.shape[:-1], self.out_features)
-                return y if residual is None else residual_add(residual, y)
         # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
         # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs).
         small = x.numel() <= _FEW_ROWS * x.shape[-1] and amx_ext() is None
@@ -449,10 +492,20 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     in the GEMM's epilogue on the AMX path (None elsewhere); passed on as the next call's ``x_moments``, the
     next norm unit does not read its input for them.
 
-    Where ``lin`` runs on AMX tiles (bf16 inference), the norm unit is the GEMM's prologue: its per-set
-    affine (one pass of moments over x) and ReLU are applied to each block of rows as the GEMM stages it, so
-    the unit's output, a full (B, N, C) tensor, is never written and read back. The values are the same."""
+    Where ``lin`` runs on AMX tiles (bf16 inference) or ``linear_f32`` (fp32 inference, ``_f32_weight``), the
+    norm unit is the GEMM's prologue: its per-set affine (one pass of moments over x) and ReLU are applied to
+    each block of rows as the GEMM stages it, so the unit's output, a full (B, N, C) tensor, is never written
+    and read back. The values are the same."""
     amx = lin.amx_weight()
+    if amx is None and x.dim() == 3 and (norm is None or not norm.training):
+        f32 = packed_weight(lin, "weight", (lin.weight,), lambda: lin.weight)
+        if (isinstance(f32, F32Weight) and fused_ops(x) is not None and x.dtype == torch.float32
+                and (residual is None or residual.dtype == torch.float32)):
+            # fp32: the unit's affine + ReLU as the GEMM's prologue (x's moments given or taken first), the
+            # bias, the residual and the output's moments in its epilogue.
+            lengths = lengths_of(m, lengths)
+            pre = None if norm is None else norm_affines(x, m, lengths, norm, moments=x_moments)[0]
+            return f32_linear(x, f32, lin.bias, residual, pre, moments, lengths)
     ext = fused_ops(x) if amx is not None and (norm is None or not norm.training) else None
     if ext is None or not (x.is_contiguous() or norm is not None):
         y = lin(x if norm is None else norm(x, m, lengths), residual=residual)
@@ -964,7 +1017,7 @@ class MambaBlock(nn.Module):
         return self.run(f, lengths)[0]
 
     def run(self, f: torch.Tensor, lengths: torch.Tensor | None) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
-        """F_M and its moments for the norm unit after it (``norm_linear``; None off the AMX path)."""
+        """F_M and its moments for the norm unit after it (``norm_linear``; None off the fused GEMM paths)."""
         xz = self.in_proj(f)
         x, z = xz[..., : self.di], xz[..., self.di :]
         ext = fused_ops(x)
@@ -1092,7 +1145,7 @@ class OrderAwareBlock(nn.Module):
 
     def run(self, f: torch.Tensor, m: torch.Tensor | None, lengths: torch.Tensor | None = None,
             moments: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
-        """The block and the moments of its output, taken on the AMX path (else None); ``moments``: f's."""
+        """The block and the moments of its output, taken on the fused GEMM paths (else None); ``moments``: f's."""
         ext = fused_ops(f)
         if ext is None:  # the plain twin (training, reference)
             # DiffPool's logits made transposed, (B, k, N), so that its softmax over the points runs along
@@ -1112,14 +1165,18 @@ class OrderAwareBlock(nn.Module):
         amx = amx_ext() if _packable(self.pool.weight) else None
         if amx is not None:
             return self._forward_amx(amx, f, fw, m, lengths, moments)
-        h = cast(self.pool_norm(f, m, lengths), self.pool.weight.dtype)
+        p_up, p_f = self.fuse_weights()
+        if isinstance(p_up, F32Weight) and isinstance(p_f, F32Weight) and C % 16 == 0 and f.dtype == torch.float32:
+            return self._forward_f32(ext, f, m, lengths, moments, p_up, p_f)
+        h = cast(self.pool_norm(f, m, lengths, moments), self.pool.weight.dtype)
         # DiffPool logits made transposed, (B, k, N), so the softmax over the points runs on contiguous rows;
         # the pool bias is constant along each of those rows and cancels.
         St = torch.bmm(self.pool.weight.expand(B, -1, -1), h.transpose(1, 2))
         lowp = w == torch.bfloat16
         St = ext.softmax_rows(St.contiguous(), lengths, lowp)
         pooled = self.filter(torch.bmm(St, fw))  # (B, k, C)
-        S2 = ext.softmax_rows(self.unpool(self.unpool_norm(f, m, lengths)).contiguous(), None, lowp)  # over clusters
+        logits = norm_linear(self.unpool_norm, self.unpool, f, m, lengths, x_moments=moments)
+        S2 = ext.softmax_rows(logits.contiguous(), None, lowp)  # over clusters
         up = torch.bmm(S2, cast(pooled, w))  # (B, N, C)
         return self.fuse_with_input(f, fw, up, lengths)
 
@@ -1147,7 +1204,7 @@ class OrderAwareBlock(nn.Module):
                         ) -> tuple[torch.Tensor, list[torch.Tensor] | None]:
         """f + fuse([f ‖ up]) as two GEMMs on the halves of its weight (no concatenated copy), each adding into
         the fp32 residual: f + b + W_up·up, then + W_f·f (``fw``: f in the GEMMs' dtype); with the output's
-        moments from the last GEMM's epilogue on AMX tiles (else None)."""
+        moments from the last GEMM's epilogue (AMX tiles or ``linear_f32``; else None)."""
         B, N, C = f.shape
         wf = self.fuse.weight
         p_up, p_f = self.fuse_weights()
@@ -1155,9 +1212,32 @@ class OrderAwareBlock(nn.Module):
             t = torch.addmm(F.linear(up, wf[:, C:]).view(-1, C), fw.reshape(-1, C), wf[:, :C].t()).view(B, N, C)
             return residual_add(f, t, bias=self.fuse.bias), None
         t = packed_linear(up, p_up, self.fuse.bias, residual=f)
+        if isinstance(p_f, F32Weight):
+            return f32_linear(fw, p_f, None, t, moments=True, lengths=lengths)
         if not isinstance(p_f, AmxWeight):
             return packed_linear(fw, p_f, None, residual=t), None
         y, mean, var = amx_ext().amx_linear_moments(fw.contiguous(), p_f.tiles, C, None, t, False, None, None, lengths)
+        return y, [mean, var]
+
+    def _forward_f32(self, ext, f, m, lengths, moments, p_up: F32Weight, p_f: F32Weight):
+        """The same block with every product on ``linear_f32`` (fp32 inference, ``_f32_weight``): the per-set
+        operands are its per-set weights, f and the clusters as they are, hᵀ transposed once (zero-padded to a
+        multiple of 16 points). The unpooled features are only ever read through the fuse GEMM's W_up, so
+        W_up·(S₂·pooled) is computed as S₂·(pooled·W_upᵀ): a k × C × C product instead of an N × C × C one,
+        and no (B, N, C) tensor of them. The output's moments come from the last GEMM's epilogue."""
+        B, N, C = f.shape
+        f = f.contiguous()
+        h = self.pool_norm(f, m, lengths, moments)
+        ht = h.new_zeros(B, C, -(-N // 16) * 16)
+        ht[:, :, :N] = h.transpose(1, 2)
+        # DiffPool logits (B, k, N) = W_pool·hᵀ; the pool bias is constant along each row and cancels.
+        St = ext.softmax_rows(ext.linear_f32(self.pool.weight, ht, N)[0], lengths, False)
+        pooled = self.filter(ext.linear_f32(St, f, C)[0])  # (B, k, C)
+        S2 = ext.softmax_rows(norm_linear(self.unpool_norm, self.unpool, f, m, lengths, x_moments=moments),
+                              None, False)  # (B, N, k), over clusters
+        pw = ext.linear_f32(pooled.contiguous(), p_up.wt, C)[0]  # pooled·W_upᵀ (B, k, C)
+        t = ext.linear_f32(S2, pw, C, self.fuse.bias.float(), f)[0]  # f + b + W_up·up
+        y, mean, var = ext.linear_f32(f, p_f.wt, C, None, t, moments=True, lengths=lengths_of(m, lengths))
         return y, [mean, var]
 
     def _forward_amx(self, amx, f, fw, m, lengths, moments):

@@ -517,6 +517,90 @@ def test_skinny_fp32_linear_matches_plain_on_strided_rows(plain, k, n_out, bias)
         assert torch.allclose(lin(x), plain(lin, x), atol=1e-5, rtol=1e-5)
 
 
+def _f32_operands(b, rows, k, n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, rows, k, generator=g)
+    w = torch.randn(n, k, generator=g) / k**0.5
+    return x, w, torch.randn(n, generator=g), torch.randn(b, rows, n, generator=g)
+
+
+@pytest.mark.parametrize("b,rows,k,n", [(1, 1, 128, 128), (2, 47, 37, 20), (3, 301, 128, 500), (1, 2000, 384, 128),
+                                        (2, 95, 8, 256), (1, 130, 256, 1)])
+def test_fp32_gemm_fuses_norm_prologue_bias_residual_and_moments(b, rows, k, n):
+    """linear_f32 = residual + relu(x a + s)·Wᵀ + bias, with the per-set moments of what it stores over each
+    set's valid rows, against the separate torch ops, at row counts off its 6-row blocks and 48-row tiles and
+    output widths off its 16-lane strips."""
+    x, w, bias, res = _f32_operands(b, rows, k, n)
+    g = torch.Generator().manual_seed(1)
+    a, s = torch.rand(b, k, generator=g) + 0.5, torch.randn(b, k, generator=g)
+    lengths = torch.tensor([max(1, rows - 13 * i) for i in range(b)])
+    y, mean, var = ext.linear_f32(x, network._padded_t(w), n, bias, res, a, s, True, lengths)
+    ref = res + torch.relu(x * a[:, None] + s[:, None]) @ w.t() + bias
+    torch.testing.assert_close(y, ref, atol=1e-4, rtol=1e-5)
+    want_mean, want_var = ext.masked_moments(y, lengths)
+    torch.testing.assert_close(mean, want_mean, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(var, want_var, atol=1e-5, rtol=1e-5)
+    (plain_y,) = ext.linear_f32(x[0, :, :k], network._padded_t(w), n)
+    torch.testing.assert_close(plain_y, x[0] @ w.t(), atol=1e-4, rtol=1e-5)
+
+
+def test_fp32_gemm_does_not_depend_on_threads_or_padding():
+    """A set's outputs and moments are the same bits alone or padded into a batch, on one thread or two."""
+    x, w, bias, res = _f32_operands(2, 1000, 128, 128)
+    wt, lengths = network._padded_t(w), torch.tensor([1000, 611])
+    prev = ext.set_threads(2)
+    try:
+        got = ext.linear_f32(x, wt, 128, bias, res, None, None, True, lengths)
+        ext.set_threads(1)
+        one = ext.linear_f32(x, wt, 128, bias, res, None, None, True, lengths)
+    finally:
+        ext.set_threads(prev)
+    alone = ext.linear_f32(x[1:, :611].contiguous(), wt, 128, bias, res[1:, :611].contiguous(), None, None, True)
+    for g, o in zip(got, one, strict=True):
+        assert torch.equal(g, o)
+    assert torch.equal(got[0][1, :611], alone[0][0])
+    assert torch.equal(got[1][1], alone[1][0]) and torch.equal(got[2][1], alone[2][0])
+
+
+def test_fp32_gemm_takes_per_set_weights_and_a_shared_input():
+    """The order-aware block's products: per-set W (B, K, np) with x (B, M, K) or one x (M, K) for all sets."""
+    g = torch.Generator().manual_seed(0)
+    st, f = torch.rand(2, 50, 77, generator=g), torch.randn(2, 77, 32, generator=g)
+    (y,) = ext.linear_f32(st, f, 32)
+    torch.testing.assert_close(y, torch.bmm(st, f), atol=1e-5, rtol=1e-5)
+    wp, h = torch.randn(50, 32, generator=g), torch.randn(2, 77, 32, generator=g)
+    ht = torch.zeros(2, 32, 80)
+    ht[:, :, :77] = h.transpose(1, 2)
+    (y,) = ext.linear_f32(wp, ht, 77)
+    assert y.shape == (2, 50, 77)
+    torch.testing.assert_close(y, wp @ h.transpose(1, 2), atol=1e-5, rtol=1e-5)
+    with pytest.raises(RuntimeError, match="x must be"):
+        ext.linear_f32(st[:1], f, 32)
+
+
+@pytest.mark.skipif(ext is None or ext.best_isa() != 1, reason="the fp32 GEMMs run on linear_f32 on AVX2-only CPUs")
+def test_fp32_layers_run_the_extension_gemm_without_avx512(plain):
+    """On AVX2 CPUs the fp32 GEMMs of an inference forward are linear_f32's: torch runs only the channel
+    gate's two one-row products and the order-aware filter's k × k cluster mix per layer; the network's
+    outputs match the plain twins' (BLAS) with the same choices."""
+    torch.manual_seed(0)
+    model = _trained_bn(CorrMamba()).requires_grad_(False)  # built outside inference mode, as a Predictor's
+    x, side = torch.rand(2, 150, 4) - 0.5, torch.zeros(2, 150, 3)
+    mask = torch.ones(2, 150, dtype=torch.bool)
+    mask[1, 90:] = False
+    trace = DecisionTrace()
+    with torch.inference_mode(), torch.profiler.profile() as prof:
+        out = model(x, side, mask, trace=trace)["logits"][-1]
+    calls = {e.key: e.count for e in prof.key_averages()}
+    layers = len(model.layers)
+    assert calls.get("aten::mm", 0) == calls.get("aten::bmm", 0) == 0
+    assert calls.get("aten::addmm", 0) == 2 * layers and calls.get("aten::baddbmm", 0) == layers
+    with torch.inference_mode():
+        ref = plain(lambda: model(x, side, mask, trace=DecisionTrace(trace.recorded))["logits"][-1])
+    assert torch.allclose(out[0], ref[0], atol=1e-4, rtol=1e-4)
+    assert torch.allclose(out[1, :90], ref[1, :90], atol=1e-4, rtol=1e-4)
+
+
 def test_frozen_network_gives_the_checked_outputs():
     """``freeze`` (what a Predictor does) only skips the version checks of what is derived from the weights:
     the cached packed weights and norm affines are the ones the checked path uses."""

@@ -15,7 +15,6 @@ from model.scan import load_kernel
 
 ext = load_kernel()
 pytestmark = pytest.mark.skipif(ext is None, reason="needs the extension")
-avx512 = pytest.mark.skipif(ext is None or ext.best_isa() != 2, reason="needs the AVX-512 kernels")
 
 
 def _sets(seed: int = 0) -> list[MatchInput]:
@@ -77,7 +76,6 @@ def test_team_serves_two_calling_threads_at_once():
             assert np.array_equal(g, want[i])
 
 
-@avx512  # linear_f32 is AVX-512 code
 def test_team_runs_many_short_regions_in_a_row():
     """Regions back to back (the workers join some late, some not at all): every one exact."""
     rng = np.random.default_rng(0)
@@ -88,10 +86,10 @@ def test_team_runs_many_short_regions_in_a_row():
     try:
         for i in range(300):
             x = torch.from_numpy(rng.standard_normal((int(rng.integers(64, 1500)), 256)).astype(np.float32))
-            got = ext.linear_f32(x, wt, 40)
+            (got,) = ext.linear_f32(x, wt, 40)
             if i % 3 == 0:
                 ext.set_threads(0)
-                want = ext.linear_f32(x, wt, 40)
+                (want,) = ext.linear_f32(x, wt, 40)
                 ext.set_threads(2)
                 assert torch.equal(got, want)
             assert torch.allclose(got, x @ w.t(), atol=1e-4, rtol=1e-4)

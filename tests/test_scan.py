@@ -457,12 +457,8 @@ def test_isa_specific_ops_refuse_a_cpu_without_their_isa(kernel):
     assert kernel.best_isa() >= 1  # the extension loads only on AVX2 or AVX-512 CPUs
     torch.testing.assert_close(kernel.softmax_rows(x, None, False), torch.softmax(x, -1))
     assert torch.equal(kernel.take_rows(x, idx), x[torch.arange(2)[:, None], idx])
-    y = kernel.linear_f32(x[0], torch.ones(4, 16), 3) if kernel.best_isa() == 2 else None
-    if y is not None:
-        assert torch.equal(y, x[0].sum(1, keepdim=True).expand(3, 3))
-    else:
-        with pytest.raises(RuntimeError, match="AVX-512"):
-            kernel.linear_f32(x[0], torch.ones(4, 16), 3)
+    (y,) = kernel.linear_f32(x[0], torch.ones(4, 16), 3)
+    assert torch.equal(y, x[0].sum(1, keepdim=True).expand(3, 3))
     w = torch.zeros(32, 32, dtype=torch.bfloat16)
     if kernel.amx_available():
         assert kernel.amx_pack(w).numel() > 0

@@ -1,8 +1,8 @@
 // Fused ops of the network, channel-last (B, N, C): one memory pass where PyTorch needs several.
 // Each has a plain PyTorch twin at its call site in model/network.py; the tests compare the two.
 //
-// Each kernel has an AVX-512 and an AVX2 copy (ops_kernels.h, below); linear_f32 is AVX-512 only. The Python
-// side calls these where best_isa() >= 1 (linear_f32: 2) and uses the twins otherwise.
+// Each kernel has an AVX-512 and an AVX2 copy (ops_kernels.h, below). The Python side calls these where
+// best_isa() >= 1 and uses the twins otherwise.
 // Reductions over the N points run in fixed chunks summed in a fixed order (double accumulators), so a set's
 // statistics do not depend on the thread count or on the batch it is padded into. Valid points of a set are
 // its first lengths[b] rows (the callers' padding is always a suffix).
@@ -49,6 +49,24 @@ std::vector<int64_t> valid_lengths(const OptT& lengths, int64_t B, int64_t N) {
   return len;
 }
 
+// linear_f32's operands (linear_f32_impl in ops_kernels.h): for each of the sets, y (rows_per_set, n) =
+// pre(x) Wᵀ + bias (+ add), x's rows of stride sx (x_set apart from set to set; 0: one x for all), wt = Wᵀ
+// (K, np) (w_set apart; 0: one W for all); pre: relu(x a + s) with the set's (K,) affine, or none (pre_a
+// null). bias (n), add and y (sets, rows_per_set, n) contiguous; bias and add may be null.
+struct GemmF32Args {
+  const float* x;
+  int64_t sx, x_set;
+  const float* wt;
+  int64_t w_set, K, n, np;
+  const float* bias;
+  const float* add;
+  const float* pre_a;
+  const float* pre_s;
+  int64_t rows_per_set;
+  float* y;
+};
+constexpr int64_t kGemmTile = 48;  // rows per task: 8 AVX2 micro-blocks; the staged rows stay in L1/L2
+
 }  // namespace
 
 // The kernels (ops_kernels.h), compiled twice: for AVX-512 and for AVX2 + FMA, each copy in its own namespace
@@ -61,56 +79,6 @@ namespace {
 namespace k512 {
 using namespace corrmamba::simd;
 #include "ops_kernels.h"
-
-// AVX-512 only (4 × NV accumulators, up to 16 vectors, would spill AVX2's 16 registers held in pairs):
-// y = x Wᵀ (+ bias) in fp32 for rows r0..r1 of x (row stride sx), with wt = Wᵀ (K, np) zero-padded to np, a
-// multiple of 16. Four rows at a time share each load of wt, NV 16-column vectors per pass (compile-time, so
-// the 4 NV accumulators stay in registers).
-template <int NV>
-void linear_block(const float* x, int64_t sx, const float* wt, const float* bias, float* y, int64_t K,
-                  int64_t n, int64_t np, int64_t r, int64_t rows, int64_t c0) {
-  vf acc[4][NV];
-  for (int i = 0; i < 4; ++i)
-    for (int v = 0; v < NV; ++v) acc[i][v] = vzero();
-  const float* x0 = x + r * sx;
-  const float* x1 = x0 + (rows > 1 ? sx : 0);  // missing rows repeat row 0 and are not stored
-  const float* x2 = x0 + (rows > 2 ? 2 * sx : 0);
-  const float* x3 = x0 + (rows > 3 ? 3 * sx : 0);
-  for (int64_t k = 0; k < K; ++k) {
-    const float* wk = wt + k * np + c0;
-    const vf b0 = vset(x0[k]), b1 = vset(x1[k]);
-    const vf b2 = vset(x2[k]), b3 = vset(x3[k]);
-    for (int v = 0; v < NV; ++v) {
-      const vf w = ld(wk + 16 * v, kFull);
-      acc[0][v] = vfma(b0, w, acc[0][v]);
-      acc[1][v] = vfma(b1, w, acc[1][v]);
-      acc[2][v] = vfma(b2, w, acc[2][v]);
-      acc[3][v] = vfma(b3, w, acc[3][v]);
-    }
-  }
-  for (int v = 0; v < NV; ++v) {
-    const int64_t c = c0 + 16 * v;
-    if (c >= n) break;
-    const vm m = tail(n - c);
-    const vf b = bias ? ld(bias + c, m) : vzero();
-    for (int i = 0; i < rows; ++i) st(y + (r + i) * n + c, vadd(acc[i][v], b), m);
-  }
-}
-
-void linear_rows(const float* x, int64_t sx, const float* wt, const float* bias, float* y, int64_t K,
-                 int64_t n, int64_t np, int64_t r0, int64_t r1) {
-  for (int64_t r = r0; r < r1; r += 4) {
-    const int64_t rows = std::min<int64_t>(4, r1 - r);
-    for (int64_t c0 = 0; c0 < np; c0 += 64) {
-      switch (std::min<int64_t>(4, (np - c0) / 16)) {
-        case 1: linear_block<1>(x, sx, wt, bias, y, K, n, np, r, rows, c0); break;
-        case 2: linear_block<2>(x, sx, wt, bias, y, K, n, np, r, rows, c0); break;
-        case 3: linear_block<3>(x, sx, wt, bias, y, K, n, np, r, rows, c0); break;
-        default: linear_block<4>(x, sx, wt, bias, y, K, n, np, r, rows, c0);
-      }
-    }
-  }
-}
 
 }  // namespace k512
 }  // namespace
@@ -617,28 +585,67 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bi
   return y;
 }
 
-// x (R, K) fp32 with unit column stride (rows may be strided: a column slice) times wt = Wᵀ (K, np), np a
-// multiple of 16 with zero columns past n, + bias (n): a contiguous (R, n). For the skinny fp32 GEMMs (a few
-// inputs or outputs), where a BLAS call costs more in set-up and packing than in arithmetic.
+// y = pre(x) Wᵀ (+ bias) (+ add) in fp32, with wt = Wᵀ (K, np), np a multiple of 16 and zero columns past n.
+// x is (R, K) with unit column stride (rows may be strided: a column slice) or a contiguous (B, M, K); y has
+// x's leading shape and n columns. A 3-d wt (B, K, np) is one W per set: x (B, M, K), or one (M, K) for all
+// sets, y (B, M, n) (the order-aware block's products with per-set operands). pre_a, pre_s (B, K): a norm
+// unit's per-set affine, relu(x a + s) read in place of x (norm_coeffs). add: y's shape, contiguous fp32.
+// moments: also [mean, var] (B, 1, n) of y over each set's first lengths[b] rows (all when absent), in
+// masked_moments' layout: [y, mean, var]. BLAS would take a pass for each of the bias, the add, the affine
+// and the moments, and an OpenMP wake-up for each.
+std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptT& bias,
+                                         const OptT& add, const OptT& pre_a, const OptT& pre_s, bool moments,
+                                         const OptT& lengths) {
+  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kFloat && (x.dim() == 2 || x.dim() == 3) &&
+                  x.stride(-1) == 1 && (x.dim() == 2 ? x.stride(0) >= x.size(1) : x.is_contiguous()),
+              "x must be float32 (R, K) with unit column stride or contiguous (B, M, K)");
+  const bool per_set_w = wt.dim() == 3;
+  const int64_t K = x.size(-1);
+  const int64_t sets = per_set_w ? wt.size(0) : x.dim() == 3 ? x.size(0) : 1;
+  const int64_t per = x.dim() == 3 ? x.size(1) : x.size(0);
+  TORCH_CHECK(wt.scalar_type() == at::kFloat && (wt.dim() == 2 || per_set_w) && wt.is_contiguous() &&
+                  wt.size(-2) == K && wt.size(-1) % 16 == 0 && n >= 1 && n <= wt.size(-1),
+              "wt must be contiguous float32 (K, np) or (B, K, np) with np a multiple of 16 and n <= np");
+  TORCH_CHECK(!per_set_w || x.dim() == 2 || x.size(0) == sets, "x must be (B, M, K) or (M, K) for wt (B, K, np)");
+  std::vector<int64_t> shape(x.sizes().begin(), x.sizes().end());
+  if (per_set_w && x.dim() == 2) shape.insert(shape.begin(), sets);
+  shape.back() = n;
+  auto y = at::empty(shape, x.options().memory_format(at::MemoryFormat::Contiguous));
+  GemmF32Args g{x.data_ptr<float>(), x.stride(-2), x.dim() == 3 ? per * K : 0, wt.data_ptr<float>(),
+                per_set_w ? K * wt.size(-1) : 0, K, n, wt.size(-1),
+                opt_f32(bias, n, "bias must be contiguous float32 (n,)"), nullptr, nullptr, nullptr,
+                std::max<int64_t>(per, 1), y.data_ptr<float>()};
+  if (add.has_value() && add->defined()) {
+    TORCH_CHECK(add->scalar_type() == at::kFloat && add->is_contiguous() && add->sizes() == y.sizes(),
+                "add must be contiguous float32 of the output's shape");
+    g.add = add->data_ptr<float>();
+  }
+  const bool pre = pre_a.has_value() && pre_a->defined();
+  TORCH_CHECK(pre == (pre_s.has_value() && pre_s->defined()), "linear_f32: pre_a and pre_s go together");
+  if (pre) {
+    TORCH_CHECK(x.dim() == 3, "linear_f32: pre_a, pre_s need x (B, M, K)");
+    g.pre_a = opt_f32(pre_a, sets * K, "pre_a must be contiguous float32 (B, K)");
+    g.pre_s = opt_f32(pre_s, sets * K, "pre_s must be contiguous float32 (B, K)");
+  }
+  if (per == 0 || sets == 0) {
+    auto none = at::zeros({sets, 1, n}, y.options());
+    return moments ? std::vector<at::Tensor>{y, none, none.clone()} : std::vector<at::Tensor>{y};
+  }
+  if (!moments) {
+    SIMD(linear_f32_impl, g, sets, nullptr, nullptr, nullptr, nullptr);
+    return {y};
+  }
+  auto len = valid_lengths(lengths, sets, per);
+  auto mean = at::empty({sets, 1, n}, y.options());
+  auto var = at::empty({sets, 1, n}, y.options());
+  const int64_t tiles = (per + kGemmTile - 1) / kGemmTile;
+  std::vector<double> part(static_cast<size_t>(sets * tiles * 2 * n + 2 * sets * n), 0.0);
+  SIMD(linear_f32_impl, g, sets, len.data(), part.data(), mptr<float>(mean), mptr<float>(var));
+  return {y, mean, var};
+}
+
 at::Tensor linear_f32(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptT& bias) {
-  TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kFloat && x.dim() == 2 && x.stride(1) == 1 &&
-                  x.stride(0) >= x.size(1), "x must be float32 (R, K) with unit column stride");
-  const int64_t R = x.size(0), K = x.size(1);
-  TORCH_CHECK(wt.scalar_type() == at::kFloat && wt.dim() == 2 && wt.is_contiguous() && wt.size(0) == K &&
-                  wt.size(1) % 16 == 0 && n >= 1 && n <= wt.size(1),
-              "wt must be contiguous float32 (K, np) with np a multiple of 16 and n <= np");
-  const float* b = opt_f32(bias, n, "bias must be contiguous float32 (n,)");
-  auto y = at::empty({R, n}, x.options());
-  const float* xp = x.data_ptr<float>();
-  const float* wp = wt.data_ptr<float>();
-  float* yp = y.data_ptr<float>();
-  const int64_t np = wt.size(1), sx = x.stride(0);
-  // ~64k multiply-adds per grain: small products stay on one thread.
-  const int64_t grain = std::max<int64_t>(4, (65536 / std::max<int64_t>(1, K * np)) / 4 * 4);
-  corrmamba::parallel_for(0, (R + 3) / 4, std::max<int64_t>(1, grain / 4), [&](int64_t lo, int64_t hi) {
-    k512::linear_rows(xp, sx, wp, b, yp, K, n, np, 4 * lo, std::min(R, 4 * hi));
-  });
-  return y;
+  return linear_f32_fused(x, wt, n, bias, c10::nullopt, c10::nullopt, c10::nullopt, false, c10::nullopt)[0];
 }
 
 // x (B, L, D), unit stride along D, as a contiguous tensor in bf16 (to_bf16) or fp32.
@@ -794,8 +801,12 @@ std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& lo
 }
 
 void register_ops(pybind11::module& m) {
-  m.def("linear_f32", avx512_only<&linear_f32>, "x Wt (+ bias) in fp32 for skinny GEMMs, Wt (K, np) zero-padded",
-        pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none());
+  m.def("linear_f32", simd_only<&linear_f32_fused>, "pre(x) Wt (+ bias) (+ add) in fp32, Wt (K, np) zero-padded; "
+        "pre: a norm unit's per-set affine + ReLU; moments: also [mean, var] of the output: [y(, mean, var)]",
+        pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none(),
+        pybind11::arg("add") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
+        pybind11::arg("pre_s") = pybind11::none(), pybind11::arg("moments") = false,
+        pybind11::arg("lengths") = pybind11::none());
   m.def("cast", simd_only<&cast>, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
   m.def("softmax_rows", simd_only<&softmax_rows>, "row softmax with a per-set column count, fp32 statistics");
   m.def("add_residual", simd_only<&add_residual>, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",

@@ -55,6 +55,9 @@ void chunk_sums(const T* x, int64_t r0, int64_t r1, int64_t C, double* s1, doubl
   }
 }
 
+inline void finish_moments(double* part, const int64_t* len, int64_t B, int64_t nchunk, int64_t C, float* mean,
+                           float* var);
+
 template <typename T>
 void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t C, double* part, float* mean,
                   float* var) {
@@ -66,7 +69,13 @@ void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t 
       chunk_sums(x + b * N * C, r0, r1 > r0 ? r1 : r0, C, part + w * 2 * C, part + w * 2 * C + C);
     }
   });
-  // The per-set totals go after the partials (the callers allocate 2 * B * C doubles more).
+  finish_moments(part, len, B, nchunk, C, mean, var);
+}
+
+// Per-set mean and variance (B, C) from chunk partials part (B * nchunk, 2, C) of sums and sums of squares
+// over each set's len[b] valid rows. The totals go after the partials (callers allocate 2 * B * C doubles more).
+inline void finish_moments(double* part, const int64_t* len, int64_t B, int64_t nchunk, int64_t C, float* mean,
+                           float* var) {
   double* tot = part + B * nchunk * 2 * C;
   sum_chunks(part, B, nchunk, C, tot, tot + B * C);
   for (int64_t b = 0; b < B; ++b) {
@@ -379,3 +388,145 @@ void sigmoid_impl(const T* sp, float* out, int64_t n) {
   }
 }
 
+
+// ---------------------------------------------------------------------------------------------- fp32 GEMM
+// y = pre(x) Wᵀ + bias (+ add) in fp32 (linear_f32), with wt = Wᵀ (K, np) zero-padded to np, a multiple of 16.
+// Where a BLAS call would be followed by passes over its output (the bias broadcast that addmm copies in
+// first, a residual add, the next norm unit's moments) and preceded by one (the norm unit's affine + ReLU),
+// all of them happen here while a block is in registers or L1, on the kernels' team.
+// Micro-blocks of kGemmRows rows x kGemmVecs 16-lane vectors of accumulators: 4 x 4 on AVX-512 (21 of its
+// 32 registers), the classic 6 x 16 on AVX2 (12 ymm accumulators, 2 for W, 1 for the broadcast).
+constexpr int kGemmRows = kVfRegs >= 32 ? 4 : 6;
+constexpr int kGemmVecs = kVfRegs >= 32 ? 4 : 1;
+
+// acc = rows a[0..R) (row stride sa; rows past `rows` repeat row 0 and are not stored) times NV vectors of
+// the strip of wt at w (row stride np). Each output sums its K products in order, one fma each.
+template <int R, int NV>
+inline void gemm_block(const float* a, int64_t sa, int rows, const float* w, int64_t np, int64_t K,
+                       vf (&acc)[R][NV]) {
+  const float* p[R];
+#pragma GCC unroll 8
+  for (int i = 0; i < R; ++i) {
+    p[i] = a + (i < rows ? i : 0) * sa;
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) acc[i][v] = vzero();
+  }
+  for (int64_t k = 0; k < K; ++k, w += np) {
+    vf wv[NV];
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) wv[v] = ld(w + 16 * v, kFull);
+#pragma GCC unroll 8
+    for (int i = 0; i < R; ++i) {
+      const vf b = vset(p[i][k]);
+#pragma GCC unroll 4
+      for (int v = 0; v < NV; ++v) acc[i][v] = vfma(b, wv[v], acc[i][v]);
+    }
+  }
+}
+
+// Columns [c0, c0 + 16 NV) of a tile's rows, y and add at its first row (row stride n), from its A operand a
+// (row stride sa) and its set's W strip columns, with the epilogue; with mom, the per-lane sums of the stored
+// values and their squares over the tile's first mom_rows rows (in row order, as chunk_sums adds them) into
+// mom (2, np).
+template <int R, int NV>
+void gemm_strip(const GemmF32Args& g, const float* a, int64_t sa, const float* wt, float* y, const float* add,
+                int64_t rows, int64_t c0, float* mom, int64_t mom_rows) {
+  vf s1[NV], s2[NV];
+  for (int v = 0; v < NV; ++v) s1[v] = s2[v] = vzero();
+  for (int64_t i0 = 0; i0 < rows; i0 += R) {
+    const int rr = static_cast<int>(rows - i0 < R ? rows - i0 : R);
+    vf acc[R][NV];
+    gemm_block<R, NV>(a + i0 * sa, sa, rr, wt + c0, g.np, g.K, acc);
+#pragma GCC unroll 8
+    for (int i = 0; i < R; ++i) {
+      if (i >= rr) break;
+      const int64_t o = (i0 + i) * g.n;
+#pragma GCC unroll 4
+      for (int v = 0; v < NV; ++v) {
+        const int64_t c = c0 + 16 * v;
+        if (c >= g.n) break;
+        const vm m = tail(g.n - c);
+        vf val = acc[i][v];
+        if (g.bias != nullptr) val = vadd(val, ld(g.bias + c, m));
+        if (add != nullptr) val = vadd(val, ld(add + o + c, m));
+        st(y + o + c, val, m);
+        if (mom != nullptr && i0 + i < mom_rows) {  // lanes past n add nothing that is kept
+          s1[v] = vadd(s1[v], val);
+          s2[v] = vfma(val, val, s2[v]);
+        }
+      }
+    }
+  }
+  if (mom != nullptr)
+    for (int v = 0; v < NV; ++v) {
+      st(mom + c0 + 16 * v, s1[v], kFull);
+      st(mom + g.np + c0 + 16 * v, s2[v], kFull);
+    }
+}
+
+// The widest strip that fits the columns left, NV vectors or fewer; returns the columns done.
+template <int NV>
+int64_t gemm_strip_fit(const GemmF32Args& g, const float* a, int64_t sa, const float* wt, float* y,
+                       const float* add, int64_t rows, int64_t c0, float* mom, int64_t mom_rows) {
+  if constexpr (NV > 1) {
+    if ((g.np - c0) / 16 < NV) return gemm_strip_fit<NV - 1>(g, a, sa, wt, y, add, rows, c0, mom, mom_rows);
+  }
+  gemm_strip<kGemmRows, NV>(g, a, sa, wt, y, add, rows, c0, mom, mom_rows);
+  return 16 * NV;
+}
+
+// Rows [t0, t0 + rows) of set b: their A operand (x's rows, or relu(x a + s) staged into stage, rows x K
+// floats, when the prologue is on), then every strip of the set's W over them (a strip stays in L1 for the
+// tile).
+inline void gemm_tile(const GemmF32Args& g, int64_t b, int64_t t0, int64_t rows, float* stage, float* mom,
+                      int64_t mom_rows) {
+  const float* x = g.x + b * g.x_set + t0 * g.sx;
+  const float* a = x;
+  int64_t sa = g.sx;
+  if (g.pre_a != nullptr) {
+    const float* pa = g.pre_a + b * g.K;
+    const float* ps = g.pre_s + b * g.K;
+    for (int64_t i = 0; i < rows; ++i)
+      for (int64_t c0 = 0; c0 < g.K; c0 += 16) {
+        const vm m = tail(g.K - c0);
+        st(stage + i * g.K + c0, affine_relu(ld(x + i * g.sx + c0, m), ld(pa + c0, m), ld(ps + c0, m)), m);
+      }
+    a = stage;
+    sa = g.K;
+  }
+  const int64_t o = (b * g.rows_per_set + t0) * g.n;
+  const float* wt = g.wt + b * g.w_set;
+  const float* add = g.add != nullptr ? g.add + o : nullptr;
+  for (int64_t c0 = 0; c0 < g.np;)
+    c0 += gemm_strip_fit<kGemmVecs>(g, a, sa, wt, g.y + o, add, rows, c0, mom, mom_rows);
+}
+
+// The whole product: tiles of kGemmTile rows within each set (tile t of set b covers its rows [t T, (t + 1) T)),
+// run on the team; with mom_part ((sets * tiles, 2, n) doubles, plus 2 * sets * n), the per-set moments of
+// the output over the first len[b] rows of each set into mean, var (sets, n), tiles summed in order, so they do
+// not depend on the thread count or on how the rows are split.
+inline void linear_f32_impl(const GemmF32Args& g, int64_t sets, const int64_t* len, double* mom_part, float* mean,
+                            float* var) {
+  const int64_t per = g.rows_per_set, tiles = (per + kGemmTile - 1) / kGemmTile;
+  // ~64k multiply-adds per grain: small products stay on one thread.
+  const int64_t work = kGemmTile * g.K * g.np;
+  const int64_t grain = std::max<int64_t>(1, 65536 / std::max<int64_t>(1, work));
+  corrmamba::parallel_for(0, sets * tiles, grain, [&](int64_t lo, int64_t hi) {
+    float* stage = g.pre_a != nullptr ? static_cast<float*>(std::aligned_alloc(64, kGemmTile * g.K * 4 + 64)) : nullptr;
+    float* mom = mom_part != nullptr ? static_cast<float*>(std::aligned_alloc(64, 2 * g.np * 4)) : nullptr;
+    for (int64_t w = lo; w < hi; ++w) {
+      const int64_t b = w / tiles, t0 = (w % tiles) * kGemmTile;
+      const int64_t rows = std::min<int64_t>(kGemmTile, per - t0);
+      const int64_t counted = std::max<int64_t>(0, std::min<int64_t>(rows, len != nullptr ? len[b] - t0 : rows));
+      gemm_tile(g, b, t0, rows, stage, mom, counted);
+      if (mom != nullptr)
+        for (int64_t c = 0; c < g.n; ++c) {
+          mom_part[w * 2 * g.n + c] = mom[c];
+          mom_part[w * 2 * g.n + g.n + c] = mom[g.np + c];
+        }
+    }
+    std::free(stage);
+    std::free(mom);
+  });
+  if (mom_part != nullptr) finish_moments(mom_part, len, sets, tiles, g.n, mean, var);
+}

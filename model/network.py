@@ -458,10 +458,6 @@ class Linear(nn.Linear):
             self.__dict__["_amx_weight"] = packed
         return packed
 
-    def padded_t(self) -> torch.Tensor:
-        """The fp32 weight as ``linear_f32`` reads it (``_padded_t``), kept until the weight changes."""
-        return derived(self, "wt", (self.weight,), lambda: _padded_t(self.weight))
-
     def forward(self, x: torch.Tensor, residual: torch.Tensor | None = None) -> torch.Tensor:
         amx = self.amx_weight()
         if amx is not None and x.is_contiguous() and fused_ops(x) is not None:
@@ -473,11 +469,12 @@ class Linear(nn.Linear):
                 return _AmxLinearTrain.apply(x, self.weight, self.bias, residual)
             return residual + _AmxLinearTrain.apply(x, self.weight, self.bias, None)
         x = cast(x, self.weight.dtype)
-        # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
-        # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs).
-        small = x.numel() <= _FEW_ROWS * x.shape[-1] and amx_ext() is None
         needs_grad = x.requires_grad and torch.is_grad_enabled()  # packed GEMMs have no backward
-        packed = None if small or needs_grad else packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+        packed = None if needs_grad else packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+        # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
+        # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs; linear_f32 has no such cost).
+        if x.numel() <= _FEW_ROWS * x.shape[-1] and amx_ext() is None and not isinstance(packed, F32Weight):
+            packed = None
         if packed is not None and (residual is None or residual.dtype == torch.float32):
             return packed_linear(x, packed, self.bias, residual)
         y = F.linear(x, self.weight, self.bias) if packed is None else packed_linear(x, packed, self.bias)
@@ -1065,6 +1062,9 @@ class CAMF(nn.Module):
         if a1 is not None and a2 is not None and pooled.is_contiguous() and fused_ops(pooled) is not None:
             return amx_ext().channel_gate(pooled, a1.tiles, a1.n_out, self.att1.bias, a2.tiles, a2.n_out,
                                           self.att2.bias)
+        if self.att1.weight.dtype == torch.float32 == pooled.dtype:  # one row a set: torch's GEMM (as ``small``)
+            a = F.relu(F.linear(pooled, self.att1.weight, self.att1.bias))
+            return torch.sigmoid(F.linear(a, self.att2.weight, self.att2.bias))
         return torch.sigmoid(self.att2(F.relu(self.att1(pooled))).float())
 
 
@@ -1468,42 +1468,42 @@ def _native_isa(x: torch.Tensor) -> int | None:
 
 
 def native_forward(model: CorrMamba) -> object | None:
-    """The frozen bf16 model's forward as one extension call (model/csrc/forward.cpp), attached to the model
-    (``CorrMamba._forward`` then calls it where ``_native_isa`` allows), or None where the Python fast path would
-    not run on AMX tiles throughout (fp32, no AMX, the plain twins forced): then nothing is attached.
+    """The frozen model's forward as one extension call (model/csrc/forward.cpp), attached to the model
+    (``CorrMamba._forward`` then calls it where ``_native_isa`` allows), or None where the Python fast path
+    would not run its GEMMs throughout on the extension's kernels: bf16 on AMX tiles, or fp32 on ``linear_f32``
+    (CPUs without AVX-512). Not with the plain twins forced, nor with inference tensors: then nothing is
+    attached.
 
     It runs the same kernels on the same operands as the Python fast path, which stays the reference
     (tests/test_native_forward.py checks the two equal bit for bit); what it saves is the Python around ~230
     kernel calls a forward. The operands come from the layers' own accessors, so both paths read one copy."""
-    amx = amx_ext()
-    if (amx is None or not _fused_enabled() or not model.__dict__.get("_frozen")
-            or not _packable(model.layers[0].cslb.l1.weight)):  # fp32, or inference tensors: no AMX GEMMs
+    if not _fused_enabled() or not model.__dict__.get("_frozen") or _fused_ext() is None:
+        return None
+    l1 = model.layers[0].cslb.l1
+    if amx_ext() is not None and _packable(l1.weight):
+        kind, dtype = AmxWeight, torch.bfloat16
+    elif isinstance(packed_weight(l1, "weight", (l1.weight,), lambda: l1.weight), F32Weight):
+        kind, dtype = F32Weight, torch.float32
+    else:  # fp32 with BLAS GEMMs (AVX-512), or inference tensors
         return None
 
-    def packed(t: dict, i: dict, key: str, w) -> bool:
-        if not isinstance(w, AmxWeight):
+    def packed(t: dict, i: dict, key: str, w, kinds: tuple[type, ...] = (kind,)) -> bool:
+        if not isinstance(w, kinds):
             return False
-        t[key], i[key + ".n"] = w.tiles, w.n_out
+        t[key], i[key + ".n"] = (w.tiles if isinstance(w, AmxWeight) else w.wt), w.n_out
         return True
 
-    def lin(t: dict, i: dict, key: str, layer: Linear) -> bool:
-        if not packed(t, i, key, layer.amx_weight()):
+    def lin(t: dict, i: dict, key: str, layer: Linear, kinds: tuple[type, ...] = (kind,)) -> bool:
+        """``layer``'s GEMM weight (and bias) under ``key``; the skinny fp32 layers take ``kinds=(F32Weight,)``."""
+        if not packed(t, i, key, packed_weight(layer, "weight", (layer.weight,), lambda: layer.weight), kinds):
             return False
         if layer.bias is not None:
-            t[key + ".b"] = layer.bias
+            t[key + ".b"] = layer.bias.contiguous()
         return True
 
     def norm(t: dict, key: str, unit: NormAct | MaskedBatchNorm) -> None:
         scale, shift = (unit.bn if isinstance(unit, NormAct) else unit).eval_affine()
         t[key + ".scale"], t[key + ".shift"] = scale.float(), shift.float()
-
-    def skinny(t: dict, i: dict, key: str, layer: Linear) -> bool:
-        if layer.weight.dtype != torch.float32 or not _skinny(layer.weight):
-            return False
-        t[key], i[key + ".n"] = layer.padded_t(), layer.out_features
-        if layer.bias is not None:
-            t[key + ".b"] = layer.bias.contiguous()
-        return True
 
     layers, ints = [], []
     for layer in model.layers:
@@ -1511,14 +1511,15 @@ def native_forward(model: CorrMamba) -> object | None:
         mb, oa = layer.camf.mamba, layer.oa
         pa, pq = layer.lgpl.packed_weights()
         up, pf = oa.fuse_weights()
-        ok = [skinny(t, i, "embed", layer.embed), lin(t, i, "cslb.l1", layer.cslb.l1),
+        ok = [lin(t, i, "embed", layer.embed, (F32Weight,)), lin(t, i, "cslb.l1", layer.cslb.l1),
               lin(t, i, "cslb.l2", layer.cslb.l2), packed(t, i, "lgpl.anchor", pa), packed(t, i, "lgpl.diff", pq),
               lin(t, i, "lgpl.conv2", layer.lgpl.conv2), lin(t, i, "mamba.in_proj", mb.in_proj),
-              skinny(t, i, "mamba.x_proj", mb.x_proj), lin(t, i, "mamba.out_proj", mb.out_proj),
+              lin(t, i, "mamba.x_proj", mb.x_proj, (F32Weight,)), lin(t, i, "mamba.out_proj", mb.out_proj),
               lin(t, i, "camf.att1", layer.camf.att1), lin(t, i, "camf.att2", layer.camf.att2),
               lin(t, i, "oa.filter.l1", oa.filter.l1), lin(t, i, "oa.filter.l3", oa.filter.l3),
-              _packable(oa.filter.l2.weight), packed(t, i, "oa.fuse_up", up), packed(t, i, "oa.fuse_f", pf),
-              lin(t, i, "predictor", layer.predictor), layer.lgpl.b1.dtype == torch.bfloat16]
+              oa.filter.l2.weight.dtype == dtype, packed(t, i, "oa.fuse_up", up), packed(t, i, "oa.fuse_f", pf),
+              lin(t, i, "predictor", layer.predictor), layer.lgpl.b1.dtype == dtype,
+              kind is AmxWeight or model.config.width % 16 == 0]  # (_forward_f32's operands)
         units = {"cslb.norm": layer.cslb.norm, "lgpl.norm": layer.lgpl.norm, "camf.norm": layer.camf.norm,
                  "oa.pool_norm": oa.pool_norm, "oa.unpool_norm": oa.unpool_norm, "oa.filter.n1": oa.filter.n1,
                  "oa.filter.n3": oa.filter.n3}
@@ -1528,7 +1529,7 @@ def native_forward(model: CorrMamba) -> object | None:
             for b, blk in enumerate(blocks):
                 ok += [lin(t, i, f"{part}.{b}.l1", blk.l1), lin(t, i, f"{part}.{b}.l2", blk.l2)]
                 units.update({f"{part}.{b}.n1": blk.n1, f"{part}.{b}.n2": blk.n2})
-        if not all(ok) or any(u.out_dtype != torch.bfloat16 for u in units.values()):  # each feeds a bf16 GEMM
+        if not all(ok) or any(u.out_dtype != dtype for u in units.values()):  # each feeds a GEMM in dtype
             return None
         for key, unit in [*units.items(), ("oa.filter.bn2", oa.filter.bn2)]:
             norm(t, key, unit)
@@ -1538,17 +1539,24 @@ def native_forward(model: CorrMamba) -> object | None:
         t["mamba.A"], t["mamba.D"], t["mamba.dt_bias"] = mb.state_matrix(), mb.D.float(), mb.dt_bias.float()
         t["mamba.dt_proj"] = mb.delta_projection().t().contiguous()  # (r, d): the kernel's layout, no copy
         t["oa.pool"] = oa.pool.weight
-        t["oa.filter.w2"], t["oa.filter.b2"] = oa.filter.cluster_weights()
-        pu, t["oa.unpool.b"] = oa.unpool_weights()
-        packed(t, i, "oa.unpool", pu)
-        if oa.fuse.bias is not None:  # the fuse GEMM's bias, added with its first half
-            t["oa.fuse_up.b"] = oa.fuse.bias
+        if kind is AmxWeight:
+            t["oa.filter.w2"], t["oa.filter.b2"] = oa.filter.cluster_weights()
+            pu, t["oa.unpool.b"] = oa.unpool_weights()
+            packed(t, i, "oa.unpool", pu)
+            if oa.fuse.bias is not None:  # the fuse GEMM's bias, added with its first half
+                t["oa.fuse_up.b"] = oa.fuse.bias
+        else:  # _forward_f32's operands, and the channel gate's and mix_clusters' torch GEMMs
+            t["oa.filter.w2"], t["oa.filter.b2"] = oa.filter.l2.weight, oa.filter.l2.bias[:, None]
+            lin(t, i, "oa.unpool", oa.unpool)
+            t["oa.fuse.b"] = oa.fuse.bias.float()
+            for key, gate in (("camf.att1.w", layer.camf.att1), ("camf.att2.w", layer.camf.att2)):
+                t[key], t[key + ".b"] = gate.weight, gate.bias
         layers.append(t)
         ints.append(i)
     from model.scan import CHUNK
 
-    native = amx.NativeForward(layers, ints, {"knn": model.config.knn, "scan_chunk": CHUNK,
-                                                  "side_channels": model.config.side_channels}, CN_EPS)
+    native = _fused_ext().NativeForward(layers, ints, {"knn": model.config.knn, "scan_chunk": CHUNK,
+                                                       "side_channels": model.config.side_channels}, CN_EPS)
     model.__dict__["_native"] = native
     return native
 

@@ -107,7 +107,8 @@ class Predictor:
         self._ext = load_kernel()  # its kernels' thread team (``model.runtime.team_threads``)
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
         freeze(self.model)  # the predictor's weights never change
-        # bf16 on AMX: the whole forward as one extension call (CORRMAMBA_NATIVE=0: the Python fast path).
+        # The whole forward as one extension call where it applies (bf16 on AMX, fp32 on CPUs without AVX-512;
+        # ``native_forward``); CORRMAMBA_NATIVE=0: the Python fast path.
         if os.environ.get("CORRMAMBA_NATIVE", "1") != "0":
             native_forward(self.model)
 

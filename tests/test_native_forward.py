@@ -1,5 +1,7 @@
 """The native forward (model/csrc/forward.cpp) against the Python fast path it replaces: the same kernels on
-the same operands, so every output must be equal bit for bit, alone and padded into a batch."""
+the same operands, so every output must be equal bit for bit, alone and padded into a batch. It runs bf16 on
+AMX CPUs and fp32 on CPUs without AVX-512 (every fp32 GEMM on linear_f32 there); each test runs the dtypes
+this CPU has it for."""
 
 from __future__ import annotations
 
@@ -11,13 +13,16 @@ import model.network as network
 from model.network import DecisionTrace, amx_ext
 from model.predictor import MatchInput, Predictor
 
-pytestmark = pytest.mark.skipif(amx_ext() is None, reason="the native forward needs AMX-BF16 and AVX-512")
+# bf16: its GEMMs on AMX tiles; fp32: on linear_f32, where the CPU has the extension but no AVX-512.
+NATIVE = (["bf16"] if amx_ext() is not None else []) + (
+    ["fp32"] if network._fused_ext() is not None and network._avx512_ext() is None else [])
+pytestmark = pytest.mark.skipif(not NATIVE, reason="the native forward runs bf16 on AMX, fp32 without AVX-512")
 ISA = network._native_isa(torch.zeros(1, 1, 4))  # the vector ISA the predictor passes
 
 
-@pytest.fixture(scope="module")
-def bf16() -> Predictor:
-    return Predictor.load(dtype="bf16")
+@pytest.fixture(scope="module", params=NATIVE)
+def pred(request) -> Predictor:
+    return Predictor.load(dtype=request.param)
 
 
 def _set(rng: np.random.Generator, n: int, side: bool = True) -> MatchInput:
@@ -47,27 +52,32 @@ def _assert_equal(out: dict, ref: dict) -> None:
 
 
 def test_attached_only_where_it_applies(monkeypatch):
-    assert "_native" in Predictor.load(dtype="bf16").model.__dict__
-    assert "_native" not in Predictor.load(dtype="fp32").model.__dict__  # fp32 keeps its own GEMMs
+    for dtype in ("bf16", "fp32"):
+        assert ("_native" in Predictor.load(dtype=dtype).model.__dict__) == (dtype in NATIVE)
     monkeypatch.setenv("CORRMAMBA_NATIVE", "0")
-    assert "_native" not in Predictor.load(dtype="bf16").model.__dict__
+    for dtype in NATIVE:
+        assert "_native" not in Predictor.load(dtype=dtype).model.__dict__
+    monkeypatch.delenv("CORRMAMBA_NATIVE")
+    monkeypatch.setenv("CORRMAMBA_FUSED", "0")  # the plain twins (BLAS GEMMs): nothing to run natively
+    for dtype in NATIVE:
+        assert "_native" not in Predictor.load(dtype=dtype).model.__dict__
 
 
 @pytest.mark.parametrize("sizes", [[64], [0], [1], [5], [9], [700], [2000]])
-def test_alone_equals_python_path(bf16, sizes):
+def test_alone_equals_python_path(pred, sizes):
     rng = np.random.default_rng(sum(sizes))
-    _assert_equal(*_both(bf16, [_set(rng, n) for n in sizes]))
+    _assert_equal(*_both(pred, [_set(rng, n) for n in sizes]))
 
 
-def test_padded_batch_equals_python_path(bf16):
+def test_padded_batch_equals_python_path(pred):
     rng = np.random.default_rng(3)
     sets = [_set(rng, 300), _set(rng, 64), _set(rng, 1000, side=False), _set(rng, 7)]
-    out, ref = _both(bf16, sets)
+    out, ref = _both(pred, sets)
     _assert_equal(out, ref)
     assert (out["logits"][-1][1, 64:] == -1e4).all()  # padded entries as the Python path sets them
 
 
-def test_model_inputs_built_as_the_python_path_builds_them(bf16):
+def test_model_inputs_built_as_the_python_path_builds_them(pred):
     """Called as the model (not through the predictor's padding): values at padded points are zeroed as the
     Python path zeroes them, an all-true mask counts as none, and side=None means zeros."""
     rng = np.random.default_rng(8)
@@ -75,46 +85,46 @@ def test_model_inputs_built_as_the_python_path_builds_them(bf16):
     side = torch.from_numpy(rng.uniform(0.0, 1.0, (2, 150, 3)).astype(np.float32))
     mask = torch.zeros(2, 150, dtype=torch.bool)
     mask[0, :150], mask[1, :90] = True, True  # set 1's padded rows keep their (nonzero) values
-    native = bf16.model.__dict__["_native"]
+    native = pred.model.__dict__["_native"]
     for args in [(x, side, mask), (x, side, torch.ones(2, 150, dtype=torch.bool)), (x, None, mask)]:
         with torch.inference_mode():
-            out = bf16.model(*args)
-            del bf16.model.__dict__["_native"]
+            out = pred.model(*args)
+            del pred.model.__dict__["_native"]
             try:
-                ref = bf16.model(*args)
+                ref = pred.model(*args)
             finally:
-                bf16.model.__dict__["_native"] = native
+                pred.model.__dict__["_native"] = native
         _assert_equal(out, ref)
 
 
-def test_without_side_information_equals_python_path(bf16):
-    _assert_equal(*_both(bf16, [_set(np.random.default_rng(4), 200, side=False)]))
+def test_without_side_information_equals_python_path(pred):
+    _assert_equal(*_both(pred, [_set(np.random.default_rng(4), 200, side=False)]))
 
 
-def test_observed_forwards_take_the_python_path(bf16, monkeypatch):
+def test_observed_forwards_take_the_python_path(pred, monkeypatch):
     """Traces, the stage clock and forced twins need the Python path: the native call must not run then."""
     calls = []
-    native = bf16.model.__dict__["_native"]
-    monkeypatch.setitem(bf16.model.__dict__, "_native", lambda *a: calls.append(1) or native(*a))
+    native = pred.model.__dict__["_native"]
+    monkeypatch.setitem(pred.model.__dict__, "_native", lambda *a: calls.append(1) or native(*a))
     s = [_set(np.random.default_rng(5), 128)]
-    bf16.predict(s)
+    pred.predict(s)
     assert calls == [1]
     trace = DecisionTrace()
-    bf16.predict(s, trace=trace)
-    assert len(trace.recorded["order"]) == len(bf16.model.layers)
+    pred.predict(s, trace=trace)
+    assert len(trace.recorded["order"]) == len(pred.model.layers)
     monkeypatch.setattr(network, "stage_clock", {})
-    bf16.predict(s)
+    pred.predict(s)
     assert network.stage_clock  # the Python path's stages ran
     monkeypatch.setattr(network, "stage_clock", None)
     monkeypatch.setenv("CORRMAMBA_FUSED", "0")
-    bf16.predict(s)
+    pred.predict(s)
     assert calls == [1]
 
 
 def test_training_mode_takes_the_python_path(monkeypatch):
     """The native forward is the eval-mode network: a model put back into training mode runs its Python path
     (on a predictor of its own: a training-mode forward updates the batch-norm statistics)."""
-    pred = Predictor.load(dtype="bf16")
+    pred = Predictor.load(dtype=NATIVE[0])
     native = pred.model.__dict__["_native"]
     calls = []
     monkeypatch.setitem(pred.model.__dict__, "_native", lambda *a: calls.append(1) or native(*a))
@@ -124,8 +134,8 @@ def test_training_mode_takes_the_python_path(monkeypatch):
     assert calls == []
 
 
-def test_bad_input_is_refused(bf16):
-    native = bf16.model.__dict__["_native"]
+def test_bad_input_is_refused(pred):
+    native = pred.model.__dict__["_native"]
     x = torch.zeros(1, 8, 4, dtype=torch.float64)
     with pytest.raises(RuntimeError, match="x must be contiguous fp32"):
         native(x, torch.zeros(1, 8, 3), None, ISA)
@@ -135,11 +145,11 @@ def test_bad_input_is_refused(bf16):
         native(x.float(), torch.zeros(1, 8, 3), torch.ones(1, 8), ISA)
 
 
-def test_runs_without_the_gil(bf16):
+def test_runs_without_the_gil(pred):
     """The service's event loop keeps running while a forward runs in its executor thread."""
     import threading
 
-    native = bf16.model.__dict__["_native"]
+    native = pred.model.__dict__["_native"]
     x = torch.from_numpy(np.random.default_rng(6).uniform(-0.6, 0.6, (1, 4000, 4)).astype(np.float32))
     started = threading.Event()
 
@@ -158,10 +168,10 @@ def test_runs_without_the_gil(bf16):
 
 
 @pytest.mark.parametrize("dtype", ["bf16", "fp32"])
-def test_empty_sets_get_empty_outputs(bf16, dtype):
+def test_empty_sets_get_empty_outputs(dtype):
     """A set without correspondences, alone or in a batch, gets empty outputs (it used to crash the process:
     a zero-row GEMM divided by zero)."""
-    pred = bf16 if dtype == "bf16" else Predictor.load(dtype="fp32")
+    pred = Predictor.load(dtype=dtype)
     empty = MatchInput(np.zeros((0, 4), dtype=np.float32))
     for sets in ([empty], [empty, empty], [empty, _set(np.random.default_rng(7), 20)]):
         out = pred.predict(sets)

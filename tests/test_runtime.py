@@ -31,10 +31,10 @@ def test_forward_threads_rule(monkeypatch, policy, dtype, points, want):
     assert runtime.forward_threads(points, 1, dtype) == 1
 
 
-@pytest.mark.parametrize("points, want", [(499, 1), (500, 2), (1499, 2)])
+@pytest.mark.parametrize("points, want", [(1500, 1), (2999, 1), (3000, 2)])
 def test_forward_threads_without_avx512(monkeypatch, points, want):
-    """fp32 on an AVX2-only CPU (torch's GEMMs most of the time) goes parallel from fewer points; bf16 does
-    not."""
+    """fp32 on an AVX2-only CPU (its GEMMs in the extension's team) has its own threshold; bf16 stays on one
+    torch thread."""
     monkeypatch.setenv("OMP_WAIT_POLICY", "PASSIVE")
     monkeypatch.setattr(runtime, "avx512_available", lambda: False)
     assert runtime.forward_threads(points, 2, "fp32") == want
@@ -50,8 +50,8 @@ def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
     try:
         small = p.predict([MatchInput(rng.uniform(-0.5, 0.5, (64, 4)).astype(np.float32))])[0]
         assert torch.get_num_threads() == 1
-        # The padded batch counts: two sets of 800 are 1600 points.
-        big = p.predict([MatchInput(rng.uniform(-0.5, 0.5, (800, 4)).astype(np.float32)) for _ in range(2)])
+        # The padded batch counts: two sets of 1600 are 3200 points (past the rule's threshold on every CPU).
+        big = p.predict([MatchInput(rng.uniform(-0.5, 0.5, (1600, 4)).astype(np.float32)) for _ in range(2)])
         assert torch.get_num_threads() == 2
         assert len(big) == 2 and np.isfinite(small.probabilities).all()
     finally:

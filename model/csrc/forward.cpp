@@ -1,11 +1,12 @@
-// The network's bf16 inference forward on AMX tiles as one call (model.network.native_forward builds it).
+// The network's inference forward as one call (model.network.native_forward builds it): bf16 on AMX tiles, or
+// fp32 with every GEMM on linear_f32 (CPUs without AVX-512).
 //
 // Why: on a small set the kernels are a few µs each, and the Python around them (module calls, the fused
 // path's checks, argument conversion for ~230 kernel calls a forward) cost about as much as they do. This
-// runs the same kernels, in the same order, on the same arguments as the Python fast path of a frozen bf16
-// model (CorrMamba._forward → CorrMambaLayer.forward, each step below names its Python counterpart), so its
+// runs the same kernels, in the same order, on the same arguments as the Python fast path of a frozen model
+// (CorrMamba._forward → CorrMambaLayer.forward, each step below names its Python counterpart), so its
 // outputs are that path's bit for bit; tests/test_native_forward.py checks them equal. The Python path stays
-// the reference, and serves everything this does not: fp32, training, traces, the stage clock.
+// the reference, and serves everything this does not: training, traces, the stage clock, fp32 on AVX-512.
 #include <torch/extension.h>
 
 #include <cstring>
@@ -50,26 +51,34 @@ struct Norm {
   Norm(const Tensors& t, const std::string& k) : scale(need(t, k + ".scale")), shift(need(t, k + ".shift")) {}
 };
 
-// A GEMM weight: AMX tiles (or linear_f32's padded Wᵀ), its bias if any, its output width; called as
-// model.network.norm_linear calls the AMX GEMMs: ``add`` is the residual the epilogue adds.
+// A GEMM weight: AMX tiles (bf16), or linear_f32's padded Wᵀ (fp32), its bias if any, its output width; called
+// as model.network.norm_linear calls the GEMMs: ``add`` is the residual the epilogue adds. out_bf16 is the
+// AMX GEMMs' output dtype; linear_f32's is fp32.
 struct Lin {
   at::Tensor w;
   OptTensor b;
   int64_t n = 0;
   Lin() = default;
   Lin(const Tensors& t, const Ints& i, const std::string& k) : w(need(t, k)), b(maybe(t, k + ".b")), n(need_int(i, k + ".n")) {}
+  bool f32() const { return w.scalar_type() == at::kFloat; }
   at::Tensor operator()(const at::Tensor& x, bool out_bf16 = true, const OptTensor& add = none) const {
+    if (f32()) return linear_f32_fused(x, w, n, b, add, none, none, false, none)[0];
     return amx_linear(x, w, n, b, add, out_bf16, none, none, none, none);
   }
   // [y, mean, var]: the output's per-set moments over ``lengths`` from the epilogue.
   std::vector<at::Tensor> with_moments(const at::Tensor& x, const OptTensor& lengths, bool out_bf16 = true,
                                        const OptTensor& add = none) const {
+    if (f32()) return linear_f32_fused(x, w, n, b, add, none, none, true, lengths);
     return amx_linear_moments(x, w, n, b, add, out_bf16, none, none, lengths);
   }
   // The norm unit ``u`` as the GEMM's prologue (x's moments given, or read); [y], or [y, mean, var].
   std::vector<at::Tensor> normed(const at::Tensor& x, const Norm& u, double eps, const OptTensor& lengths,
                                  const std::vector<at::Tensor>& x_moments, bool moments, bool out_bf16 = true,
                                  const OptTensor& add = none) const {
+    if (f32()) {
+      const auto aff = norm_coeffs(x, lengths, {u.scale}, {u.shift}, eps, x_moments);
+      return linear_f32_fused(x, w, n, b, add, aff[0], aff[1], moments, lengths);
+    }
     return amx_norm_linear(x, w, n, b, add, out_bf16, lengths, u.scale, u.shift, eps, x_moments, moments);
   }
 };
@@ -85,9 +94,11 @@ struct LayerW {
   int64_t groups = 0;
   at::Tensor conv_w, conv_b, A, D, dt_bias, dt_proj;  // dt_proj (dt_rank, d_inner), A (d_inner, d_state)
   std::vector<PointCNW> pre, post;
-  // Order-aware block: pool_w (clusters, C), w2 (clusters, clusters padded to the tiles).
+  // Order-aware block: pool_w (clusters, C), w2 (clusters, clusters; padded to the tiles on AMX), b2 (clusters,
+  // 1); fp32: fuse_b, the fuse GEMM's bias. fp32 also keeps the channel gate's plain weights (att1_w ...).
   Norm pool_norm, unpool_norm, f_n1, f_n3;
   at::Tensor pool_w, bn2_scale, bn2_shift, w2, b2;
+  OptTensor fuse_b, att1_w, att1_b, att2_w, att2_b;
   Lin f_l1, f_l3, unpool, fuse_up, fuse_f;
 
   LayerW(const Tensors& t, const Ints& i) {
@@ -134,6 +145,11 @@ struct LayerW {
     fuse_up = Lin(t, i, "oa.fuse_up");
     fuse_f = Lin(t, i, "oa.fuse_f");
     predictor = Lin(t, i, "predictor");
+    fuse_b = maybe(t, "oa.fuse.b");
+    att1_w = maybe(t, "camf.att1.w");
+    att1_b = maybe(t, "camf.att1.w.b");
+    att2_w = maybe(t, "camf.att2.w");
+    att2_b = maybe(t, "camf.att2.w.b");
   }
 };
 
@@ -144,8 +160,8 @@ class NativeForward {
       : knn_k_(need_int(settings, "knn")), chunk_(need_int(settings, "scan_chunk")),
         side_(need_int(settings, "side_channels")), eps_(eps) {
     TORCH_CHECK(layers.size() == ints.size() && !layers.empty(), "native forward: one settings map per layer");
-    TORCH_CHECK(amx_available(), "native forward: this CPU (or kernel) does not run AMX-BF16");
     for (size_t l = 0; l < layers.size(); ++l) layers_.emplace_back(layers[l], ints[l]);
+    f32_ = layers_[0].cslb_l1.f32();
   }
 
   // x (B, N, 4) fp32 contiguous; side (B, N, side channels) fp32 contiguous, or None (not available: zeros);
@@ -207,13 +223,15 @@ class NativeForward {
       }
     }
     const at::Tensor nbr = knn(x, lengths, knn_k_, isa);  // spatial_knn: one graph for all layers
+    // m (B, N, 1) fp32: fp32's masked_mean of the CAMF map runs torch's sums over it (bf16's: the moments).
+    const at::Tensor m = mask.has_value() && f32_ ? mask->unsqueeze(-1).to(at::kFloat) : at::Tensor();
     const at::Tensor valid = lengths.has_value() ? *lengths : at::full({B}, N, x.options().dtype(at::kLong));
     const at::Tensor invalid = mask.has_value() ? mask->logical_not() : at::Tensor();
     std::vector<at::Tensor> logits_all, essentials;
     at::Tensor f, order0, scores0;
     for (size_t l = 0; l < layers_.size(); ++l) {
       at::Tensor logits;
-      f = layer(layers_[l], f, l == 0 ? inputs0 : inputs, nbr, mask, lengths, valid, isa, order0, scores0, logits);
+      f = layer(layers_[l], f, l == 0 ? inputs0 : inputs, nbr, m, lengths, valid, isa, order0, scores0, logits);
       // layer_geometry, then the padded logits set to -1e4 (CorrMamba._forward).
       const bool more = l + 1 < layers_.size();
       const auto geo = layer_geometry(x, logits.contiguous(), lengths, more);  // [E, w(, extra)]
@@ -237,14 +255,12 @@ class NativeForward {
 
  private:
   // CorrMambaLayer.forward: returns f; the layer's logits in ``logits``; the first layer's order and scores.
+  // m: the padding mask (B, N, 1) fp32 where fp32 runs with one (else undefined).
   at::Tensor layer(const LayerW& L, const at::Tensor& f_prev, const at::Tensor& inputs, const at::Tensor& nbr_orig,
-                   const OptTensor& mask, const OptTensor& lengths, const at::Tensor& valid, int64_t scan_isa,
+                   const at::Tensor& m, const OptTensor& lengths, const at::Tensor& valid, int64_t scan_isa,
                    at::Tensor& order0, at::Tensor& scores0, at::Tensor& logits) const {
-    const int64_t B = inputs.size(0), N = inputs.size(1);
-    // embed (Linear, fp32 skinny) with the residual stream.
-    at::Tensor f = linear_f32(inputs.reshape({-1, inputs.size(2)}), L.embed.w, L.embed.n, L.embed.b)
-                       .view({B, N, L.embed.n});
-    if (f_prev.defined()) f = add_residual(f_prev, f, none, none, none);
+    // embed (Linear, fp32 skinny) with the residual stream added in its epilogue.
+    at::Tensor f = L.embed(inputs, false, f_prev.defined() ? OptTensor(f_prev) : none);
     // CSLB.scores and the order.
     const auto hm = L.cslb_l1.with_moments(f, lengths);
     const at::Tensor s_raw = L.cslb_l2.normed(hm[0], L.cslb_norm, eps_, lengths, {hm[1], hm[2]}, false)[0];
@@ -258,14 +274,15 @@ class NativeForward {
     const auto graph = sequence_graph(order, nbr_orig);  // [inv, nbr in sequence positions]
     // LGPL.group and LGPL.forward.
     const at::Tensor grouped = lgpl_group(f_sorted, graph[1], L.groups);
-    const at::Tensor fw = cast(f_sorted, true);
+    const at::Tensor fw = f32_ ? f_sorted : cast(f_sorted, true);
     const at::Tensor edges = lgpl_edges(L.anchor(fw), L.diff(fw), grouped);
     const auto ym = L.conv2.with_moments(edges, lengths);
-    const at::Tensor h = norm_act(ym[0], lengths, L.lgpl_norm.scale, L.lgpl_norm.shift, eps_, true, {ym[1], ym[2]});
-    f = camf(L, h, f, graph[0], lengths, scan_isa);
+    const at::Tensor h = norm_act(ym[0], lengths, L.lgpl_norm.scale, L.lgpl_norm.shift, eps_, !f32_, {ym[1], ym[2]});
+    const at::Tensor m_sorted = m.defined() ? take_rows(m, order) : at::Tensor();
+    f = camf(L, h, f, graph[0], m_sorted, lengths, scan_isa);
     std::vector<at::Tensor> moments;  // of f, from the GEMM that made it (norm_linear's x_moments)
     for (const PointCNW& P : L.pre) f = pointcn(P, f, lengths, moments);
-    f = order_aware(L, f, lengths, valid, moments);
+    f = f32_ ? order_aware_f32(L, f, lengths, moments) : order_aware(L, f, lengths, valid, moments);
     for (const PointCNW& P : L.post) f = pointcn(P, f, lengths, moments);
     logits = cast(L.predictor(f), false).select(-1, 0);
     return f;
@@ -273,19 +290,28 @@ class NativeForward {
 
   // CAMF.forward with MambaBlock.run: residual + F_CA taken back to input order by ``inv``.
   at::Tensor camf(const LayerW& L, const at::Tensor& h, const at::Tensor& residual, const at::Tensor& inv,
-                  const OptTensor& lengths, int64_t scan_isa) const {
-    const int64_t B = h.size(0), N = h.size(1), di = L.conv_w.size(1), r = L.dt_proj.size(0), n = L.A.size(1);
+                  const at::Tensor& m_sorted, const OptTensor& lengths, int64_t scan_isa) const {
+    const int64_t di = L.conv_w.size(1), r = L.dt_proj.size(0), n = L.A.size(1);
     const at::Tensor xz = L.in_proj(h);
     const at::Tensor u = conv_silu(xz.narrow(-1, 0, di), L.conv_w, L.conv_b);
-    const at::Tensor dbc = linear_f32(u.reshape({-1, di}), L.x_proj.w, L.x_proj.n, L.x_proj.b).view({B, N, L.x_proj.n});
+    const at::Tensor dbc = L.x_proj(u, false);
     const at::Tensor y = scan_fwd(u.contiguous(), dbc.narrow(-1, 0, r), L.A, dbc.narrow(-1, r, n), dbc.narrow(-1, r + n, n),
                                   L.D, xz.narrow(-1, di, di), L.dt_bias, true, lengths, false, scan_isa, chunk_,
                                   L.dt_proj)[0];
     const auto fm = L.out_proj.with_moments(y, lengths, true, h);
-    const at::Tensor fcn = norm_act(fm[0], lengths, L.camf_norm.scale, L.camf_norm.shift, eps_, true, {fm[1], fm[2]});
-    const at::Tensor pooled = masked_moments(fcn, lengths)[0];
-    const at::Tensor w = channel_gate(pooled, L.att1.w, L.att1.n, L.att1.b, L.att2.w, L.att2.n, L.att2.b);
-    return add_residual(residual, fcn, none, w, inv);
+    const at::Tensor fcn = norm_act(fm[0], lengths, L.camf_norm.scale, L.camf_norm.shift, eps_, !f32_, {fm[1], fm[2]});
+    if (!f32_) {
+      const at::Tensor pooled = masked_moments(fcn, lengths)[0];
+      const at::Tensor w = channel_gate(pooled, L.att1.w, L.att1.n, L.att1.b, L.att2.w, L.att2.n, L.att2.b);
+      return add_residual(residual, fcn, none, w, inv);
+    }
+    // masked_mean (torch's summation order in fp32) and CAMF.gate: one-row GEMMs, torch's own.
+    const at::Tensor pooled = m_sorted.defined()
+                                  ? (fcn * m_sorted).sum({1}, true) / m_sorted.sum({1}, true).clamp_min(1.0)
+                                  : fcn.mean({1}, true);
+    const at::Tensor a = at::relu(at::linear(pooled, *L.att1_w, L.att1_b));
+    const at::Tensor w = at::sigmoid(at::linear(a, *L.att2_w, L.att2_b));
+    return add_residual(residual, fcn, none, w.contiguous(), inv);
   }
 
   // PointCN.run: the block, and the moments of its output into ``moments``.
@@ -322,20 +348,44 @@ class NativeForward {
     return y[0];
   }
 
+  // OrderAwareBlock._forward_f32 with OAFilter.forward (mix_clusters' plain GEMM): every product on linear_f32.
+  at::Tensor order_aware_f32(const LayerW& L, const at::Tensor& f, const OptTensor& lengths,
+                             std::vector<at::Tensor>& moments) const {
+    const int64_t B = f.size(0), N = f.size(1), C = f.size(2);
+    const at::Tensor h = norm_act(f, lengths, L.pool_norm.scale, L.pool_norm.shift, eps_, false, moments);
+    const at::Tensor ht = at::zeros({B, C, (N + 15) / 16 * 16}, f.options());
+    ht.narrow(2, 0, N).copy_(h.transpose(1, 2));
+    const at::Tensor st = softmax_rows(linear_f32_fused(L.pool_w, ht, N, none, none, none, none, false, none)[0],
+                                       lengths, false);
+    const at::Tensor pooled = linear_f32_fused(st, f, C, none, none, none, none, false, none)[0];
+    const at::Tensor h1 = L.f_l1.normed(pooled, L.f_n1, eps_, none, {}, false)[0];
+    const at::Tensor g = row_affine_relu(h1, L.bn2_scale, L.bn2_shift, false);
+    const at::Tensor h2 = add_residual(h1, at::baddbmm(L.b2, L.w2.expand({B, -1, -1}), g), none, none, none);
+    const at::Tensor filtered = L.f_l3.normed(h2, L.f_n3, eps_, none, {}, false, false, pooled)[0];
+    const at::Tensor s2 = softmax_rows(L.unpool.normed(f, L.unpool_norm, eps_, lengths, moments, false)[0], none, false);
+    const at::Tensor pw = L.fuse_up(filtered);
+    const at::Tensor t = linear_f32_fused(s2, pw, C, L.fuse_b, f, none, none, false, none)[0];
+    const auto y = L.fuse_f.with_moments(f, lengths, false, t);
+    moments = {y[1], y[2]};
+    return y[0];
+  }
+
   std::vector<LayerW> layers_;
   int64_t knn_k_, chunk_, side_;
   double eps_;
+  bool f32_ = false;
 };
 
 }  // namespace
 
 void register_forward(pybind11::module& m) {
   pybind11::class_<NativeForward>(m, "NativeForward",
-                                  "the frozen bf16 network's inference forward on AMX tiles, built by "
-                                  "model.network.native_forward")
+                                  "the frozen network's inference forward (bf16 on AMX tiles, or fp32 on "
+                                  "linear_f32), built by model.network.native_forward")
       .def(pybind11::init([](const std::vector<Tensors>& layers, const std::vector<Ints>& ints, const Ints& settings,
                              double eps) {
-             require_isa(Isa::amx);
+             TORCH_CHECK(!layers.empty() && layers[0].count("cslb.l1"), "native forward: no layers");
+             require_isa(layers[0].at("cslb.l1").scalar_type() == at::kFloat ? Isa::avx2 : Isa::amx);
              return std::make_unique<NativeForward>(layers, ints, settings, eps);
            }),
            pybind11::arg("layers"), pybind11::arg("ints"), pybind11::arg("settings"), pybind11::arg("eps"))

@@ -644,9 +644,6 @@ std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& 
   return {y, mean, var};
 }
 
-at::Tensor linear_f32(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptT& bias) {
-  return linear_f32_fused(x, wt, n, bias, c10::nullopt, c10::nullopt, c10::nullopt, false, c10::nullopt)[0];
-}
 
 // x (B, L, D), unit stride along D, as a contiguous tensor in bf16 (to_bf16) or fp32.
 at::Tensor cast(const at::Tensor& x, bool to_bf16) {

@@ -26,7 +26,10 @@ at::Tensor lgpl_edges(const at::Tensor& A, const at::Tensor& Q, const at::Tensor
 at::Tensor conv_silu(const at::Tensor& x, const at::Tensor& w, const at::Tensor& bias);
 at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptTensor& bias, const OptTensor& scale,
                         const OptTensor& b_rows);
-at::Tensor linear_f32(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptTensor& bias);
+std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptTensor& bias,
+                                         const OptTensor& add, const OptTensor& pre_a, const OptTensor& pre_s,
+                                         bool moments, const OptTensor& lengths);
+at::Tensor softmax_rows(const at::Tensor& x, const OptTensor& lengths, bool out_bf16);
 at::Tensor cast(const at::Tensor& x, bool to_bf16);
 at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const OptTensor& lengths);
 std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& logits, const OptTensor& lengths,

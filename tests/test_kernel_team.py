@@ -128,13 +128,16 @@ def test_predictor_uses_the_team_for_its_forward_only(monkeypatch):
     p = Predictor.load(dtype="fp32")
     p.max_threads = 2
     seen = []
-    forward = p.model.forward
 
-    def spy(*args, **kwargs):
-        seen.append(ext.get_threads())
-        return forward(*args, **kwargs)
+    def spying(call):  # the module call (Python path) and the native forward's entry alike
+        def spy(*args, **kwargs):
+            seen.append(ext.get_threads())
+            return call(*args, **kwargs)
 
-    monkeypatch.setattr(p.model, "forward", spy)
+        return spy
+
+    monkeypatch.setattr(p.model, "forward", spying(p.model.forward))
+    monkeypatch.setattr(p.model, "native_outputs", spying(p.model.native_outputs))
     before = torch.get_num_threads()
     try:
         p.predict(_sets()[1:2])

@@ -465,5 +465,5 @@ def test_isa_specific_ops_refuse_a_cpu_without_their_isa(kernel):
     else:
         with pytest.raises(RuntimeError, match="AMX"):
             kernel.amx_pack(w)
-        with pytest.raises(RuntimeError, match="AMX"):
-            kernel.NativeForward([], [], {}, 1e-5)
+        with pytest.raises(RuntimeError, match="AMX"):  # bf16 GEMM weights: the AMX forward
+            kernel.NativeForward([{"cslb.l1": w}], [{}], {}, 1e-5)

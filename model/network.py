@@ -147,7 +147,7 @@ def _fused_ext():
 
 @functools.cache
 def _avx512_ext():
-    """The extension if this CPU also runs its AVX-512-only code: ``linear_f32`` and the AMX GEMMs."""
+    """The extension if this CPU also runs its AVX-512 code: the AMX GEMMs (where AMX is present too)."""
     ext = _fused_ext()
     return ext if ext is not None and ext.best_isa() == 2 else None
 

@@ -262,6 +262,12 @@ def _f32_packable(w: torch.Tensor) -> bool:
             and not w.is_inference() and _fused_ext() is not None)
 
 
+def _f32_everywhere(w: torch.Tensor) -> bool:
+    """Whether every fp32 GEMM with ``w`` runs on ``linear_f32`` (``_f32_weight``: CPUs without AVX-512), also
+    where w is the per-set operand's partner rather than a packed weight (the order-aware filter's W₂)."""
+    return _f32_packable(w) and _avx512_ext() is None and _fused_enabled() and not torch.is_autocast_enabled("cpu")
+
+
 def _f32_weight(w: torch.Tensor) -> F32Weight | None:
     """``linear_f32``'s operand for W where that kernel runs W's GEMM: every fp32 GEMM on CPUs without AVX-512,
     the skinny ones (``_skinny``) with it. Without AVX-512, torch's BLAS call is most of the cost of fp32
@@ -1124,6 +1130,9 @@ class OAFilter(nn.Module):
             w2, b2 = self.cluster_weights()
             # fp32 out: (h + b₂ in fp32) + W₂·g, the sum h + b₂ made in the epilogue, never written
             return amx.amx_linear(w2, amx.amx_pack_t(g, w2.shape[1]), h.shape[2], None, h, False, add_row=b2)
+        if _f32_everywhere(self.l2.weight) and h.dtype == torch.float32 and h.shape[2] % 16 == 0:
+            # W₂ (k × k) shared by every set, g (B, k, C) the per-set operand; b₂ per output row, h in the epilogue
+            return fused_ops(h).linear_f32(self.l2.weight, g, h.shape[2], None, h, row_bias=self.l2.bias)[0]
         w = self.l2.weight.expand(h.shape[0], -1, -1)
         return residual_add(h.float(), torch.baddbmm(self.l2.bias[:, None], w, g))
 
@@ -1545,8 +1554,8 @@ def native_forward(model: CorrMamba) -> object | None:
             packed(t, i, "oa.unpool", pu)
             if oa.fuse.bias is not None:  # the fuse GEMM's bias, added with its first half
                 t["oa.fuse_up.b"] = oa.fuse.bias
-        else:  # _forward_f32's operands, and the channel gate's and mix_clusters' torch GEMMs
-            t["oa.filter.w2"], t["oa.filter.b2"] = oa.filter.l2.weight, oa.filter.l2.bias[:, None]
+        else:  # _forward_f32's and mix_clusters' operands, and the channel gate's torch GEMMs
+            t["oa.filter.w2"], t["oa.filter.b2"] = oa.filter.l2.weight, oa.filter.l2.bias
             lin(t, i, "oa.unpool", oa.unpool)
             t["oa.fuse.b"] = oa.fuse.bias.float()
             for key, gate in (("camf.att1.w", layer.camf.att1), ("camf.att2.w", layer.camf.att2)):

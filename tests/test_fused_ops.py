@@ -574,6 +574,13 @@ def test_fp32_gemm_takes_per_set_weights_and_a_shared_input():
     (y,) = ext.linear_f32(wp, ht, 77)
     assert y.shape == (2, 50, 77)
     torch.testing.assert_close(y, wp @ h.transpose(1, 2), atol=1e-5, rtol=1e-5)
+    # The cluster mix: h + W₂ g + b₂ with a bias per output row (W₂ shared, g per set).
+    w2, g2, h2, b2 = (torch.randn(50, 50, generator=g), torch.randn(2, 50, 32, generator=g),
+                      torch.randn(2, 50, 32, generator=g), torch.randn(50, generator=g))
+    (y,) = ext.linear_f32(w2, g2, 32, None, h2, row_bias=b2)
+    torch.testing.assert_close(y, h2 + torch.baddbmm(b2[:, None], w2.expand(2, -1, -1), g2), atol=1e-5, rtol=1e-5)
+    with pytest.raises(RuntimeError, match="row_bias must be"):
+        ext.linear_f32(w2, g2, 32, row_bias=b2[:49])
     with pytest.raises(RuntimeError, match="x must be"):
         ext.linear_f32(st[:1], f, 32)
 
@@ -581,8 +588,8 @@ def test_fp32_gemm_takes_per_set_weights_and_a_shared_input():
 @pytest.mark.skipif(ext is None or ext.best_isa() != 1, reason="the fp32 GEMMs run on linear_f32 on AVX2-only CPUs")
 def test_fp32_layers_run_the_extension_gemm_without_avx512(plain):
     """On AVX2 CPUs the fp32 GEMMs of an inference forward are linear_f32's: torch runs only the channel
-    gate's two one-row products and the order-aware filter's k × k cluster mix per layer; the network's
-    outputs match the plain twins' (BLAS) with the same choices."""
+    gate's two one-row products per layer; the network's outputs match the plain twins' (BLAS) with the same
+    choices."""
     torch.manual_seed(0)
     model = _trained_bn(CorrMamba()).requires_grad_(False)  # built outside inference mode, as a Predictor's
     x, side = torch.rand(2, 150, 4) - 0.5, torch.zeros(2, 150, 3)
@@ -594,7 +601,7 @@ def test_fp32_layers_run_the_extension_gemm_without_avx512(plain):
     calls = {e.key: e.count for e in prof.key_averages()}
     layers = len(model.layers)
     assert calls.get("aten::mm", 0) == calls.get("aten::bmm", 0) == 0
-    assert calls.get("aten::addmm", 0) == 2 * layers and calls.get("aten::baddbmm", 0) == layers
+    assert calls.get("aten::addmm", 0) == 2 * layers and calls.get("aten::baddbmm", 0) == 0
     with torch.inference_mode():
         ref = plain(lambda: model(x, side, mask, trace=DecisionTrace(trace.recorded))["logits"][-1])
     assert torch.allclose(out[0], ref[0], atol=1e-4, rtol=1e-4)

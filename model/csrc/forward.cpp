@@ -95,7 +95,7 @@ struct LayerW {
   at::Tensor conv_w, conv_b, A, D, dt_bias, dt_proj;  // dt_proj (dt_rank, d_inner), A (d_inner, d_state)
   std::vector<PointCNW> pre, post;
   // Order-aware block: pool_w (clusters, C), w2 (clusters, clusters; padded to the tiles on AMX), b2 (clusters,
-  // 1); fp32: fuse_b, the fuse GEMM's bias. fp32 also keeps the channel gate's plain weights (att1_w ...).
+  // 1 on AMX; clusters in fp32); fp32: fuse_b, the fuse GEMM's bias, and the channel gate's plain weights.
   Norm pool_norm, unpool_norm, f_n1, f_n3;
   at::Tensor pool_w, bn2_scale, bn2_shift, w2, b2;
   OptTensor fuse_b, att1_w, att1_b, att2_w, att2_b;
@@ -348,7 +348,7 @@ class NativeForward {
     return y[0];
   }
 
-  // OrderAwareBlock._forward_f32 with OAFilter.forward (mix_clusters' plain GEMM): every product on linear_f32.
+  // OrderAwareBlock._forward_f32 with OAFilter.forward: every product on linear_f32.
   at::Tensor order_aware_f32(const LayerW& L, const at::Tensor& f, const OptTensor& lengths,
                              std::vector<at::Tensor>& moments) const {
     const int64_t B = f.size(0), N = f.size(1), C = f.size(2);
@@ -360,7 +360,7 @@ class NativeForward {
     const at::Tensor pooled = linear_f32_fused(st, f, C, none, none, none, none, false, none)[0];
     const at::Tensor h1 = L.f_l1.normed(pooled, L.f_n1, eps_, none, {}, false)[0];
     const at::Tensor g = row_affine_relu(h1, L.bn2_scale, L.bn2_shift, false);
-    const at::Tensor h2 = add_residual(h1, at::baddbmm(L.b2, L.w2.expand({B, -1, -1}), g), none, none, none);
+    const at::Tensor h2 = linear_f32_fused(L.w2, g, C, none, h1, none, none, false, none, L.b2)[0];
     const at::Tensor filtered = L.f_l3.normed(h2, L.f_n3, eps_, none, {}, false, false, pooled)[0];
     const at::Tensor s2 = softmax_rows(L.unpool.normed(f, L.unpool_norm, eps_, lengths, moments, false)[0], none, false);
     const at::Tensor pw = L.fuse_up(filtered);

@@ -52,13 +52,15 @@ std::vector<int64_t> valid_lengths(const OptT& lengths, int64_t B, int64_t N) {
 // linear_f32's operands (linear_f32_impl in ops_kernels.h): for each of the sets, y (rows_per_set, n) =
 // pre(x) Wᵀ + bias (+ add), x's rows of stride sx (x_set apart from set to set; 0: one x for all), wt = Wᵀ
 // (K, np) (w_set apart; 0: one W for all); pre: relu(x a + s) with the set's (K,) affine, or none (pre_a
-// null). bias (n), add and y (sets, rows_per_set, n) contiguous; bias and add may be null.
+// null). bias (n), row_bias (rows_per_set: one value per output row, the same in every set), add and y
+// (sets, rows_per_set, n) contiguous; bias, row_bias and add may be null.
 struct GemmF32Args {
   const float* x;
   int64_t sx, x_set;
   const float* wt;
   int64_t w_set, K, n, np;
   const float* bias;
+  const float* row_bias;
   const float* add;
   const float* pre_a;
   const float* pre_s;
@@ -591,11 +593,12 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bi
 // sets, y (B, M, n) (the order-aware block's products with per-set operands). pre_a, pre_s (B, K): a norm
 // unit's per-set affine, relu(x a + s) read in place of x (norm_coeffs). add: y's shape, contiguous fp32.
 // moments: also [mean, var] (B, 1, n) of y over each set's first lengths[b] rows (all when absent), in
-// masked_moments' layout: [y, mean, var]. BLAS would take a pass for each of the bias, the add, the affine
-// and the moments, and an OpenMP wake-up for each.
+// masked_moments' layout: [y, mean, var]. row_bias (M,): a value added to each output row, the same in every
+// set (the order-aware filter's cluster mix: W₂ shared, per-set operands). BLAS would take a pass for each of
+// the bias, the add, the affine and the moments, and an OpenMP wake-up for each.
 std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptT& bias,
                                          const OptT& add, const OptT& pre_a, const OptT& pre_s, bool moments,
-                                         const OptT& lengths) {
+                                         const OptT& lengths, const OptT& row_bias) {
   TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kFloat && (x.dim() == 2 || x.dim() == 3) &&
                   x.stride(-1) == 1 && (x.dim() == 2 ? x.stride(0) >= x.size(1) : x.is_contiguous()),
               "x must be float32 (R, K) with unit column stride or contiguous (B, M, K)");
@@ -613,8 +616,9 @@ std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& 
   auto y = at::empty(shape, x.options().memory_format(at::MemoryFormat::Contiguous));
   GemmF32Args g{x.data_ptr<float>(), x.stride(-2), x.dim() == 3 ? per * K : 0, wt.data_ptr<float>(),
                 per_set_w ? K * wt.size(-1) : 0, K, n, wt.size(-1),
-                opt_f32(bias, n, "bias must be contiguous float32 (n,)"), nullptr, nullptr, nullptr,
-                std::max<int64_t>(per, 1), y.data_ptr<float>()};
+                opt_f32(bias, n, "bias must be contiguous float32 (n,)"),
+                opt_f32(row_bias, per, "row_bias must be contiguous float32 with one value per output row"), nullptr,
+                nullptr, nullptr, std::max<int64_t>(per, 1), y.data_ptr<float>()};
   if (add.has_value() && add->defined()) {
     TORCH_CHECK(add->scalar_type() == at::kFloat && add->is_contiguous() && add->sizes() == y.sizes(),
                 "add must be contiguous float32 of the output's shape");
@@ -803,7 +807,7 @@ void register_ops(pybind11::module& m) {
         pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("add") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none(), pybind11::arg("moments") = false,
-        pybind11::arg("lengths") = pybind11::none());
+        pybind11::arg("lengths") = pybind11::none(), pybind11::arg("row_bias") = pybind11::none());
   m.def("cast", simd_only<&cast>, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
   m.def("softmax_rows", simd_only<&softmax_rows>, "row softmax with a per-set column count, fp32 statistics");
   m.def("add_residual", simd_only<&add_residual>, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",

@@ -424,13 +424,13 @@ inline void gemm_block(const float* a, int64_t sa, int rows, const float* w, int
   }
 }
 
-// Columns [c0, c0 + 16 NV) of a tile's rows, y and add at its first row (row stride n), from its A operand a
-// (row stride sa) and its set's W strip columns, with the epilogue; with mom, the per-lane sums of the stored
-// values and their squares over the tile's first mom_rows rows (in row order, as chunk_sums adds them) into
-// mom (2, np).
+// Columns [c0, c0 + 16 NV) of a tile's rows, y and add at its first row (row stride n), rb at its first row's
+// value, from its A operand a (row stride sa) and its set's W strip columns, with the epilogue; with mom, the
+// per-lane sums of the stored values and their squares over the tile's first mom_rows rows (in row order, as
+// chunk_sums adds them) into mom (2, np).
 template <int R, int NV>
 void gemm_strip(const GemmF32Args& g, const float* a, int64_t sa, const float* wt, float* y, const float* add,
-                int64_t rows, int64_t c0, float* mom, int64_t mom_rows) {
+                const float* rb, int64_t rows, int64_t c0, float* mom, int64_t mom_rows) {
   vf s1[NV], s2[NV];
   for (int v = 0; v < NV; ++v) s1[v] = s2[v] = vzero();
   for (int64_t i0 = 0; i0 < rows; i0 += R) {
@@ -448,6 +448,7 @@ void gemm_strip(const GemmF32Args& g, const float* a, int64_t sa, const float* w
         const vm m = tail(g.n - c);
         vf val = acc[i][v];
         if (g.bias != nullptr) val = vadd(val, ld(g.bias + c, m));
+        if (rb != nullptr) val = vadd(val, vset(rb[i0 + i]));
         if (add != nullptr) val = vadd(val, ld(add + o + c, m));
         st(y + o + c, val, m);
         if (mom != nullptr && i0 + i < mom_rows) {  // lanes past n add nothing that is kept
@@ -467,11 +468,11 @@ void gemm_strip(const GemmF32Args& g, const float* a, int64_t sa, const float* w
 // The widest strip that fits the columns left, NV vectors or fewer; returns the columns done.
 template <int NV>
 int64_t gemm_strip_fit(const GemmF32Args& g, const float* a, int64_t sa, const float* wt, float* y,
-                       const float* add, int64_t rows, int64_t c0, float* mom, int64_t mom_rows) {
+                       const float* add, const float* rb, int64_t rows, int64_t c0, float* mom, int64_t mom_rows) {
   if constexpr (NV > 1) {
-    if ((g.np - c0) / 16 < NV) return gemm_strip_fit<NV - 1>(g, a, sa, wt, y, add, rows, c0, mom, mom_rows);
+    if ((g.np - c0) / 16 < NV) return gemm_strip_fit<NV - 1>(g, a, sa, wt, y, add, rb, rows, c0, mom, mom_rows);
   }
-  gemm_strip<kGemmRows, NV>(g, a, sa, wt, y, add, rows, c0, mom, mom_rows);
+  gemm_strip<kGemmRows, NV>(g, a, sa, wt, y, add, rb, rows, c0, mom, mom_rows);
   return 16 * NV;
 }
 
@@ -497,8 +498,9 @@ inline void gemm_tile(const GemmF32Args& g, int64_t b, int64_t t0, int64_t rows,
   const int64_t o = (b * g.rows_per_set + t0) * g.n;
   const float* wt = g.wt + b * g.w_set;
   const float* add = g.add != nullptr ? g.add + o : nullptr;
+  const float* rb = g.row_bias != nullptr ? g.row_bias + t0 : nullptr;
   for (int64_t c0 = 0; c0 < g.np;)
-    c0 += gemm_strip_fit<kGemmVecs>(g, a, sa, wt, g.y + o, add, rows, c0, mom, mom_rows);
+    c0 += gemm_strip_fit<kGemmVecs>(g, a, sa, wt, g.y + o, add, rb, rows, c0, mom, mom_rows);
 }
 
 // The whole product: tiles of kGemmTile rows within each set (tile t of set b covers its rows [t T, (t + 1) T)),

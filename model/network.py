@@ -257,6 +257,12 @@ class F32Weight(NamedTuple):
     n_out: int
 
 
+def _f32_gemms_on() -> bool:
+    """Whether fp32 GEMMs may take ``linear_f32`` now: not with the plain twins forced (CORRMAMBA_FUSED=0, whose
+    GEMMs are BLAS's, also on a frozen model) nor under autocast (its GEMMs are bf16)."""
+    return _fused_enabled() and not torch.is_autocast_enabled("cpu")
+
+
 def _f32_packable(w: torch.Tensor) -> bool:
     return (w.dtype == torch.float32 and w.is_cpu and not (w.requires_grad and torch.is_grad_enabled())
             and not w.is_inference() and _fused_ext() is not None)
@@ -265,7 +271,7 @@ def _f32_packable(w: torch.Tensor) -> bool:
 def _f32_everywhere(w: torch.Tensor) -> bool:
     """Whether every fp32 GEMM with ``w`` runs on ``linear_f32`` (``_f32_weight``: CPUs without AVX-512), also
     where w is the per-set operand's partner rather than a packed weight (the order-aware filter's W₂)."""
-    return _f32_packable(w) and _avx512_ext() is None and _fused_enabled() and not torch.is_autocast_enabled("cpu")
+    return _f32_gemms_on() and _f32_packable(w) and _avx512_ext() is None
 
 
 def _f32_weight(w: torch.Tensor) -> F32Weight | None:
@@ -287,8 +293,8 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
     On AMX CPUs with K % 32 == 0, the project's AMX tiles (one call costs ~2 µs of set-up against oneDNN's
     ~20, and the residual add is fused); else oneDNN's blocked layout (F.linear re-packs an unpacked bf16
     weight on every call: 25-30 % of each GEMM)."""
-    if sources[0].dtype == torch.float32 and (not _fused_enabled() or torch.is_autocast_enabled("cpu")):
-        return None  # CORRMAMBA_FUSED=0 (the plain twins' BLAS GEMMs, also on a frozen model), or autocast's
+    if sources[0].dtype == torch.float32 and not _f32_gemms_on():
+        return None
     hit = _frozen_hit(owner, slot)
     if hit is not None:
         return hit
@@ -369,9 +375,10 @@ def f32_linear(x: torch.Tensor, packed: F32Weight, bias: torch.Tensor | None, re
     relu(x a + s) read in place of x (a norm unit, ``norm_affines``; x (B, N, K)). With ``moments``, returns
     (y, [mean, var] of y over each set's first ``lengths`` rows)."""
     lead = x.shape[:-1]
-    x = x.contiguous() if x.dim() == 3 else x.reshape(-1, x.shape[-1]) if x.dim() != 2 else x
-    if x.stride(-1) != 1:
+    if x.dim() == 3 or x.stride(-1) != 1:  # (B, N, K) per set, contiguous; else rows, which may be strided
         x = x.contiguous()
+    if x.dim() != 3:
+        x = x.reshape(-1, x.shape[-1])
     add = None if residual is None else residual.contiguous().view(*x.shape[:-1], packed.n_out)
     b = None if bias is None else bias.float().contiguous()
     a, s = pre if pre is not None else (None, None)
@@ -1558,8 +1565,8 @@ def native_forward(model: CorrMamba) -> object | None:
             t["oa.filter.w2"], t["oa.filter.b2"] = oa.filter.l2.weight, oa.filter.l2.bias
             lin(t, i, "oa.unpool", oa.unpool)
             t["oa.fuse.b"] = oa.fuse.bias.float()
-            for key, gate in (("camf.att1.w", layer.camf.att1), ("camf.att2.w", layer.camf.att2)):
-                t[key], t[key + ".b"] = gate.weight, gate.bias
+            for key, gate in (("camf.att1", layer.camf.att1), ("camf.att2", layer.camf.att2)):
+                t[key + ".torch"], t[key + ".torch.b"] = gate.weight, gate.bias
         layers.append(t)
         ints.append(i)
     from model.scan import CHUNK

@@ -34,8 +34,8 @@ _HEAP_BLOCKS = 1 << 30  # blocks up to 1 GiB come from the heap; the heap keeps 
 # GEMMs run in the extension's team, so torch's ops stay on one thread (see above; without AMX, an explicit
 # bf16 runs oneDNN on that one thread too: the default there is fp32).
 # On CPUs without AVX-512 (AVX2 only) fp32's GEMMs run on the extension's linear_f32, in the team, as bf16's do
-# on AMX; what torch still runs (the order-aware filter's 500 x 500 cluster mix, the channel gate, a mean) is
-# small, and a second OpenMP thread beside the team paid only from a few thousand points (AMD EPYC, 2 cores,
+# on AMX; what torch still runs (a masked mean and a few small ops a layer) is small, and a second OpenMP
+# thread beside the team paid only from a few thousand points (AMD EPYC, 2 cores,
 # in one process, alternating, medians of 36: N = 1000 107 ms on one against 132 on two, N = 2000 203
 # against 211, N = 4000 390 against 378).
 PARALLEL_MIN_POINTS = {"fp32": 1500, "bf16": None, "fp32_avx2": 3000}

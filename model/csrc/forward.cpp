@@ -95,10 +95,11 @@ struct LayerW {
   at::Tensor conv_w, conv_b, A, D, dt_bias, dt_proj;  // dt_proj (dt_rank, d_inner), A (d_inner, d_state)
   std::vector<PointCNW> pre, post;
   // Order-aware block: pool_w (clusters, C), w2 (clusters, clusters; padded to the tiles on AMX), b2 (clusters,
-  // 1 on AMX; clusters in fp32); fp32: fuse_b, the fuse GEMM's bias, and the channel gate's plain weights.
+  // 1 on AMX; clusters in fp32); fp32: fuse_b, the fuse GEMM's bias, and the channel gate's plain weights
+  // (gate1, gate2: CAMF.gate runs torch's GEMM for them in fp32).
   Norm pool_norm, unpool_norm, f_n1, f_n3;
   at::Tensor pool_w, bn2_scale, bn2_shift, w2, b2;
-  OptTensor fuse_b, att1_w, att1_b, att2_w, att2_b;
+  OptTensor fuse_b, gate1_w, gate1_b, gate2_w, gate2_b;
   Lin f_l1, f_l3, unpool, fuse_up, fuse_f;
 
   LayerW(const Tensors& t, const Ints& i) {
@@ -146,10 +147,10 @@ struct LayerW {
     fuse_f = Lin(t, i, "oa.fuse_f");
     predictor = Lin(t, i, "predictor");
     fuse_b = maybe(t, "oa.fuse.b");
-    att1_w = maybe(t, "camf.att1.w");
-    att1_b = maybe(t, "camf.att1.w.b");
-    att2_w = maybe(t, "camf.att2.w");
-    att2_b = maybe(t, "camf.att2.w.b");
+    gate1_w = maybe(t, "camf.att1.torch");
+    gate1_b = maybe(t, "camf.att1.torch.b");
+    gate2_w = maybe(t, "camf.att2.torch");
+    gate2_b = maybe(t, "camf.att2.torch.b");
   }
 };
 
@@ -309,8 +310,8 @@ class NativeForward {
     const at::Tensor pooled = m_sorted.defined()
                                   ? (fcn * m_sorted).sum({1}, true) / m_sorted.sum({1}, true).clamp_min(1.0)
                                   : fcn.mean({1}, true);
-    const at::Tensor a = at::relu(at::linear(pooled, *L.att1_w, L.att1_b));
-    const at::Tensor w = at::sigmoid(at::linear(a, *L.att2_w, L.att2_b));
+    const at::Tensor a = at::relu(at::linear(pooled, *L.gate1_w, L.gate1_b));
+    const at::Tensor w = at::sigmoid(at::linear(a, *L.gate2_w, L.gate2_b));
     return add_residual(residual, fcn, none, w.contiguous(), inv);
   }
 
@@ -352,19 +353,23 @@ class NativeForward {
   at::Tensor order_aware_f32(const LayerW& L, const at::Tensor& f, const OptTensor& lengths,
                              std::vector<at::Tensor>& moments) const {
     const int64_t B = f.size(0), N = f.size(1), C = f.size(2);
+    // x Wᵀ (+ bias) (+ add) (+ row_bias) with a per-call wt (the per-set operands).
+    const auto product = [](const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptTensor& bias = none,
+                            const OptTensor& add = none, const OptTensor& row_bias = none) {
+      return linear_f32_fused(x, wt, n, bias, add, none, none, false, none, row_bias)[0];
+    };
     const at::Tensor h = norm_act(f, lengths, L.pool_norm.scale, L.pool_norm.shift, eps_, false, moments);
     const at::Tensor ht = at::zeros({B, C, (N + 15) / 16 * 16}, f.options());
     ht.narrow(2, 0, N).copy_(h.transpose(1, 2));
-    const at::Tensor st = softmax_rows(linear_f32_fused(L.pool_w, ht, N, none, none, none, none, false, none)[0],
-                                       lengths, false);
-    const at::Tensor pooled = linear_f32_fused(st, f, C, none, none, none, none, false, none)[0];
+    const at::Tensor st = softmax_rows(product(L.pool_w, ht, N), lengths, false);
+    const at::Tensor pooled = product(st, f, C);
     const at::Tensor h1 = L.f_l1.normed(pooled, L.f_n1, eps_, none, {}, false)[0];
     const at::Tensor g = row_affine_relu(h1, L.bn2_scale, L.bn2_shift, false);
-    const at::Tensor h2 = linear_f32_fused(L.w2, g, C, none, h1, none, none, false, none, L.b2)[0];
+    const at::Tensor h2 = product(L.w2, g, C, none, h1, L.b2);
     const at::Tensor filtered = L.f_l3.normed(h2, L.f_n3, eps_, none, {}, false, false, pooled)[0];
     const at::Tensor s2 = softmax_rows(L.unpool.normed(f, L.unpool_norm, eps_, lengths, moments, false)[0], none, false);
     const at::Tensor pw = L.fuse_up(filtered);
-    const at::Tensor t = linear_f32_fused(s2, pw, C, L.fuse_b, f, none, none, false, none)[0];
+    const at::Tensor t = product(s2, pw, C, L.fuse_b, f);
     const auto y = L.fuse_f.with_moments(f, lengths, false, t);
     moments = {y[1], y[2]};
     return y[0];

@@ -55,23 +55,6 @@ void chunk_sums(const T* x, int64_t r0, int64_t r1, int64_t C, double* s1, doubl
   }
 }
 
-inline void finish_moments(double* part, const int64_t* len, int64_t B, int64_t nchunk, int64_t C, float* mean,
-                           float* var);
-
-template <typename T>
-void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t C, double* part, float* mean,
-                  float* var) {
-  const int64_t nchunk = (N + kChunk - 1) / kChunk;
-  corrmamba::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
-    for (int64_t w = lo; w < hi; ++w) {
-      const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
-      const int64_t r1 = r0 + kChunk < len[b] ? r0 + kChunk : len[b];
-      chunk_sums(x + b * N * C, r0, r1 > r0 ? r1 : r0, C, part + w * 2 * C, part + w * 2 * C + C);
-    }
-  });
-  finish_moments(part, len, B, nchunk, C, mean, var);
-}
-
 // Per-set mean and variance (B, C) from chunk partials part (B * nchunk, 2, C) of sums and sums of squares
 // over each set's len[b] valid rows. The totals go after the partials (callers allocate 2 * B * C doubles more).
 inline void finish_moments(double* part, const int64_t* len, int64_t B, int64_t nchunk, int64_t C, float* mean,
@@ -87,6 +70,20 @@ inline void finish_moments(double* part, const int64_t* len, int64_t B, int64_t 
       var[b * C + c] = static_cast<float>(v > 0.0 ? v : 0.0);
     }
   }
+}
+
+template <typename T>
+void moments_impl(const T* x, const int64_t* len, int64_t B, int64_t N, int64_t C, double* part, float* mean,
+                  float* var) {
+  const int64_t nchunk = (N + kChunk - 1) / kChunk;
+  corrmamba::parallel_for(0, B * nchunk, 1, [&](int64_t lo, int64_t hi) {
+    for (int64_t w = lo; w < hi; ++w) {
+      const int64_t b = w / nchunk, r0 = (w % nchunk) * kChunk;
+      const int64_t r1 = r0 + kChunk < len[b] ? r0 + kChunk : len[b];
+      chunk_sums(x + b * N * C, r0, r1 > r0 ? r1 : r0, C, part + w * 2 * C, part + w * 2 * C + C);
+    }
+  });
+  finish_moments(part, len, B, nchunk, C, mean, var);
 }
 
 // y = relu(x * a[b] + s[b]) for every row (padded rows too: finite, masked downstream).
@@ -388,7 +385,6 @@ void sigmoid_impl(const T* sp, float* out, int64_t n) {
   }
 }
 
-
 // ---------------------------------------------------------------------------------------------- fp32 GEMM
 // y = pre(x) Wᵀ + bias (+ add) in fp32 (linear_f32), with wt = Wᵀ (K, np) zero-padded to np, a multiple of 16.
 // Where a BLAS call would be followed by passes over its output (the bias broadcast that addmm copies in
@@ -400,16 +396,20 @@ constexpr int kGemmRows = kVfRegs >= 32 ? 4 : 6;
 constexpr int kGemmVecs = kVfRegs >= 32 ? 4 : 1;
 
 // acc = rows a[0..R) (row stride sa; rows past `rows` repeat row 0 and are not stored) times NV vectors of
-// the strip of wt at w (row stride np). Each output sums its K products in order, one fma each.
+// the strip of wt at w (row stride np). Each output sums its K products in order, one fma each. Its loop needs
+// every vector register and most general ones: it is not inlined (inlined into the epilogue's code, GCC
+// spilled an accumulator and the row pointers inside it, at half the speed) and it sums into locals, copied
+// to acc at the end (stores through acc could alias a and w, and were made every step).
 template <int R, int NV>
-inline void gemm_block(const float* a, int64_t sa, int rows, const float* w, int64_t np, int64_t K,
-                       vf (&acc)[R][NV]) {
+__attribute__((noinline)) void gemm_block(const float* a, int64_t sa, int rows, const float* w, int64_t np,
+                                          int64_t K, vf (&acc)[R][NV]) {
   const float* p[R];
+  vf c[R][NV];
 #pragma GCC unroll 8
   for (int i = 0; i < R; ++i) {
     p[i] = a + (i < rows ? i : 0) * sa;
 #pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v) acc[i][v] = vzero();
+    for (int v = 0; v < NV; ++v) c[i][v] = vzero();
   }
   for (int64_t k = 0; k < K; ++k, w += np) {
     vf wv[NV];
@@ -419,18 +419,22 @@ inline void gemm_block(const float* a, int64_t sa, int rows, const float* w, int
     for (int i = 0; i < R; ++i) {
       const vf b = vset(p[i][k]);
 #pragma GCC unroll 4
-      for (int v = 0; v < NV; ++v) acc[i][v] = vfma(b, wv[v], acc[i][v]);
+      for (int v = 0; v < NV; ++v) c[i][v] = vfma(b, wv[v], c[i][v]);
     }
   }
+#pragma GCC unroll 8
+  for (int i = 0; i < R; ++i)
+#pragma GCC unroll 4
+    for (int v = 0; v < NV; ++v) acc[i][v] = c[i][v];
 }
 
 // Columns [c0, c0 + 16 NV) of a tile's rows, y and add at its first row (row stride n), rb at its first row's
 // value, from its A operand a (row stride sa) and its set's W strip columns, with the epilogue; with mom, the
 // per-lane sums of the stored values and their squares over the tile's first mom_rows rows (in row order, as
-// chunk_sums adds them) into mom (2, np).
+// chunk_sums adds them) into the tile's partials mom (2, n), as moments_impl's chunks store theirs.
 template <int R, int NV>
 void gemm_strip(const GemmF32Args& g, const float* a, int64_t sa, const float* wt, float* y, const float* add,
-                const float* rb, int64_t rows, int64_t c0, float* mom, int64_t mom_rows) {
+                const float* rb, int64_t rows, int64_t c0, double* mom, int64_t mom_rows) {
   vf s1[NV], s2[NV];
   for (int v = 0; v < NV; ++v) s1[v] = s2[v] = vzero();
   for (int64_t i0 = 0; i0 < rows; i0 += R) {
@@ -459,16 +463,13 @@ void gemm_strip(const GemmF32Args& g, const float* a, int64_t sa, const float* w
     }
   }
   if (mom != nullptr)
-    for (int v = 0; v < NV; ++v) {
-      st(mom + c0 + 16 * v, s1[v], kFull);
-      st(mom + g.np + c0 + 16 * v, s2[v], kFull);
-    }
+    for (int v = 0; v < NV && c0 + 16 * v < g.n; ++v) store_pair(s1[v], s2[v], c0 + 16 * v, g.n, mom, mom + g.n);
 }
 
 // The widest strip that fits the columns left, NV vectors or fewer; returns the columns done.
 template <int NV>
 int64_t gemm_strip_fit(const GemmF32Args& g, const float* a, int64_t sa, const float* wt, float* y,
-                       const float* add, const float* rb, int64_t rows, int64_t c0, float* mom, int64_t mom_rows) {
+                       const float* add, const float* rb, int64_t rows, int64_t c0, double* mom, int64_t mom_rows) {
   if constexpr (NV > 1) {
     if ((g.np - c0) / 16 < NV) return gemm_strip_fit<NV - 1>(g, a, sa, wt, y, add, rb, rows, c0, mom, mom_rows);
   }
@@ -479,7 +480,7 @@ int64_t gemm_strip_fit(const GemmF32Args& g, const float* a, int64_t sa, const f
 // Rows [t0, t0 + rows) of set b: their A operand (x's rows, or relu(x a + s) staged into stage, rows x K
 // floats, when the prologue is on), then every strip of the set's W over them (a strip stays in L1 for the
 // tile).
-inline void gemm_tile(const GemmF32Args& g, int64_t b, int64_t t0, int64_t rows, float* stage, float* mom,
+inline void gemm_tile(const GemmF32Args& g, int64_t b, int64_t t0, int64_t rows, float* stage, double* mom,
                       int64_t mom_rows) {
   const float* x = g.x + b * g.x_set + t0 * g.sx;
   const float* a = x;
@@ -515,20 +516,13 @@ inline void linear_f32_impl(const GemmF32Args& g, int64_t sets, const int64_t* l
   const int64_t grain = std::max<int64_t>(1, 65536 / std::max<int64_t>(1, work));
   corrmamba::parallel_for(0, sets * tiles, grain, [&](int64_t lo, int64_t hi) {
     float* stage = g.pre_a != nullptr ? static_cast<float*>(std::aligned_alloc(64, kGemmTile * g.K * 4 + 64)) : nullptr;
-    float* mom = mom_part != nullptr ? static_cast<float*>(std::aligned_alloc(64, 2 * g.np * 4)) : nullptr;
     for (int64_t w = lo; w < hi; ++w) {
       const int64_t b = w / tiles, t0 = (w % tiles) * kGemmTile;
       const int64_t rows = std::min<int64_t>(kGemmTile, per - t0);
       const int64_t counted = std::max<int64_t>(0, std::min<int64_t>(rows, len != nullptr ? len[b] - t0 : rows));
-      gemm_tile(g, b, t0, rows, stage, mom, counted);
-      if (mom != nullptr)
-        for (int64_t c = 0; c < g.n; ++c) {
-          mom_part[w * 2 * g.n + c] = mom[c];
-          mom_part[w * 2 * g.n + g.n + c] = mom[g.np + c];
-        }
+      gemm_tile(g, b, t0, rows, stage, mom_part != nullptr ? mom_part + w * 2 * g.n : nullptr, counted);
     }
     std::free(stage);
-    std::free(mom);
   });
   if (mom_part != nullptr) finish_moments(mom_part, len, sets, tiles, g.n, mean, var);
 }

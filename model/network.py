@@ -370,10 +370,11 @@ def packed_linear(x: torch.Tensor, packed: torch.Tensor | AmxWeight | F32Weight,
 
 def f32_linear(x: torch.Tensor, packed: F32Weight, bias: torch.Tensor | None, residual: torch.Tensor | None = None,
                pre: tuple[torch.Tensor, torch.Tensor] | None = None, moments: bool = False,
-               lengths: torch.Tensor | None = None):
+               lengths: torch.Tensor | None = None, softmax: bool = False):
     """residual + pre(x)·Wᵀ + bias in fp32 by ``linear_f32``, x (..., K) fp32; ``pre`` (a, s) (B, K) each:
     relu(x a + s) read in place of x (a norm unit, ``norm_affines``; x (B, N, K)). With ``moments``, returns
-    (y, [mean, var] of y over each set's first ``lengths`` rows)."""
+    (y, [mean, var] of y over each set's first ``lengths`` rows); with ``softmax``, each row of y's softmax
+    over all its columns, made in the GEMM (not with moments)."""
     lead = x.shape[:-1]
     if x.dim() == 3 or x.stride(-1) != 1:  # (B, N, K) per set, contiguous; else rows, which may be strided
         x = x.contiguous()
@@ -382,7 +383,7 @@ def f32_linear(x: torch.Tensor, packed: F32Weight, bias: torch.Tensor | None, re
     add = None if residual is None else residual.contiguous().view(*x.shape[:-1], packed.n_out)
     b = None if bias is None else bias.float().contiguous()
     a, s = pre if pre is not None else (None, None)
-    out = _fused_ext().linear_f32(x, packed.wt, packed.n_out, b, add, a, s, moments, lengths)
+    out = _fused_ext().linear_f32(x, packed.wt, packed.n_out, b, add, a, s, moments, lengths, softmax=softmax)
     y = out[0].view(*lead, packed.n_out)
     return (y, out[1:]) if moments else y
 
@@ -1246,11 +1247,14 @@ class OrderAwareBlock(nn.Module):
         h = self.pool_norm(f, m, lengths, moments)
         ht = h.new_zeros(B, C, -(-N // 16) * 16)
         ht[:, :, :N] = h.transpose(1, 2)
-        # DiffPool logits (B, k, N) = W_pool·hᵀ; the pool bias is constant along each row and cancels.
-        St = ext.softmax_rows(ext.linear_f32(self.pool.weight, ht, N)[0], lengths, False)
+        # DiffPool logits (B, k, N) = W_pool·hᵀ, their softmax over each set's points made in the GEMM; the pool
+        # bias is constant along each row and cancels.
+        St = ext.linear_f32(self.pool.weight, ht, N, softmax=True, softmax_lengths=lengths_of(m, lengths))[0]
         pooled = self.filter(ext.linear_f32(St, f, C)[0])  # (B, k, C)
-        S2 = ext.softmax_rows(norm_linear(self.unpool_norm, self.unpool, f, m, lengths, x_moments=moments),
-                              None, False)  # (B, N, k), over clusters
+        # DiffUnpool (B, N, k): the norm unit as the GEMM's prologue, the softmax over clusters in it.
+        pre = norm_affines(f, m, lengths, self.unpool_norm, moments=moments)[0]
+        S2 = f32_linear(f, packed_weight(self.unpool, "weight", (self.unpool.weight,), lambda: self.unpool.weight),
+                        self.unpool.bias, pre=pre, softmax=True)
         pw = ext.linear_f32(pooled.contiguous(), p_up.wt, C)[0]  # pooled·W_upᵀ (B, k, C)
         t = ext.linear_f32(S2, pw, C, self.fuse.bias.float(), f)[0]  # f + b + W_up·up
         y, mean, var = ext.linear_f32(f, p_f.wt, C, None, t, moments=True, lengths=lengths_of(m, lengths))

@@ -525,11 +525,11 @@ def _f32_operands(b, rows, k, n, seed=0):
 
 
 @pytest.mark.parametrize("b,rows,k,n", [(1, 1, 128, 128), (2, 47, 37, 20), (3, 301, 128, 500), (1, 2000, 384, 128),
-                                        (2, 95, 8, 256), (1, 130, 256, 1)])
+                                        (2, 95, 8, 256), (1, 130, 256, 1), (2, 61, 600, 40)])
 def test_fp32_gemm_fuses_norm_prologue_bias_residual_and_moments(b, rows, k, n):
     """linear_f32 = residual + relu(x a + s)·Wᵀ + bias, with the per-set moments of what it stores over each
-    set's valid rows, against the separate torch ops, at row counts off its 6-row blocks and 48-row tiles and
-    output widths off its 16-lane strips."""
+    set's valid rows, against the separate torch ops, at row counts off its 6-row blocks and 48-row tiles,
+    output widths off its 16-lane strips and inner widths past one or two of its passes over K."""
     x, w, bias, res = _f32_operands(b, rows, k, n)
     g = torch.Generator().manual_seed(1)
     a, s = torch.rand(b, k, generator=g) + 0.5, torch.randn(b, k, generator=g)
@@ -583,6 +583,32 @@ def test_fp32_gemm_takes_per_set_weights_and_a_shared_input():
         ext.linear_f32(w2, g2, 32, row_bias=b2[:49])
     with pytest.raises(RuntimeError, match="x must be"):
         ext.linear_f32(st[:1], f, 32)
+
+
+def test_fp32_gemm_softmax_epilogue_is_the_separate_softmax():
+    """The order-aware block's maps with their softmax made in the GEMM: the same bits as softmax_rows after
+    it, over each set's first softmax_lengths[b] columns (DiffPool, per-set weights) or all of them
+    (DiffUnpool, with the norm prologue), across several row tiles and a partial last strip."""
+    g = torch.Generator().manual_seed(3)
+    wp, ht = torch.randn(130, 32, generator=g), torch.randn(2, 32, 80, generator=g)
+    ht[:, :, 77:] = 0
+    cols = torch.tensor([77, 40])
+    (y,) = ext.linear_f32(wp, ht, 77, softmax=True, softmax_lengths=cols)
+    (logits,) = ext.linear_f32(wp, ht, 77)
+    assert torch.equal(y, ext.softmax_rows(logits, cols, False))
+    ref = torch.softmax((wp @ ht[:, :, :77]).masked_fill(torch.arange(77) >= cols[:, None, None], float("-inf")), -1)
+    torch.testing.assert_close(y, ref, atol=1e-6, rtol=1e-5)
+    assert torch.all(y[1, :, 40:] == 0)
+    x, w, bias, _ = _f32_operands(2, 130, 64, 500)
+    a, s = torch.rand(2, 64, generator=g) + 0.5, torch.randn(2, 64, generator=g)
+    wt = network._padded_t(w)
+    (y,) = ext.linear_f32(x, wt, 500, bias, None, a, s, softmax=True)
+    (logits,) = ext.linear_f32(x, wt, 500, bias, None, a, s)
+    assert torch.equal(y, ext.softmax_rows(logits, None, False))
+    with pytest.raises(RuntimeError, match="softmax and moments"):
+        ext.linear_f32(x, wt, 500, moments=True, softmax=True)
+    with pytest.raises(RuntimeError, match="softmax_lengths needs softmax"):
+        ext.linear_f32(wp, ht, 77, softmax_lengths=cols)
 
 
 @pytest.mark.skipif(ext is None or ext.best_isa() != 1, reason="the fp32 GEMMs run on linear_f32 on AVX2-only CPUs")

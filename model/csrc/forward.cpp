@@ -81,6 +81,13 @@ struct Lin {
     }
     return amx_norm_linear(x, w, n, b, add, out_bf16, lengths, u.scale, u.shift, eps, x_moments, moments);
   }
+  // fp32: the row softmax of normed(x) over all n columns, in the GEMM (the order-aware block's DiffUnpool).
+  at::Tensor softmax_normed(const at::Tensor& x, const Norm& u, double eps, const OptTensor& lengths,
+                            const std::vector<at::Tensor>& x_moments) const {
+    TORCH_CHECK(f32(), "softmax_normed: an fp32 weight");
+    const auto aff = norm_coeffs(x, lengths, {u.scale}, {u.shift}, eps, x_moments);
+    return linear_f32_fused(x, w, n, b, none, aff[0], aff[1], false, none, none, true)[0];
+  }
 };
 
 struct PointCNW {
@@ -361,13 +368,13 @@ class NativeForward {
     const at::Tensor h = norm_act(f, lengths, L.pool_norm.scale, L.pool_norm.shift, eps_, false, moments);
     const at::Tensor ht = at::zeros({B, C, (N + 15) / 16 * 16}, f.options());
     ht.narrow(2, 0, N).copy_(h.transpose(1, 2));
-    const at::Tensor st = softmax_rows(product(L.pool_w, ht, N), lengths, false);
+    const at::Tensor st = linear_f32_fused(L.pool_w, ht, N, none, none, none, none, false, none, none, true, lengths)[0];
     const at::Tensor pooled = product(st, f, C);
     const at::Tensor h1 = L.f_l1.normed(pooled, L.f_n1, eps_, none, {}, false)[0];
     const at::Tensor g = row_affine_relu(h1, L.bn2_scale, L.bn2_shift, false);
     const at::Tensor h2 = product(L.w2, g, C, none, h1, L.b2);
     const at::Tensor filtered = L.f_l3.normed(h2, L.f_n3, eps_, none, {}, false, false, pooled)[0];
-    const at::Tensor s2 = softmax_rows(L.unpool.normed(f, L.unpool_norm, eps_, lengths, moments, false)[0], none, false);
+    const at::Tensor s2 = L.unpool.softmax_normed(f, L.unpool_norm, eps_, lengths, moments);
     const at::Tensor pw = L.fuse_up(filtered);
     const at::Tensor t = product(s2, pw, C, L.fuse_b, f);
     const auto y = L.fuse_f.with_moments(f, lengths, false, t);

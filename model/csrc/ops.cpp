@@ -594,11 +594,14 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bi
 // unit's per-set affine, relu(x a + s) read in place of x (norm_coeffs). add: y's shape, contiguous fp32.
 // moments: also [mean, var] (B, 1, n) of y over each set's first lengths[b] rows (all when absent), in
 // masked_moments' layout: [y, mean, var]. row_bias (M,): a value added to each output row, the same in every
-// set (the order-aware filter's cluster mix: W₂ shared, per-set operands). BLAS would take a pass for each of
-// the bias, the add, the affine and the moments, and an OpenMP wake-up for each.
+// set (the order-aware filter's cluster mix: W₂ shared, per-set operands). softmax (not with moments): each
+// output row becomes its softmax over the set's first softmax_lengths[b] columns (all n when absent), the
+// others 0, as softmax_rows computes it (the order-aware block's maps). BLAS would take a pass for each of the
+// bias, the add, the affine, the moments and the softmax, and an OpenMP wake-up for each.
 std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptT& bias,
                                          const OptT& add, const OptT& pre_a, const OptT& pre_s, bool moments,
-                                         const OptT& lengths, const OptT& row_bias) {
+                                         const OptT& lengths, const OptT& row_bias, bool softmax,
+                                         const OptT& softmax_lengths) {
   TORCH_CHECK(x.device().is_cpu() && x.scalar_type() == at::kFloat && (x.dim() == 2 || x.dim() == 3) &&
                   x.stride(-1) == 1 && (x.dim() == 2 ? x.stride(0) >= x.size(1) : x.is_contiguous()),
               "x must be float32 (R, K) with unit column stride or contiguous (B, M, K)");
@@ -635,8 +638,12 @@ std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& 
     auto none = at::zeros({sets, 1, n}, y.options());
     return moments ? std::vector<at::Tensor>{y, none, none.clone()} : std::vector<at::Tensor>{y};
   }
+  TORCH_CHECK(!(softmax && moments), "linear_f32: softmax and moments do not go together");
+  TORCH_CHECK(softmax || !(softmax_lengths.has_value() && softmax_lengths->defined()),
+              "linear_f32: softmax_lengths needs softmax");
   if (!moments) {
-    SIMD(linear_f32_impl, g, sets, nullptr, nullptr, nullptr, nullptr);
+    const auto cols = softmax ? valid_lengths(softmax_lengths, sets, n) : std::vector<int64_t>{};
+    SIMD(linear_f32_impl, g, sets, nullptr, nullptr, nullptr, nullptr, softmax ? cols.data() : nullptr);
     return {y};
   }
   auto len = valid_lengths(lengths, sets, per);
@@ -644,7 +651,7 @@ std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& 
   auto var = at::empty({sets, 1, n}, y.options());
   const int64_t tiles = (per + kGemmTile - 1) / kGemmTile;
   std::vector<double> part(static_cast<size_t>(sets * tiles * 2 * n + 2 * sets * n), 0.0);
-  SIMD(linear_f32_impl, g, sets, len.data(), part.data(), mptr<float>(mean), mptr<float>(var));
+  SIMD(linear_f32_impl, g, sets, len.data(), part.data(), mptr<float>(mean), mptr<float>(var), nullptr);
   return {y, mean, var};
 }
 
@@ -803,11 +810,13 @@ std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& lo
 
 void register_ops(pybind11::module& m) {
   m.def("linear_f32", simd_only<&linear_f32_fused>, "pre(x) Wt (+ bias) (+ add) in fp32, Wt (K, np) zero-padded; "
-        "pre: a norm unit's per-set affine + ReLU; moments: also [mean, var] of the output: [y(, mean, var)]",
+        "pre: a norm unit's per-set affine + ReLU; moments: also [mean, var] of the output: [y(, mean, var)]; "
+        "softmax: each output row's softmax over its set's first softmax_lengths[b] columns (all when absent)",
         pybind11::arg("x"), pybind11::arg("wt"), pybind11::arg("n"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("add") = pybind11::none(), pybind11::arg("pre_a") = pybind11::none(),
         pybind11::arg("pre_s") = pybind11::none(), pybind11::arg("moments") = false,
-        pybind11::arg("lengths") = pybind11::none(), pybind11::arg("row_bias") = pybind11::none());
+        pybind11::arg("lengths") = pybind11::none(), pybind11::arg("row_bias") = pybind11::none(),
+        pybind11::arg("softmax") = false, pybind11::arg("softmax_lengths") = pybind11::none());
   m.def("cast", simd_only<&cast>, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
   m.def("softmax_rows", simd_only<&softmax_rows>, "row softmax with a per-set column count, fp32 statistics");
   m.def("add_residual", simd_only<&add_residual>, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",

@@ -29,7 +29,8 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptTenso
 std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptTensor& bias,
                                          const OptTensor& add, const OptTensor& pre_a, const OptTensor& pre_s,
                                          bool moments, const OptTensor& lengths,
-                                         const OptTensor& row_bias = c10::nullopt);
+                                         const OptTensor& row_bias = c10::nullopt, bool softmax = false,
+                                         const OptTensor& softmax_lengths = c10::nullopt);
 at::Tensor softmax_rows(const at::Tensor& x, const OptTensor& lengths, bool out_bf16);
 at::Tensor cast(const at::Tensor& x, bool to_bf16);
 at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const OptTensor& lengths);

@@ -396,20 +396,21 @@ constexpr int kGemmRows = kVfRegs >= 32 ? 4 : 6;
 constexpr int kGemmVecs = kVfRegs >= 32 ? 4 : 1;
 
 // acc = rows a[0..R) (row stride sa; rows past `rows` repeat row 0 and are not stored) times NV vectors of
-// the strip of wt at w (row stride np). Each output sums its K products in order, one fma each. Its loop needs
-// every vector register and most general ones: it is not inlined (inlined into the epilogue's code, GCC
-// spilled an accumulator and the row pointers inside it, at half the speed) and it sums into locals, copied
-// to acc at the end (stores through acc could alias a and w, and were made every step).
+// the strip at w (row stride np), K steps, added to acc's sums so far with `resume` (else from zero). Each
+// output sums its products in k order, one fma each, however K is split into calls. Its loop needs every
+// vector register and most general ones: it is not inlined (inlined into the epilogue's code, GCC spilled an
+// accumulator and the row pointers inside it, at half the speed) and it sums into locals, copied to acc at the
+// end (stores through acc could alias a and w, and were made every step).
 template <int R, int NV>
 __attribute__((noinline)) void gemm_block(const float* a, int64_t sa, int rows, const float* w, int64_t np,
-                                          int64_t K, vf (&acc)[R][NV]) {
+                                          int64_t K, bool resume, vf (&acc)[R][NV]) {
   const float* p[R];
   vf c[R][NV];
 #pragma GCC unroll 8
   for (int i = 0; i < R; ++i) {
     p[i] = a + (i < rows ? i : 0) * sa;
 #pragma GCC unroll 4
-    for (int v = 0; v < NV; ++v) c[i][v] = vzero();
+    for (int v = 0; v < NV; ++v) c[i][v] = resume ? acc[i][v] : vzero();
   }
   for (int64_t k = 0; k < K; ++k, w += np) {
     vf wv[NV];
@@ -428,6 +429,12 @@ __attribute__((noinline)) void gemm_block(const float* a, int64_t sa, int rows, 
     for (int v = 0; v < NV; ++v) acc[i][v] = c[i][v];
 }
 
+// K steps per pass over a strip: a micro-block's rows of them (6 x 256 floats on AVX2) stay in L1 with the
+// strip's rows, which the tile's micro-blocks read in turn. Without the split, St·f at N = 2000 (K = 2000)
+// ran at 59 GFLOP/s on one thread against 76 with it; the other shapes of a forward are unchanged.
+template <int NV>
+constexpr int64_t kGemmKc = 256 / NV;
+
 // Columns [c0, c0 + 16 NV) of a tile's rows, y and add at its first row (row stride n), rb at its first row's
 // value, from its A operand a (row stride sa) and its set's W strip columns, with the epilogue; with mom, the
 // per-lane sums of the stored values and their squares over the tile's first mom_rows rows (in row order, as
@@ -435,12 +442,20 @@ __attribute__((noinline)) void gemm_block(const float* a, int64_t sa, int rows, 
 template <int R, int NV>
 void gemm_strip(const GemmF32Args& g, const float* a, int64_t sa, const float* wt, float* y, const float* add,
                 const float* rb, int64_t rows, int64_t c0, double* mom, int64_t mom_rows) {
+  const int64_t blocks = (rows + R - 1) / R;
+  vf acc[(kGemmTile + R - 1) / R][R][NV];
+  for (int64_t k0 = 0; k0 < g.K; k0 += kGemmKc<NV>) {
+    const int64_t kc = std::min<int64_t>(kGemmKc<NV>, g.K - k0);
+    for (int64_t j = 0; j < blocks; ++j) {
+      const int rr = static_cast<int>(std::min<int64_t>(R, rows - j * R));
+      gemm_block<R, NV>(a + j * R * sa + k0, sa, rr, wt + k0 * g.np + c0, g.np, kc, k0 > 0, acc[j]);
+    }
+  }
   vf s1[NV], s2[NV];
   for (int v = 0; v < NV; ++v) s1[v] = s2[v] = vzero();
-  for (int64_t i0 = 0; i0 < rows; i0 += R) {
-    const int rr = static_cast<int>(rows - i0 < R ? rows - i0 : R);
-    vf acc[R][NV];
-    gemm_block<R, NV>(a + i0 * sa, sa, rr, wt + c0, g.np, g.K, acc);
+  for (int64_t j = 0; j < blocks; ++j) {
+    const int64_t i0 = j * R;
+    const int rr = static_cast<int>(std::min<int64_t>(R, rows - i0));
 #pragma GCC unroll 8
     for (int i = 0; i < R; ++i) {
       if (i >= rr) break;
@@ -450,7 +465,7 @@ void gemm_strip(const GemmF32Args& g, const float* a, int64_t sa, const float* w
         const int64_t c = c0 + 16 * v;
         if (c >= g.n) break;
         const vm m = tail(g.n - c);
-        vf val = acc[i][v];
+        vf val = acc[j][i][v];
         if (g.bias != nullptr) val = vadd(val, ld(g.bias + c, m));
         if (rb != nullptr) val = vadd(val, vset(rb[i0 + i]));
         if (add != nullptr) val = vadd(val, ld(add + o + c, m));
@@ -507,9 +522,11 @@ inline void gemm_tile(const GemmF32Args& g, int64_t b, int64_t t0, int64_t rows,
 // The whole product: tiles of kGemmTile rows within each set (tile t of set b covers its rows [t T, (t + 1) T)),
 // run on the team; with mom_part ((sets * tiles, 2, n) doubles, plus 2 * sets * n), the per-set moments of
 // the output over the first len[b] rows of each set into mean, var (sets, n), tiles summed in order, so they do
-// not depend on the thread count or on how the rows are split.
+// not depend on the thread count or on how the rows are split. With cols, each output row becomes its softmax
+// over its set's first cols[b] columns (softmax_row, the others 0) while the tile is still in L2: the separate
+// pass read the whole map back (the order-aware block's two (N, 500) maps at N = 2000: ~1.5 ms each).
 inline void linear_f32_impl(const GemmF32Args& g, int64_t sets, const int64_t* len, double* mom_part, float* mean,
-                            float* var) {
+                            float* var, const int64_t* cols) {
   const int64_t per = g.rows_per_set, tiles = (per + kGemmTile - 1) / kGemmTile;
   // ~64k multiply-adds per grain: small products stay on one thread.
   const int64_t work = kGemmTile * g.K * g.np;
@@ -521,6 +538,11 @@ inline void linear_f32_impl(const GemmF32Args& g, int64_t sets, const int64_t* l
       const int64_t rows = std::min<int64_t>(kGemmTile, per - t0);
       const int64_t counted = std::max<int64_t>(0, std::min<int64_t>(rows, len != nullptr ? len[b] - t0 : rows));
       gemm_tile(g, b, t0, rows, stage, mom_part != nullptr ? mom_part + w * 2 * g.n : nullptr, counted);
+      if (cols != nullptr)
+        for (int64_t i = 0; i < rows; ++i) {
+          float* row = g.y + (b * per + t0 + i) * g.n;
+          softmax_row(row, cols[b], g.n, row);
+        }
     }
     std::free(stage);
   });

@@ -545,7 +545,8 @@ def test_fp32_gemm_fuses_norm_prologue_bias_residual_and_moments(b, rows, k, n):
 
 
 def test_fp32_gemm_does_not_depend_on_threads_or_padding():
-    """A set's outputs and moments are the same bits alone or padded into a batch, on one thread or two."""
+    """A set's outputs and moments are the same bits alone or padded into a batch, on one thread or two, and
+    with or without moments (whose tiles are fixed; without them the rows are cut by the thread count)."""
     x, w, bias, res = _f32_operands(2, 1000, 128, 128)
     wt, lengths = network._padded_t(w), torch.tensor([1000, 611])
     prev = ext.set_threads(2)
@@ -560,6 +561,16 @@ def test_fp32_gemm_does_not_depend_on_threads_or_padding():
         assert torch.equal(g, o)
     assert torch.equal(got[0][1, :611], alone[0][0])
     assert torch.equal(got[1][1], alone[1][0]) and torch.equal(got[2][1], alone[2][0])
+    # Without moments the rows are cut to even out over the threads: the outputs are the same bits.
+    for rows in (500, 64, 7):
+        xs, rs = x[:1, :rows].contiguous(), res[:1, :rows].contiguous()
+        with_moments = ext.linear_f32(xs, wt, 128, bias, rs, None, None, True)[0]
+        for threads in (1, 2):
+            prev = ext.set_threads(threads)
+            try:
+                assert torch.equal(ext.linear_f32(xs, wt, 128, bias, rs)[0], with_moments)
+            finally:
+                ext.set_threads(prev)
 
 
 def test_fp32_gemm_takes_per_set_weights_and_a_shared_input():

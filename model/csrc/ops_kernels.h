@@ -519,23 +519,37 @@ inline void gemm_tile(const GemmF32Args& g, int64_t b, int64_t t0, int64_t rows,
     c0 += gemm_strip_fit<kGemmVecs>(g, a, sa, wt, g.y + o, add, rb, rows, c0, mom, mom_rows);
 }
 
-// The whole product: tiles of kGemmTile rows within each set (tile t of set b covers its rows [t T, (t + 1) T)),
-// run on the team; with mom_part ((sets * tiles, 2, n) doubles, plus 2 * sets * n), the per-set moments of
+// Rows per task without moments (whose partials are laid out by kGemmTile): tiles of at most kGemmTile rows cut
+// evenly, and few tasks made a multiple of the threads. The order-aware block's 500-row products in 11 tiles
+// of 48 gave one of two threads 288 rows and the other 212; N = 64 a tile of 48 rows and one of 16. Each
+// output's sum is the same however the rows are cut.
+inline int64_t gemm_tile_rows(int64_t sets, int64_t per) {
+  int64_t t = (per + kGemmTile - 1) / kGemmTile;
+  const int64_t threads = corrmamba::pool_threads();
+  if (sets * t < 8 * threads)
+    while ((sets * t) % threads != 0) ++t;
+  const int64_t blocks = (per + kGemmRows - 1) / kGemmRows;
+  return kGemmRows * ((blocks + t - 1) / t);
+}
+
+// The whole product: tiles of T rows within each set (tile t of set b covers its rows [t T, (t + 1) T)), run
+// on the team; with mom_part ((sets * tiles, 2, n) doubles, plus 2 * sets * n), the per-set moments of
 // the output over the first len[b] rows of each set into mean, var (sets, n), tiles summed in order, so they do
 // not depend on the thread count or on how the rows are split. With cols, each output row becomes its softmax
 // over its set's first cols[b] columns (softmax_row, the others 0) while the tile is still in L2: the separate
 // pass read the whole map back (the order-aware block's two (N, 500) maps at N = 2000: ~1.5 ms each).
 inline void linear_f32_impl(const GemmF32Args& g, int64_t sets, const int64_t* len, double* mom_part, float* mean,
                             float* var, const int64_t* cols) {
-  const int64_t per = g.rows_per_set, tiles = (per + kGemmTile - 1) / kGemmTile;
+  const int64_t per = g.rows_per_set;
+  const int64_t T = mom_part != nullptr ? kGemmTile : gemm_tile_rows(sets, per), tiles = (per + T - 1) / T;
   // ~64k multiply-adds per grain: small products stay on one thread.
-  const int64_t work = kGemmTile * g.K * g.np;
+  const int64_t work = T * g.K * g.np;
   const int64_t grain = std::max<int64_t>(1, 65536 / std::max<int64_t>(1, work));
   corrmamba::parallel_for(0, sets * tiles, grain, [&](int64_t lo, int64_t hi) {
     float* stage = g.pre_a != nullptr ? static_cast<float*>(std::aligned_alloc(64, kGemmTile * g.K * 4 + 64)) : nullptr;
     for (int64_t w = lo; w < hi; ++w) {
-      const int64_t b = w / tiles, t0 = (w % tiles) * kGemmTile;
-      const int64_t rows = std::min<int64_t>(kGemmTile, per - t0);
+      const int64_t b = w / tiles, t0 = (w % tiles) * T;
+      const int64_t rows = std::min<int64_t>(T, per - t0);
       const int64_t counted = std::max<int64_t>(0, std::min<int64_t>(rows, len != nullptr ? len[b] - t0 : rows));
       gemm_tile(g, b, t0, rows, stage, mom_part != nullptr ? mom_part + w * 2 * g.n : nullptr, counted);
       if (cols != nullptr)

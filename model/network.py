@@ -1244,17 +1244,17 @@ class OrderAwareBlock(nn.Module):
         and no (B, N, C) tensor of them. The output's moments come from the last GEMM's epilogue."""
         B, N, C = f.shape
         f = f.contiguous()
-        h = self.pool_norm(f, m, lengths, moments)
-        ht = h.new_zeros(B, C, -(-N // 16) * 16)
-        ht[:, :, :N] = h.transpose(1, 2)
+        # Both norm units' affines from one pass of moments (none when the GEMM that made f took them); hᵀ, the
+        # pool unit's output transposed and zero-padded, made in one pass.
+        pool_aff, unpool_aff = norm_affines(f, m, lengths, self.pool_norm, self.unpool_norm, moments=moments)
+        ht = ext.affine_relu_t(f, *pool_aff, -(-N // 16) * 16)
         # DiffPool logits (B, k, N) = W_pool·hᵀ, their softmax over each set's points made in the GEMM; the pool
         # bias is constant along each row and cancels.
         St = ext.linear_f32(self.pool.weight, ht, N, softmax=True, softmax_lengths=lengths_of(m, lengths))[0]
         pooled = self.filter(ext.linear_f32(St, f, C)[0])  # (B, k, C)
         # DiffUnpool (B, N, k): the norm unit as the GEMM's prologue, the softmax over clusters in it.
-        pre = norm_affines(f, m, lengths, self.unpool_norm, moments=moments)[0]
         S2 = f32_linear(f, packed_weight(self.unpool, "weight", (self.unpool.weight,), lambda: self.unpool.weight),
-                        self.unpool.bias, pre=pre, softmax=True)
+                        self.unpool.bias, pre=unpool_aff, softmax=True)
         pw = ext.linear_f32(pooled.contiguous(), p_up.wt, C)[0]  # pooled·W_upᵀ (B, k, C)
         t = ext.linear_f32(S2, pw, C, self.fuse.bias.float(), f)[0]  # f + b + W_up·up
         y, mean, var = ext.linear_f32(f, p_f.wt, C, None, t, moments=True, lengths=lengths_of(m, lengths))

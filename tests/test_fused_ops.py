@@ -79,6 +79,23 @@ def test_norm_act_statistics_do_not_depend_on_padding_or_threads():
 
 
 @torch.inference_mode()
+def test_transposed_norm_unit_is_norm_act_transposed_and_padded():
+    """affine_relu_t (the fp32 DiffPool GEMM's operand hᵀ): norm_act's values transposed, zeros past N, at
+    point and channel counts off its 16 x 16 blocks."""
+    unit = _trained_bn(NormAct(40))
+    g = torch.Generator().manual_seed(0)
+    x, lengths = torch.randn(2, 77, 40, generator=g), torch.tensor([77, 50])
+    (a, s), = network.norm_affines(x, None, lengths, unit)
+    h = unit(x, None, lengths)
+    for np_ in (80, 96):
+        ht = ext.affine_relu_t(x, a, s, np_)
+        assert ht.shape == (2, 40, np_)
+        assert torch.equal(ht[:, :, :77], h.transpose(1, 2)) and torch.all(ht[:, :, 77:] == 0)
+    with pytest.raises(RuntimeError, match="np must be"):
+        ext.affine_relu_t(x, a, s, 76)
+
+
+@torch.inference_mode()
 def test_lgpl_group_and_edges_match_plain(plain):
     torch.manual_seed(0)
     lg = LGPL(128, 9, 3).eval()

@@ -365,9 +365,8 @@ class NativeForward {
                             const OptTensor& add = none, const OptTensor& row_bias = none) {
       return linear_f32_fused(x, wt, n, bias, add, none, none, false, none, row_bias)[0];
     };
-    const at::Tensor h = norm_act(f, lengths, L.pool_norm.scale, L.pool_norm.shift, eps_, false, moments);
-    const at::Tensor ht = at::zeros({B, C, (N + 15) / 16 * 16}, f.options());
-    ht.narrow(2, 0, N).copy_(h.transpose(1, 2));
+    const auto pool_aff = norm_coeffs(f, lengths, {L.pool_norm.scale}, {L.pool_norm.shift}, eps_, moments);
+    const at::Tensor ht = affine_relu_t(f, pool_aff[0], pool_aff[1], (N + 15) / 16 * 16);
     const at::Tensor st = linear_f32_fused(L.pool_w, ht, N, none, none, none, none, false, none, none, true, lengths)[0];
     const at::Tensor pooled = product(st, f, C);
     const at::Tensor h1 = L.f_l1.normed(pooled, L.f_n1, eps_, none, {}, false)[0];

@@ -348,6 +348,21 @@ at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& 
   return y;
 }
 
+// relu(x a[b] + s[b]) transposed, (B, C, np) fp32 with np >= N a multiple of 16 and zeros past N (x fp32
+// (B, N, C)): the fp32 DiffPool GEMM's per-set operand hᵀ, the values norm_act stores.
+at::Tensor affine_relu_t(const at::Tensor& x, const at::Tensor& a, const at::Tensor& s, int64_t np) {
+  check_bnc(x, "x");
+  const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
+  TORCH_CHECK(x.scalar_type() == at::kFloat, "x must be float32");
+  TORCH_CHECK(a.scalar_type() == at::kFloat && s.scalar_type() == at::kFloat && a.is_contiguous() &&
+                  s.is_contiguous() && a.numel() == B * C && s.numel() == B * C,
+              "a and s must be contiguous float32 with B*C elements");
+  TORCH_CHECK(np >= N && np % 16 == 0, "np must be a multiple of 16 and at least N");
+  auto y = at::empty({B, C, np}, x.options());
+  SIMD(affine_relu_t_impl, cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, np, mptr<float>(y));
+  return y;
+}
+
 // y = relu(x a[b] + s[b]) with per-set, per-channel a and s (B, C) fp32: the training forward of NormAct,
 // whose statistics (batch norm from the context-norm moments) are computed by the caller.
 at::Tensor affine_relu(const at::Tensor& x, const at::Tensor& a, const at::Tensor& s) {
@@ -839,6 +854,8 @@ void register_ops(pybind11::module& m) {
   m.def("affine_relu", simd_only<&affine_relu>, "relu(x a[b] + s[b]), per-set affine (NormAct training forward)");
   m.def("affine_relu_grad_sums", simd_only<&affine_relu_grad_sums>,
         "backward of affine_relu(x, a, s): per-set sum g, sum g x (the ReLU's mask recomputed from x, a, s)");
+  m.def("affine_relu_t", simd_only<&affine_relu_t>,
+        "relu(x a + s) transposed to (B, C, np), zeros past N: the fp32 DiffPool GEMM's operand");
   m.def("affine_relu_grad_x", simd_only<&affine_relu_grad_x>,
         "backward of affine_relu(x, a, s): dx with the moment paths (the ReLU's mask recomputed from x, a, s)");
   m.def("lgpl_group", simd_only<&lgpl_group>, "LGPL: neighbours sorted by feature distance, grouped");

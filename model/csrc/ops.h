@@ -20,6 +20,7 @@ at::Tensor sort_desc(const at::Tensor& keys);
 std::vector<at::Tensor> cslb_order(const at::Tensor& s, const OptTensor& lengths);
 at::Tensor norm_act(const at::Tensor& x, const OptTensor& lengths, const at::Tensor& bn_scale,
                     const at::Tensor& bn_shift, double eps, bool out_bf16, const std::vector<at::Tensor>& moments);
+at::Tensor affine_relu_t(const at::Tensor& x, const at::Tensor& a, const at::Tensor& s, int64_t np);
 at::Tensor row_affine_relu(const at::Tensor& x, const at::Tensor& scale, const at::Tensor& shift, bool out_bf16);
 at::Tensor lgpl_group(const at::Tensor& f, const at::Tensor& nbr, int64_t groups);
 at::Tensor lgpl_edges(const at::Tensor& A, const at::Tensor& Q, const at::Tensor& grouped);

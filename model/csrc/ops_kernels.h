@@ -101,6 +101,32 @@ void affine_relu_impl(const T* x, const float* a, const float* s, int64_t B, int
   });
 }
 
+// yᵀ = relu(x a[b] + s[b])ᵀ per set into y (B, C, np), columns N..np zero: the fp32 DiffPool GEMM's per-set
+// operand hᵀ in one pass (before, norm_act wrote h, then a zero fill and torch's transposed copy made hᵀ). Blocks
+// of 16 points x 16 channels go through a small tile: rows in as norm_act applies them, columns out.
+inline void affine_relu_t_impl(const float* x, const float* a, const float* s, int64_t B, int64_t N, int64_t C,
+                               int64_t np, float* y) {
+  const int64_t pb = np / 16, cb = (C + 15) / 16;
+  corrmamba::parallel_for(0, B * pb, 4, [&](int64_t lo, int64_t hi) {
+    alignas(64) float tile[16][16];
+    for (int64_t w = lo; w < hi; ++w) {
+      const int64_t b = w / pb, n0 = (w % pb) * 16;
+      for (int64_t j = 0; j < cb; ++j) {
+        const int64_t c0 = j * 16;
+        const vm m = tail(C - c0);
+        const vf av = ld(a + b * C + c0, m), sv = ld(s + b * C + c0, m);
+        for (int64_t i = 0; i < 16; ++i)
+          st(tile[i], n0 + i < N ? affine_relu(ld(x + (b * N + n0 + i) * C + c0, m), av, sv) : vzero(), kFull);
+        for (int64_t c = 0; c < 16 && c0 + c < C; ++c) {
+          alignas(64) float col[16];
+          for (int64_t i = 0; i < 16; ++i) col[i] = tile[i][c];
+          st(y + (b * C + c0 + c) * np + n0, ld(col, kFull), kFull);
+        }
+      }
+    }
+  });
+}
+
 template <typename T, typename U>
 void row_affine_relu_impl(const T* x, const float* sc, const float* sh, int64_t B, int64_t R, int64_t C, U* y) {
   corrmamba::parallel_for(0, B * R, 64, [&](int64_t lo, int64_t hi) {

@@ -81,13 +81,6 @@ struct Lin {
     }
     return amx_norm_linear(x, w, n, b, add, out_bf16, lengths, u.scale, u.shift, eps, x_moments, moments);
   }
-  // fp32: the row softmax of normed(x) over all n columns, in the GEMM (the order-aware block's DiffUnpool).
-  at::Tensor softmax_normed(const at::Tensor& x, const Norm& u, double eps, const OptTensor& lengths,
-                            const std::vector<at::Tensor>& x_moments) const {
-    TORCH_CHECK(f32(), "softmax_normed: an fp32 weight");
-    const auto aff = norm_coeffs(x, lengths, {u.scale}, {u.shift}, eps, x_moments);
-    return linear_f32_fused(x, w, n, b, none, aff[0], aff[1], false, none, none, true)[0];
-  }
 };
 
 struct PointCNW {
@@ -359,21 +352,26 @@ class NativeForward {
   // OrderAwareBlock._forward_f32 with OAFilter.forward: every product on linear_f32.
   at::Tensor order_aware_f32(const LayerW& L, const at::Tensor& f, const OptTensor& lengths,
                              std::vector<at::Tensor>& moments) const {
-    const int64_t B = f.size(0), N = f.size(1), C = f.size(2);
+    const int64_t N = f.size(1), C = f.size(2);
     // x Wᵀ (+ bias) (+ add) (+ row_bias) with a per-call wt (the per-set operands).
     const auto product = [](const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptTensor& bias = none,
                             const OptTensor& add = none, const OptTensor& row_bias = none) {
       return linear_f32_fused(x, wt, n, bias, add, none, none, false, none, row_bias)[0];
     };
-    const auto pool_aff = norm_coeffs(f, lengths, {L.pool_norm.scale}, {L.pool_norm.shift}, eps_, moments);
-    const at::Tensor ht = affine_relu_t(f, pool_aff[0], pool_aff[1], (N + 15) / 16 * 16);
+    // Both norm units' affines at once; hᵀ (the pool unit's output transposed, zero-padded) in one pass.
+    const auto aff = norm_coeffs(f, lengths, {L.pool_norm.scale, L.unpool_norm.scale},
+                                 {L.pool_norm.shift, L.unpool_norm.shift}, eps_, moments);
+    const at::Tensor ht = affine_relu_t(f, aff[0], aff[1], (N + 15) / 16 * 16);
+    // DiffPool's map W_pool·hᵀ with its softmax over each set's points as the GEMM's epilogue.
     const at::Tensor st = linear_f32_fused(L.pool_w, ht, N, none, none, none, none, false, none, none, true, lengths)[0];
     const at::Tensor pooled = product(st, f, C);
     const at::Tensor h1 = L.f_l1.normed(pooled, L.f_n1, eps_, none, {}, false)[0];
     const at::Tensor g = row_affine_relu(h1, L.bn2_scale, L.bn2_shift, false);
     const at::Tensor h2 = product(L.w2, g, C, none, h1, L.b2);
     const at::Tensor filtered = L.f_l3.normed(h2, L.f_n3, eps_, none, {}, false, false, pooled)[0];
-    const at::Tensor s2 = L.unpool.softmax_normed(f, L.unpool_norm, eps_, lengths, moments);
+    // DiffUnpool: the unit as the GEMM's prologue, the softmax over clusters its epilogue.
+    const at::Tensor s2 = linear_f32_fused(f, L.unpool.w, L.unpool.n, L.unpool.b, none, aff[2], aff[3], false, none,
+                                           none, true)[0];
     const at::Tensor pw = L.fuse_up(filtered);
     const at::Tensor t = product(s2, pw, C, L.fuse_b, f);
     const auto y = L.fuse_f.with_moments(f, lengths, false, t);

@@ -1242,22 +1242,23 @@ class OrderAwareBlock(nn.Module):
         multiple of 16 points). The unpooled features are only ever read through the fuse GEMM's W_up, so
         W_up·(S₂·pooled) is computed as S₂·(pooled·W_upᵀ): a k × C × C product instead of an N × C × C one,
         and no (B, N, C) tensor of them. The output's moments come from the last GEMM's epilogue."""
-        B, N, C = f.shape
+        _, N, C = f.shape
         f = f.contiguous()
+        lengths = lengths_of(m, lengths)
         # Both norm units' affines from one pass of moments (none when the GEMM that made f took them); hᵀ, the
         # pool unit's output transposed and zero-padded, made in one pass.
         pool_aff, unpool_aff = norm_affines(f, m, lengths, self.pool_norm, self.unpool_norm, moments=moments)
         ht = ext.affine_relu_t(f, *pool_aff, -(-N // 16) * 16)
         # DiffPool logits (B, k, N) = W_pool·hᵀ, their softmax over each set's points made in the GEMM; the pool
         # bias is constant along each row and cancels.
-        St = ext.linear_f32(self.pool.weight, ht, N, softmax=True, softmax_lengths=lengths_of(m, lengths))[0]
+        St = ext.linear_f32(self.pool.weight, ht, N, softmax=True, softmax_lengths=lengths)[0]
         pooled = self.filter(ext.linear_f32(St, f, C)[0])  # (B, k, C)
         # DiffUnpool (B, N, k): the norm unit as the GEMM's prologue, the softmax over clusters in it.
         S2 = f32_linear(f, packed_weight(self.unpool, "weight", (self.unpool.weight,), lambda: self.unpool.weight),
                         self.unpool.bias, pre=unpool_aff, softmax=True)
         pw = ext.linear_f32(pooled.contiguous(), p_up.wt, C)[0]  # pooled·W_upᵀ (B, k, C)
         t = ext.linear_f32(S2, pw, C, self.fuse.bias.float(), f)[0]  # f + b + W_up·up
-        y, mean, var = ext.linear_f32(f, p_f.wt, C, None, t, moments=True, lengths=lengths_of(m, lengths))
+        y, mean, var = ext.linear_f32(f, p_f.wt, C, None, t, moments=True, lengths=lengths)
         return y, [mean, var]
 
     def _forward_amx(self, amx, f, fw, m, lengths, moments):

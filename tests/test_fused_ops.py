@@ -627,6 +627,8 @@ def test_fp32_gemm_softmax_epilogue_is_the_separate_softmax():
     ref = torch.softmax((wp @ ht[:, :, :77]).masked_fill(torch.arange(77) >= cols[:, None, None], float("-inf")), -1)
     torch.testing.assert_close(y, ref, atol=1e-6, rtol=1e-5)
     assert torch.all(y[1, :, 40:] == 0)
+    (y0,) = ext.linear_f32(wp, ht, 77, softmax=True, softmax_lengths=torch.tensor([77, 0]))
+    assert torch.equal(y0[0], y[0]) and torch.all(y0[1] == 0)  # an empty set's map: all zeros
     x, w, bias, _ = _f32_operands(2, 130, 64, 500)
     a, s = torch.rand(2, 64, generator=g) + 0.5, torch.randn(2, 64, generator=g)
     wt = network._padded_t(w)

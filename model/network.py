@@ -459,13 +459,17 @@ class Linear(nn.Linear):
     """``nn.Linear`` that runs in its weights' dtype (bf16 weights → AMX GEMMs), whatever the input's.
     ``residual``: returns residual + linear(x) (fp32 when the residual is), fused where the GEMM allows."""
 
+    def packed(self) -> torch.Tensor | AmxWeight | F32Weight | None:
+        """This layer's weight as its inference GEMM reads it (``packed_weight``; None where the plain GEMM runs)."""
+        return packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+
     def amx_weight(self) -> AmxWeight | None:
         """The weight in AMX tiles where this layer's GEMM runs on them (bf16 inference on AMX), else None;
         kept on a frozen layer (~70 calls a forward; callers still check that the fused path applies)."""
         hit = self.__dict__.get("_amx_weight")
         if hit is not None:
             return hit
-        packed = packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+        packed = self.packed()
         if not isinstance(packed, AmxWeight):
             return None
         if self.__dict__.get("_frozen"):
@@ -484,7 +488,7 @@ class Linear(nn.Linear):
             return residual + _AmxLinearTrain.apply(x, self.weight, self.bias, None)
         x = cast(x, self.weight.dtype)
         needs_grad = x.requires_grad and torch.is_grad_enabled()  # packed GEMMs have no backward
-        packed = None if needs_grad else packed_weight(self, "weight", (self.weight,), lambda: self.weight)
+        packed = None if needs_grad else self.packed()
         # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
         # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs; linear_f32 has no such cost).
         if x.numel() <= _FEW_ROWS * x.shape[-1] and amx_ext() is None and not isinstance(packed, F32Weight):
@@ -509,7 +513,7 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     and read back. The values are the same."""
     amx = lin.amx_weight()
     if amx is None and x.dim() == 3 and (norm is None or not norm.training):
-        f32 = packed_weight(lin, "weight", (lin.weight,), lambda: lin.weight)
+        f32 = lin.packed()
         if (isinstance(f32, F32Weight) and fused_ops(x) is not None and x.dtype == torch.float32
                 and (residual is None or residual.dtype == torch.float32)):
             # fp32: the unit's affine + ReLU as the GEMM's prologue (x's moments given or taken first), the
@@ -1254,8 +1258,7 @@ class OrderAwareBlock(nn.Module):
         St = ext.linear_f32(self.pool.weight, ht, N, softmax=True, softmax_lengths=lengths)[0]
         pooled = self.filter(ext.linear_f32(St, f, C)[0])  # (B, k, C)
         # DiffUnpool (B, N, k): the norm unit as the GEMM's prologue, the softmax over clusters in it.
-        S2 = f32_linear(f, packed_weight(self.unpool, "weight", (self.unpool.weight,), lambda: self.unpool.weight),
-                        self.unpool.bias, pre=unpool_aff, softmax=True)
+        S2 = f32_linear(f, self.unpool.packed(), self.unpool.bias, pre=unpool_aff, softmax=True)
         pw = ext.linear_f32(pooled.contiguous(), p_up.wt, C)[0]  # pooled·W_upᵀ (B, k, C)
         t = ext.linear_f32(S2, pw, C, self.fuse.bias.float(), f)[0]  # f + b + W_up·up
         y, mean, var = ext.linear_f32(f, p_f.wt, C, None, t, moments=True, lengths=lengths)
@@ -1503,7 +1506,7 @@ def native_forward(model: CorrMamba) -> object | None:
     l1 = model.layers[0].cslb.l1
     if amx_ext() is not None and _packable(l1.weight):
         kind, dtype = AmxWeight, torch.bfloat16
-    elif isinstance(packed_weight(l1, "weight", (l1.weight,), lambda: l1.weight), F32Weight):
+    elif isinstance(l1.packed(), F32Weight):
         kind, dtype = F32Weight, torch.float32
     else:  # fp32 with BLAS GEMMs (AVX-512), or inference tensors
         return None
@@ -1516,7 +1519,7 @@ def native_forward(model: CorrMamba) -> object | None:
 
     def lin(t: dict, i: dict, key: str, layer: Linear, kinds: tuple[type, ...] = (kind,)) -> bool:
         """``layer``'s GEMM weight (and bias) under ``key``; the skinny fp32 layers take ``kinds=(F32Weight,)``."""
-        if not packed(t, i, key, packed_weight(layer, "weight", (layer.weight,), lambda: layer.weight), kinds):
+        if not packed(t, i, key, layer.packed(), kinds):
             return False
         if layer.bias is not None:
             t[key + ".b"] = layer.bias.contiguous()

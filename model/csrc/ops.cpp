@@ -348,15 +348,20 @@ at::Tensor norm_act(const at::Tensor& x, const OptT& lengths, const at::Tensor& 
   return y;
 }
 
+// x (B, N, C) and a per-set affine a, s beside it: contiguous fp32 with B*C elements each.
+void check_affine(const at::Tensor& x, const at::Tensor& a, const at::Tensor& s) {
+  check_bnc(x, "x");
+  for (const at::Tensor* t : {&a, &s})
+    TORCH_CHECK(t->scalar_type() == at::kFloat && t->is_contiguous() && t->numel() == x.size(0) * x.size(2),
+                "a and s must be contiguous float32 with B*C elements");
+}
+
 // relu(x a[b] + s[b]) transposed, (B, C, np) fp32 with np >= N a multiple of 16 and zeros past N (x fp32
 // (B, N, C)): the fp32 DiffPool GEMM's per-set operand hᵀ, the values norm_act stores.
 at::Tensor affine_relu_t(const at::Tensor& x, const at::Tensor& a, const at::Tensor& s, int64_t np) {
-  check_bnc(x, "x");
+  check_affine(x, a, s);
   const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
   TORCH_CHECK(x.scalar_type() == at::kFloat, "x must be float32");
-  TORCH_CHECK(a.scalar_type() == at::kFloat && s.scalar_type() == at::kFloat && a.is_contiguous() &&
-                  s.is_contiguous() && a.numel() == B * C && s.numel() == B * C,
-              "a and s must be contiguous float32 with B*C elements");
   TORCH_CHECK(np >= N && np % 16 == 0, "np must be a multiple of 16 and at least N");
   auto y = at::empty({B, C, np}, x.options());
   SIMD(affine_relu_t_impl, cptr<float>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, np, mptr<float>(y));
@@ -366,11 +371,8 @@ at::Tensor affine_relu_t(const at::Tensor& x, const at::Tensor& a, const at::Ten
 // y = relu(x a[b] + s[b]) with per-set, per-channel a and s (B, C) fp32: the training forward of NormAct,
 // whose statistics (batch norm from the context-norm moments) are computed by the caller.
 at::Tensor affine_relu(const at::Tensor& x, const at::Tensor& a, const at::Tensor& s) {
-  check_bnc(x, "x");
+  check_affine(x, a, s);
   const int64_t B = x.size(0), N = x.size(1), C = x.size(2);
-  TORCH_CHECK(a.scalar_type() == at::kFloat && s.scalar_type() == at::kFloat && a.is_contiguous() &&
-                  s.is_contiguous() && a.numel() == B * C && s.numel() == B * C,
-              "a and s must be contiguous float32 with B*C elements");
   auto y = at::empty({B, N, C}, x.options().dtype(at::kFloat));
   if (is_bf16(x))
     SIMD(affine_relu_impl, cptr<uint16_t>(x), a.data_ptr<float>(), s.data_ptr<float>(), B, N, C, mptr<float>(y));
@@ -402,12 +404,9 @@ at::Tensor row_affine_relu(const at::Tensor& x, const at::Tensor& scale, const a
 
 // gy (B, N, C) fp32 and the forward's per-set affine a, s (B*C fp32 each) beside x.
 void check_grad_args(const at::Tensor& gy, const at::Tensor& x, const at::Tensor& a, const at::Tensor& s) {
-  check_bnc(x, "x");
+  check_affine(x, a, s);
   TORCH_CHECK(gy.scalar_type() == at::kFloat && gy.is_contiguous() && gy.sizes() == x.sizes(),
               "gy must be contiguous float32 of x's shape");
-  for (const at::Tensor* t : {&a, &s})
-    TORCH_CHECK(t->scalar_type() == at::kFloat && t->is_contiguous() && t->numel() == x.size(0) * x.size(2),
-                "a and s must be contiguous float32 with B*C elements");
 }
 
 // Backward of affine_relu, first pass: per-set sums G1 = sum g and G2 = sum g x over all rows (B, C).

@@ -639,6 +639,9 @@ def test_fp32_gemm_softmax_epilogue_is_the_separate_softmax():
         ext.linear_f32(x, wt, 500, moments=True, softmax=True)
     with pytest.raises(RuntimeError, match="softmax_lengths needs softmax"):
         ext.linear_f32(wp, ht, 77, softmax_lengths=cols)
+    for empty in (x[:, :0], x[:0]):  # checked before the empty case returns
+        with pytest.raises(RuntimeError, match="softmax and moments"):
+            ext.linear_f32(empty.contiguous(), wt, 500, moments=True, softmax=True)
 
 
 @pytest.mark.skipif(ext is None or ext.best_isa() != 1, reason="the fp32 GEMMs run on linear_f32 on AVX2-only CPUs")

@@ -648,19 +648,20 @@ std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& 
     g.pre_a = opt_f32(pre_a, sets * K, "pre_a must be contiguous float32 (B, K)");
     g.pre_s = opt_f32(pre_s, sets * K, "pre_s must be contiguous float32 (B, K)");
   }
+  // Every argument is checked before the empty case returns, so a bad call fails however many rows it has.
+  TORCH_CHECK(!(softmax && moments), "linear_f32: softmax and moments do not go together");
+  TORCH_CHECK(softmax || !(softmax_lengths.has_value() && softmax_lengths->defined()),
+              "linear_f32: softmax_lengths needs softmax");
+  const auto cols = softmax ? valid_lengths(softmax_lengths, sets, n) : std::vector<int64_t>{};
+  const auto len = moments ? valid_lengths(lengths, sets, per) : std::vector<int64_t>{};
   if (per == 0 || sets == 0) {
     auto none = at::zeros({sets, 1, n}, y.options());
     return moments ? std::vector<at::Tensor>{y, none, none.clone()} : std::vector<at::Tensor>{y};
   }
-  TORCH_CHECK(!(softmax && moments), "linear_f32: softmax and moments do not go together");
-  TORCH_CHECK(softmax || !(softmax_lengths.has_value() && softmax_lengths->defined()),
-              "linear_f32: softmax_lengths needs softmax");
   if (!moments) {
-    const auto cols = softmax ? valid_lengths(softmax_lengths, sets, n) : std::vector<int64_t>{};
     SIMD(linear_f32_impl, g, sets, nullptr, nullptr, nullptr, nullptr, softmax ? cols.data() : nullptr);
     return {y};
   }
-  auto len = valid_lengths(lengths, sets, per);
   auto mean = at::empty({sets, 1, n}, y.options());
   auto var = at::empty({sets, 1, n}, y.options());
   const int64_t tiles = (per + kGemmTile - 1) / kGemmTile;

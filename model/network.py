@@ -33,7 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from model.geometry import symmetric_epipolar_distance, weighted_eight_point
-from model.scan import kernel_isa, load_kernel, selective_scan_channels_last
+from model.scan import kernel_isa, load_kernel, on_isa_change, selective_scan_channels_last
 
 # Stage labels for `corrmamba bench model --profile`: profiler ranges, plus wall-clock sums while
 # ``stage_clock`` is set (the profiler's own attribution misses time spent in the C++ extension).
@@ -137,6 +137,7 @@ def fused_switch_pinned():
         _pinned.fused = outer
 
 
+@on_isa_change
 @functools.cache
 def _fused_ext():
     """The extension if this CPU runs its fused ops (AVX-512 or AVX2 + FMA: each kernel has both copies),
@@ -145,9 +146,10 @@ def _fused_ext():
     return ext if ext is not None and ext.best_isa() >= 1 else None
 
 
+@on_isa_change
 @functools.cache
 def _avx512_ext():
-    """The extension if this CPU also runs its AVX-512 code: the AMX GEMMs (where AMX is present too)."""
+    """The extension if it runs its AVX-512 code at this ISA level (the bf16 GEMMs need AVX512_BF16 too)."""
     ext = _fused_ext()
     return ext if ext is not None and ext.best_isa() == 2 else None
 
@@ -224,17 +226,19 @@ def _packable(w: torch.Tensor) -> bool:
             and not w.is_inference() and _mkldnn() and _fused_enabled())
 
 
+@on_isa_change
 @functools.cache
-def amx_ext():
-    """The extension when this process runs its own AMX GEMMs (model/csrc/amx.cpp), else None."""
+def bf16_gemm_ext():
+    """The extension when this process runs its own bf16 GEMMs (model/csrc/amx.cpp): on AMX tiles, or on
+    AVX512_BF16 dot products over the same packed tiles where the CPU has no AMX; else None."""
     ext = _avx512_ext()
-    return ext if ext is not None and ext.amx_available() else None
+    return ext if ext is not None and ext.bf16_gemm_available() else None
 
 
 def bf16_gemms_native() -> bool:
     """Whether bf16 GEMMs run on bf16 hardware here: the extension's AMX tiles or oneDNN's bf16 (AVX-512 BF16,
     AMX). Elsewhere PyTorch's plain bf16 GEMMs run, 6-10x slower than fp32 (an AVX2 EPYC, docs/model.md)."""
-    return amx_ext() is not None or _mkldnn()
+    return bf16_gemm_ext() is not None or _mkldnn()
 
 
 def tile_multiple(n: int) -> int:
@@ -269,19 +273,15 @@ def _f32_packable(w: torch.Tensor) -> bool:
 
 
 def _f32_everywhere(w: torch.Tensor) -> bool:
-    """Whether every fp32 GEMM with ``w`` runs on ``linear_f32`` (``_f32_weight``: CPUs without AVX-512), also
-    where w is the per-set operand's partner rather than a packed weight (the order-aware filter's W₂)."""
-    return _f32_gemms_on() and _f32_packable(w) and _avx512_ext() is None
+    """Whether every fp32 GEMM with ``w`` runs on ``linear_f32`` (``_f32_weight``), also where w is the per-set
+    operand's partner rather than a packed weight (the order-aware filter's W₂)."""
+    return _f32_gemms_on() and _f32_packable(w)
 
 
-def _f32_weight(w: torch.Tensor) -> F32Weight | None:
-    """``linear_f32``'s operand for W where that kernel runs W's GEMM: every fp32 GEMM on CPUs without AVX-512,
-    the skinny ones (``_skinny``) with it. Without AVX-512, torch's BLAS call is most of the cost of fp32
-    (~100 GFLOP/s on two cores), but around it come addmm's copy of the broadcast bias, a pass for each
-    residual add and norm unit, and an OpenMP wake-up for each; here those run inside the GEMM, on the
-    kernels' team. With AVX-512 the network runs bf16 by default, and fp32 keeps BLAS for the wide GEMMs."""
-    if _avx512_ext() is not None and not _skinny(w):
-        return None
+def _f32_weight(w: torch.Tensor) -> F32Weight:
+    """``linear_f32``'s operand for W: every fp32 GEMM of an inference forward runs on that kernel. Around
+    torch's BLAS call come addmm's copy of the broadcast bias, a pass for each residual add and norm unit,
+    and an OpenMP wake-up for each; here those run inside the GEMM, on the kernels' team."""
     return F32Weight(_padded_t(w), w.shape[0])
 
 
@@ -305,7 +305,7 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
 
     def pack():
         w = make().contiguous()
-        amx = amx_ext()
+        amx = bf16_gemm_ext()
         if amx is not None and w.shape[1] % 32 == 0:
             return AmxWeight(amx.amx_pack(w), w.shape[0])
         return torch.ops.mkldnn._reorder_linear_weight(w, None)
@@ -363,7 +363,7 @@ def packed_linear(x: torch.Tensor, packed: torch.Tensor | AmxWeight | F32Weight,
         return y if residual is None or add is not None else residual_add(residual, y)
     if isinstance(packed, AmxWeight):
         add = None if residual is None else residual.contiguous()
-        return amx_ext().amx_linear(x.contiguous(), packed.tiles, packed.n_out, bias, add, residual is None)
+        return bf16_gemm_ext().amx_linear(x.contiguous(), packed.tiles, packed.n_out, bias, add, residual is None)
     y = torch.ops.mkldnn._linear_pointwise(x, packed, bias, "none", [], "")
     return y if residual is None else residual_add(residual, y)
 
@@ -391,13 +391,6 @@ def f32_linear(x: torch.Tensor, packed: F32Weight, bias: torch.Tensor | None, re
 _FEW_ROWS = 16
 
 
-def _skinny(w: torch.Tensor) -> bool:
-    """A GEMM with few inputs or outputs (Δ's projections, the coordinate embedding): the extension's fp32
-    kernel beats BLAS there (N = 2000 on two threads: 2000×8×256 in 75 µs against 107, 2000×256×40 in 247
-    against 320)."""
-    return w.shape[1] <= 16 or w.shape[0] <= 64
-
-
 def _padded_t(w: torch.Tensor) -> torch.Tensor:
     """Wᵀ (K, n) zero-padded to a multiple of 16 columns, the layout of ``linear_f32``."""
     n, K = w.shape
@@ -419,7 +412,7 @@ class _AmxLinearTrain(torch.autograd.Function):
     def forward(ctx, x, weight, bias, residual):
         # Outputs and gradients keep the input's shape straight from the kernels: a view here would make
         # autograd copy it (a leaf's gradient, an in-place use of the output).
-        amx = amx_ext()
+        amx = bf16_gemm_ext()
         x = x.contiguous()
         add = None if residual is None else residual.contiguous()
         y = amx.amx_linear(x, amx.amx_pack(weight.detach()), weight.shape[0],
@@ -431,7 +424,7 @@ class _AmxLinearTrain(torch.autograd.Function):
     @staticmethod
     def backward(ctx, gy):
         x, weight = ctx.saved_tensors
-        amx = amx_ext()
+        amx = bf16_gemm_ext()
         gy = gy.contiguous()
         gx = gw = gb = None
         if ctx.needs_input_grad[0]:
@@ -452,7 +445,7 @@ def _amx_training(x: torch.Tensor, lin: nn.Linear) -> bool:
     return (torch.is_grad_enabled() and (x.requires_grad or lin.weight.requires_grad)
             and torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
             and lin.weight.dtype == torch.float32 and lin.in_features % 32 == 0
-            and x.dtype in _FUSED_DTYPES and _fused_enabled() and amx_ext() is not None)
+            and x.dtype in _FUSED_DTYPES and _fused_enabled() and bf16_gemm_ext() is not None)
 
 
 class Linear(nn.Linear):
@@ -491,7 +484,7 @@ class Linear(nn.Linear):
         packed = None if needs_grad else self.packed()
         # A few rows (the channel attention's pooled vectors): oneDNN's fixed ~20-60 µs per call is most
         # of its time, the plain GEMM takes ~3 µs (the AMX tiles ~2 µs; linear_f32 has no such cost).
-        if x.numel() <= _FEW_ROWS * x.shape[-1] and amx_ext() is None and not isinstance(packed, F32Weight):
+        if x.numel() <= _FEW_ROWS * x.shape[-1] and bf16_gemm_ext() is None and not isinstance(packed, F32Weight):
             packed = None
         if packed is not None and (residual is None or residual.dtype == torch.float32):
             return packed_linear(x, packed, self.bias, residual)
@@ -533,12 +526,12 @@ def norm_linear(norm: NormAct | None, lin: Linear, x: torch.Tensor, m: torch.Ten
     if norm is not None:  # the unit's eval-mode affine (norm_affines') made inside the same call
         lengths = lengths_of(m, lengths)
         scale, shift = norm.bn.eval_affine()
-        out = amx_ext().amx_norm_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, lengths, scale, shift,
+        out = bf16_gemm_ext().amx_norm_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, lengths, scale, shift,
                                         CN_EPS, x_moments or [], moments)
         return (out[0], out[1:]) if moments else out[0]
     if not moments:
-        return amx_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16)
-    y, mean, var = amx_ext().amx_linear_moments(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, None,
+        return bf16_gemm_ext().amx_linear(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16)
+    y, mean, var = bf16_gemm_ext().amx_linear_moments(x, amx.tiles, amx.n_out, lin.bias, add, out_bf16, None, None,
                                                 lengths)
     return y, [mean, var]
 
@@ -1078,7 +1071,7 @@ class CAMF(nn.Module):
         """σ(M(ReLU(M(pooled)))) (B, 1, C) fp32: one extension call where both GEMMs run on AMX tiles."""
         a1, a2 = self.att1.amx_weight(), self.att2.amx_weight()
         if a1 is not None and a2 is not None and pooled.is_contiguous() and fused_ops(pooled) is not None:
-            return amx_ext().channel_gate(pooled, a1.tiles, a1.n_out, self.att1.bias, a2.tiles, a2.n_out,
+            return bf16_gemm_ext().channel_gate(pooled, a1.tiles, a1.n_out, self.att1.bias, a2.tiles, a2.n_out,
                                           self.att2.bias)
         if self.att1.weight.dtype == torch.float32 == pooled.dtype:  # one row a set: torch's GEMM (as ``small``)
             a = F.relu(F.linear(pooled, self.att1.weight, self.att1.bias))
@@ -1137,7 +1130,7 @@ class OAFilter(nn.Module):
         scale, shift = self.bn2.eval_affine()
         h = h.contiguous()  # bf16 from the AMX GEMM before it: read as it is, no fp32 copy
         g = fused_ops(h).row_affine_relu(h, scale.float(), shift.float(), self.l2.weight.dtype == torch.bfloat16)
-        amx = amx_ext() if _packable(self.l2.weight) else None
+        amx = bf16_gemm_ext() if _packable(self.l2.weight) else None
         if amx is not None:  # W₂ (k × k, columns padded to 32) times g on AMX, h + b₂ added in its epilogue
             w2, b2 = self.cluster_weights()
             # fp32 out: (h + b₂ in fp32) + W₂·g, the sum h + b₂ made in the epilogue, never written
@@ -1183,7 +1176,7 @@ class OrderAwareBlock(nn.Module):
         w = self.fuse.weight.dtype
         B, N, C = f.shape
         fw = cast(f, w)
-        amx = amx_ext() if _packable(self.pool.weight) else None
+        amx = bf16_gemm_ext() if _packable(self.pool.weight) else None
         if amx is not None:
             return self._forward_amx(amx, f, fw, m, lengths, moments)
         p_up, p_f = self.fuse_weights()
@@ -1212,7 +1205,7 @@ class OrderAwareBlock(nn.Module):
     def unpool_weights(self) -> tuple[AmxWeight, torch.Tensor]:
         """DiffUnpool's AMX operands, kept: the weight packed with zero rows up to k_pad outputs (the softmax
         masks them), and its bias zero-padded to k_pad in fp32."""
-        amx = amx_ext()
+        amx = bf16_gemm_ext()
         k = self.pool.out_features
         k_pad = tile_multiple(k)
         pu = derived(self, "unpool_padded", (self.unpool.weight,),
@@ -1237,7 +1230,8 @@ class OrderAwareBlock(nn.Module):
             return f32_linear(fw, p_f, None, t, moments=True, lengths=lengths)
         if not isinstance(p_f, AmxWeight):
             return packed_linear(fw, p_f, None, residual=t), None
-        y, mean, var = amx_ext().amx_linear_moments(fw.contiguous(), p_f.tiles, C, None, t, False, None, None, lengths)
+        y, mean, var = bf16_gemm_ext().amx_linear_moments(fw.contiguous(), p_f.tiles, C, None, t, False, None, None,
+                                                          lengths)
         return y, [mean, var]
 
     def _forward_f32(self, ext, f, m, lengths, moments, p_up: F32Weight, p_f: F32Weight):
@@ -1504,7 +1498,7 @@ def native_forward(model: CorrMamba) -> object | None:
     if not _fused_enabled() or not model.__dict__.get("_frozen") or _fused_ext() is None:
         return None
     l1 = model.layers[0].cslb.l1
-    if amx_ext() is not None and _packable(l1.weight):
+    if bf16_gemm_ext() is not None and _packable(l1.weight):
         kind, dtype = AmxWeight, torch.bfloat16
     elif isinstance(l1.packed(), F32Weight):
         kind, dtype = F32Weight, torch.float32

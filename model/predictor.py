@@ -55,6 +55,23 @@ class ModelInfo:
     threshold: float
     pose_rule: str = "filter"  # model.pipeline.POSE_RULES: what /pose runs after the filter (the card's)
     sha256: str | None = None  # of the weights file (what a card's figures must name); None untrained
+    cpu_class: str = "none"  # model.runtime.CPU_CLASSES: the ISA level the kernels run at
+    cpu_isa: str = "none"  # the highest ISA level this CPU has (above cpu_class when CORRMAMBA_ISA caps it)
+    gemms: str = ""  # where this dtype's GEMMs run
+
+
+def _gemm_path(dtype: str) -> str:
+    """Where ``dtype``'s GEMMs run in this process (the class's own dtype: its ``gemms``)."""
+    from model.network import bf16_gemm_ext, bf16_gemms_native
+    from model.runtime import cpu_class
+
+    cls = cpu_class()
+    if dtype == cls.dtype:
+        return cls.gemms
+    if dtype == "bf16":
+        return "the extension's bf16 GEMMs" if bf16_gemm_ext() is not None else (
+            "oneDNN's bf16 GEMMs" if bf16_gemms_native() else "PyTorch's plain bf16 GEMMs")
+    return "the extension's linear_f32"
 
 
 def side_channels(n: int, ratios: np.ndarray | None, mutual: np.ndarray | None) -> np.ndarray:
@@ -119,8 +136,8 @@ class Predictor:
         network with ``info.trained`` False — said loudly, never silently."""
         from model import checkpoint as ck
         from model.network import CorrMamba, bf16_gemms_native, count_parameters
-        from model.runtime import resolve_dtype
-        from model.scan import load_kernel, scan_implementation
+        from model.runtime import cpu_class, resolve_dtype
+        from model.scan import cpu_isa_level, load_kernel, scan_implementation
 
         dtype = resolve_dtype(dtype)
         load_kernel()
@@ -151,7 +168,8 @@ class Predictor:
                                     f"model card {path.with_suffix('.json')}: pose_rule")
         info = ModelInfo(name="CorrMamba", version=version, params=count_parameters(model),
                          scan_impl=scan_implementation(), dtype=dtype, trained=trained, weights=where,
-                         threshold=threshold, pose_rule=pose_rule, sha256=sha)
+                         threshold=threshold, pose_rule=pose_rule, sha256=sha, cpu_class=cpu_class().name,
+                         cpu_isa=cpu_isa_level(), gemms=_gemm_path(dtype))
         return cls(model, info, threshold)
 
     def _forward(self, sets: list[MatchInput], trace=None) -> dict:

@@ -6,14 +6,16 @@ u, delta, z (b, l, d); B, C (b, l, n); optional per-sequence ``lengths``. Both r
 ``model/csrc`` (JIT-built once, cached) through a ``torch.autograd.Function`` and fall back, with a loud
 warning, to ``selective_scan_ref``, the readable pure-PyTorch reference they are tested against.
 
-Environment: ``CORRMAMBA_SCAN=reference`` forces the reference; ``CORRMAMBA_SCAN_ISA=avx2|avx512`` picks the
-kernel's vector ISA (default: the best the CPU has); ``CORRMAMBA_EXT_DIR`` is the build cache;
+Environment: ``CORRMAMBA_SCAN=reference`` forces the reference; ``CORRMAMBA_ISA`` caps the ISA level of every
+kernel of the extension (``ISA_LEVELS``; default: the best the CPU has; ``none``: no extension, the plain
+PyTorch twins everywhere), and ``set_isa`` does the same at run time; ``CORRMAMBA_EXT_DIR`` is the build cache;
 ``CORRMAMBA_SCAN_CHUNK`` the checkpoint interval (default 16 steps).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import glob
 import hashlib
 import importlib.util
@@ -38,6 +40,9 @@ _LDFLAGS = ["-fopenmp"]
 # K = 64; the forward is insensitive to K. Checkpoints cost b*(l/K)*n*d floats while training.
 CHUNK = int(os.environ.get("CORRMAMBA_SCAN_CHUNK", "16"))
 _ISAS = {"avx512": 2, "avx2": 1}
+# The extension's ISA levels (model/csrc/isa.h), in order: each runs the kernels of those before it too.
+ISA_LEVELS = ("none", "avx2", "avx512", "avx512_bf16", "amx")
+_isa_listeners: list = []  # caches of what the ISA level decides, cleared when it changes (set_isa)
 
 _lock = threading.Lock()
 _ext: ModuleType | None = None
@@ -119,44 +124,105 @@ def load_kernel() -> ModuleType | None:
 
     Returns the extension module, or None (with a warning, once) when it cannot be built or the CPU has
     no AVX2/AVX-512; callers then use the reference."""
-    global _ext, _load_error, _tried
+    global _tried
     with _lock:
-        if _tried:
-            return _ext
-        _tried = True
-        try:
-            from torch.utils.cpp_extension import load
+        if not _tried:
+            _build()
+            _tried = True
+    return _ext if _ext is None or _ext.isa_level() > 0 else None
 
-            name = _build_name()
-            build_dir = os.path.join(_ext_dir(), name)
-            prebuilt = os.path.join(build_dir, f"{name}.so")
-            if os.path.exists(prebuilt):
-                # The name hashes sources, flags and torch: an existing .so is current. Import it directly:
-                # cpp_extension.load would take a lock file, which fails on a read-only root filesystem.
-                ext = _import_prebuilt(name, prebuilt)
-            else:
-                os.makedirs(build_dir, exist_ok=True)
-                ext = load(
-                    name=name,
-                    sources=_sources(),
-                    extra_cflags=_CFLAGS,
-                    extra_ldflags=_LDFLAGS,
-                    extra_include_paths=[_CSRC],
-                    build_directory=build_dir,
-                    verbose=False,
-                )
-            if ext.best_isa() == 0:
-                raise RuntimeError("CPU supports neither AVX-512 nor AVX2+FMA")
-            _ext = ext
-        except Exception as exc:  # no compiler, headers, ISA...: keep serving, slowly, and say so loudly
-            _load_error = f"{type(exc).__name__}: {exc}".strip().splitlines()[0][:500]
-            msg = (
-                "corrmamba: the CPU selective-scan kernel is unavailable "
-                f"({_load_error}); falling back to the pure-PyTorch reference (~100x slower)"
+
+def _build() -> None:
+    """Build or import the extension into ``_ext`` (a bad CORRMAMBA_ISA raises; a failed build warns)."""
+    global _ext, _load_error
+    want = _env_isa()
+    try:
+        from torch.utils.cpp_extension import load
+
+        name = _build_name()
+        build_dir = os.path.join(_ext_dir(), name)
+        prebuilt = os.path.join(build_dir, f"{name}.so")
+        if os.path.exists(prebuilt):
+            # The name hashes sources, flags and torch: an existing .so is current. Import it directly:
+            # cpp_extension.load would take a lock file, which fails on a read-only root filesystem.
+            ext = _import_prebuilt(name, prebuilt)
+        else:
+            os.makedirs(build_dir, exist_ok=True)
+            ext = load(
+                name=name,
+                sources=_sources(),
+                extra_cflags=_CFLAGS,
+                extra_ldflags=_LDFLAGS,
+                extra_include_paths=[_CSRC],
+                build_directory=build_dir,
+                verbose=False,
             )
-            log.warning(msg)
-            warnings.warn(msg, RuntimeWarning, stacklevel=2)
-        return _ext
+        if ext.cpu_isa_level() == 0:
+            raise RuntimeError("CPU supports neither AVX-512 nor AVX2+FMA")
+        if want is not None:
+            ext.set_isa_cap(ISA_LEVELS.index(want))
+        _ext = ext
+    except Exception as exc:  # no compiler, headers, ISA...: keep serving, slowly, and say so loudly
+        _load_error = f"{type(exc).__name__}: {exc}".strip().splitlines()[0][:500]
+        msg = (
+            "corrmamba: the CPU selective-scan kernel is unavailable "
+            f"({_load_error}); falling back to the pure-PyTorch reference (~100x slower)"
+        )
+        log.warning(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+
+
+def _env_isa() -> str | None:
+    want = os.environ.get("CORRMAMBA_ISA", "").strip().lower()
+    if not want:
+        return None
+    if want not in ISA_LEVELS:
+        raise ValueError(f"CORRMAMBA_ISA must be one of {', '.join(ISA_LEVELS)}, got {want!r}")
+    return want
+
+
+def on_isa_change(fn):
+    """Register ``fn`` (a ``functools.cache``d function of the ISA level) to be cleared by ``set_isa``."""
+    _isa_listeners.append(fn)
+    return fn
+
+
+def isa_level() -> str:
+    """The ISA level the extension's kernels run at (``ISA_LEVELS``): "none" without the extension."""
+    ext = load_kernel()
+    return "none" if ext is None else ISA_LEVELS[int(ext.isa_level())]
+
+
+def cpu_isa_level() -> str:
+    """The highest ISA level this CPU runs (whatever the cap): "none" where the extension does not load."""
+    load_kernel()
+    return "none" if _ext is None else ISA_LEVELS[int(_ext.cpu_isa_level())]
+
+
+def set_isa(level: str | None) -> str:
+    """Cap every kernel's ISA level at ``level`` (None: the CPU's best), so that one host runs the copies
+    written for lesser CPUs; returns the level now in use. Models frozen before keep the packed weights of
+    the level they were frozen at: freeze (build) them after the change."""
+    if level is not None and level not in ISA_LEVELS:
+        raise ValueError(f"ISA level must be one of {', '.join(ISA_LEVELS)}, got {level!r}")
+    load_kernel()
+    if _ext is not None:
+        _ext.set_isa_cap(len(ISA_LEVELS) - 1 if level is None else ISA_LEVELS.index(level))
+    for fn in _isa_listeners:
+        fn.cache_clear()
+    return isa_level()
+
+
+@contextlib.contextmanager
+def isa_override(level: str | None):
+    """``set_isa(level)`` for the block, then back to the level before it."""
+    before = None if _ext is None else ISA_LEVELS[int(_ext.isa_level())]
+    cap_before = before if before != cpu_isa_level() else None
+    set_isa(level)
+    try:
+        yield isa_level()
+    finally:
+        set_isa(cap_before)
 
 
 def _forced_reference() -> bool:
@@ -171,15 +237,12 @@ def scan_implementation() -> str:
 
 
 def kernel_isa() -> str | None:
-    """Vector ISA the kernel uses ("avx512" / "avx2"), or None when the reference runs."""
+    """Vector width the scan and kNN kernels use ("avx512" / "avx2", by the ISA level), or None when the
+    reference runs."""
     ext = None if _forced_reference() else load_kernel()
     if ext is None:
         return None
-    best = int(ext.best_isa())
-    want = os.environ.get("CORRMAMBA_SCAN_ISA", "").strip().lower()
-    if want in _ISAS and _ISAS[want] <= best:
-        return want
-    return "avx512" if best == 2 else "avx2"
+    return "avx512" if int(ext.best_isa()) == 2 else "avx2"
 
 
 class _ScanChannelsLast(torch.autograd.Function):

@@ -123,6 +123,10 @@ class ModelResponse(BaseModel):
     params: int
     scan_impl: str
     dtype: str
+    cpu_class: str = Field(description="the CPU class whose kernels run (its ISA level: amx, avx512_bf16, avx512, "
+                                       "avx2, none)")
+    cpu_isa: str = Field(description="the highest ISA level this CPU has (above cpu_class when CORRMAMBA_ISA caps it)")
+    gemms: str = Field(description="where this dtype's GEMMs run")
     trained: bool
     weights: str
     sha256: str | None = Field(description="SHA-256 of the weights file (the model card's); null when untrained")

@@ -11,10 +11,11 @@ from model.network import LGPL, CorrMamba, DecisionTrace, MambaBlock, NormAct, O
 from model.scan import load_kernel
 
 ext = load_kernel()
-pytestmark = pytest.mark.skipif(ext is None or ext.best_isa() < 1, reason="fused ops need the AVX2 or AVX-512 kernel")
+pytestmark = [pytest.mark.skipif(ext is None, reason="fused ops need the AVX2 or AVX-512 kernel"),
+              pytest.mark.usefixtures("isa_level")]  # each test at every ISA level this host runs
 
 # Pre-packed bf16 weights: AMX tiles or oneDNN's layout, which needs oneDNN's bf16 (AVX-512 BF16 or AMX).
-packed_bf16 = pytest.mark.skipif(not network._mkldnn() and network.amx_ext() is None,
+packed_bf16 = pytest.mark.skipif(not network._mkldnn() and network.bf16_gemm_ext() is None,
                                  reason="no packed bf16 GEMMs on this CPU")
 
 
@@ -291,7 +292,7 @@ def test_packed_bf16_gemms_match_plain_and_follow_parameter_changes(plain):
     assert y.requires_grad
 
 
-@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.isa_min("avx512_bf16")
 @pytest.mark.parametrize("rows,k,n_out", [(1, 32, 32), (37, 128, 1), (64, 128, 128), (203, 384, 128),
                                           (2000, 128, 500), (45, 256, 40)])
 def test_amx_linear_matches_float_products_with_tails_bias_and_residual(rows, k, n_out):
@@ -346,7 +347,7 @@ def test_amx_linear_matches_float_products_with_tails_bias_and_residual(rows, k,
         ext.amx_linear(x, tiles, n_out, b, None, False, add_row=row)
 
 
-@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.isa_min("avx512_bf16")
 def test_amx_per_set_operands_packed_on_the_fly():
     """Per-set weights (B, ...) from amx_pack (W = src) and amx_pack_t (W = srcᵀ, K padded with zeros), as the
     order-aware block packs its point features and clusters."""
@@ -365,7 +366,7 @@ def test_amx_per_set_operands_packed_on_the_fly():
     assert torch.allclose(out_t, x_k[..., :45].float() @ src.float(), atol=1e-4, rtol=1e-5)
 
 
-@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.isa_min("avx512_bf16")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
     """amx_linear with a norm unit's per-set affine (pre_a, pre_s) stages relu(a x + s) in bf16 exactly as
@@ -408,7 +409,7 @@ def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
         ext.amx_linear(x, tiles, 96, b, None, True, None, a[:2], s[:2])
 
 
-@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.isa_min("avx512_bf16")
 def test_gemm_epilogue_moments_match_the_moments_of_its_output():
     """amx_linear_moments: the output of amx_linear, and per-set mean and variance over each set's valid rows
     of what it stored (bf16 or fp32, with a residual), as masked_moments reads them back; the norm unit then
@@ -421,7 +422,8 @@ def test_gemm_epilogue_moments_match_the_moments_of_its_output():
             y, mean, var = ext.amx_linear_moments(x, tiles, 96, b, add, out_bf16, None, None, lengths)
             assert torch.equal(y, ext.amx_linear(x, tiles, 96, b, add, out_bf16))
             want_mean, want_var = ext.masked_moments(y, lengths)
-            assert torch.allclose(mean, want_mean, atol=1e-6, rtol=1e-5)
+            # fp32 partials per 32-row block against double chunks: ~1e-6 apart where a mean is near 0
+            assert torch.allclose(mean, want_mean, atol=1e-5, rtol=1e-5)
             assert torch.allclose(var, want_var, atol=1e-6, rtol=1e-5)
             for got, want in zip(network.norm_affines(y, m, lengths, unit, moments=[mean, var])[0],
                                  network.norm_affines(y, m, lengths, unit)[0], strict=True):
@@ -520,7 +522,7 @@ def test_skinny_fp32_linear_matches_plain_on_strided_rows(plain, k, n_out, bias)
     row counts off the 4-row blocks, against F.linear (the plain twin)."""
     torch.manual_seed(0)
     lin = network.Linear(k, n_out, bias=bias).requires_grad_(False)
-    assert network._skinny(lin.weight)
+    assert isinstance(lin.packed(), network.F32Weight)
     for rows in (1, 7, 301):
         x = torch.randn(2, rows, k + 5)[..., 2 : 2 + k]
         with torch.inference_mode():
@@ -644,9 +646,8 @@ def test_fp32_gemm_softmax_epilogue_is_the_separate_softmax():
             ext.linear_f32(empty.contiguous(), wt, 500, moments=True, softmax=True)
 
 
-@pytest.mark.skipif(ext is None or ext.best_isa() != 1, reason="the fp32 GEMMs run on linear_f32 on AVX2-only CPUs")
-def test_fp32_layers_run_the_extension_gemm_without_avx512(plain):
-    """On AVX2 CPUs the fp32 GEMMs of an inference forward are linear_f32's: torch runs only the channel
+def test_fp32_layers_run_the_extension_gemm(plain):
+    """The fp32 GEMMs of an inference forward are linear_f32's: torch runs only the channel
     gate's two one-row products per layer; the network's outputs match the plain twins' (BLAS) with the same
     choices."""
     torch.manual_seed(0)
@@ -727,7 +728,7 @@ def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
     assert {"fuse_up", "fuse_f"} <= set(oa.__dict__["_packed"])
 
 
-@pytest.mark.skipif(network.amx_ext() is None, reason="the fused channel gate runs on AMX tiles")
+@pytest.mark.isa_min("avx512_bf16")  # the fused channel gate runs on the bf16 GEMMs
 def test_channel_gate_matches_plain(plain):
     torch.manual_seed(0)
     model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50))).requires_grad_(False)
@@ -888,7 +889,7 @@ def test_lgpl_training_gradients_match_plain_autograd(plain):
         assert rel(fused, exact) <= 1.5 * rel(twin, exact) + 1e-3, (rel(fused, exact), rel(twin, exact))
 
 
-@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.isa_min("avx512_bf16")
 @pytest.mark.parametrize("rows,o,i", [(1, 3, 5), (37, 40, 256), (1025, 128, 384), (1200, 500, 128)])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_amx_weight_gradient_matches_float_products_and_ignores_threads(rows, o, i, dtype):
@@ -914,7 +915,7 @@ def test_amx_weight_gradient_matches_float_products_and_ignores_threads(rows, o,
     assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
 
 
-@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.isa_min("avx512_bf16")
 @pytest.mark.parametrize("n_out,residual,x_grad", [(96, True, True), (500, False, True), (128, False, False)])
 def test_amx_training_linear_gradients_match_fp32_autograd(n_out, residual, x_grad):
     """Under bf16 autocast a training linear runs on the tiles (forward, dx, dW, db, the residual's identity
@@ -960,7 +961,7 @@ def test_sequence_graph_matches_the_torch_twin(monkeypatch):
         ext.sequence_graph(order, nbr + 57)
 
 
-@pytest.mark.skipif(ext is None or not ext.amx_available(), reason="needs AMX-BF16")
+@pytest.mark.isa_min("avx512_bf16")
 def test_amx_linear_refuses_zero_rows():
     """A GEMM without rows is a clear error, not a division by zero that kills the process."""
     w = ext.amx_pack(torch.randn(32, 32).bfloat16())

@@ -1,7 +1,7 @@
 """The native forward (model/csrc/forward.cpp) against the Python fast path it replaces: the same kernels on
-the same operands, so every output must be equal bit for bit, alone and padded into a batch. It runs bf16 on
-AMX CPUs and fp32 on CPUs without AVX-512 (every fp32 GEMM on linear_f32 there); each test runs the dtypes
-this CPU has it for."""
+the same operands, so every output must be equal bit for bit, alone and padded into a batch. It runs fp32 with
+every GEMM on linear_f32 at every ISA level, and bf16 on the bf16 GEMMs (AVX512_BF16 or AMX); each test runs
+at every ISA level this host runs, in each dtype that level has it for."""
 
 from __future__ import annotations
 
@@ -9,20 +9,26 @@ import numpy as np
 import pytest
 import torch
 
-import model.network as network
-from model.network import DecisionTrace, amx_ext
+from model import network, scan
+from model.network import DecisionTrace
 from model.predictor import MatchInput, Predictor
 
-# bf16: its GEMMs on AMX tiles; fp32: on linear_f32, where the CPU has the extension but no AVX-512.
-NATIVE = (["bf16"] if amx_ext() is not None else []) + (
-    ["fp32"] if network._fused_ext() is not None and network._avx512_ext() is None else [])
-pytestmark = pytest.mark.skipif(not NATIVE, reason="the native forward runs bf16 on AMX, fp32 without AVX-512")
-ISA = network._native_isa(torch.zeros(1, 1, 4))  # the vector ISA the predictor passes
+from conftest import _RANK, HOST_ISA_LEVELS
 
 
-@pytest.fixture(scope="module", params=NATIVE)
+def _native_dtypes(level: str) -> list[str]:
+    return ["fp32"] + (["bf16"] if _RANK[level] >= _RANK["avx512_bf16"] else [])
+
+
+CASES = [(lv, dt) for lv in HOST_ISA_LEVELS for dt in _native_dtypes(lv)]
+pytestmark = pytest.mark.skipif(not CASES, reason="the native forward needs the extension")
+
+
+@pytest.fixture(scope="module", params=CASES, ids=[f"{lv}-{dt}" for lv, dt in CASES])
 def pred(request) -> Predictor:
-    return Predictor.load(dtype=request.param)
+    level, dtype = request.param
+    with scan.isa_override(level):
+        yield Predictor.load(dtype=dtype)
 
 
 def _set(rng: np.random.Generator, n: int, side: bool = True) -> MatchInput:
@@ -51,16 +57,25 @@ def _assert_equal(out: dict, ref: dict) -> None:
     assert torch.equal(out["scores"], ref["scores"])
 
 
-def test_attached_only_where_it_applies(monkeypatch):
-    for dtype in ("bf16", "fp32"):
-        assert ("_native" in Predictor.load(dtype=dtype).model.__dict__) == (dtype in NATIVE)
-    monkeypatch.setenv("CORRMAMBA_NATIVE", "0")
-    for dtype in NATIVE:
-        assert "_native" not in Predictor.load(dtype=dtype).model.__dict__
-    monkeypatch.delenv("CORRMAMBA_NATIVE")
-    monkeypatch.setenv("CORRMAMBA_FUSED", "0")  # the plain twins (BLAS GEMMs): nothing to run natively
-    for dtype in NATIVE:
-        assert "_native" not in Predictor.load(dtype=dtype).model.__dict__
+@pytest.mark.parametrize("level", HOST_ISA_LEVELS)
+def test_attached_only_where_it_applies(monkeypatch, level):
+    with scan.isa_override(level):
+        for dtype in ("bf16", "fp32"):
+            assert ("_native" in Predictor.load(dtype=dtype).model.__dict__) == (dtype in _native_dtypes(level))
+        monkeypatch.setenv("CORRMAMBA_NATIVE", "0")
+        for dtype in _native_dtypes(level):
+            assert "_native" not in Predictor.load(dtype=dtype).model.__dict__
+        monkeypatch.delenv("CORRMAMBA_NATIVE")
+        monkeypatch.setenv("CORRMAMBA_FUSED", "0")  # the plain twins (BLAS GEMMs): nothing to run natively
+        for dtype in _native_dtypes(level):
+            assert "_native" not in Predictor.load(dtype=dtype).model.__dict__
+
+
+def test_nothing_native_without_the_extension():
+    with scan.isa_override("none"):
+        for dtype in ("bf16", "fp32"):
+            p = Predictor.load(dtype=dtype)
+            assert "_native" not in p.model.__dict__ and p.info.scan_impl == "reference"
 
 
 @pytest.mark.parametrize("sizes", [[64], [0], [1], [5], [9], [700], [2000]])
@@ -124,7 +139,7 @@ def test_observed_forwards_take_the_python_path(pred, monkeypatch):
 def test_training_mode_takes_the_python_path(monkeypatch):
     """The native forward is the eval-mode network: a model put back into training mode runs its Python path
     (on a predictor of its own: a training-mode forward updates the batch-norm statistics)."""
-    pred = Predictor.load(dtype=NATIVE[0])
+    pred = Predictor.load(dtype="fp32")
     native = pred.model.__dict__["_native"]
     calls = []
     monkeypatch.setitem(pred.model.__dict__, "_native", lambda *a: calls.append(1) or native(*a))
@@ -134,8 +149,14 @@ def test_training_mode_takes_the_python_path(monkeypatch):
     assert calls == []
 
 
+def _isa() -> int:
+    """The vector ISA the predictor passes at the level in use."""
+    return network._native_isa(torch.zeros(1, 1, 4))
+
+
 def test_bad_input_is_refused(pred):
     native = pred.model.__dict__["_native"]
+    ISA = _isa()
     x = torch.zeros(1, 8, 4, dtype=torch.float64)
     with pytest.raises(RuntimeError, match="x must be contiguous fp32"):
         native(x, torch.zeros(1, 8, 3), None, ISA)
@@ -150,6 +171,7 @@ def test_runs_without_the_gil(pred):
     import threading
 
     native = pred.model.__dict__["_native"]
+    ISA = _isa()
     x = torch.from_numpy(np.random.default_rng(6).uniform(-0.6, 0.6, (1, 4000, 4)).astype(np.float32))
     started = threading.Event()
 

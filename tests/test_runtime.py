@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from model import runtime
+from model import runtime, scan
 from model.predictor import MatchInput, Predictor
 
 
@@ -22,23 +22,12 @@ def test_tune_allocator_applies_on_glibc():
 
 @pytest.mark.parametrize("policy, dtype, points, want", [
     ("PASSIVE", "bf16", 64, 1), ("PASSIVE", "bf16", 8192, 1), ("PASSIVE", "bf16", 65536, 1),
-    ("PASSIVE", "fp32", 1499, 1), ("PASSIVE", "fp32", 1500, 2), ("passive", "fp32", 100, 1),
+    ("PASSIVE", "fp32", 2999, 1), ("PASSIVE", "fp32", 3000, 2), ("passive", "fp32", 100, 1),
     ("", "fp32", 64, 2), ("ACTIVE", "bf16", 64, 2)])
 def test_forward_threads_rule(monkeypatch, policy, dtype, points, want):
     monkeypatch.setenv("OMP_WAIT_POLICY", policy)
-    monkeypatch.setattr(runtime, "avx512_available", lambda: True)
     assert runtime.forward_threads(points, 2, dtype) == want
     assert runtime.forward_threads(points, 1, dtype) == 1
-
-
-@pytest.mark.parametrize("points, want", [(1500, 1), (2999, 1), (3000, 2)])
-def test_forward_threads_without_avx512(monkeypatch, points, want):
-    """fp32 on an AVX2-only CPU (its GEMMs in the extension's team) has its own threshold; bf16 stays on one
-    torch thread."""
-    monkeypatch.setenv("OMP_WAIT_POLICY", "PASSIVE")
-    monkeypatch.setattr(runtime, "avx512_available", lambda: False)
-    assert runtime.forward_threads(points, 2, "fp32") == want
-    assert runtime.forward_threads(points, 2, "bf16") == 1
 
 
 def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
@@ -58,16 +47,45 @@ def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
         torch.set_num_threads(before)
 
 
-def test_auto_dtype_is_bf16_exactly_where_the_amx_gemms_run():
-    from model.scan import load_kernel
-
-    ext = load_kernel()
-    amx = ext is not None and ext.best_isa() == 2 and ext.amx_available()
-    assert runtime.resolve_dtype("auto") == ("bf16" if amx else "fp32")
+@pytest.mark.parametrize("level, dtype", [("amx", "bf16"), ("avx512_bf16", "bf16"), ("avx512", "fp32"),
+                                          ("avx2", "fp32"), ("none", "fp32")])
+def test_cpu_class_table_by_isa_level(monkeypatch, level, dtype):
+    """The class and ``auto``'s dtype follow the ISA level (the CPU's capabilities, mocked here)."""
+    monkeypatch.setattr(scan, "isa_level", lambda: level)
+    assert runtime.cpu_class().name == level
+    assert runtime.resolve_dtype("auto") == dtype
     assert runtime.resolve_dtype("fp32") == "fp32" and runtime.resolve_dtype("bf16") == "bf16"
     with pytest.raises(ValueError, match="dtype must be one of"):
         runtime.resolve_dtype("fp16")
-    assert Predictor.load(dtype="auto").info.dtype == runtime.resolve_dtype("auto")
+
+
+def test_every_isa_level_has_one_class():
+    assert tuple(runtime.CPU_CLASSES) == tuple(reversed(scan.ISA_LEVELS))
+    assert all(c.name == k for k, c in runtime.CPU_CLASSES.items())
+
+
+@pytest.mark.parametrize("level", scan.ISA_LEVELS)
+def test_isa_cap_picks_the_class_and_the_auto_dtype_of_each_level_the_host_runs(level):
+    """The cap reaches the extension (every kernel reads its level) and the class table; a level above the
+    CPU's is clamped to the CPU's."""
+    cpu = scan.cpu_isa_level()
+    expect = level if scan.ISA_LEVELS.index(level) <= scan.ISA_LEVELS.index(cpu) else cpu
+    with scan.isa_override(level):
+        assert scan.isa_level() == expect
+        assert runtime.cpu_class().name == expect
+        p = Predictor.load(dtype="auto")
+        assert p.info.dtype == runtime.CPU_CLASSES[expect].dtype
+        assert p.info.cpu_class == expect
+        assert (scan.load_kernel() is None) == (expect == "none")
+    assert scan.isa_level() == cpu
+
+
+def test_bad_isa_level_is_refused(monkeypatch):
+    with pytest.raises(ValueError, match="ISA level must be one of"):
+        scan.set_isa("sse2")
+    monkeypatch.setenv("CORRMAMBA_ISA", "neon")
+    with pytest.raises(ValueError, match="CORRMAMBA_ISA must be one of"):
+        scan._env_isa()
 
 
 @pytest.mark.parametrize("native", [True, False])

@@ -30,6 +30,13 @@ def kernel():
     return ext
 
 
+@pytest.fixture(autouse=True)
+def _full_isa():
+    """Each test ends at the CPU's own ISA level, whatever it capped."""
+    yield
+    scan.set_isa(None)
+
+
 def isas() -> list[str]:
     ext = scan.load_kernel()
     best = int(ext.best_isa()) if ext is not None else 0
@@ -92,7 +99,7 @@ def assert_close(got: torch.Tensor, want: torch.Tensor, rel: float, what: str) -
 
 def check_against_reference(x64: dict, softplus: bool, isa: str, monkeypatch, rel=2e-5) -> None:
     """fp32 kernel vs float64 reference: forward and every gradient."""
-    monkeypatch.setenv("CORRMAMBA_SCAN_ISA", isa)
+    scan.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
     x32 = {k: None if v is None else v.float() for k, v in x64.items()}
     gy = torch.randn(x64["u"].shape, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     y_ref, g_ref = grads(lambda v: ref_cl(v, softplus), x64, gy, single_thread=True)
@@ -172,7 +179,7 @@ def test_inference_reads_sliced_b_c_and_bf16_z_in_place(isa, monkeypatch):
     copies, with lengths and d off the vector width."""
     if isa not in isas():
         pytest.skip(f"CPU lacks {isa}")
-    monkeypatch.setenv("CORRMAMBA_SCAN_ISA", isa)
+    scan.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
     b, d, n, l = 3, 37, 16, 90
     x = make(b, d, n, l, seed=12, dtype=torch.float32)
     g = torch.Generator().manual_seed(3)
@@ -197,7 +204,7 @@ def test_delta_projection_inside_the_kernel_matches_the_explicit_product(isa, mo
     of the explicit product; with gradients the product is formed first and W gets its gradient."""
     if isa not in isas():
         pytest.skip(f"CPU lacks {isa}")
-    monkeypatch.setenv("CORRMAMBA_SCAN_ISA", isa)
+    scan.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
     b, d, n, l, r = 2, 37, 16, 90, 8
     x = make(b, d, n, l, seed=13, dtype=torch.float32)
     g = torch.Generator().manual_seed(5)
@@ -449,21 +456,31 @@ def test_build_command_fails_when_the_kernel_cannot_be_built(monkeypatch, capsys
     assert "kernel unavailable: RuntimeError: no compiler" in capsys.readouterr().out
 
 
-def test_isa_specific_ops_refuse_a_cpu_without_their_isa(kernel):
-    """The SIMD (AVX2 or AVX-512), AVX-512 and AMX entry points check the CPU first: called where it lacks
-    their ISA they raise, where running them would kill the whole process with SIGILL; where it has the ISA
-    they run."""
+@pytest.mark.parametrize("level", ["none", "avx2", "avx512", "avx512_bf16", "amx"])
+def test_isa_specific_ops_refuse_a_level_without_their_isa(kernel, level):
+    """The SIMD (AVX2 or AVX-512) and bf16 GEMM entry points check the ISA level first: called above it they
+    raise, where running them would kill the whole process with SIGILL (or run a copy the cap excludes);
+    at or below it they run."""
+    if scan.ISA_LEVELS.index(level) > scan.ISA_LEVELS.index(scan.cpu_isa_level()):
+        pytest.skip(f"this CPU lacks {level}")
+    scan.set_isa(level)
+    rank = scan.ISA_LEVELS.index(level)
     x, idx = torch.arange(24.0).view(2, 3, 4), torch.tensor([[2, 0], [1, 1]])
-    assert kernel.best_isa() >= 1  # the extension loads only on AVX2 or AVX-512 CPUs
-    torch.testing.assert_close(kernel.softmax_rows(x, None, False), torch.softmax(x, -1))
-    assert torch.equal(kernel.take_rows(x, idx), x[torch.arange(2)[:, None], idx])
-    (y,) = kernel.linear_f32(x[0], torch.ones(4, 16), 3)
-    assert torch.equal(y, x[0].sum(1, keepdim=True).expand(3, 3))
+    assert int(kernel.isa_level()) == rank and int(kernel.best_isa()) == min(rank, 2)
     w = torch.zeros(32, 32, dtype=torch.bfloat16)
-    if kernel.amx_available():
+    if rank >= 1:
+        torch.testing.assert_close(kernel.softmax_rows(x, None, False), torch.softmax(x, -1))
+        assert torch.equal(kernel.take_rows(x, idx), x[torch.arange(2)[:, None], idx])
+        (y,) = kernel.linear_f32(x[0], torch.ones(4, 16), 3)
+        assert torch.equal(y, x[0].sum(1, keepdim=True).expand(3, 3))
+    else:
+        with pytest.raises(RuntimeError, match="AVX2 and FMA"):
+            kernel.softmax_rows(x, None, False)
+    assert bool(kernel.amx_available()) == (level == "amx")
+    if rank >= scan.ISA_LEVELS.index("avx512_bf16"):
         assert kernel.amx_pack(w).numel() > 0
     else:
-        with pytest.raises(RuntimeError, match="AMX"):
+        with pytest.raises(RuntimeError, match="AMX tiles or AVX512_BF16"):
             kernel.amx_pack(w)
-        with pytest.raises(RuntimeError, match="AMX"):  # bf16 GEMM weights: the AMX forward
+        with pytest.raises(RuntimeError, match="AMX tiles or AVX512_BF16"):  # bf16 GEMM weights: the bf16 forward
             kernel.NativeForward([{"cslb.l1": w}], [{}], {}, 1e-5)

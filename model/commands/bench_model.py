@@ -28,7 +28,7 @@ import torch
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n", default="2000", help="correspondences per set (comma list)")
     p.add_argument("--batch", default="1", help="sets per forward (comma list)")
-    p.add_argument("--dtype", default="fp32", help="fp32 | bf16 (comma list)")
+    p.add_argument("--dtype", default="auto", help="auto (the CPU class's) | fp32 | bf16 (comma list)")
     p.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--threads", type=int, default=None)
@@ -50,7 +50,9 @@ def bench_model(predictor, n: int, batch: int, repeats: int, profile: bool = Fal
         predictor.predict(sets)
         times.append(time.perf_counter() - t)
     med = statistics.median(times)
-    out = {"n": n, "batch": batch, "dtype": predictor.info.dtype, "median_ms": round(1000 * med, 3),
+    info = predictor.info
+    out = {"n": n, "batch": batch, "dtype": info.dtype, "cpu_class": info.cpu_class, "cpu_isa": info.cpu_isa,
+           "gemms": info.gemms, "median_ms": round(1000 * med, 3),
            "pairs_per_s": round(batch / med, 3), "params": predictor.info.params,
            "scan_impl": predictor.info.scan_impl, "forward": predictor.forward_path, "threads": predictor.max_threads,
            "threads_used": forward_threads(n * batch, predictor.max_threads, predictor.info.dtype),

@@ -1,4 +1,6 @@
 // bf16 GEMMs on AMX tiles with the network's epilogue fused: y = x Wᵀ + bias (+ add), stored as bf16 or fp32.
+// CPUs with AVX512_BF16 but no AMX (Zen 4/5, Cooper Lake) run the same code on the same packed operands, each
+// tile product done by VDPBF16PS in registers (dp_block); only the accumulation order differs.
 //
 // Why not oneDNN's linear: each of its calls costs ~20 µs of set-up (primitive descriptor, cache lookup,
 // execution context), which is most of a small set's GEMM time; and a residual add after it is one more pass
@@ -12,8 +14,6 @@
 // W = srcᵀ (amx_pack_t), and a row softmax can replace the plain epilogue (the DiffPool/unpool maps).
 #include <torch/extension.h>
 #include <immintrin.h>
-#include <sys/syscall.h>
-#include <unistd.h>
 
 #include <algorithm>
 #include <cstdint>
@@ -30,23 +30,8 @@
 
 namespace corrmamba {
 
-namespace {
-
-constexpr long kArchReqXcompPerm = 0x1023;  // arch_prctl: ask the kernel for an extended state component
-constexpr long kXfeatureXtiledata = 18;      // the AMX tile data
-
-bool request_amx() {
-  __builtin_cpu_init();
-  if (!__builtin_cpu_supports("amx-bf16") || !__builtin_cpu_supports("avx512bf16")) return false;
-  return syscall(SYS_arch_prctl, kArchReqXcompPerm, kXfeatureXtiledata) == 0;
-}
-
-}  // namespace
-
-bool amx_available() {
-  static const bool ok = request_amx();
-  return ok;
-}
+bool amx_available() { return use_amx(); }
+bool bf16_gemm_available() { return use_bf16_dot(); }
 
 }  // namespace corrmamba
 
@@ -65,6 +50,38 @@ struct alignas(64) TileConfig {
 };
 
 using namespace simd;  // tail, ld, st, exp_row (simd.h)
+
+// The tile products of one 32 x 32 output block without AMX: C (32 x 32 fp32, row stride ldc) = Σ over KB K
+// steps of A (32 rows x 32 bf16, row r at a + r lda, step kb at a + kb a_step) times two B tiles (16 K pairs x
+// 16 columns, the second 512 elements after the first, step kb at b + kb b_step): what tiles 0-3 hold after
+// the loop of _tile_dpbf16ps(0..3, 4/5, 6/7). Eight rows at a time keep 16 accumulators in registers; each A
+// pair is broadcast once for both column halves.
+inline void dp_block(const uint16_t* a, int64_t lda, int64_t a_step, const uint16_t* b, int64_t b_step,
+                     int64_t KB, float* c, int64_t ldc) {
+  for (int r0 = 0; r0 < 32; r0 += 8) {
+    __m512 acc[8][2];
+    for (int i = 0; i < 8; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_ps();
+    for (int64_t kb = 0; kb < KB; ++kb) {
+      const uint16_t* bk = b + kb * b_step;
+      const uint16_t* ak = a + r0 * lda + kb * a_step;
+      for (int p = 0; p < 16; ++p) {
+        const __m512bh b0 = (__m512bh)_mm512_loadu_si512(bk + p * 32);
+        const __m512bh b1 = (__m512bh)_mm512_loadu_si512(bk + 512 + p * 32);
+        for (int i = 0; i < 8; ++i) {
+          int32_t pair;
+          std::memcpy(&pair, ak + i * lda + 2 * p, 4);
+          const __m512bh av = (__m512bh)_mm512_set1_epi32(pair);
+          acc[i][0] = _mm512_dpbf16_ps(acc[i][0], av, b0);
+          acc[i][1] = _mm512_dpbf16_ps(acc[i][1], av, b1);
+        }
+      }
+    }
+    for (int i = 0; i < 8; ++i) {
+      _mm512_storeu_ps(c + (r0 + i) * ldc, acc[i][0]);
+      _mm512_storeu_ps(c + (r0 + i) * ldc + 16, acc[i][1]);
+    }
+  }
+}
 
 // This thread's tiles, every one 16 rows x 64 bytes (A: 16 x 32 bf16, B: 16 K pairs x 16 columns, C: 16 x 16
 // fp32); released with _tile_release.
@@ -306,7 +323,8 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
                  int64_t K, int64_t N, int64_t b0, int64_t b1, const Epilogue& ep) {
   const int64_t softmax_n = ep.softmax_n, mom_rows = ep.mom_rows;
   float* mom = ep.mom;
-  load_tile_config();
+  const bool tiles = use_amx();
+  if (tiles) load_tile_config();
   const int64_t Np = round32(N), NB = Np / 16, KB = K / 32;
   alignas(64) float acc[32 * 32];
   uint16_t* stage = nullptr;  // a last block of fewer than 32 rows, zero-padded
@@ -315,11 +333,18 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
     const int64_t r0 = blk * 32, rows = R - r0 < 32 ? R - r0 : 32;
     const uint16_t* a = x.block(r0, rows, K, stage);
     for (int64_t n0 = 0; n0 < Np; n0 += 32) {
+      const uint16_t* b = wp + (n0 / 16) * 16 * 32;
+      if (!tiles) {
+        if (rowbuf != nullptr) {
+          dp_block(a, K, 32, b, NB * 16 * 32, KB, rowbuf + n0, Np);
+          continue;
+        }
+        dp_block(a, K, 32, b, NB * 16 * 32, KB, acc, 32);
+      } else {
       _tile_zero(0);
       _tile_zero(1);
       _tile_zero(2);
       _tile_zero(3);
-      const uint16_t* b = wp + (n0 / 16) * 16 * 32;
       for (int64_t kb = 0; kb < KB; ++kb) {
         _tile_loadd(4, a + kb * 32, K * 2);
         _tile_loadd(5, a + 16 * K + kb * 32, K * 2);
@@ -341,6 +366,7 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
       _tile_stored(1, acc + 16, 128);
       _tile_stored(2, acc + 16 * 32, 128);
       _tile_stored(3, acc + 16 * 32 + 16, 128);
+      }
       if constexpr (std::is_same_v<OutT, uint16_t>) {
         if (n0 + 32 <= N) {
           bf16_epilogue_pair(acc, bias, add, y, r0, rows, N, n0, blk, Np, ep);
@@ -397,7 +423,7 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
   }
   std::free(stage);
   std::free(rowbuf);
-  _tile_release();
+  if (tiles) _tile_release();
 }
 
 template <typename AddT, typename OutT>
@@ -418,7 +444,7 @@ void amx_gemm(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add,
 // one (KB, NB, 16, 32) block per matrix, by pack(matrix, out).
 template <typename Pack>
 at::Tensor pack_batched(const at::Tensor& src_in, int64_t n_out, int64_t K, Pack pack) {
-  TORCH_CHECK(amx_available(), "amx packing: this CPU (or kernel) does not run AMX-BF16");
+  TORCH_CHECK(bf16_gemm_available(), "amx packing: AVX512_BF16 or AMX-BF16 is above the ISA level");
   TORCH_CHECK(src_in.device().is_cpu() && (src_in.dim() == 2 || src_in.dim() == 3),
               "src must be a CPU matrix or batch of matrices");
   auto src = src_in.contiguous();
@@ -512,6 +538,11 @@ void grad_weight_chunk(const G* gy, const X* x, int64_t O, int64_t I, int64_t r0
   }
   for (int64_t ob = 0; ob < OB; ob += 2)
     for (int64_t ib = 0; ib < IB; ib += 2) {
+      float* c = part + ob * 16 * Ip + ib * 16;
+      if (!use_amx()) {  // A rows: 16 outputs a tile, the two tiles adjacent (row stride 32)
+        dp_block(abuf + ob * 16 * 32, 32, OB * 16 * 32, bbuf + ib * 16 * 32, IB * 16 * 32, KC, c, Ip);
+        continue;
+      }
       _tile_zero(0);
       _tile_zero(1);
       _tile_zero(2);
@@ -526,7 +557,6 @@ void grad_weight_chunk(const G* gy, const X* x, int64_t O, int64_t I, int64_t r0
         _tile_dpbf16ps(2, 5, 6);
         _tile_dpbf16ps(3, 5, 7);
       }
-      float* c = part + ob * 16 * Ip + ib * 16;
       _tile_stored(0, c, Ip * 4);
       _tile_stored(1, c + 16, Ip * 4);
       _tile_stored(2, c + 16 * Ip, Ip * 4);
@@ -543,7 +573,7 @@ constexpr int64_t kGradRows = 512;  // rows per chunk: its staged operands (~2 x
 // kGradRows rows make partials that are summed in chunk order, so the result does not depend on the thread
 // count.
 std::vector<at::Tensor> amx_grad_weight(const at::Tensor& gy_in, const at::Tensor& x_in) {
-  TORCH_CHECK(amx_available(), "amx_grad_weight: this CPU (or kernel) does not run AMX-BF16");
+  TORCH_CHECK(bf16_gemm_available(), "amx_grad_weight: AVX512_BF16 or AMX-BF16 is above the ISA level");
   TORCH_CHECK(gy_in.dim() == 2 && x_in.dim() == 2 && gy_in.size(0) == x_in.size(0) && gy_in.is_cpu() &&
                   x_in.is_cpu(), "amx_grad_weight: gy (R, O) and x (R, I) CPU matrices");
   for (const auto* t : {&gy_in, &x_in})
@@ -554,7 +584,8 @@ std::vector<at::Tensor> amx_grad_weight(const at::Tensor& gy_in, const at::Tenso
   const int64_t chunks = std::max<int64_t>(1, (R + kGradRows - 1) / kGradRows);
   std::vector<float> part(static_cast<size_t>(chunks * Op * Ip)), bpart(static_cast<size_t>(chunks * Op), 0.f);
   corrmamba::parallel_for(0, chunks, 1, [&](int64_t c0, int64_t c1) {
-    load_tile_config();
+    const bool tiles = use_amx();
+    if (tiles) load_tile_config();
     const int64_t rows_max = std::max<int64_t>(32, std::min<int64_t>(kGradRows, round32(R)));
     auto* abuf = static_cast<uint16_t*>(std::aligned_alloc(64, rows_max * Op * 2));
     auto* bbuf = static_cast<uint16_t*>(std::aligned_alloc(64, rows_max * Ip * 2));
@@ -577,7 +608,7 @@ std::vector<at::Tensor> amx_grad_weight(const at::Tensor& gy_in, const at::Tenso
     }
     std::free(abuf);
     std::free(bbuf);
-    _tile_release();
+    if (tiles) _tile_release();
   });
   auto gw = at::empty({O, I}, gy.options().dtype(at::kFloat));
   auto gb = at::empty({O}, gy.options().dtype(at::kFloat));
@@ -609,7 +640,7 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
                                         const OptT& pre_a, const OptT& pre_s, bool moments,
                                         const OptT& moments_lengths,
                                         const OptT& row_scale, const OptT& add_row = c10::nullopt) {
-  TORCH_CHECK(amx_available(), "amx_linear: this CPU (or kernel) does not run AMX-BF16");
+  TORCH_CHECK(bf16_gemm_available(), "amx_linear: AVX512_BF16 or AMX-BF16 is above the ISA level");
   TORCH_CHECK(x.device().is_cpu() && (x.scalar_type() == at::kBFloat16 || x.scalar_type() == at::kFloat) &&
                   x.is_contiguous() && x.dim() >= 2, "x must be a contiguous bf16 or fp32 CPU tensor (..., K)");
   TORCH_CHECK(x.size(-2) > 0, "amx_linear: x has no rows");  // (its sets are counted per row below)
@@ -817,7 +848,9 @@ at::Tensor channel_gate(const at::Tensor& pooled, const at::Tensor& w1, int64_t 
 namespace corrmamba {
 
 void register_amx(pybind11::module& m) {
-  m.def("amx_available", &amx_available, "AMX-BF16 tiles usable by this process");
+  m.def("amx_available", &amx_available, "AMX-BF16 tiles in use (the ISA level is AMX)");
+  m.def("bf16_gemm_available", &bf16_gemm_available,
+        "the amx_* bf16 GEMMs run here: on AMX tiles, or on AVX512_BF16 dot products without AMX");
   m.def("amx_pack", amx_only<&amx_pack>, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0); "
         "pre_a, pre_s (one K-vector per matrix): relu(W pre_a + pre_s) in place of W",
         pybind11::arg("w"), pybind11::arg("pre_a") = pybind11::none(), pybind11::arg("pre_s") = pybind11::none());

@@ -1,6 +1,5 @@
-// The CPU's vector ISA, checked in one place: the kernels' dispatch (scan.cpp, knn.cpp, ops.cpp) and the
-// Python entry points of the SIMD and AMX code, which refuse to run where the CPU lacks their ISA
-// (called there, they would kill the whole process with SIGILL). model.network calls them only where the CPU
+// The Python entry points of the SIMD and bf16 GEMM code refuse to run above the ISA level (isa.h): called
+// there, they would kill the whole process with SIGILL, or run a copy the cap was set to exclude. model.network calls them only where the CPU
 // has the ISA; the guard is for every other caller. The wrappers are compiled here, outside the files' target
 // pragmas, so the check itself runs on any x86-64 CPU. Scalar entry points (no vector code) have no guard.
 #pragma once
@@ -8,28 +7,19 @@
 
 #include <utility>
 
-#include "amx.h"
+#include "isa.h"
 
 namespace corrmamba {
-
-// __builtin_cpu_init first: these may run in a static initializer, before libgcc's own has run.
-inline bool cpu_has_avx512() {
-  __builtin_cpu_init();
-  return __builtin_cpu_supports("avx512f");
-}
-inline bool cpu_has_avx2() {
-  __builtin_cpu_init();
-  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-}
 
 enum class Isa { avx2, amx };
 
 inline void require_isa(Isa isa) {
   if (isa == Isa::amx) {
-    TORCH_CHECK(amx_available(), "this op runs on AMX-BF16 tiles, which this CPU (or process) lacks");
+    TORCH_CHECK(isa_level() >= kIsaAvx512Bf16,
+                "this op runs bf16 GEMMs on AMX tiles or AVX512_BF16, which this CPU (or the ISA cap) lacks");
     return;
   }
-  TORCH_CHECK(cpu_has_avx2(), "this op needs AVX2 and FMA (or AVX-512), which this CPU lacks");
+  TORCH_CHECK(use_avx2(), "this op needs AVX2 and FMA (or AVX-512), which this CPU (or the ISA cap) lacks");
 }
 
 template <auto F, Isa I>

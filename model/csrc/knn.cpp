@@ -259,11 +259,11 @@ void sweep_rows_avx512(const Set& s, int64_t p, int64_t count, float* kd, int32_
 #pragma GCC pop_options
 
 int64_t resolve_isa(int64_t isa) {
-  const bool has512 = corrmamba::cpu_has_avx512(), has2 = corrmamba::cpu_has_avx2();
+  const bool has512 = corrmamba::use_avx512(), has2 = corrmamba::use_avx2();
   if (isa < 0) return has512 ? 2 : (has2 ? 1 : 0);
   TORCH_CHECK(isa <= 2, "knn: unknown isa ", isa);
-  TORCH_CHECK(isa != 2 || has512, "knn: CPU lacks AVX-512");
-  TORCH_CHECK(isa != 1 || has2, "knn: CPU lacks AVX2/FMA");
+  TORCH_CHECK(isa != 2 || has512, "knn: AVX-512 is above the ISA level");
+  TORCH_CHECK(isa != 1 || has2, "knn: AVX2/FMA is above the ISA level");
   return isa;
 }
 

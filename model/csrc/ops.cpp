@@ -101,9 +101,9 @@ using namespace corrmamba::simd2;
 
 namespace {
 
-// A kernel call on this CPU's copy: AVX-512 where it has it, else AVX2 (the entry points check for AVX2).
-const bool kAvx512 = corrmamba::cpu_has_avx512();
-#define SIMD(fn, ...) (kAvx512 ? k512::fn(__VA_ARGS__) : k2::fn(__VA_ARGS__))
+// A kernel call on the copy for the ISA level: AVX-512 at or above it, else AVX2 (the entry points check for
+// AVX2).
+#define SIMD(fn, ...) (corrmamba::use_avx512() ? k512::fn(__VA_ARGS__) : k2::fn(__VA_ARGS__))
 
 template <typename T>
 const T* cptr(const at::Tensor& t) {

@@ -26,14 +26,14 @@ namespace {
 using corrmamba::ScanParams;
 using OptT = c10::optional<at::Tensor>;
 
-using corrmamba::cpu_has_avx2;
-using corrmamba::cpu_has_avx512;
+using corrmamba::use_avx2;
+using corrmamba::use_avx512;
 
 // isa: 2 = AVX-512, 1 = AVX2 (validated here so a bad request cannot run illegal instructions).
 int64_t vector_width(int64_t isa) {
   TORCH_CHECK(isa == 1 || isa == 2, "scan kernel: unknown isa ", isa);
-  TORCH_CHECK(isa != 2 || cpu_has_avx512(), "scan kernel: CPU lacks AVX-512");
-  TORCH_CHECK(cpu_has_avx2(), "scan kernel: CPU lacks AVX2/FMA");
+  TORCH_CHECK(isa != 2 || use_avx512(), "scan kernel: AVX-512 is above the ISA level");
+  TORCH_CHECK(use_avx2(), "scan kernel: AVX2/FMA is above the ISA level");
   return isa == 2 ? 16 : 8;
 }
 
@@ -247,8 +247,9 @@ std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, c
   return {du, ddelta, dA, dB, dC, dD, dz, dbias};
 }
 
-// Best ISA this CPU can run: 2 = AVX-512, 1 = AVX2, 0 = none (the caller falls back to the reference).
-int64_t best_isa() { return cpu_has_avx512() ? 2 : (cpu_has_avx2() ? 1 : 0); }
+// Best vector width the kernels run at the ISA level: 2 = AVX-512, 1 = AVX2, 0 = none (the caller falls back
+// to the reference).
+int64_t best_isa() { return use_avx512() ? 2 : (use_avx2() ? 1 : 0); }
 
 }  // namespace
 
@@ -262,7 +263,10 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("bwd", &scan_bwd, "selective scan backward (channel-last, fp32)");
   m.def("knn", &corrmamba::knn, "exact kNN graph of correspondence sets (fp32, no N x N matrix)",
         pybind11::arg("x"), pybind11::arg("lengths"), pybind11::arg("k"), pybind11::arg("isa") = -1);
-  m.def("best_isa", &best_isa, "2 = AVX-512, 1 = AVX2, 0 = no supported vector ISA");
+  m.def("best_isa", &best_isa, "2 = AVX-512, 1 = AVX2, 0 = no supported vector ISA (at the ISA level)");
+  m.def("isa_level", &corrmamba::isa_level, "0 none, 1 AVX2, 2 AVX-512, 3 AVX512_BF16, 4 AMX: the level in use");
+  m.def("cpu_isa_level", &corrmamba::cpu_isa_level, "the highest ISA level this CPU and process run");
+  m.def("set_isa_cap", &corrmamba::set_isa_cap, "cap the ISA level (4: no cap)", pybind11::arg("level"));
   corrmamba::register_ops(m);
   corrmamba::register_amx(m);
   corrmamba::register_pool(m);

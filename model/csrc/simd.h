@@ -7,6 +7,8 @@
 #include <cmath>
 #include <cstdint>
 
+#include "isa.h"
+
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx512bw,avx512dq,avx512vl,avx512bf16,fma,avx2")
 
@@ -14,10 +16,7 @@ namespace corrmamba::simd {
 
 // AVX512-BF16 (Cooper Lake, Sapphire Rapids and later) rounds fp32 to bf16 in one instruction; older
 // AVX-512 CPUs take the integer rounding below. Only intrinsics emit these instructions, never the compiler.
-inline const bool kNativeBf16 = [] {
-  __builtin_cpu_init();
-  return __builtin_cpu_supports("avx512bf16");
-}();
+inline bool native_bf16() { return use_bf16_dot(); }
 
 inline __mmask16 tail(int64_t cnt) { return cnt >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << cnt) - 1u); }
 
@@ -29,7 +28,7 @@ inline __m512 ld(const float* p, __mmask16 m) { return _mm512_maskz_loadu_ps(m, 
 inline __m512 ld(const uint16_t* p, __mmask16 m) { return widen_bf16(_mm256_maskz_loadu_epi16(m, p)); }
 inline void st(float* p, __m512 v, __mmask16 m) { _mm512_mask_storeu_ps(p, m, v); }
 inline void st(uint16_t* p, __m512 v, __mmask16 m) {  // round to nearest even (values here are finite)
-  if (kNativeBf16) {  // the same rounding, except that it flushes subnormals to zero
+  if (native_bf16()) {  // the same rounding, except that it flushes subnormals to zero
     _mm256_mask_storeu_epi16(p, m, (__m256i)_mm512_cvtneps_pbh(v));
     return;
   }
@@ -68,7 +67,7 @@ inline vf vscale2(vf p, vf n) { return _mm512_scalef_ps(p, n); }  // p 2^n, n in
 inline vf rounded(const float*, vf v) { return v; }
 inline vf rounded(const uint16_t*, vf v) {
   __m256i h;
-  if (kNativeBf16) {
+  if (native_bf16()) {
     h = (__m256i)_mm512_cvtneps_pbh(v);
   } else {
     __m512i u = _mm512_castps_si512(v);

@@ -51,7 +51,8 @@ async def model_(state: State):
         return error_response(503, None, "model not ready", {"Retry-After": str(s.retry_after_s)})
     i = p.info
     return {"name": i.name, "version": i.version, "params": i.params, "scan_impl": i.scan_impl,
-            "dtype": i.dtype, "trained": i.trained, "weights": str(i.weights), "sha256": i.sha256,
+            "dtype": i.dtype, "cpu_class": i.cpu_class, "cpu_isa": i.cpu_isa, "gemms": i.gemms,
+            "trained": i.trained, "weights": str(i.weights), "sha256": i.sha256,
             "threshold": i.threshold, "pose_method": s.pose_method, "pose_rule": i.pose_rule,
             "batching": {"max_batch_requests": s.max_batch_requests,
                          "max_batch_correspondences": s.max_batch_correspondences,

@@ -18,6 +18,10 @@ import torch
 # Label of the OANet family: inlier ⇔ squared symmetric epipolar distance under the GT pose < 1e-4
 # (normalized coordinates). The one definition used by data, training, evaluation and pictures.
 INLIER_THRESHOLD = 1e-4
+# Labels from pixel distances (posed photographs, the ``ys_px`` group): inlier at ≤ INLIER_PX, outlier at
+# ≥ OUTLIER_PX, and the band between ignored by the classification loss: real SfM poses are off by about a
+# pixel, so a match at a few pixels is neither surely right nor surely wrong.
+INLIER_PX, OUTLIER_PX = 2.0, 10.0
 # The paper's robust-estimator threshold in normalized units, for inputs without a focal length.
 NORMALIZED_POSE_THRESHOLD = 1e-3
 # Correspondences the eight-point solve needs: with fewer the null space of XᵀWX has two or more dimensions.
@@ -199,6 +203,35 @@ def symmetric_epipolar_distance_np(x: np.ndarray, R: np.ndarray, t: np.ndarray) 
 def sampson_distance_np(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Squared Sampson distance (N,) of x (N, 4) under pose (R, t), float64: the error poselib scores."""
     return _pose_distance_np(sampson_epipolar_distance, x, R, t)
+
+
+def fundamental_from_pose(R: np.ndarray, t: np.ndarray, K1: np.ndarray, K2: np.ndarray) -> np.ndarray:
+    """F = K₂⁻ᵀ [t]ₓ R K₁⁻¹ (unit Frobenius norm), so that p2ᵀ F p1 = 0 for pixel points p = K·x."""
+    E = essential_from_pose(torch.from_numpy(np.asarray(R, np.float64)),
+                            torch.from_numpy(np.asarray(t, np.float64).reshape(3))).numpy()
+    F = np.linalg.inv(np.asarray(K2, np.float64)).T @ E @ np.linalg.inv(np.asarray(K1, np.float64))
+    return F / max(float(np.linalg.norm(F)), 1e-300)
+
+
+def sampson_distance_px_np(pix: np.ndarray, R: np.ndarray, t: np.ndarray, K1: np.ndarray, K2: np.ndarray
+                           ) -> np.ndarray:
+    """Sampson distance in pixels (N,), not squared, of pixel correspondences pix (N, 4) under the F of the
+    pose (R, t) and the two cameras: the first-order reprojection error COLMAP and poselib score, in the
+    units a labelling threshold is stated in whatever the focal length."""
+    F = torch.from_numpy(fundamental_from_pose(R, t, K1, K2))
+    d2 = sampson_epipolar_distance(torch.from_numpy(np.asarray(pix, np.float64).reshape(-1, 4))[None], F[None])
+    return np.sqrt(d2[0].numpy())
+
+
+def pixel_labels(d_px: np.ndarray, inlier_px: float = INLIER_PX, outlier_px: float = OUTLIER_PX
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(labels, valid) of pixel distances: label = d ≤ ``inlier_px``; valid = d ≤ ``inlier_px`` or
+    d ≥ ``outlier_px`` (a NaN distance is not valid)."""
+    if not 0 < inlier_px <= outlier_px:
+        raise ValueError(f"need 0 < inlier_px <= outlier_px, got {inlier_px!r}, {outlier_px!r}")
+    d = np.asarray(d_px, dtype=np.float64)
+    labels = d <= inlier_px
+    return labels, labels | (d >= outlier_px)
 
 
 # --------------------------------------------------------------------------- robust pose estimation

@@ -8,10 +8,14 @@ import torch.nn.functional as F
 from model.geometry import normalize_essential, sampson_epipolar_distance
 
 
-def classification_loss(logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+def classification_loss(logits: torch.Tensor, labels: torch.Tensor, mask: torch.Tensor | None,
+                        label_mask: torch.Tensor | None = None) -> torch.Tensor:
     """Class-balanced BCE: per set, 0.5·mean over inliers + 0.5·mean over outliers (a class a set lacks
-    gives its weight to the other)."""
+    gives its weight to the other). ``label_mask`` False: a real point whose label is uncertain (between
+    the pixel thresholds of posed data), left out of both means as padding is."""
     m = torch.ones_like(labels) if mask is None else mask.to(labels.dtype)
+    if label_mask is not None:
+        m = m * label_mask.to(labels.dtype)
     bce = F.binary_cross_entropy_with_logits(logits.float(), labels, reduction="none") * m
     pos, neg = labels * m, (1.0 - labels) * m
     npos, nneg = pos.sum(1), neg.sum(1)
@@ -48,13 +52,15 @@ def _usable(E_hat: torch.Tensor) -> torch.Tensor:
 
 
 def corrmamba_loss(out: dict, labels: torch.Tensor, E_gt: torch.Tensor, mask: torch.Tensor | None,
-                   beta: float, alpha: float = 1.0) -> tuple[torch.Tensor, dict]:
+                   beta: float, alpha: float = 1.0, label_mask: torch.Tensor | None = None
+                   ) -> tuple[torch.Tensor, dict]:
     """Total loss over all layers and its parts (for logging). Unusable Ê (degenerate weighted eight-point
     solves) are skipped rather than poisoning the step: they are replaced by a constant before the loss is
     computed, so neither the value nor the gradient sees them (masking the output alone would still
     back-propagate NaN·0 = NaN through the loss). A non-finite gradient that still arises upstream (inside
-    the network's solve) is caught by ``model.training.train_step``, which then skips the update."""
-    cls = torch.stack([classification_loss(lg, labels, mask) for lg in out["logits"]]).sum()
+    the network's solve) is caught by ``model.training.train_step``, which then skips the update.
+    ``label_mask``: see ``classification_loss`` (the geometric loss does not use labels)."""
+    cls = torch.stack([classification_loss(lg, labels, mask, label_mask) for lg in out["logits"]]).sum()
     total = alpha * cls
     geo = torch.zeros((), dtype=torch.float32)
     if beta > 0:

@@ -84,8 +84,12 @@ def nn_match(desc1: np.ndarray, desc2: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def match_images(image1: np.ndarray, image2: np.ndarray, max_keypoints: int = 2000) -> PutativeMatches:
     """SIFT on both images, then NN matching from image 1 to image 2 (all matches kept)."""
-    k1, d1 = detect_sift(image1, max_keypoints)
-    k2, d2 = detect_sift(image2, max_keypoints)
+    return match_features(*detect_sift(image1, max_keypoints), *detect_sift(image2, max_keypoints))
+
+
+def match_features(k1: np.ndarray, d1: np.ndarray, k2: np.ndarray, d2: np.ndarray) -> PutativeMatches:
+    """NN matching of two images' ``detect_sift`` outputs: ``match_images`` for callers that detect once
+    per image and match it in several pairs."""
     idx1, idx2, ratio, mutual = nn_match(d1, d2)
     matches = np.concatenate([k1[idx1], k2[idx2]], axis=1) if len(idx1) else np.zeros((0, 4), np.float32)
     return PutativeMatches(matches.astype(np.float64), ratio, mutual)

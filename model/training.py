@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset
 
-from model.geometry import INLIER_THRESHOLD, pose_auc, pose_error_deg
+from model.geometry import INLIER_PX, INLIER_THRESHOLD, OUTLIER_PX, pose_auc, pose_error_deg
 from model.network import CorrMamba
 from model.pipeline import filter_then_pose, precision_recall
 
@@ -72,7 +72,8 @@ def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: 
 
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         out = model(batch["x"], side, batch["mask"])
-    loss, parts = corrmamba_loss(out, batch["labels"], batch["E"], batch["mask"], beta)
+    loss, parts = corrmamba_loss(out, batch["labels"], batch["E"], batch["mask"], beta,
+                                 label_mask=batch.get("label_mask"))
     opt.zero_grad(set_to_none=True)
     parts["skipped"] = 1.0
     if torch.isfinite(loss):
@@ -85,15 +86,18 @@ def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: 
 
 
 def datasets(paths: str, max_n: int, seed: int, augment: bool = True,
-             label_threshold: float = INLIER_THRESHOLD) -> ConcatDataset:
+             label_threshold: float = INLIER_THRESHOLD, inlier_px: float = INLIER_PX,
+             outlier_px: float = OUTLIER_PX) -> ConcatDataset:
     """Comma-separated OANet HDF5 files as one dataset (a file listed twice is sampled twice as often; each
     copy draws its own subsamples and augmentations). ``label_threshold``: the squared symmetric epipolar
-    distance below which a training label is an inlier."""
+    distance below which a training label is an inlier; files with pixel distances (posed photographs) use
+    ``inlier_px`` / ``outlier_px`` instead, the band between left out of the classification loss."""
     from model.data.dataset import CorrespondenceDataset
 
     files = [s for s in paths.split(",") if s]
     return ConcatDataset([CorrespondenceDataset(f, max_n=max_n, side_channels=True, seed=seed, stream=k,
-                                                augment=augment, label_threshold=label_threshold)
+                                                augment=augment, label_threshold=label_threshold,
+                                                inlier_px=inlier_px, outlier_px=outlier_px)
                           for k, f in enumerate(files)])
 
 

@@ -27,6 +27,8 @@ COMMANDS: dict[tuple[str, ...], tuple[str, str]] = {
     ("colmap", "reconstruct"): ("model.commands.colmap", "images -> SIFT -> matching -> verification -> sparse model"),
     ("data", "synth"): ("model.commands.data_synth", "random-geometry two-view sets (OANet HDF5)"),
     ("data", "render"): ("model.commands.data_render", "photo-textured renders -> SIFT -> NN sets (OANet HDF5)"),
+    ("data", "posed"): ("model.commands.data_posed", "real posed photographs -> SIFT -> NN sets labelled in pixels, "
+                        "train/val by scene (OANet HDF5)"),
     ("data", "card"): ("model.commands.data_card", "make the data files the model card lists, with its commands"),
     ("data", "figures"): ("model.commands.figures", "figures comparing generated and real data"),
     ("train",): ("model.commands.train", "train CorrMamba with checkpoints"),

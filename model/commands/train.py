@@ -28,7 +28,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from model import checkpoint as ck
-from model.geometry import INLIER_THRESHOLD
+from model.geometry import INLIER_PX, INLIER_THRESHOLD, OUTLIER_PX
 from model.network import CorrMamba, CorrMambaConfig, count_parameters
 from model.training import (
     LOG_COLUMNS,
@@ -70,6 +70,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--label-threshold", type=float, default=INLIER_THRESHOLD,
                    help="training labels: inlier where the squared symmetric epipolar distance (normalized "
                         "coordinates) is below this (default: the reports' own threshold)")
+    p.add_argument("--inlier-px", type=float, default=INLIER_PX,
+                   help="files with pixel distances (`data posed`): inlier at most this many pixels (Sampson)")
+    p.add_argument("--outlier-px", type=float, default=OUTLIER_PX,
+                   help="... outlier at least this many; matches between are left out of the classification loss")
     p.add_argument("--side-dropout", type=float, default=0.5, help="probability of withholding side info")
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast (AMX)")
     p.add_argument("--threads", type=int, default=None)
@@ -98,7 +102,8 @@ def main(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     geo_after = geo_after_default(args.steps) if args.geo_after is None else args.geo_after
 
-    train_ds = datasets(args.data, args.max_n, args.seed, label_threshold=args.label_threshold)
+    train_ds = datasets(args.data, args.max_n, args.seed, label_threshold=args.label_threshold,
+                        inlier_px=args.inlier_px, outlier_px=args.outlier_px)
     val_pairs = validation_pairs(args.val, args.val_pairs, args.max_n)
     sampler = BucketBatchSampler(lengths(train_ds, args.max_n), args.batch, shuffle=True, seed=args.seed)
     loader = DataLoader(train_ds, batch_sampler=sampler, collate_fn=collate_padded, num_workers=0)
@@ -152,7 +157,8 @@ def main(args: argparse.Namespace) -> int:
             "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                        f"torch {torch.__version__}, threads {torch.get_num_threads()}",
             "bf16": args.bf16, "seed": args.seed, "max_n_train": args.max_n, "val_method": args.val_method,
-            "val_threshold": args.val_threshold, "label_threshold": args.label_threshold}
+            "val_threshold": args.val_threshold, "label_threshold": args.label_threshold,
+            "inlier_px": args.inlier_px, "outlier_px": args.outlier_px}
 
     def save(path: Path, metrics: dict) -> None:
         ck.save_checkpoint(path, model, version=f"0.1.0+step{step}", trained=True, step=step, best=best,

@@ -14,13 +14,16 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from model.geometry import INLIER_THRESHOLD, essential_from_pose
+from model.geometry import INLIER_PX, INLIER_THRESHOLD, OUTLIER_PX, essential_from_pose, pixel_labels
 
 
 class CorrespondenceDataset(Dataset):
     """One item per pair: ``x`` (N, 4), ``side`` (N, 3) = [ratio, mutual, available], ``ys`` (N,),
     ``labels`` (N,) = ys < ``label_threshold`` (default ``geometry.INLIER_THRESHOLD``, 1e-4, what every
-    report counts as correct), ``R`` (3, 3), ``t`` (3,), ``E`` (3, 3) = [t]ₓR, ``index``.
+    report counts as correct), ``label_mask`` (N,) bool, ``R`` (3, 3), ``t`` (3,), ``E`` (3, 3) = [t]ₓR,
+    ``index``. A file with pixel distances (``ys_px``, posed photographs) labels by them instead
+    (``geometry.pixel_labels``): inlier at ≤ ``inlier_px``, outlier at ≥ ``outlier_px``, and the matches
+    between have ``label_mask`` False, which the classification loss leaves out; elsewhere it is all True.
 
     ``max_n``: sets larger than this are randomly subsampled, a different subset at every draw: the stream
     is seeded by (``seed``, ``stream``, ``set_epoch``'s epoch, item, the item's draw count), so a run is
@@ -37,10 +40,13 @@ class CorrespondenceDataset(Dataset):
 
     def __init__(
         self, path: str, max_n: int | None = None, side_channels: bool = True, seed: int = 0, stream: int = 0,
-        augment: bool = False, label_threshold: float = INLIER_THRESHOLD,
+        augment: bool = False, label_threshold: float = INLIER_THRESHOLD, inlier_px: float = INLIER_PX,
+        outlier_px: float = OUTLIER_PX,
     ) -> None:
         if not label_threshold > 0:
             raise ValueError(f"label_threshold must be > 0, got {label_threshold!r}")
+        pixel_labels(np.zeros(0), inlier_px, outlier_px)  # checks the band
+        self.inlier_px, self.outlier_px = float(inlier_px), float(outlier_px)
         self.path, self.max_n, self.side_channels, self.seed = str(path), max_n, side_channels, seed
         self.label_threshold = float(label_threshold)
         self.stream, self.augment, self.epoch = stream, augment, 0
@@ -52,6 +58,7 @@ class CorrespondenceDataset(Dataset):
             self.keys = sorted(f["xs"].keys(), key=lambda k: (len(k), k))
             self.lengths = [int(f["xs"][k].shape[-2]) for k in self.keys]
             self.has_side = "ratios" in f and "mutuals" in f
+            self.has_px = "ys_px" in f
         self._draws = np.zeros(len(self.keys), np.int64)
 
     def __len__(self) -> int:
@@ -80,12 +87,16 @@ class CorrespondenceDataset(Dataset):
             side[:, 0] = np.asarray(f["ratios"][k], dtype=np.float32).reshape(-1)
             side[:, 1] = np.asarray(f["mutuals"][k], dtype=np.float32).reshape(-1)
             side[:, 2] = 1.0
+        if self.has_px and k in f["ys_px"]:
+            labels, label_mask = pixel_labels(np.asarray(f["ys_px"][k]).reshape(-1), self.inlier_px, self.outlier_px)
+        else:
+            labels, label_mask = ys < self.label_threshold, np.ones(n, bool)
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, self.stream, self.epoch, i,
                                                             int(self._draws[i])]))
         self._draws[i] += 1
         if self.max_n is not None and n > self.max_n:
             keep = np.sort(rng.choice(n, self.max_n, replace=False))
-            x, ys, side = x[keep], ys[keep], side[keep]
+            x, ys, side, labels, label_mask = x[keep], ys[keep], side[keep], labels[keep], label_mask[keep]
         R = np.asarray(f["Rs"][k], dtype=np.float64).reshape(3, 3)
         t = np.asarray(f["ts"][k], dtype=np.float64).reshape(3)
         if self.augment and rng.random() < self.ROLL_P:
@@ -99,7 +110,8 @@ class CorrespondenceDataset(Dataset):
             "x": torch.from_numpy(x),
             "side": torch.from_numpy(side),
             "ys": torch.from_numpy(ys),
-            "labels": torch.from_numpy((ys < self.label_threshold).astype(np.float32)),
+            "labels": torch.from_numpy(labels.astype(np.float32)),
+            "label_mask": torch.from_numpy(label_mask),
             "R": R,
             "t": t,
             "E": essential_from_pose(R, t),
@@ -114,7 +126,8 @@ def _roll(angle: float) -> np.ndarray:
 
 
 def collate_padded(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-    """Pads per-point tensors to the batch's largest N with zeros; ``mask`` (B, Nmax) marks real points."""
+    """Pads per-point tensors to the batch's largest N with zeros; ``mask`` (B, Nmax) marks real points.
+    ``label_mask`` (False where padded) when every item has one."""
     B = len(items)
     nmax = max(int(it["x"].shape[0]) for it in items)
     out: dict[str, torch.Tensor] = {
@@ -129,6 +142,10 @@ def collate_padded(items: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.
         for key in ("x", "side", "labels", "ys"):
             out[key][b, :n] = it[key]
         out["mask"][b, :n] = True
+    if all("label_mask" in it for it in items):
+        out["label_mask"] = torch.zeros(B, nmax, dtype=torch.bool)
+        for b, it in enumerate(items):
+            out["label_mask"][b, : int(it["x"].shape[0])] = it["label_mask"]
     for key in ("R", "t", "E", "index"):
         if all(key in it for it in items):
             out[key] = torch.stack([it[key] for it in items])

@@ -1,8 +1,10 @@
 """OANet HDF5 layout (docs/architecture.md) and the shared parallel generation driver of `data synth` / `data render`.
 
 One dataset per pair, named "0", "1", ... in groups xs (1, N, 4), ys (N, 1), Rs (3, 3), ts (3, 1), ratios,
-mutuals (N, 1), cx1s, cy1s, f1s, cx2s, cy2s, f2s (scalars). Extra optional group: `true3d` (N, 1) uint8,
-1 where the match is the same 3D surface point visible in both views (renders only).
+mutuals (N, 1), cx1s, cy1s, f1s, cx2s, cy2s, f2s (scalars). Extra optional groups: `true3d` (N, 1) uint8,
+1 where the match is the same 3D surface point visible in both views (renders only); `ys_px` (N, 1), the
+Sampson distance in pixels under the GT fundamental matrix, and `names` (a string: scene, image 1, image 2,
+tab-separated), both from posed photographs (`data posed`).
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ class PairRecord:
     K1: np.ndarray
     K2: np.ndarray
     true3d: np.ndarray | None = None  # (N,) bool, renders only
+    ys_px: np.ndarray | None = None  # (N,) Sampson distance in pixels under GT, posed photographs only
+    name: str | None = None  # "scene\timage1\timage2", posed photographs only
     extra: dict = field(default_factory=dict)  # per-pair stats for the summary, not stored
 
 
@@ -59,6 +63,10 @@ def write_record(f: h5py.File, name: str, rec: PairRecord) -> None:
         put(f"f{key}s", np.float64((K[0, 0] + K[1, 1]) / 2.0))
     if rec.true3d is not None:
         put("true3d", rec.true3d.reshape(n, 1).astype(np.uint8))
+    if rec.ys_px is not None:
+        put("ys_px", rec.ys_px.reshape(n, 1).astype(np.float64))
+    if rec.name is not None:
+        put("names", np.array(rec.name, dtype=h5py.string_dtype()))
 
 
 def pair_rng(seed: int, index: int) -> np.random.Generator:
@@ -80,9 +88,13 @@ def generate_file(
     job: Callable[[int, int], list[PairRecord]],
     jobs: int,
     desc: str,
+    allow_fewer: bool = False,
+    attrs: dict | None = None,
 ) -> dict:
     """Runs ``job(seed, j)`` for j < jobs in a process pool (each returns ≥ 0 pair records), writes the first
-    ``pairs`` records in job order, and returns the summary dict of the CLI."""
+    ``pairs`` records in job order, and returns the summary dict of the CLI. ``allow_fewer``: fewer than
+    ``pairs`` records is a result, not an error (sources whose usable pairs are only known once matched).
+    ``attrs``: file attributes (provenance) to store."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -101,6 +113,7 @@ def generate_file(
     ctx = mp.get_context("spawn")
     pool = ctx.Pool(max(1, workers), initializer=_init_worker)
     with h5py.File(tmp, "w", track_order=True) as f, pool:
+        f.attrs.update(attrs or {})
         bar = tqdm(total=pairs, desc=desc, unit="pair", file=sys.stderr, dynamic_ncols=True)
         it: Iterator[list[PairRecord]] = pool.imap(_Call(job, seed), range(jobs), chunksize=1)
         for recs in it:
@@ -118,7 +131,7 @@ def generate_file(
                 pool.terminate()
                 break
         bar.close()
-    if written < pairs:
+    if written == 0 or (written < pairs and not allow_fewer):
         raise RuntimeError(f"only {written} of {pairs} pairs were generated")
     tmp.replace(out)
     seconds = time.perf_counter() - start

@@ -1329,7 +1329,10 @@ class CorrMambaLayer(nn.Module):
 
     def forward(self, f_prev, inputs, nbr_orig, m, lengths, trace: DecisionTrace | None = None):
         with stage("cslb"):
-            f = self.embed(inputs, residual=f_prev)
+            # Coordinates in fp32 also under bf16 autocast (training): bf16 rounds them by ~1 px at f ≈ 600,
+            # and inference embeds them in fp32 (cast_model).
+            with torch.autocast("cpu", enabled=False):
+                f = self.embed(inputs.float(), residual=f_prev)
             f_sorted, order, scores = self.cslb(f, m, trace.replayed("order") if trace is not None else None,
                                                 lengths)
             inv, nbr = sequence_graph(order, nbr_orig)

@@ -3,6 +3,7 @@
 #include <torch/extension.h>
 
 #include <atomic>
+#include <cstring>
 #include <vector>
 
 #include "amx.h"
@@ -209,6 +210,23 @@ std::vector<at::Tensor> scan_fwd(const at::Tensor& u, const at::Tensor& delta, c
 
 namespace {
 
+// (outer, parts, len) fp32 -> (outer, len): the parts summed in order.
+at::Tensor sum_parts(const at::Tensor& part, int64_t outer, int64_t parts, int64_t len) {
+  if (parts == 1) return part.view({outer, len});
+  at::Tensor out = at::empty({outer, len}, part.options());
+  const float* src = part.data_ptr<float>();
+  float* dst = out.data_ptr<float>();
+  for (int64_t o = 0; o < outer; ++o) {
+    float* row = dst + o * len;
+    std::memcpy(row, src + o * parts * len, sizeof(float) * len);
+    for (int64_t q = 1; q < parts; ++q) {
+      const float* r = src + (o * parts + q) * len;
+      for (int64_t i = 0; i < len; ++i) row[i] += r[i];
+    }
+  }
+  return out;
+}
+
 // Returns (du, ddelta, dA, dB, dC, dD, dz, dbias); dz/dD/dbias are empty when their input was absent.
 std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, const at::Tensor& A,
                                  const at::Tensor& B, const at::Tensor& C, const OptT& D, const OptT& z,
@@ -227,9 +245,9 @@ std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, c
   at::Tensor dA_part = at::empty({p.b, p.n, p.d}, opts);
   at::Tensor dD_part = at::empty({p.b, p.d}, opts);
   at::Tensor dbias_part = at::empty({p.b, p.d}, opts);
-  // Accumulated into by every block of a group (AVX-512, 16 states) and never written past lengths[b].
-  at::Tensor dB_part = at::zeros({p.b, p.ngroups, p.l, p.n}, opts);
-  at::Tensor dC_part = at::zeros({p.b, p.ngroups, p.l, p.n}, opts);
+  // One (l, n) partial per item, zeroed by the item itself (scan_kernel.h).
+  at::Tensor dB_part = at::empty({p.b, p.ngroups, p.l, p.n}, opts);
+  at::Tensor dC_part = at::empty({p.b, p.ngroups, p.l, p.n}, opts);
   p.du = du.data_ptr<float>();
   p.ddelta = ddelta.data_ptr<float>();
   p.dz = p.z ? dz.data_ptr<float>() : nullptr;
@@ -239,11 +257,23 @@ std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, c
   p.dB_part = dB_part.data_ptr<float>();
   p.dC_part = dC_part.data_ptr<float>();
   run(p, isa, true);
-  at::Tensor dA = dA_part.sum(0).t().contiguous();
-  at::Tensor dB = p.ngroups == 1 ? dB_part.squeeze(1) : dB_part.sum(1);
-  at::Tensor dC = p.ngroups == 1 ? dC_part.squeeze(1) : dC_part.sum(1);
-  at::Tensor dD = p.D ? dD_part.sum(0) : at::empty({0}, opts);
-  at::Tensor dbias = p.bias ? dbias_part.sum(0) : at::empty({0}, opts);
+  // The partials summed in item order by plain loops: a few torch reductions here cost more in dispatch and
+  // (under a passive OpenMP policy) thread wake-ups than the sums themselves.
+  at::Tensor dA = at::empty({p.d, p.n}, opts);
+  {
+    const float* src = p.dA_part;  // (b, n, d) -> (d, n)
+    float* dst = dA.data_ptr<float>();
+    for (int64_t i = 0; i < p.d; ++i)
+      for (int64_t j = 0; j < p.n; ++j) {
+        float acc = 0.f;
+        for (int64_t b = 0; b < p.b; ++b) acc += src[(b * p.n + j) * p.d + i];
+        dst[i * p.n + j] = acc;
+      }
+  }
+  at::Tensor dB = sum_parts(dB_part, p.b, p.ngroups, p.l * p.n).view({p.b, p.l, p.n});
+  at::Tensor dC = sum_parts(dC_part, p.b, p.ngroups, p.l * p.n).view({p.b, p.l, p.n});
+  at::Tensor dD = p.D ? sum_parts(dD_part, 1, p.b, p.d).view({p.d}) : at::empty({0}, opts);
+  at::Tensor dbias = p.bias ? sum_parts(dbias_part, 1, p.b, p.d).view({p.d}) : at::empty({0}, opts);
   return {du, ddelta, dA, dB, dC, dD, dz, dbias};
 }
 

@@ -1,6 +1,8 @@
 // AVX2 + FMA instantiation of the selective-scan kernels (8 channels per vector).
 #include <immintrin.h>
 
+#include <cstring>
+
 #include "scan_params.h"
 #include "simd_avx2.h"
 

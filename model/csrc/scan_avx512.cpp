@@ -1,6 +1,8 @@
 // AVX-512 instantiation of the selective-scan kernels (16 channels per vector).
 #include <immintrin.h>
 
+#include <cstring>
+
 #include "scan_params.h"
 
 // Everything below is compiled for AVX-512; the binding calls it only when the CPU reports avx512f.

@@ -233,8 +233,12 @@ struct ScanKernel {
     float* dub = p.du + bi * l * d;
     float* ddb = p.ddelta + bi * l * d;
     float* dzb = p.dz ? p.dz + bi * l * d : nullptr;
-    float* dBp = p.dB_part + (bi * p.ngroups + g_idx) * l * N;  // zero-initialised by the binding
+    float* dBp = p.dB_part + (bi * p.ngroups + g_idx) * l * N;
     float* dCp = p.dC_part + (bi * p.ngroups + g_idx) * l * N;
+    // This item's partials start at zero (the tree path accumulates, and steps past lengths stay zero):
+    // zeroed here, by the thread that then writes them, rather than by a separate fill over all items.
+    std::memset(dBp, 0, sizeof(float) * l * N);
+    std::memset(dCp, 0, sizeof(float) * l * N);
 
     float* hs = ws;                        // (K+1, N, W): hs[i] = h_{t0+i-1}
     float* ab = hs + (K + 1) * N * W;      // (K, N, W)

@@ -18,6 +18,7 @@ import pytest
 pycolmap = pytest.importorskip("pycolmap", reason="pycolmap not installed (pip install -e '.[colmap]')")
 
 from model import colmap, geometry  # noqa: E402
+from model.commands.colmap import filter_over_http  # noqa: E402
 from model.matching import nn_match  # noqa: E402
 from model.pairs import GTPair  # noqa: E402
 
@@ -301,8 +302,8 @@ def test_verify_through_the_service_agrees_with_in_process(base_db, predictor, v
         ids, matches = d.read_all_matches()
         pairs = [reader.pair(pid, m) for pid, m in zip(ids, matches, strict=True)]
     with _LiveServer(predictor) as srv:
-        remote = colmap.filter_over_http(srv.url, concurrency=8)(pairs)
-        s = colmap.verify_database(db, filter_fn=colmap.filter_over_http(srv.url, concurrency=8),
+        remote = filter_over_http(srv.url, concurrency=8)(pairs)
+        s = colmap.verify_database(db, filter_fn=filter_over_http(srv.url, concurrency=8),
                                    progress=False, backend="http")
     local = colmap.filter_in_process(predictor)(pairs)
     agree = np.mean(np.concatenate([r == lo for r, lo in zip(remote, local, strict=True)]))

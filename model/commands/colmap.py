@@ -10,6 +10,7 @@ One module serves both subcommands: ``add_arguments`` reads which from the parse
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import sys
 from pathlib import Path
@@ -55,6 +56,32 @@ def add_verification_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch and COLMAP threads")
 
 
+def filter_over_http(url: str, concurrency: int = 16) -> colmap.FilterFn:
+    """Keep-masks from a running service's ``POST /filter``, ``concurrency`` requests in flight so the
+    server's batcher sees concurrent work. Coordinates are sent normalized (no K): the camera model,
+    distortion included, was applied when the database was read (``model.colmap.DatabaseReader``)."""
+    from service.client import AsyncClient, ServiceError
+
+    async def one(client: AsyncClient, sem: asyncio.Semaphore, p: colmap.PairData) -> np.ndarray:
+        async with sem:
+            for attempt in range(5):
+                try:
+                    r = await client.filter(p.x, ratios=p.ratios, mutual=p.mutual)
+                    return r.inliers
+                except ServiceError as exc:  # a full queue says when to come back
+                    if exc.status != 503 or attempt == 4:
+                        raise
+                    await asyncio.sleep(exc.retry_after or 0.5)
+        raise RuntimeError("unreachable")
+
+    async def run_all(pairs: list[colmap.PairData]) -> list[np.ndarray]:
+        sem = asyncio.Semaphore(max(1, concurrency))
+        async with AsyncClient(url) as client:
+            return list(await asyncio.gather(*(one(client, sem, p) for p in pairs)))
+
+    return lambda pairs: asyncio.run(run_all(pairs))
+
+
 def make_filter(args: argparse.Namespace):
     """(filter function, backend name, pose rule) from --url / --weights / --pose-rule; ``card`` resolves to
     the loaded model card's rule, with --url to the service's (``/v1/model``)."""
@@ -65,7 +92,7 @@ def make_filter(args: argparse.Namespace):
 
             with Client(args.url) as client:
                 rule = client.model()["pose_rule"]
-        return colmap.filter_over_http(args.url, args.concurrency), f"http {args.url}", rule
+        return filter_over_http(args.url, args.concurrency), f"http {args.url}", rule
     import torch
 
     from model.predictor import Predictor

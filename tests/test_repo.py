@@ -3,6 +3,7 @@ the repository, or at issue numbers of a tracker; every doc link inside the repo
 
 from __future__ import annotations
 
+import ast
 import re
 import subprocess
 
@@ -66,3 +67,28 @@ def test_doc_links_resolve():
             if "://" not in target and not (doc.parent / target).exists():
                 broken.append(f"{doc.relative_to(ROOT)} -> {target}")
     assert not broken, broken
+
+
+def _imported_modules(source: str) -> set[str]:
+    """Every module a file imports, at the top or inside a function."""
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            out.add(node.module)
+    return out
+
+
+def test_the_library_imports_nothing_from_the_service():
+    """model/ is the library; only the commands (model/commands/) may talk to the service."""
+    offenders = []
+    for path in sorted((ROOT / "model").rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel.startswith("model/commands/"):
+            continue
+        for name in _imported_modules(path.read_text()):
+            if name == "service" or name.startswith("service."):
+                offenders.append(f"{rel}: {name}")
+    assert not offenders, offenders
+    assert "service.client" in _imported_modules("def f():\n    from service.client import Client\n")

@@ -2,6 +2,10 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Where torch comes from. Empty: the configured index (pip.conf, find-links), which must hold the CPU build;
+# where it serves torch's CUDA build by default (PyPI on Linux), the CPU index, as the Dockerfile does:
+#   make test TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+TORCH_INDEX_URL ?=
 
 .PHONY: install serve test lint
 
@@ -9,7 +13,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --upgrade pip
 	# The CPU build of torch first: any other spec pulls a multi-GB CUDA build.
-	$(PY) -m pip install torch==2.13.0
+	$(PY) -m pip install $(if $(TORCH_INDEX_URL),--index-url $(TORCH_INDEX_URL) )torch==2.13.0
 	$(PY) -m pip install -e '.[dev,colmap]'
 	$(PY) -m model.scan --build
 	touch $(STAMP)

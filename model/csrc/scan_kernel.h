@@ -240,7 +240,7 @@ struct ScanKernel {
     std::memset(dBp, 0, sizeof(float) * l * N);
     std::memset(dCp, 0, sizeof(float) * l * N);
 
-    float* hs = ws;                        // (K+1, N, W): hs[i] = h_{t0+i-1}
+    float* hs = ws;                        // (K+1, N, W): hs[i] = abar_{t0+i} * h_{t0+i-1} (slot K spare)
     float* ab = hs + (K + 1) * N * W;      // (K, N, W)
     float* dBv = ab + K * N * W;           // (K, N, W) vector partials (no-tree path)
     float* dCv = dBv + K * N * W;          // (K, N, W)
@@ -305,7 +305,6 @@ struct ScanKernel {
             h[n] = V::loadm(ckb + n * d, m);
             V::store(a2s + n * W, V::loadm(p.A2 + n * d + d0, m));
             V::store(ats + n * W, V::loadm(p.At + n * d + d0, m));
-            V::store(hs + n * W, h[n]);
           }
           for (int64_t i = 0; i < len; ++i) {
             const int64_t t = t0 + i;
@@ -315,15 +314,17 @@ struct ScanKernel {
             const float* Bt = Bb + t * N;
             const float* Ct = Cb + t * N;
             float* abi = ab + i * N * W;
-            float* hsi = hs + (i + 1) * N * W;
+            float* hsi = hs + i * N * W;
             R y = V::zero(), y1 = V::zero();
             Tree16 gh;
 #pragma GCC unroll 16
             for (int64_t n = 0; n < N; ++n) {
               const R a = V::exp2(V::mul(dt, V::load(a2s + n * W)));
               V::store(abi + n * W, a);
-              h[n] = V::fmadd(a, h[n], V::mul(du, V::set1(Bt[n])));
-              V::store(hsi + n * W, h[n]);
+              // abar * h_{t-1} is kept for the adjoint's lambda * abar * h_{t-1}: one product, not two there.
+              const R ah = V::mul(a, h[n]);
+              V::store(hsi + n * W, ah);
+              h[n] = V::fmadd(du, V::set1(Bt[n]), ah);
               if constexpr (kTree) {
                 gh.push(n, V::mul(g, h[n]));
               } else {
@@ -365,14 +366,14 @@ struct ScanKernel {
           const float* Bt = Bb + t * N;
           const float* Ct = Cb + t * N;
           const float* abi = ab + i * N * W;
-          const float* hprev = hs + i * N * W;
+          const float* ahprev = hs + i * N * W;
           R sB = V::zero(), sA = V::zero(), sB1 = V::zero(), sA1 = V::zero();
           Tree16 lb;
 #pragma GCC unroll 16
           for (int64_t n = 0; n < N; ++n) {
             const R lam = V::fmadd(g, V::set1(Ct[n]), car[n]);
             const R a = V::load(abi + n * W);
-            const R r = V::mul(lam, V::mul(a, V::load(hprev + n * W)));  // lambda * abar * h_{t-1}
+            const R r = V::mul(lam, V::load(ahprev + n * W));  // lambda * abar * h_{t-1}
             V::store(dAj + n * W, V::fmadd(r, dt, V::load(dAj + n * W)));
             // Two partial sums each halve the dependent FMA chains of sA, sB.
             if (n & 1) {

@@ -1,16 +1,21 @@
 """Relative-pose accuracy of CorrMamba against classical baselines (the library of `corrmamba eval`).
 
 Data: a pairs-with-GT file + image folder (SIFT up to 2000 keypoints + plain NN, as the paper) or an OANet
-HDF5 dump. Every method is a selection followed by ``model.pipeline.filter_then_pose`` (the rule the
-service's /pose and `corrmamba match` use too); the pose error is
+HDF5 dump. Every method (``METHODS``) is a selection (``SELECTIONS``) followed by a pose step from
+``model.pipeline`` (the code the service's /pose and `corrmamba match` run too); the pose error is
 max(angle(R), angle(t)) with a sign-free translation angle, a failed pair counts 180°.
 
 Units: AUC, mAP, precision and recall are in **percent** (0–100), as in the paper's tables; ``median_ms``
 is the median per-pair wall time of the method (selection/filter + estimator, SIFT excluded).
 Precision/recall are of the method's final kept set (the estimator's inliers, mapped back to all putative
-matches; empty when the estimator fails) against the labels "squared symmetric epipolar distance under the
-GT pose < 1e-4" (normalized coordinates), per pair as ``model.pipeline.precision_recall`` defines them,
-averaged over pairs as OANet does.
+matches; empty when the estimator fails) against the labels, per pair as ``model.pipeline.precision_recall``
+defines them, averaged over pairs as OANet does. Labels: squared symmetric epipolar distance under the GT
+pose < 1e-4 (normalized coordinates); for dumps with pixel distances (``ys_px``) the training rule,
+``geometry.pixel_labels``.
+
+Statistics: against the best classical pipeline of a set (``best_classical``), each method's AUC
+difference with its paired-bootstrap 95 % interval (``auc_difference``); over several sets the same on the
+pooled pairs, resampled within each set.
 """
 
 from __future__ import annotations
@@ -25,54 +30,24 @@ import numpy as np
 
 from model import geometry
 from model.data.realpairs import label_pair
+from model.geometry import INLIER_PX, OUTLIER_PX, pixel_labels
 from model.geometry import INLIER_THRESHOLD as LABEL_THRESHOLD
 from model.matching import ratio_mutual_mask
 from model.pairs import read_pairs
 from model.pipeline import (
     MIN_CORRESPONDENCES,
-    agreeing_selection,
+    PoseResult,
     filter_then_pose,
     pose_after_filter,
+    pose_method_for,
     precision_recall,
-    select_for_pose,
 )
 
-# method -> (how the correspondences reaching the estimator are selected, estimator). An estimator
-# "poselib+prosac" is poselib sampling the selection best logit first (PROSAC).
-METHODS: dict[str, tuple[str, str]] = {
-    "corrmamba": ("filter", "ransac"),
-    "corrmamba_coords_only": ("filter_coords", "ransac"),
-    "ransac": ("all", "ransac"),
-    "magsac": ("all", "magsac"),
-    "ratio_mutual_magsac": ("ratio_mutual", "magsac"),
-    "ratio_mutual_poselib": ("ratio_mutual", "poselib"),
-    "ratio_mutual_corrmamba": ("ratio_mutual_filter", "ransac"),
-    "poselib": ("all", "poselib"),
-    "corrmamba_poselib": ("filter", "poselib"),
-    # The filter's kept set into the estimator of ratio_mutual_magsac: the two selections side by side.
-    "corrmamba_magsac": ("filter", "magsac"),
-    # Estimator variants after the filter: its ranking as PROSAC's sampling order, the filter's inliers
-    # that also pass ratio + mutual, and a top-k floor (at least the TOP_K best logits are kept).
-    "corrmamba_prosac_poselib": ("filter", "poselib+prosac"),
-    "corrmamba_and_ratio_mutual_poselib": ("filter_and_ratio_mutual", "poselib"),
-    "corrmamba_topk_poselib": ("filter_topk", "poselib"),
-    # Both poses (the filter's set, its part that ratio + mutual also pass), the one with the lower median
-    # Sampson error on that part (``model.pipeline.pose_by_agreement``).
-    "corrmamba_pick_poselib": ("filter_pick", "poselib"),
-    # Pose with the focal length unknown (pose and one shared focal, for clients that send image sizes
-    # only; use with `corrmamba eval --intrinsics pseudo`).
-    "corrmamba_poselib_focal": ("filter", "poselib_shared_focal"),
-    "ratio_mutual_poselib_focal": ("ratio_mutual", "poselib_shared_focal"),
-}
-# Selections that run the network, and those that need the ratio/mutual side information.
-NEEDS_MODEL = {"filter", "filter_coords", "ratio_mutual_filter", "filter_and_ratio_mutual", "filter_topk",
-               "filter_pick"}
-NEEDS_SIDE = {"ratio_mutual", "ratio_mutual_filter", "filter_and_ratio_mutual", "filter_pick"}
-# The classical pipelines; the best of them (mean AUC@5/10/20) is marked in the table and the JSON.
-CLASSICAL = ("ratio_mutual_poselib", "poselib", "ratio_mutual_magsac")
-# corrmamba_topk_poselib keeps at least this many correspondences (the best logits) when the threshold
-# keeps fewer: enough for LO-RANSAC's refinement on hard pairs where the filter is unsure.
-TOP_K = 100
+# /pose's estimator: the service's default ``pose_method``.
+SERVED_ESTIMATOR = "poselib"
+# The paired bootstrap: resamples and seed are fixed, so a rerun gives the same interval.
+RESAMPLES = 2000
+SEED = 0
 
 
 @dataclass
@@ -85,13 +60,10 @@ class EvalPair:
     ratios: np.ndarray | None = None
     mutual: np.ndarray | None = None
     labels: np.ndarray | None = None  # (N,) bool
+    focal_known: bool = True  # False: normalized with a focal length guessed from the image size
 
 
 # --------------------------------------------------------------------------- data
-
-
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def _pair_dataset(group, key: str, n: int) -> np.ndarray | None:
@@ -110,10 +82,13 @@ def load_h5(
     px_threshold: float = 1.0,
     norm_threshold: float | None = None,
     every: int = 1,
+    inlier_px: float = INLIER_PX,
+    outlier_px: float = OUTLIER_PX,
 ) -> list[EvalPair]:
     """Pairs of an OANet HDF5 dump (layout: docs/architecture.md). The estimator threshold is
     ``norm_threshold`` when given, else ``px_threshold`` / mean focal when the dump has f1s/f2s, else the
-    paper's 1e-3."""
+    paper's 1e-3. Labels: ys < 1e-4, or where the dump has pixel distances (``ys_px``) training's rule
+    ``geometry.pixel_labels(ys_px, inlier_px, outlier_px)`` (the band between counts as not correct)."""
     import h5py
 
     pairs: list[EvalPair] = []
@@ -124,11 +99,12 @@ def load_h5(
         keys = sorted(f["xs"].keys(), key=lambda k: (len(k), k))[::every]  # "0", "1", ..., "10" in order
         if max_pairs is not None:
             keys = keys[:max_pairs]
-        grp = {g: f[g] if g in f else None for g in ("ys", "ratios", "mutuals", "f1s", "f2s")}
+        grp = {g: f[g] if g in f else None for g in ("ys", "ys_px", "ratios", "mutuals", "f1s", "f2s")}
         for k in keys:
             x = np.asarray(f["xs"][k], dtype=np.float64).reshape(-1, 4)
             n = len(x)
             ys = _pair_dataset(grp["ys"], k, n)
+            ys_px = _pair_dataset(grp["ys_px"], k, n)
             ratios = _pair_dataset(grp["ratios"], k, n)
             mutual = _pair_dataset(grp["mutuals"], k, n)
             if norm_threshold is not None:
@@ -138,6 +114,10 @@ def load_h5(
                 thr = px_threshold / focal
             else:
                 thr = geometry.NORMALIZED_POSE_THRESHOLD
+            if ys_px is not None:
+                labels = pixel_labels(ys_px, inlier_px, outlier_px)[0]
+            else:
+                labels = None if ys is None else ys < LABEL_THRESHOLD
             pairs.append(
                 EvalPair(
                     name=k,
@@ -147,7 +127,7 @@ def load_h5(
                     threshold=thr,
                     ratios=None if ratios is None else ratios.astype(np.float32),
                     mutual=None if mutual is None else mutual.astype(bool),
-                    labels=None if ys is None else ys < LABEL_THRESHOLD,
+                    labels=labels,
                 )
             )
     return pairs
@@ -183,7 +163,7 @@ def load_image_pairs(
             raise ValueError(f"intrinsics must be 'file' or 'pseudo', not {intrinsics!r}")
         thr = px_threshold / geometry.mean_focal(K1, K2)
         out.append(EvalPair(p.label, x, p.R, p.t, thr, ls.ratios.astype(np.float32), ls.mutual.astype(bool),
-                            ls.ys < LABEL_THRESHOLD))
+                            ls.ys < LABEL_THRESHOLD, focal_known=intrinsics == "file"))
     return out
 
 
@@ -211,6 +191,117 @@ class PairResult:
     kept: int  # correspondences the estimator saw
 
 
+Filter = Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray]
+
+
+class _Run:
+    """One pair under evaluation: the network runs at most once, timed (its logits serve every method and
+    threshold)."""
+
+    def __init__(self, pair: EvalPair, filt: Filter | None, pose_rule: str | None):
+        self.pair, self.filt, self.pose_rule = pair, filt, pose_rule
+        self.logits: np.ndarray | None = None
+        self.filter_ms = 0.0
+
+    def run_filter(self) -> np.ndarray:
+        """The filter's logits (N,) with side information where the pair has it."""
+        if self.logits is None:
+            p = self.pair
+            t0 = time.perf_counter()
+            self.logits = np.asarray(self.filt(p.x, p.ratios, p.mutual), dtype=np.float32).reshape(len(p.x))
+            self.filter_ms = 1e3 * (time.perf_counter() - t0)
+        return self.logits
+
+
+# A selection: the (N,) keep mask handed to the pose step, given the run and the logit threshold.
+Selection = Callable[[_Run, float], np.ndarray]
+
+
+def _all(run: _Run, threshold: float) -> np.ndarray:
+    return np.ones(len(run.pair.x), dtype=bool)
+
+
+def _ratio_mutual(max_ratio: float) -> Selection:
+    def select(run: _Run, threshold: float) -> np.ndarray:
+        return ratio_mutual_mask(run.pair.ratios, run.pair.mutual, max_ratio)
+
+    return select
+
+
+def _filter(run: _Run, threshold: float) -> np.ndarray:
+    if len(run.pair.x) < MIN_CORRESPONDENCES:  # the fallback hands over everything: no need for the network
+        return np.zeros(len(run.pair.x), dtype=bool)
+    return run.run_filter() > threshold
+
+
+SELECTIONS: dict[str, Selection] = {
+    "all": _all,
+    "ratio_mutual": _ratio_mutual(0.8),
+    "ratio85_mutual": _ratio_mutual(0.85),
+    "filter": _filter,
+}
+
+# A pose step: the pose from the run's pair and the selection's keep mask.
+PoseStep = Callable[[_Run, np.ndarray], PoseResult]
+
+
+def _estimator(method: str) -> PoseStep:
+    """``method`` (a ``geometry`` estimator) on the selection, with the pipeline's fallback rule."""
+
+    def step(run: _Run, keep: np.ndarray) -> PoseResult:
+        return filter_then_pose(run.pair.x, keep, method=method, threshold=run.pair.threshold)
+
+    return step
+
+
+def _pick(run: _Run, keep: np.ndarray) -> PoseResult:
+    p = run.pair
+    return pose_after_filter(p.x, keep, p.ratios, p.mutual, rule="pick", method="poselib", threshold=p.threshold)
+
+
+def _shipped(run: _Run, keep: np.ndarray) -> PoseResult:
+    """What /pose answers: the model card's rule (``pose_rule``), the served estimator for the way K is known,
+    on the float32 coordinates of a validated request (``service.schemas.MatchSet``)."""
+    p = run.pair
+    method = pose_method_for(SERVED_ESTIMATOR, p.focal_known)
+    return pose_after_filter(p.x.astype(np.float32), keep, p.ratios, p.mutual, rule=run.pose_rule, method=method,
+                             threshold=p.threshold, focal_known=p.focal_known)
+
+
+@dataclass(frozen=True)
+class Method:
+    selection: str  # a key of SELECTIONS
+    pose: PoseStep
+    needs_side: bool = False  # skipped on data without ratios/mutual flags
+
+    @property
+    def needs_model(self) -> bool:
+        return self.selection == "filter"
+
+
+METHODS: dict[str, Method] = {
+    # What /pose answers with these weights: their card's pose rule, at the run's logit threshold (the card's
+    # unless --threshold, as for the service's own threshold setting).
+    "shipped": Method("filter", _shipped),
+    # The plain rule: poselib on the filter's kept set.
+    "corrmamba_poselib": Method("filter", _estimator("poselib")),
+    # The "pick" rule (``model.pipeline.pose_by_agreement``), whatever the card's rule.
+    "corrmamba_pick_poselib": Method("filter", _pick, needs_side=True),
+    # The paper's protocol: RANSAC after the filter.
+    "corrmamba": Method("filter", _estimator("ransac")),
+    "ransac": Method("all", _estimator("ransac")),
+    "magsac": Method("all", _estimator("magsac")),
+    "poselib": Method("all", _estimator("poselib")),
+    "ratio_mutual_poselib": Method("ratio_mutual", _estimator("poselib"), needs_side=True),
+    "ratio85_mutual_poselib": Method("ratio85_mutual", _estimator("poselib"), needs_side=True),
+    "ratio_mutual_magsac": Method("ratio_mutual", _estimator("magsac"), needs_side=True),
+    # Pose and one shared focal length, for correspondences normalized with a guessed K (--intrinsics pseudo).
+    "ratio_mutual_poselib_focal": Method("ratio_mutual", _estimator("poselib_shared_focal"), needs_side=True),
+}
+# The classical pipelines; the best of them by AUC@10 is what every method is compared with.
+CLASSICAL = ("ratio_mutual_poselib", "ratio85_mutual_poselib", "poselib", "ratio_mutual_magsac")
+
+
 def parse_method(name: str) -> tuple[str, float | None]:
     """``corrmamba`` → ("corrmamba", None); ``corrmamba@0.5`` → ("corrmamba", 0.5): a filter method at its
     own logit threshold, so one run (one forward per pair) can sweep thresholds."""
@@ -220,135 +311,63 @@ def parse_method(name: str) -> tuple[str, float | None]:
                          "also as NAME@THRESHOLD)")
     if not thr:
         return base, None
-    if METHODS[base][0] not in NEEDS_MODEL:
-        raise ValueError(f"method {name!r}: only the filter methods take a @threshold")
+    if not METHODS[base].needs_model or base == "shipped":  # shipped runs /pose's threshold, no other
+        raise ValueError(f"method {name!r}: only the filter methods other than shipped take a @threshold")
     try:
         return base, float(thr)
     except ValueError:
         raise ValueError(f"method {name!r}: threshold {thr!r} is not a number") from None
 
 
-@dataclass
-class _Selection:
-    keep: np.ndarray  # (N,) bool: what the selection accepts
-    candidates: np.ndarray | None  # (N,) bool: what it chose from (None: all)
-    ms: float  # its wall time
-    scores: np.ndarray | None = None  # (N,) the filter's logits (-inf off the pool), for a ranked estimator
-
-
-class _Selector:
-    """Computes each selection of one pair once (methods share them) with its wall time; the network runs
-    once per input set, its logits are reused for every threshold."""
-
-    def __init__(self, pair: EvalPair, filt: Callable | None, threshold: float):
-        self.pair = pair
-        self.filt = filt
-        self.threshold = threshold
-        self.cache: dict[tuple[str, float], _Selection] = {}
-        self.logits: dict[str, tuple[np.ndarray, float]] = {}
-
-    def __call__(self, kind: str, threshold: float | None = None) -> _Selection:
-        key = (kind, self.threshold if threshold is None else threshold)
-        if key not in self.cache:
-            self.cache[key] = self._select(*key)
-        return self.cache[key]
-
-    def _filter(self, kind: str, pool: np.ndarray, side: bool, thr: float) -> _Selection:
-        """The filter run on the ``pool`` correspondences; its logits scattered back onto all N."""
-        p = self.pair
-        idx = np.flatnonzero(pool)
-        if len(idx) < MIN_CORRESPONDENCES:  # the fallback hands over the pool: no need to run the network
-            return _Selection(np.zeros(len(p.x), dtype=bool), pool, 0.0)
-        if kind not in self.logits:
-            r = p.ratios[idx] if side and p.ratios is not None else None
-            m = p.mutual[idx] if side and p.mutual is not None else None
-            t0 = time.perf_counter()
-            logits = np.full(len(p.x), -np.inf, dtype=np.float32)
-            logits[idx] = np.asarray(self.filt(p.x[idx], r, m))
-            self.logits[kind] = logits, 1e3 * (time.perf_counter() - t0)
-        logits, ms = self.logits[kind]
-        return _Selection(logits > thr, pool, ms, logits)
-
-    def _select(self, kind: str, thr: float) -> _Selection:
-        p = self.pair
-        every = np.ones(len(p.x), dtype=bool)
-        if kind == "all":
-            return _Selection(every, None, 0.0)
-        if kind == "ratio_mutual":
-            t0 = time.perf_counter()
-            keep = ratio_mutual_mask(p.ratios, p.mutual)
-            return _Selection(keep, None, 1e3 * (time.perf_counter() - t0))
-        if kind == "filter":
-            return self._filter(kind, every, True, thr)
-        if kind == "filter_coords":
-            return self._filter(kind, every, False, thr)
-        if kind == "filter_and_ratio_mutual":
-            # Both signals must agree; with fewer than 8 left, the fallback hands over the filter's set.
-            sel, rm = self("filter", thr), self("ratio_mutual")
-            both, pool = agreeing_selection(sel.keep, rm.keep)
-            return _Selection(both, pool, sel.ms + rm.ms, sel.scores)
-        if kind == "filter_topk":
-            sel = self("filter", thr)
-            keep = sel.keep.copy()
-            if sel.scores is not None and int(keep.sum()) < TOP_K:
-                keep[np.argsort(-sel.scores, kind="stable")[:TOP_K]] = True
-                keep &= np.isfinite(sel.scores)
-            return _Selection(keep, sel.candidates, sel.ms, sel.scores)
-        if kind == "ratio_mutual_filter":
-            prefilter = self("ratio_mutual")
-            pool, _ = select_for_pose(prefilter.keep)  # what ratio_mutual_magsac hands to its estimator
-            sel = self._filter(kind, pool, True, thr)
-            return _Selection(sel.keep, sel.candidates, prefilter.ms + sel.ms)
-        raise ValueError(f"unknown selection {kind!r}")
+def _labelled(selected: np.ndarray, labels: np.ndarray | None) -> tuple[float | None, float | None]:
+    return (None, None) if labels is None else precision_recall(selected, labels)
 
 
 def evaluate_pairs(
     pairs: Sequence[EvalPair],
     methods: Sequence[str],
-    filt: Callable[[np.ndarray, np.ndarray | None, np.ndarray | None], np.ndarray] | None = None,
+    filt: Filter | None = None,
     threshold: float = 0.0,
     progress: bool = True,
     calibration: list | None = None,
-) -> tuple[dict[str, dict], dict[str, list[float]]]:
-    """Runs every method (names as ``parse_method`` reads them) on every pair. ``filt(x, ratios, mutual)
-    -> logits (N,)`` is the learned filter, needed by the corrmamba methods, which keep logit >
-    ``threshold`` (or the method's own @threshold). Returns (summary per method, pose errors per method).
-    ``calibration``: a list that receives (logits, labels) of the filter with side information for each
-    labelled pair it ran on (for ``calibration_summary``)."""
+    pose_rule: str | None = None,
+) -> dict[str, list[PairResult]]:
+    """Runs every method (names as ``parse_method`` reads them) on every pair; returns each method's
+    per-pair results, in pair order. ``filt(x, ratios, mutual) -> logits (N,)`` is the learned filter,
+    needed by the filter methods, which keep logit > ``threshold`` (or the method's own @threshold).
+    ``pose_rule``: the model card's (``Predictor.info.pose_rule``), needed by ``shipped``.
+    ``calibration``: a list that receives (logits, labels) of each labelled pair the filter ran on (for
+    ``calibration_summary``)."""
     from tqdm import tqdm
 
     parsed = {name: parse_method(name) for name in methods}
+    if pose_rule is None and any(base == "shipped" for base, _ in parsed.values()):
+        raise ValueError("method 'shipped' needs the model card's pose_rule")
     results: dict[str, list[PairResult]] = {m: [] for m in methods}
     for pair in tqdm(pairs, desc="evaluating", file=sys.stderr, disable=not progress):
-        select = _Selector(pair, filt, threshold)
+        run = _Run(pair, filt, pose_rule)
+        kept: dict[tuple[str, float], tuple[np.ndarray, float]] = {}  # selections the methods share
         for name in methods:
-            base, thr = parsed[name]
-            kind, estimator = METHODS[base]
-            method, _, variant = estimator.partition("+")
-            if kind == "filter_pick":  # /pose's rule "pick" (it makes the ratio/mutual selection itself)
-                sel = select("filter", thr)
+            base, own = parsed[name]
+            method = METHODS[base]
+            thr = (threshold if own is None else own) if method.needs_model else 0.0
+            if (method.selection, thr) not in kept:
                 t0 = time.perf_counter()
-                res = pose_after_filter(pair.x, sel.keep, pair.ratios, pair.mutual, rule="pick", method=method,
-                                        threshold=pair.threshold)
-                ms = sel.ms + 1e3 * (time.perf_counter() - t0)
-            else:
-                sel = select(kind, thr)
-                progressive = variant == "prosac" and sel.scores is not None
-                # Ranked: the kept set as scores (-inf elsewhere), so the estimator can order it best first.
-                scores = np.where(sel.keep, sel.scores, -np.inf) if progressive else sel.keep
-                t0 = time.perf_counter()
-                res = filter_then_pose(pair.x, scores, -np.inf, method=method, threshold=pair.threshold,
-                                       candidates=sel.candidates, progressive=progressive)
-                ms = sel.ms + 1e3 * (time.perf_counter() - t0)
+                keep = SELECTIONS[method.selection](run, thr)
+                kept[method.selection, thr] = keep, 1e3 * (time.perf_counter() - t0)
+            keep, ms = kept[method.selection, thr]
+            if method.needs_model:
+                ms = run.filter_ms  # the forward, counted for every method that uses it
+            t0 = time.perf_counter()
+            res = method.pose(run, keep)
+            ms += 1e3 * (time.perf_counter() - t0)
             err = geometry.pose_error_deg(res.R, res.t, pair.R, pair.t)
-            p, r = precision_recall(res.inliers, pair.labels) if pair.labels is not None else (None, None)
-            sp, sr = precision_recall(res.kept, pair.labels) if pair.labels is not None else (None, None)
+            p, r = _labelled(res.inliers, pair.labels)
+            sp, sr = _labelled(res.kept, pair.labels)
             results[name].append(PairResult(err, ms, p, r, sp, sr, int(res.kept.sum())))
-        if calibration is not None and pair.labels is not None and "filter" in select.logits:
-            calibration.append((select.logits["filter"][0], pair.labels))
-    summary = {m: summarize(results[m], kind=METHODS[parsed[m][0]][0]) for m in methods}
-    errors = {m: [r.error for r in results[m]] for m in methods}
-    return summary, errors
+        if calibration is not None and pair.labels is not None and run.logits is not None:
+            calibration.append((run.logits, pair.labels))
+    return results
 
 
 def _mean_pct(values: list[float | None]) -> float | None:
@@ -356,8 +375,9 @@ def _mean_pct(values: list[float | None]) -> float | None:
     return round(100.0 * float(np.mean(vals)), 3) if vals else None
 
 
-def summarize(rows: Sequence[PairResult], kind: str = "all") -> dict:
-    """The `corrmamba eval --json` record of one method (percent units) plus selection diagnostics."""
+def summarize(rows: Sequence[PairResult], selection: str = "all") -> dict:
+    """The `corrmamba eval --json` record of one method (percent units) plus, for a method that selects
+    (``selection`` other than "all"), what the selection handed to the estimator."""
     errors = [r.error for r in rows]
     out = {
         "auc": [round(100.0 * a, 3) for a in geometry.pose_auc(errors)],
@@ -366,12 +386,77 @@ def summarize(rows: Sequence[PairResult], kind: str = "all") -> dict:
         "recall": _mean_pct([r.recall for r in rows]),
         "median_ms": round(float(np.median([r.ms for r in rows])), 3) if rows else None,
     }
-    if kind != "all":
+    if selection != "all":
         # What the selection (filter / prefilter) handed to the estimator, before its own inlier test.
         out["selection_precision"] = _mean_pct([r.sel_precision for r in rows])
         out["selection_recall"] = _mean_pct([r.sel_recall for r in rows])
         out["mean_selected"] = round(float(np.mean([r.kept for r in rows])), 1) if rows else None
     return out
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+def bootstrap_indices(sizes: Sequence[int], resamples: int = RESAMPLES, seed: int = SEED) -> np.ndarray:
+    """(resamples, Σ sizes) pair indices of a paired bootstrap: pairs drawn with replacement, each set of
+    ``sizes`` (consecutive blocks of the pooled pairs) within itself, so a resample keeps every set's size."""
+    rng = np.random.default_rng(seed)
+    blocks, start = [], 0
+    for n in sizes:
+        blocks.append(start + rng.integers(0, n, size=(resamples, n)))
+        start += n
+    return np.concatenate(blocks, axis=1) if blocks else np.zeros((resamples, 0), dtype=np.int64)
+
+
+def auc_difference(
+    errors: Sequence[float],
+    reference: Sequence[float],
+    sizes: Sequence[int] | None = None,
+    resamples: int = RESAMPLES,
+    seed: int = SEED,
+) -> dict:
+    """AUC@5/10/20 of ``errors`` minus those of ``reference`` (pose errors of two methods on the same pairs),
+    in percent, with the 95 % percentile interval of a paired bootstrap: both are scored on the same
+    resampled pairs (``bootstrap_indices``; ``sizes``: the sets pooled, default one set)."""
+    a, b = np.asarray(errors, dtype=np.float64), np.asarray(reference, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"paired errors must be two equal 1-D arrays, got {a.shape} and {b.shape}")
+    idx = bootstrap_indices([len(a)] if sizes is None else sizes, resamples, seed)
+    if idx.shape[1] != len(a):
+        raise ValueError(f"set sizes {list(sizes)} do not add up to {len(a)} pairs")
+    diff = np.concatenate([100.0 * (geometry.pose_auc_rows(a[rows]) - geometry.pose_auc_rows(b[rows]))
+                           for rows in np.array_split(idx, max(1, resamples // 250))])  # bounded memory
+    lo, hi = np.percentile(diff, [2.5, 97.5], axis=0)
+    delta = 100.0 * (np.asarray(geometry.pose_auc(a)) - np.asarray(geometry.pose_auc(b)))
+    return {"delta": [round(float(d), 3) for d in delta],
+            "ci95": [[round(float(lo_), 3), round(float(hi_), 3)] for lo_, hi_ in zip(lo, hi, strict=True)]}
+
+
+def best_classical(summary: dict[str, dict]) -> str | None:
+    """The classical pipeline (``CLASSICAL``) with the highest AUC@10 among those evaluated, or None."""
+    rows = [m for m in CLASSICAL if m in summary]
+    return max(rows, key=lambda m: summary[m]["auc"][1]) if rows else None
+
+
+def report(results: dict[str, list[PairResult]], sizes: Sequence[int] | None = None,
+           resamples: int = RESAMPLES) -> dict:
+    """The `corrmamba eval --json` record of one set, or of several pooled (``sizes``: their pair counts,
+    in the order their results are concatenated): each method's summary, the best classical and every other
+    method's AUC difference against it (``auc_difference``; none when no classical method ran or
+    ``resamples`` is 0)."""
+    summary = {m: summarize(rows, METHODS[parse_method(m)[0]].selection) for m, rows in results.items()}
+    best = best_classical(summary)
+    doc = {"pairs": len(next(iter(results.values()))) if results else 0, "methods": summary,
+           "best_classical": best, "bootstrap": None}
+    if best is None or resamples <= 0:
+        return doc
+    errors = {m: [r.error for r in rows] for m, rows in results.items()}
+    doc["bootstrap"] = {
+        "against": best, "chosen_by": "AUC@10", "among": [m for m in CLASSICAL if m in summary],
+        "resamples": resamples, "seed": SEED, "stratified_by_set": sizes is not None and len(sizes) > 1,
+        "methods": {m: auc_difference(e, errors[best], sizes, resamples) for m, e in errors.items() if m != best},
+    }
+    return doc
 
 
 def calibration_summary(pairs: Sequence[tuple[np.ndarray, np.ndarray]], bins: int = 10) -> dict:
@@ -419,21 +504,20 @@ def plot_reliability(calibrations: dict[str, dict], path: str | Path) -> None:
     plt.close(fig)
 
 
-def best_classical(summary: dict[str, dict]) -> str | None:
-    """The strongest classical pipeline evaluated (highest mean of AUC@5/10/20), or None."""
-    rows = [m for m in CLASSICAL if m in summary]
-    return max(rows, key=lambda m: float(np.mean(summary[m]["auc"]))) if rows else None
+# --------------------------------------------------------------------------- text
 
 
-def format_table(summary: dict[str, dict], pairs: int) -> str:
+def format_table(doc: dict, title: str = "") -> str:
+    """A ``report`` record as text: the metrics per method (* = the best classical), then each method's AUC
+    difference against it with its bootstrap interval."""
+    summary, best = doc["methods"], doc["best_classical"]
     w = max([24, *(len(n) + 2 for n in summary)])
     head = (
         f"{'method':<{w}}{'AUC@5':>8}{'@10':>8}{'@20':>8}{'mAP@5':>8}{'@10':>8}{'@20':>8}"
         f"{'prec':>8}{'rec':>8}{'ms':>9}"
     )
-    best = best_classical(summary)
-    lines = [f"pose accuracy on {pairs} pairs (percent; ms = median per pair; * = best classical)", head,
-             "-" * len(head)]
+    lines = [f"{title or 'pose accuracy'} on {doc['pairs']} pairs (percent; ms = median per pair; "
+             "* = best classical by AUC@10)", head, "-" * len(head)]
 
     def f(v, w=8):
         return f"{'-':>{w}}" if v is None else f"{v:>{w}.1f}"
@@ -444,4 +528,13 @@ def format_table(summary: dict[str, dict], pairs: int) -> str:
             + "".join(f(v) for v in s["map"])
             + f(s["precision"]) + f(s["recall"]) + f(s["median_ms"], 9)
         )
+    boot = doc.get("bootstrap")
+    if boot:
+        within = ", resampled within each set" if boot["stratified_by_set"] else ""
+        lines += ["", f"AUC difference against {boot['against']} (best of {', '.join(boot['among'])} by AUC@10): "
+                  f"percent, paired bootstrap 95 % interval, {boot['resamples']} resamples{within}",
+                  f"{'method':<{w}}" + "".join(f"{h:>24}" for h in ("dAUC@5", "dAUC@10", "dAUC@20"))]
+        for name, d in boot["methods"].items():
+            cells = [f"{v:+.1f} [{lo:+.1f}, {hi:+.1f}]" for v, (lo, hi) in zip(d["delta"], d["ci95"], strict=True)]
+            lines.append(f"{name:<{w}}" + "".join(f"{c:>24}" for c in cells))
     return "\n".join(lines)

@@ -368,20 +368,23 @@ def pose_error_deg(R_est, t_est, R_gt, t_gt) -> float:
 def pose_auc(errors, thresholds=(5.0, 10.0, 20.0)) -> list[float]:
     """Exact area under the recall-vs-error curve up to each threshold, normalized to [0, 1]
     (SuperGlue's definition: trapezoids through the sorted errors, starting at (0, 0))."""
-    errors = np.sort(np.asarray(errors, dtype=np.float64))
-    n = len(errors)
+    return [float(a) for a in pose_auc_rows(np.asarray(errors, dtype=np.float64).reshape(1, -1), thresholds)[0]]
+
+
+def pose_auc_rows(errors: np.ndarray, thresholds=(5.0, 10.0, 20.0)) -> np.ndarray:
+    """``pose_auc`` of each row of ``errors`` (B, n), as (B, len(thresholds)), without sorting: the trapezoids
+    through the sorted errors e₁ ≤ … ≤ e_k < T sum to (Σ (T − eᵢ) + e_k / 2) / n, so one vectorized pass
+    scores thousands of bootstrap resamples."""
+    e = np.asarray(errors, dtype=np.float64)
+    n = e.shape[-1]
     if n == 0:
-        return [0.0 for _ in thresholds]
-    recall = np.arange(1, n + 1, dtype=np.float64) / n
-    errors = np.concatenate([[0.0], errors])
-    recall = np.concatenate([[0.0], recall])
-    aucs = []
+        return np.zeros((*e.shape[:-1], len(thresholds)))
+    out = []
     for thr in thresholds:
-        last = int(np.searchsorted(errors, thr))
-        r = np.concatenate([recall[:last], [recall[last - 1]]])
-        e = np.concatenate([errors[:last], [thr]])
-        aucs.append(float(np.trapezoid(r, x=e) / thr))
-    return aucs
+        below = e < thr
+        area = np.where(below, thr - e, 0.0).sum(-1) + np.where(below, e, 0.0).max(-1) / 2.0
+        out.append(area / (n * thr))
+    return np.stack(out, axis=-1)
 
 
 def pose_map(errors, thresholds=(5.0, 10.0, 20.0), bin_deg: float = 5.0) -> list[float]:

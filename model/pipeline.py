@@ -35,7 +35,7 @@ if TYPE_CHECKING:  # torch is imported only when a predictor is used
 
 __all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "POSE_RULES", "MatchResult", "PoseResult",
            "agreeing_selection", "check_pose_rule", "filter_then_pose", "match_pair", "pose_after_filter",
-           "pose_by_agreement", "pose_document", "precision_recall", "select_for_pose"]
+           "pose_by_agreement", "pose_document", "pose_method_for", "precision_recall", "select_for_pose"]
 
 # The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
 # Also the smallest set a client may send (service request validation).
@@ -198,6 +198,13 @@ def pose_after_filter(
         return pose_by_agreement(x, keep, ratio_mutual_mask(ratios, mutual), method=method, threshold=threshold,
                                  confidence=confidence)
     return filter_then_pose(x, keep, method=method, threshold=threshold, confidence=confidence)
+
+
+def pose_method_for(method: str, focal_known: bool) -> str:
+    """The estimator /pose runs for ``method``: with a guessed focal length (image sizes only:
+    f = max(w, h) - 1, often 10-25 % off, which wrecks a calibrated pose) poselib estimates one shared focal
+    length with the pose."""
+    return "poselib_shared_focal" if method == "poselib" and not focal_known else method
 
 
 def pose_document(result: PoseResult) -> dict:

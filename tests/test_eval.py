@@ -1,29 +1,47 @@
-"""`corrmamba eval`: metrics, pairs files, the OANet-dump path on synthetic data, the real-pairs path."""
+"""`corrmamba eval`: metrics, the paired bootstrap, the method registry, pairs files, OANet dumps, the
+shipped method against the service's /pose, and the real-pairs path."""
 
 from __future__ import annotations
 
 import json
 import math
-from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 
 from model import geometry
 from model.cli import main as cli_main
-from model.evaluation import METHODS, PairResult, load_h5, summarize
+from model.evaluation import (
+    METHODS,
+    EvalPair,
+    PairResult,
+    auc_difference,
+    bootstrap_indices,
+    evaluate_pairs,
+    format_table,
+    load_h5,
+    report,
+    summarize,
+)
 from model.pairs import parse_pair_line, read_pairs
 
 from conftest import REALPAIRS
 from conftest import write_oanet_dump as make_synthetic_dump
-
-METRIC_KEYS = {"auc", "map", "precision", "recall", "median_ms"}
 
 
 def _run_json(argv: list[str], capsys) -> dict:
     assert cli_main(argv) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     return json.loads(lines[-1])
+
+
+def _trapezoid_auc(errors, thr: float) -> float:
+    """SuperGlue's pose_auc as written there (sorted errors, np.trapezoid): the reference."""
+    e = np.concatenate([[0.0], np.sort(errors)])
+    r = np.arange(len(e)) / (len(e) - 1)
+    last = int(np.searchsorted(e, thr))
+    return float(np.trapezoid(np.r_[r[:last], r[last - 1]], x=np.r_[e[:last], thr]) / thr)
 
 
 # --------------------------------------------------------------------------- metrics
@@ -41,6 +59,22 @@ def test_pose_auc_of_hand_made_errors():
     # mAP: mean over 5° bins of the fraction below the bin edge: @5 1/2, @10 (1/2+3/4)/2, @20 (...+1+1)/4.
     assert s["map"] == pytest.approx([50.0, 62.5, 81.25])
     assert s["precision"] is None and s["recall"] is None
+
+
+def test_pose_auc_rows_equal_the_trapezoids():
+    """The closed form scores each row as SuperGlue's trapezoids do, ties, errors equal to a threshold and
+    failures included."""
+    rng = np.random.default_rng(1)
+    rows = np.stack([rng.uniform(0, 30, 40), np.round(rng.uniform(0, 25, 40)), np.full(40, 180.0),
+                     np.where(rng.random(40) < 0.3, 180.0, rng.exponential(4, 40)), np.r_[np.full(39, 5.0), 0.5]])
+    got = geometry.pose_auc_rows(rows)
+    assert got.shape == (5, 3)
+    want = [[_trapezoid_auc(r, t) for t in (5.0, 10.0, 20.0)] for r in rows]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-13)
+    assert got[2].tolist() == [0.0, 0.0, 0.0]
+    # One error of 0.5 below 5, 39 at exactly 5 (not below): (4.5 + 0.5 / 2) / (40 * 5).
+    assert got[4, 0] == pytest.approx(4.75 / 200, abs=1e-15)
+    assert geometry.pose_auc_rows(np.zeros((3, 0))).tolist() == [[0.0] * 3] * 3
 
 
 def test_failed_pairs_count_180_degrees():
@@ -62,6 +96,336 @@ def test_pose_error_of_known_rotations():
     t30 = np.array([math.cos(math.radians(30)), math.sin(math.radians(30)), 0.0])
     assert geometry.pose_error_deg(R3, 5 * t30, R_gt, t_gt) == pytest.approx(30.0)
     assert geometry.pose_error_deg(None, None, R_gt, t_gt) == 180.0
+
+
+# --------------------------------------------------------------------------- the paired bootstrap
+
+
+def test_identical_methods_differ_by_exactly_zero():
+    errors = np.random.default_rng(2).exponential(6.0, 150)
+    d = auc_difference(errors, errors.copy())
+    assert d == {"delta": [0.0, 0.0, 0.0], "ci95": [[0.0, 0.0]] * 3}
+
+
+def test_uniformly_smaller_errors_give_an_interval_above_zero():
+    """Every error below 5°: AUC_T = 1 − mean(e)/T + max(e)/(2nT), so the difference is known in closed form,
+    and halving every error raises the AUC of every resample."""
+    b = np.random.default_rng(3).uniform(0.5, 4.9, 80)
+    a = b / 2
+    d = auc_difference(a, b)
+    for k, T in enumerate((5.0, 10.0, 20.0)):
+        want = 100 * ((b.mean() - a.mean()) / T + (a.max() - b.max()) / (2 * len(a) * T))
+        assert d["delta"][k] == pytest.approx(round(want, 3), abs=1e-9)
+        lo, hi = d["ci95"][k]
+        assert 0 < lo < d["delta"][k] < hi
+    worse = auc_difference(b, a)
+    assert worse["delta"] == [-v for v in d["delta"]] and all(hi < 0 for _, hi in worse["ci95"])
+
+
+def test_bootstrap_interval_matches_the_normal_approximation():
+    """Errors of 0° or 180° only: every AUC is the fraction of exact poses, so the AUC difference is the
+    mean of per-pair differences in {−1, 0, 1}, whose 95 % interval is mean ± 1.96·sd/√n."""
+    rng = np.random.default_rng(4)
+    n = 1000
+    good_b = rng.random(n) < 0.6
+    good_a = np.where(rng.random(n) < 0.8, good_b, rng.random(n) < 0.75)  # paired: mostly the same pairs
+    a, b = np.where(good_a, 0.0, 180.0), np.where(good_b, 0.0, 180.0)
+    diff = 100.0 * (good_a.astype(float) - good_b)
+    se = diff.std() / math.sqrt(n)
+    d = auc_difference(a, b)
+    for k in range(3):
+        assert d["delta"][k] == pytest.approx(diff.mean(), abs=1e-9)
+        lo, hi = d["ci95"][k]
+        assert lo == pytest.approx(diff.mean() - 1.96 * se, abs=0.15 * se)
+        assert hi == pytest.approx(diff.mean() + 1.96 * se, abs=0.15 * se)
+
+
+def test_pooled_bootstrap_resamples_within_each_set():
+    """Set 1 (10 pairs): method a exact, b failed; set 2 (30 pairs): both exact. Drawn within each set, every
+    resample holds 10 pairs of set 1, so the pooled difference is 10/40 = 25 points in each; drawn over the
+    pool, it is not."""
+    idx = bootstrap_indices([10, 30], resamples=50)
+    assert idx.shape == (50, 40) and (idx[:, :10] < 10).all() and (idx[:, 10:] >= 10).all()
+    a = np.zeros(40)
+    b = np.r_[np.full(10, 180.0), np.zeros(30)]
+    assert auc_difference(a, b, sizes=[10, 30]) == {"delta": [25.0] * 3, "ci95": [[25.0, 25.0]] * 3}
+    lo, hi = auc_difference(a, b)["ci95"][1]
+    assert lo < 25.0 < hi
+    with pytest.raises(ValueError, match="add up"):
+        auc_difference(a, b, sizes=[10, 20])
+
+
+def test_report_compares_with_the_best_classical_by_auc10():
+    """poselib has the higher AUC@10 (but the lower AUC@5 and mean): it is the reference; each other
+    method's delta is its AUC minus poselib's."""
+    def rows(errors):
+        return [PairResult(e, 1.0, None, None, None, None, 8) for e in errors]
+
+    results = {"ratio_mutual_poselib": rows([1.0, 1.0, 30.0, 30.0]), "poselib": rows([4.0, 4.0, 6.0, 30.0]),
+               "corrmamba_poselib": rows([1.0, 2.0, 3.0, 30.0])}
+    doc = report(results, resamples=200)
+    auc = {m: s["auc"] for m, s in doc["methods"].items()}
+    assert auc["ratio_mutual_poselib"][0] > auc["poselib"][0] and auc["poselib"][1] > auc["ratio_mutual_poselib"][1]
+    assert doc["best_classical"] == "poselib" and doc["bootstrap"]["against"] == "poselib"
+    assert doc["bootstrap"]["among"] == ["ratio_mutual_poselib", "poselib"]
+    assert set(doc["bootstrap"]["methods"]) == {"ratio_mutual_poselib", "corrmamba_poselib"}
+    for m, d in doc["bootstrap"]["methods"].items():
+        assert d["delta"] == pytest.approx([x - y for x, y in zip(auc[m], auc["poselib"], strict=True)], abs=2e-3)
+    table = format_table(doc, "toy")
+    assert "poselib *" in table and "AUC difference against poselib" in table
+    line = [row for row in table.splitlines() if row.startswith("corrmamba_poselib ")][-1]  # the delta row
+    d = doc["bootstrap"]["methods"]["corrmamba_poselib"]
+    assert f"{d['delta'][1]:+.1f} [{d['ci95'][1][0]:+.1f}, {d['ci95'][1][1]:+.1f}]" in line
+    assert report(results, resamples=0)["bootstrap"] is None
+    assert report({"corrmamba_poselib": rows([1.0])})["bootstrap"] is None  # no classical method ran
+
+
+# --------------------------------------------------------------------------- OANet dump
+
+
+def test_load_h5_reads_labels_side_info_and_threshold(tmp_path):
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=3, n=100)
+    pairs = load_h5(path)
+    with h5py.File(path, "r") as f:
+        ys = np.ravel(f["ys"]["0"])
+        ratios = np.ravel(f["ratios"]["0"])
+    assert len(pairs) == 3 and pairs[0].x.shape == (100, 4)
+    assert pairs[0].threshold == 1.0 / 500.0
+    assert pairs[0].labels.tolist() == (ys < 1e-4).tolist()
+    assert pairs[0].ratios.tolist() == ratios.tolist() and pairs[0].mutual.dtype == bool
+    assert load_h5(path, norm_threshold=1e-3)[0].threshold == 1e-3
+    assert [p.name for p in load_h5(path, max_pairs=2)] == ["0", "1"]
+    assert [p.name for p in load_h5(path, every=2)] == ["0", "2"]
+
+
+def test_load_h5_labels_pixel_distances_by_the_training_rule(tmp_path):
+    """A dump with ys_px (``corrmamba data posed``) is labelled as training labels it: inlier at ≤ 2 px; the
+    band up to 10 px and beyond are not correct. Its ys (normalized) would say otherwise."""
+    path = tmp_path / "posed.h5"
+    make_synthetic_dump(path, n_pairs=1, n=240)
+    d_px = np.r_[np.full(30, 1.0), [2.0, 2.5, 9.9, 10.0], np.full(206, 50.0)]
+    with h5py.File(path, "a") as f:
+        f.create_group("ys_px")["0"] = d_px[:, None]
+        assert (np.ravel(f["ys"]["0"]) < 1e-4).sum() > 100
+    labels = load_h5(path)[0].labels
+    assert labels.tolist() == [True] * 31 + [False] * 209
+    assert load_h5(path, inlier_px=3.0)[0].labels.tolist() == [True] * 32 + [False] * 208
+    with pytest.raises(ValueError, match="inlier_px"):
+        load_h5(path, inlier_px=20.0)
+
+
+# --------------------------------------------------------------------------- methods
+
+
+def test_registry_holds_the_kept_methods_only():
+    assert list(METHODS) == ["shipped", "corrmamba_poselib", "corrmamba_pick_poselib", "corrmamba", "ransac",
+                             "magsac", "poselib", "ratio_mutual_poselib", "ratio85_mutual_poselib",
+                             "ratio_mutual_magsac", "ratio_mutual_poselib_focal"]
+    from model.pipeline import pose_method_for
+
+    assert pose_method_for("poselib", focal_known=False) == "poselib_shared_focal"
+    assert pose_method_for("poselib", focal_known=True) == "poselib"
+    assert pose_method_for("magsac", focal_known=False) == "magsac"
+
+
+def _first_120(x, ratios, mutual):
+    """A stand-in filter: logit +3 for the first 120 correspondences (the dump's true matches at
+    inlier_frac 0.5), −3 for the rest."""
+    return np.where(np.arange(len(x)) < 120, 3.0, -3.0).astype(np.float32)
+
+
+def test_selections_keep_what_they_say(tmp_path):
+    """With a known filter every selection's kept set is known: the filter's first 120, ratio < 0.8 or
+    < 0.85 with mutual NN; a threshold above every logit keeps fewer than 8 and hands over all 240."""
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=2, n=240, inlier_frac=0.5)
+    pairs = load_h5(path)
+    methods = ["corrmamba_poselib", "corrmamba_poselib@5", "ratio_mutual_poselib", "ratio85_mutual_poselib",
+               "ratio_mutual_magsac", "poselib"]
+    res = evaluate_pairs(pairs, methods, _first_120, progress=False)
+    doc = report(res, resamples=0)["methods"]
+    first = np.arange(240) < 120
+    assert doc["corrmamba_poselib"]["mean_selected"] == 120.0 and doc["corrmamba_poselib@5"]["mean_selected"] == 240.0
+    prec = np.mean([(p.labels & first).sum() / 120 for p in pairs])
+    rec = np.mean([(p.labels & first).sum() / p.labels.sum() for p in pairs])
+    assert doc["corrmamba_poselib"]["selection_precision"] == round(100 * prec, 3)
+    assert doc["corrmamba_poselib"]["selection_recall"] == round(100 * rec, 3)
+    for name, max_ratio in (("ratio_mutual_poselib", 0.8), ("ratio85_mutual_poselib", 0.85)):
+        want = [(p.ratios < max_ratio) & p.mutual for p in pairs]
+        assert doc[name]["mean_selected"] == round(float(np.mean([w.sum() for w in want])), 1)
+    assert all(r.kept == 240 for r in res["poselib"]) and "mean_selected" not in doc["poselib"]
+    # The same selection into two estimators: the same selection statistics, each its own pose.
+    for key in ("mean_selected", "selection_precision", "selection_recall"):
+        assert doc["ratio_mutual_poselib"][key] == doc["ratio_mutual_magsac"][key]
+    # Clean synthetic geometry (0.3 px noise): poselib on the true matches is within 5° on every pair.
+    assert doc["corrmamba_poselib"]["map"][0] == 100.0
+
+
+def test_filter_methods_run_the_pipeline_on_the_filters_set(tmp_path):
+    """Each filter method is the pipeline's function on the filter's kept set, pair by pair."""
+    from model.pipeline import filter_then_pose, pose_after_filter
+
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=2, n=240, inlier_frac=0.5)
+    pairs = load_h5(path)
+    res = evaluate_pairs(pairs, ["corrmamba", "corrmamba_poselib", "corrmamba_pick_poselib", "shipped"], _first_120,
+                         progress=False, pose_rule="pick")
+    keep = np.arange(240) < 120
+    for i, p in enumerate(pairs):
+        want = {
+            "corrmamba": filter_then_pose(p.x, keep, method="ransac", threshold=p.threshold),
+            "corrmamba_poselib": filter_then_pose(p.x, keep, method="poselib", threshold=p.threshold),
+            "corrmamba_pick_poselib": pose_after_filter(p.x, keep, p.ratios, p.mutual, rule="pick",
+                                                        threshold=p.threshold),
+            "shipped": pose_after_filter(p.x.astype(np.float32), keep, p.ratios, p.mutual, rule="pick",
+                                         threshold=p.threshold),
+        }
+        for name, w in want.items():
+            assert res[name][i].error == geometry.pose_error_deg(w.R, w.t, p.R, p.t), name
+            assert res[name][i].kept == int(w.kept.sum()), name
+    with pytest.raises(ValueError, match="pose_rule"):
+        evaluate_pairs(pairs, ["shipped"], _first_120, progress=False)
+
+
+def test_shipped_is_what_pose_answers(tmp_path, predictor):
+    """``shipped`` against the service itself: each pair sent to /pose as a client would (normalized with
+    the estimator threshold, or pixels with image sizes only) gives the pose error and inliers eval found."""
+    from fastapi.testclient import TestClient
+
+    from model.pipeline import precision_recall
+    from model.predictor import MatchInput
+    from service.app import create_app
+    from service.settings import Settings
+
+    from conftest import pixel_scene
+
+    class Served:  # the shipped predictor without its start-up warm-up (N up to 2000)
+        def __init__(self, p):
+            self.predict, self.info = p.predict, p.info
+
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=2, n=200)
+    pairs = load_h5(path)
+    size, pixels = (640, 480), {}
+    K = geometry.pseudo_intrinsics(*size)
+    for seed in (1, 2):  # clients that send image sizes only: the focal length is estimated with the pose
+        pix = pixel_scene(150, seed)
+        x = geometry.normalize_correspondences(pix, K, K)
+        rng = np.random.default_rng(seed)
+        # Any reference pose will do: the errors compare the two answers.
+        pairs.append(EvalPair(f"pix{seed}", x, np.eye(3), np.array([1.0, 0.0, 0.0]), 1.0 / geometry.mean_focal(K, K),
+                              rng.uniform(0.3, 1.0, 150).astype(np.float32), rng.random(150) < 0.7,
+                              labels=rng.random(150) < 0.5, focal_known=False))
+        pixels[pairs[-1].name] = pix
+
+    def filt(x, ratios, mutual):
+        return predictor.predict([MatchInput(x=x, ratios=ratios, mutual=mutual)])[0].logits
+
+    got = evaluate_pairs(pairs, ["shipped"], filt, predictor.threshold, progress=False,
+                         pose_rule=predictor.info.pose_rule)["shipped"]
+    with TestClient(create_app(Settings(), predictor=Served(predictor))) as client:
+        for p, g in zip(pairs, got, strict=True):
+            body = {"ratios": p.ratios.astype(float).tolist(), "mutual": p.mutual.tolist()}
+            if p.focal_known:
+                body |= {"correspondences": p.x.astype(np.float32).astype(float).tolist(),
+                         "ransac": {"threshold_normalized": p.threshold}}
+            else:
+                body |= {"correspondences": pixels[p.name].tolist(), "image_size1": size, "image_size2": size}
+            r = client.post("/pose", json=body)
+            assert r.status_code == 200, r.text
+            pose = r.json()["pose"]
+            assert pose["method"] == ("poselib" if p.focal_known else "poselib_shared_focal")
+            assert g.error == geometry.pose_error_deg(np.array(pose["R"]), np.array(pose["t"]), p.R, p.t), p.name
+            assert g.precision == precision_recall(np.array(pose["inliers"]), p.labels)[0], p.name
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def test_eval_h5_classical_methods_recover_clean_poses(tmp_path, capsys):
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path)
+    plot = tmp_path / "auc.png"
+    doc = _run_json(["eval", "--h5", str(path), "--methods", "ransac,magsac,ratio_mutual_magsac", "--json",
+                     "--quiet", "--table", "--plot", str(plot), "--resamples", "300"], capsys)
+    assert doc["pairs"] == 4 and list(doc["methods"]) == ["ransac", "magsac", "ratio_mutual_magsac"]
+    # Clean synthetic geometry: RANSAC on all matches gets every pose within 5°, and its inliers are
+    # the true matches.
+    ransac = doc["methods"]["ransac"]
+    assert ransac["map"] == [100.0, 100.0, 100.0] and ransac["auc"][0] > 60.0
+    assert ransac["precision"] > 90.0 and ransac["recall"] > 90.0
+    # The only classical method run is the reference; the others are compared with it.
+    assert doc["best_classical"] == "ratio_mutual_magsac" and doc["bootstrap"]["resamples"] == 300
+    assert set(doc["bootstrap"]["methods"]) == {"ransac", "magsac"}
+    for m, d in doc["bootstrap"]["methods"].items():
+        want = [x - y for x, y in zip(doc["methods"][m]["auc"], doc["methods"]["ratio_mutual_magsac"]["auc"],
+                                      strict=True)]
+        assert d["delta"] == pytest.approx(want, abs=2e-3)
+        assert all(lo <= v <= hi for v, (lo, hi) in zip(d["delta"], d["ci95"], strict=True))
+    assert plot.stat().st_size > 1000
+
+
+def test_eval_pools_several_sets(tmp_path, capsys):
+    """The same dump twice: pooled, every pair appears twice, so the means over pairs (mAP, precision,
+    recall) are the set's."""
+    a, b = tmp_path / "a.h5", tmp_path / "b.h5"
+    make_synthetic_dump(a, n_pairs=3, n=160)
+    b.write_bytes(a.read_bytes())
+    one = _run_json(["eval", "--h5", str(a), "--methods", "ransac,magsac", "--json", "--quiet"], capsys)
+    assert cli_main(["eval", "--h5", str(a), str(b), "--methods", "ransac,magsac", "--json", "--quiet",
+                     "--table"]) == 0
+    out = capsys.readouterr()
+    both = json.loads(out.out.strip().splitlines()[-1])
+    assert list(both["sets"]) == ["a", "b"] and both["pairs"] == 6
+    for m in ("ransac", "magsac"):
+        assert both["sets"]["b"]["methods"][m]["auc"] == one["methods"][m]["auc"]
+        for key in ("map", "precision", "recall"):
+            assert both["methods"][m][key] == one["methods"][m][key], (m, key)
+    assert both["bootstrap"] is None  # no classical reference among ransac and magsac
+    assert "pooled over 2 sets (a, b)" in out.err
+
+
+def test_eval_h5_without_side_info_skips_ratio_methods(tmp_path, capsys):
+    path = tmp_path / "noside.h5"
+    make_synthetic_dump(path, n_pairs=2, side=False)
+    doc = _run_json(["eval", "--h5", str(path), "--methods", "magsac,ratio_mutual_magsac", "--json",
+                     "--quiet"], capsys)
+    assert list(doc["methods"]) == ["magsac"]
+    assert doc["skipped"] == {"ratio_mutual_magsac": "ratios/mutuals missing in the data"}
+
+
+@pytest.mark.parametrize("bad,reason", [("nonsense", "unknown methods"), ("corrmamba_topk_poselib", "unknown methods"),
+                                        ("ransac@1", "only the filter methods"), ("shipped@1", "only the filter"),
+                                        ("corrmamba@x", "not a number")])
+def test_bad_method_fails_with_reason(tmp_path, capsys, bad, reason):
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=1, n=50)
+    assert cli_main(["eval", "--h5", str(path), "--methods", bad, "--json"]) != 0
+    assert reason in capsys.readouterr().err
+
+
+def test_eval_h5_filter_methods_at_extreme_thresholds(tmp_path, capsys):
+    """The shipped weights at a logit threshold below every logit keep everything, and above every logit the
+    < 8 fallback hands over all matches: either way each filter method is its estimator on all matches
+    (same data, same seeds)."""
+    path = tmp_path / "syn.h5"
+    make_synthetic_dump(path, n_pairs=1, n=120)
+    methods = "corrmamba,corrmamba_poselib,ransac,poselib,corrmamba_poselib@-1e9,corrmamba_poselib@1e9"
+    doc = _run_json(["eval", "--h5", str(path), "--methods", methods, "--threshold=-1e9", "--json", "--quiet",
+                     "--threads", "1"], capsys)
+    m = doc["methods"]
+    assert doc["logit_threshold"] == -1e9 and doc["model"]["pose_rule"] in ("filter", "pick")
+    assert m["corrmamba"]["auc"] == m["ransac"]["auc"] and m["corrmamba"]["precision"] == m["ransac"]["precision"]
+    for name in ("corrmamba_poselib", "corrmamba_poselib@-1e9", "corrmamba_poselib@1e9"):
+        assert m[name]["auc"] == m["poselib"]["auc"] and m[name]["mean_selected"] == 120.0, name
+    if doc["model"]["sha256"] is not None:  # the shipped file, named relative to the working directory
+        from pathlib import Path
+
+        from model import checkpoint as ck
+
+        w, shipped = Path(doc["model"]["weights"]), ck.DEFAULT_WEIGHTS.resolve()
+        assert (Path.cwd() / w).resolve() == shipped and doc["model"]["sha256"] == ck.file_sha256(shipped)
 
 
 # --------------------------------------------------------------------------- pairs file
@@ -109,126 +473,7 @@ def test_real_pairs_file_parses():
         assert p.K1[0, 0] == pytest.approx(518.0)
 
 
-# --------------------------------------------------------------------------- OANet dump
-
-
-def test_load_h5_reads_labels_side_info_and_threshold(tmp_path):
-    path = tmp_path / "syn.h5"
-    make_synthetic_dump(path, n_pairs=3, n=100)
-    pairs = load_h5(path)
-    assert len(pairs) == 3 and pairs[0].x.shape == (100, 4)
-    assert pairs[0].threshold == pytest.approx(1.0 / 500.0)
-    assert pairs[0].labels[:60].mean() > 0.95 and pairs[0].labels[60:].mean() < 0.2
-    assert pairs[0].ratios.shape == (100,) and pairs[0].mutual.dtype == bool
-    assert load_h5(path, norm_threshold=1e-3)[0].threshold == 1e-3
-    assert len(load_h5(path, max_pairs=2)) == 2
-    assert [p.name for p in load_h5(path, every=2)] == ["0", "2"]
-
-
-def test_eval_h5_classical_methods_recover_clean_poses(tmp_path, capsys):
-    path = tmp_path / "syn.h5"
-    make_synthetic_dump(path)
-    plot = tmp_path / "auc.png"
-    doc = _run_json(["eval", "--h5", str(path), "--methods", "ransac,magsac,ratio_mutual_magsac", "--json",
-                     "--quiet", "--table", "--plot", str(plot)], capsys)
-    assert doc["pairs"] == 4
-    assert set(doc["methods"]) == {"ransac", "magsac", "ratio_mutual_magsac"}
-    for name, m in doc["methods"].items():
-        assert METRIC_KEYS <= set(m), name
-        assert len(m["auc"]) == 3 and len(m["map"]) == 3
-    # Clean synthetic geometry: RANSAC on all matches gets every pose within a degree or two.
-    assert doc["methods"]["ransac"]["auc"][0] > 60.0
-    assert doc["methods"]["ransac"]["map"][0] == 100.0
-    assert doc["methods"]["ransac"]["precision"] > 90.0 and doc["methods"]["ransac"]["recall"] > 90.0
-    assert doc["methods"]["ratio_mutual_magsac"]["selection_precision"] > 90.0
-    assert plot.stat().st_size > 1000
-
-
-def test_eval_h5_without_side_info_skips_ratio_methods(tmp_path, capsys):
-    path = tmp_path / "noside.h5"
-    make_synthetic_dump(path, n_pairs=2, side=False)
-    doc = _run_json(["eval", "--h5", str(path), "--methods", "magsac,ratio_mutual_magsac", "--json",
-                     "--quiet"], capsys)
-    assert set(doc["methods"]) == {"magsac"}
-    assert "ratio_mutual_magsac" in doc["skipped"]
-
-
-def test_unknown_method_fails_with_reason(tmp_path, capsys):
-    path = tmp_path / "syn.h5"
-    make_synthetic_dump(path, n_pairs=1, n=50)
-    assert cli_main(["eval", "--h5", str(path), "--methods", "nonsense", "--json"]) != 0
-    assert "unknown methods" in capsys.readouterr().err
-
-
-def test_method_registry_covers_the_contract():
-    assert {"corrmamba", "ransac", "magsac", "ratio_mutual_magsac", "corrmamba_coords_only",
-            "ratio_mutual_corrmamba", "poselib", "corrmamba_poselib", "corrmamba_magsac"} <= set(METHODS)
-    assert {"ratio_mutual_poselib", "corrmamba_prosac_poselib", "corrmamba_and_ratio_mutual_poselib",
-            "corrmamba_topk_poselib", "corrmamba_pick_poselib"} <= set(METHODS)
-
-
-def test_ratio_mutual_poselib_selects_exactly_ratio_and_mutual(tmp_path, capsys):
-    """The selection is known: Lowe ratio < 0.8 and mutual NN, the same as ratio_mutual_magsac's; poselib
-    on it recovers the clean synthetic poses and is marked when it is the best classical row."""
-    import h5py
-
-    from model.matching import ratio_mutual_mask
-
-    path = tmp_path / "syn.h5"
-    make_synthetic_dump(path, n_pairs=3, n=200)
-    with h5py.File(path, "r") as f:
-        want = [ratio_mutual_mask(np.ravel(f["ratios"][k]), np.ravel(f["mutuals"][k])) for k in ("0", "1", "2")]
-        labels = [np.ravel(f["ys"][k]) < geometry.INLIER_THRESHOLD for k in ("0", "1", "2")]
-    doc = _run_json(["eval", "--h5", str(path), "--methods", "ratio_mutual_poselib,ratio_mutual_magsac,poselib",
-                     "--json", "--quiet"], capsys)
-    rm = doc["methods"]["ratio_mutual_poselib"]
-    assert rm["mean_selected"] == pytest.approx(np.mean([w.sum() for w in want]), abs=0.05)
-    precision = np.mean([(w & lab).sum() / w.sum() for w, lab in zip(want, labels, strict=True)])
-    assert rm["selection_precision"] == pytest.approx(100 * precision, abs=1e-3)
-    for key in ("mean_selected", "selection_precision", "selection_recall"):
-        assert rm[key] == doc["methods"]["ratio_mutual_magsac"][key]
-    assert rm["auc"][0] > 60.0 and rm["map"][0] == 100.0
-    assert doc["best_classical"] in ("ratio_mutual_poselib", "ratio_mutual_magsac", "poselib")
-    from model.evaluation import format_table
-
-    table = format_table(doc["methods"], doc["pairs"])
-    assert f"{doc['best_classical']} *" in table
-
-
-def test_estimator_variants_after_the_filter(tmp_path, capsys):
-    """At a threshold below every logit: the intersection keeps exactly ratio + mutual, PROSAC sees all
-    matches; above every logit the top-k floor keeps the TOP_K best."""
-    from model.evaluation import TOP_K
-
-    path = tmp_path / "syn.h5"
-    make_synthetic_dump(path, n_pairs=1, n=240)
-    methods = "corrmamba_and_ratio_mutual_poselib,corrmamba_prosac_poselib,corrmamba_topk_poselib,ratio_mutual_poselib"
-    low = _run_json(["eval", "--h5", str(path), "--methods", methods, "--threshold=-1e9", "--json", "--quiet",
-                     "--threads", "1"], capsys)["methods"]
-    assert low["corrmamba_and_ratio_mutual_poselib"]["mean_selected"] == low["ratio_mutual_poselib"]["mean_selected"]
-    assert low["corrmamba_prosac_poselib"]["mean_selected"] == 240.0
-    assert low["corrmamba_prosac_poselib"]["auc"][0] > 60.0
-    high = _run_json(["eval", "--h5", str(path), "--methods", methods, "--threshold=1e9", "--json", "--quiet",
-                      "--threads", "1"], capsys)["methods"]
-    assert high["corrmamba_topk_poselib"]["mean_selected"] == float(TOP_K)
-    # Every match kept: the pick is between all matches and ratio + mutual, and both give the clean pose.
-    pick = _run_json(["eval", "--h5", str(path), "--methods", "corrmamba_pick_poselib", "--threshold=-1e9",
-                      "--json", "--quiet", "--threads", "1"], capsys)["methods"]["corrmamba_pick_poselib"]
-    assert pick["auc"][0] > 60.0
-    assert pick["mean_selected"] in (240.0, low["ratio_mutual_poselib"]["mean_selected"])
-
-
-def test_corrmamba_magsac_is_magsac_on_the_filters_selection(tmp_path, capsys):
-    """The filter's kept set into ratio_mutual_magsac's estimator: with every match kept it is MAGSAC++ on
-    all matches, with the filter's selection statistics."""
-    path = tmp_path / "syn.h5"
-    make_synthetic_dump(path, n_pairs=2, n=200)
-    doc = _run_json(["eval", "--h5", str(path), "--methods", "corrmamba_magsac,magsac,corrmamba", "--threshold=-1e9",
-                     "--json", "--quiet", "--threads", "1"], capsys)["methods"]  # fmt: skip
-    assert doc["corrmamba_magsac"]["auc"] == doc["magsac"]["auc"] and doc["magsac"]["auc"][0] > 60.0
-    for key in ("mean_selected", "selection_precision", "selection_recall"):
-        assert doc["corrmamba_magsac"][key] == doc["corrmamba"][key]
-    assert doc["corrmamba_magsac"]["mean_selected"] == 200.0
+# --------------------------------------------------------------------------- the rules after the filter
 
 
 def _two_motions():
@@ -263,7 +508,7 @@ def test_pose_after_filter_applies_the_rule():
     """The same two motions as above, with ratios and mutual flags that make ratio + mutual pass the 60 true
     matches and 10 others: "pick" finds the true motion from the agreeing part, "filter" follows the kept
     set; without side information or with an unknown focal length "pick" is "filter"."""
-    from model.pipeline import pose_after_filter, pose_by_agreement, pose_document
+    from model.pipeline import pose_after_filter, pose_by_agreement
 
     x, R, t, Rb, tb = _two_motions()
     keep = np.ones(260, dtype=bool)
@@ -272,12 +517,12 @@ def test_pose_after_filter_applies_the_rule():
     thr = geometry.NORMALIZED_POSE_THRESHOLD
     picked = pose_after_filter(x, keep, ratios, mutual, rule="pick", threshold=thr)
     assert geometry.pose_error_deg(picked.R, picked.t, R, t) < 2.0
-    assert picked.agreeing and pose_document(picked)["pose"]["input"] == "agreeing"
+    assert picked.agreeing and picked.kept.sum() == 70
     direct = pose_by_agreement(x, keep, ratios < 0.8, threshold=thr)
     np.testing.assert_array_equal(picked.R, direct.R)
     plain = pose_after_filter(x, keep, ratios, mutual, rule="filter", threshold=thr)
     assert geometry.pose_error_deg(plain.R, plain.t, Rb, tb) < 2.0
-    assert not plain.agreeing and pose_document(plain)["pose"]["input"] == "filtered"
+    assert not plain.agreeing and plain.filtered and plain.kept.all()
     for res in (pose_after_filter(x, keep, None, None, rule="pick", threshold=thr),
                 pose_after_filter(x, keep, ratios, mutual, rule="pick", method="poselib_shared_focal",
                                   threshold=thr),
@@ -311,47 +556,6 @@ def test_eval_real_pairs_with_cache(tmp_path, capsys, folder, min_precision):
     assert {f: f.stat().st_mtime_ns for f in (tmp_path / "cache").glob("*.npz")} == cached  # read, not redone
     assert {k: v for k, v in again.items() if k != "median_ms"} == {
         k: v for k, v in m.items() if k != "median_ms"}
-
-
-def test_eval_h5_corrmamba_methods_plumbing(tmp_path, capsys):
-    """With a logit threshold below every logit the filter keeps everything, and with one above every
-    logit the < 8 fallback hands over all matches: both must then equal the estimator on all matches
-    (same data, same seed), whatever the weights."""
-    path = tmp_path / "syn.h5"
-    make_synthetic_dump(path, n_pairs=1, n=120)
-    methods = "corrmamba,corrmamba_coords_only,ransac,ratio_mutual_corrmamba,ratio_mutual_magsac"
-    for thr in ("-1e9", "1e9"):
-        doc = _run_json(["eval", "--h5", str(path), "--methods", methods, f"--threshold={thr}", "--json",
-                         "--quiet", "--threads", "1"], capsys)
-        m = doc["methods"]
-        assert set(m) == set(methods.split(","))
-        assert doc["logit_threshold"] == float(thr)
-        assert doc["model"]["params"] > 0 and "trained" in doc["model"]
-        if doc["model"]["sha256"] is not None:  # the shipped file, named relative to the working directory
-            from model import checkpoint as ck
-
-            w, shipped = Path(doc["model"]["weights"]), ck.DEFAULT_WEIGHTS.resolve()
-            assert (Path.cwd() / w).resolve() == shipped and doc["model"]["sha256"] == ck.file_sha256(shipped)
-            assert not w.is_absolute() or not shipped.is_relative_to(Path.cwd())
-        for name in ("corrmamba", "corrmamba_coords_only"):
-            assert m[name]["auc"] == m["ransac"]["auc"] and m[name]["precision"] == m["ransac"]["precision"]
-            assert m[name]["mean_selected"] == 120.0
-        # The filter on top of the prefilter keeps / falls back to the prefiltered set.
-        assert m["ratio_mutual_corrmamba"]["mean_selected"] == m["ratio_mutual_magsac"]["mean_selected"]
-        assert m["corrmamba"]["median_ms"] > 0.0
-
-
-def test_threshold_sweep_in_one_run(tmp_path, capsys):
-    path = tmp_path / "syn.h5"
-    make_synthetic_dump(path, n_pairs=1, n=120)
-    doc = _run_json(["eval", "--h5", str(path), "--methods", "corrmamba@-1e9,corrmamba@1e9,corrmamba,ransac",
-                     "--threshold=-1e9", "--json", "--quiet", "--threads", "1"], capsys)
-    m = doc["methods"]
-    assert list(m) == ["corrmamba@-1e9", "corrmamba@1e9", "corrmamba", "ransac"]
-    assert m["corrmamba@-1e9"]["auc"] == m["corrmamba"]["auc"] == m["ransac"]["auc"]
-    assert m["corrmamba@1e9"]["mean_selected"] == 120.0  # nothing kept: falls back to all
-    for bad in ("ransac@1", "corrmamba@x", "bogus@1"):
-        assert cli_main(["eval", "--h5", str(path), "--methods", bad, "--json"]) != 0
 
 
 def test_shared_focal_pose_recovers_a_wrong_focal_guess():

@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
 from model import geometry
-from model.pipeline import pose_after_filter, pose_document
+from model.pipeline import pose_after_filter, pose_document, pose_method_for
 from model.predictor import MatchInput
 from service import binary
 from service.batcher import BatcherStopped, DeadlineExceeded, ModelError, QueueFull, ShuttingDown
@@ -114,10 +114,7 @@ def estimate_pose(state: AppState, ms: MatchSet, inliers: np.ndarray, opts: Rans
         thr = opts.threshold_normalized
     else:
         thr = opts.threshold_px / ms.focal if ms.focal else geometry.NORMALIZED_POSE_THRESHOLD
-    # Image sizes only: the pseudo-intrinsics' focal length is a guess (f = max(w, h) - 1, often 10-25 %
-    # off), which wrecks a calibrated pose; poselib then estimates one shared focal length with the pose.
-    if method == "poselib" and ms.focal and not ms.focal_known:
-        method = "poselib_shared_focal"
+    method = pose_method_for(method, ms.focal_known)  # image sizes only: the focal length with the pose
     t0 = time.perf_counter()
     result = pose_after_filter(ms.x, np.asarray(inliers, dtype=bool), ms.ratios, ms.mutual, rule=rule,
                                method=method, threshold=thr, confidence=opts.confidence,

@@ -1,8 +1,13 @@
-"""Training: the loss decreases, resume restores everything, checkpoints round-trip."""
+"""Training: one batch is overfitted, resume restores everything, checkpoints round-trip.
+
+The training code runs on a tiny network (TINY: the same modules, layers and fused training ops as the
+paper's size, ~50x fewer parameters); only the resume from the shipped weights needs the full one."""
 
 import argparse
+import copy
 import csv
 import json
+import math
 
 import h5py
 import pytest
@@ -15,7 +20,11 @@ from model.data.hdf5 import write_record
 from model.data.synth import make_pair
 from model.geometry import essential_from_pose, normalize_essential, sampson_epipolar_distance
 from model.loss import classification_loss, corrmamba_loss, virtual_correspondences
-from model.network import cancelling_parameters
+from model.network import CorrMamba, CorrMambaConfig, cancelling_parameters
+
+# Width a multiple of 32 (the bf16 training GEMMs' tiles), two layers (the second takes the first's logits and
+# residual as input channels), fewer clusters than points (the order-aware block pools).
+TINY = {"width": 32, "layers": 2, "clusters": 16}
 
 
 @pytest.fixture(scope="module")
@@ -31,12 +40,12 @@ def tiny_h5(tmp_path_factory):
     return paths
 
 
-def train_args(tiny_h5, out, steps, **kw):
+def train_args(tiny_h5, out, steps, tiny=True, **kw):
     p = argparse.ArgumentParser()
     tr.add_arguments(p)
     argv = ["--data", tiny_h5["train"], "--val", tiny_h5["val"], "--out", str(out), "--steps", str(steps),
             "--batch", "4", "--max-n", "100", "--val-every", "1000", "--val-pairs", "4", "--threads", "2",
-            "--no-bf16", "--init", str(out / "none.pt")]
+            "--no-bf16", "--init", str(out / "none.pt")] + (["--model-config", json.dumps(TINY)] if tiny else [])
     for k, v in kw.items():
         argv += [f"--{k.replace('_', '-')}"] + ([] if v is True else [str(v)])
     return p.parse_args(argv)
@@ -77,15 +86,87 @@ def test_geometric_loss_zero_for_gt_and_positive_for_wrong():
     assert p_gt["geo"] < 1e-12 < p_bad["geo"]
 
 
+def one_batch(tiny_h5) -> dict:
+    from model.data.dataset import collate_padded
+    from model.training import datasets
+
+    ds = datasets(tiny_h5["train"], 100, seed=0)
+    return collate_padded([ds[i] for i in range(4)])
+
+
+def batch_loss(model, batch, bf16: bool, seed: int = 123) -> float:
+    """The classification loss in training mode, with the same Gumbel noise at every call (fixed seed)."""
+    torch.manual_seed(seed)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        out = model(batch["x"], batch["side"], batch["mask"])
+    return float(corrmamba_loss(out, batch["labels"], batch["E"], batch["mask"], beta=0.0)[0])
+
+
 @pytest.mark.parametrize("bf16", [False, True])
-def test_loss_decreases_on_tiny_set(tiny_h5, tmp_path, bf16):
-    """fp32, and bf16 autocast (with its AMX training linears where the CPU has AMX)."""
-    tr.main(train_args(tiny_h5, tmp_path, 16, lr=3e-3, geo_after=1000, side_dropout=0.0, log_every=1,
-                       **({"bf16": True} if bf16 else {})))
-    losses = [float(r["loss"]) for r in csv.DictReader(open(tmp_path / "log.csv")) if r["loss"]]
-    assert len(losses) == 16
-    first, last = sum(losses[:4]) / 4, sum(losses[-4:]) / 4
-    assert last < 0.8 * first, losses
+def test_train_step_overfits_one_batch(tiny_h5, bf16):
+    """fp32, and bf16 autocast (with its bf16 training GEMMs where the CPU has them): six of the trainer's steps
+    on one batch take its loss, measured with the same noise before and after, below half (measured: 0.23-0.29
+    of it over init seeds 0-2 in both; an update in the wrong direction or none leaves it near 1)."""
+    from model.training import make_optimizer, train_step
+
+    batch = one_batch(tiny_h5)
+    torch.manual_seed(0)
+    model = CorrMamba(CorrMambaConfig(**TINY)).train()
+    opt = make_optimizer(model.parameters(), lr=3e-3)
+    before = batch_loss(model, batch, bf16)
+    for _ in range(6):
+        _, parts = train_step(model, opt, batch, batch["side"], 0.0, bf16)
+        assert parts["skipped"] == 0.0
+    after = batch_loss(model, batch, bf16)
+    assert after < 0.5 * before, (before, after)
+
+
+def test_eval_after_fused_adam_steps_reads_the_new_weights(tiny_h5):
+    """Fused Adam updates the parameters in place without bumping their version counters; the network's
+    packed-weight caches key on them, so train_step bumps them itself. Validation inside `corrmamba train` is
+    such an eval forward: it must see the current weights, as a fresh copy of the model does."""
+    from model.training import make_optimizer, train_step
+
+    batch = one_batch(tiny_h5)
+    torch.manual_seed(0)
+    model = CorrMamba(CorrMambaConfig(**TINY))
+    opt = make_optimizer(model.parameters(), lr=1e-2, fused=True)
+
+    def logits(m):
+        m.eval()
+        with torch.no_grad():
+            return m(batch["x"], batch["side"], batch["mask"])["logits"][-1]
+
+    first = logits(model)  # fills the caches
+    for _ in range(2):
+        train_step(model.train(), opt, batch, batch["side"], 0.0, False)
+    now = logits(model)
+    assert not torch.equal(now, first)
+    assert torch.equal(now, logits(copy.deepcopy(model)))
+
+
+def test_train_command_logs_every_step_and_validates(tiny_h5, tmp_path):
+    tr.main(train_args(tiny_h5, tmp_path, 6, geo_after=3, log_every=1, json=True))
+    rows = list(csv.DictReader(open(tmp_path / "log.csv")))
+    steps = [r for r in rows if r["loss"]]
+    assert [int(r["step"]) for r in steps] == [1, 2, 3, 4, 5, 6]
+    assert all(math.isfinite(float(r["loss"])) for r in steps)
+    assert [float(r["geo"]) > 0 for r in steps] == [False] * 3 + [True] * 3  # the geometric loss from --geo-after
+    (val,) = [r for r in rows if r["val_auc10"]]
+    assert int(val["step"]) == 6 and 0.0 <= float(val["val_auc10"]) <= 100.0
+    assert int(steps[-1]["sets_seen"]) == 6 * 4
+    model, ckpt = ck.load_model(tmp_path / "best.pt")
+    assert model.config == CorrMambaConfig(**TINY) and ckpt["step"] == 6
+
+
+def test_train_command_rejects_a_config_it_cannot_continue(tiny_h5, tmp_path):
+    tr.main(train_args(tiny_h5, tmp_path, 2))
+    with pytest.raises(ValueError, match="differs from"):
+        args = train_args(tiny_h5, tmp_path, 4, resume=True)
+        args.model_config = {**TINY, "width": 64}
+        tr.main(args)
+    with pytest.raises(ValueError, match="unknown fields"):
+        tr.model_config({"widht": 32})
 
 
 def test_resume_restores_model_optimizer_and_step(tiny_h5, tmp_path):
@@ -114,10 +195,8 @@ def test_resume_restores_model_optimizer_and_step(tiny_h5, tmp_path):
 
 
 def test_compact_checkpoint_roundtrip(tmp_path):
-    from model.network import CorrMamba
-
     torch.manual_seed(0)
-    m = CorrMamba().eval()
+    m = CorrMamba(CorrMambaConfig(**TINY)).eval()
     path = ck.save_checkpoint(tmp_path / "w.pt", m, version="test", compact=True)
     m2, ckpt = ck.load_model(path)
     assert ckpt["version"] == "test"
@@ -131,11 +210,11 @@ def test_compact_checkpoint_roundtrip(tmp_path):
 def test_ship_accepts_only_figures_measured_on_the_shipped_file(tmp_path):
     """The fp16 export is not the fp32 checkpoint: a card may quote only evaluations that ran the export
     (eval records the file's SHA-256; classical-only documents name no model)."""
-    from model.network import CorrMamba
     from model.predictor import Predictor
 
     torch.manual_seed(0)
-    src = ck.save_checkpoint(tmp_path / "best.pt", CorrMamba().eval(), version="0.0.1+step3", step=3)
+    src = ck.save_checkpoint(tmp_path / "best.pt", CorrMamba(CorrMambaConfig(**TINY)).eval(),
+                             version="0.0.1+step3", step=3)
     out = tmp_path / "w" / "corrmamba.pt"
     out.parent.mkdir()
     sha = ship(src, out)["sha256"]
@@ -217,23 +296,40 @@ def test_resume_with_a_new_budget_replans_to_the_final_lr(tiny_h5, tmp_path):
     assert lrs[-1] == pytest.approx(1e-5, rel=0.5)
 
 
-def test_resume_from_shipped_weights_warms_up_and_loss_falls(tiny_h5, tmp_path):
-    """--resume without last.pt starts from the shipped weights with a fresh Adam and a warm-up; training
-    continues (the loss falls on a tiny set)."""
+def adam_step_bound(t: int, beta1: float = 0.9, beta2: float = 0.999) -> float:
+    """The largest |Adam update| / lr at step t over all gradient sequences (Cauchy-Schwarz on the bias-corrected
+    moments; 1 at t = 1)."""
+    s = sum(((1 - beta1) * beta1 ** (t - i)) ** 2 / ((1 - beta2) * beta2 ** (t - i)) for i in range(1, t + 1))
+    return math.sqrt(s) * math.sqrt(1 - beta2**t) / (1 - beta1**t)
+
+
+def test_resume_from_shipped_weights_warms_up_with_a_fresh_adam(tiny_h5, tmp_path):
+    """--resume without last.pt starts from the shipped weights (the full network) with a fresh Adam and a
+    warm-up: every weight of last.pt lies within the updates' bound of the shipped one (a fresh
+    initialization would not), some moved, and Adam counted only this run's steps."""
     if not ck.DEFAULT_WEIGHTS.exists():
         pytest.skip("no shipped weights")
-    start = int(ck.read_checkpoint(ck.DEFAULT_WEIGHTS)["step"])
-    args = train_args(tiny_h5, tmp_path, start + 16, resume=True, lr=1e-3, warmup=3, geo_after=0,
+    shipped, ckpt0 = ck.load_model(ck.DEFAULT_WEIGHTS)
+    start = int(ckpt0["step"])
+    args = train_args(tiny_h5, tmp_path, start + 5, tiny=False, resume=True, lr=1e-3, warmup=3, geo_after=0,
                       side_dropout=0.0, log_every=1)
     args.init = str(ck.DEFAULT_WEIGHTS)
     tr.main(args)
     rows = [r for r in csv.DictReader(open(tmp_path / "log.csv")) if r["loss"]]
-    assert int(rows[0]["step"]) == start + 1 and len(rows) == 16
+    assert [int(r["step"]) for r in rows] == [start + k for k in range(1, 6)]
     lrs = [float(r["lr"]) for r in rows]
-    assert lrs[0] < lrs[2] < lrs[3] and lrs[-1] == pytest.approx(1e-5, rel=0.5)
-    losses = [float(r["loss"]) for r in rows]
-    assert sum(losses[-4:]) / 4 < 0.9 * sum(losses[:4]) / 4, losses
-    assert ck.read_checkpoint(tmp_path / "last.pt")["plan"]["start"] == start
+    assert lrs[0] < lrs[1] < lrs[2] < lrs[3] == pytest.approx(1e-3) and lrs[-1] == pytest.approx(1e-5)
+    last = ck.read_checkpoint(tmp_path / "last.pt")
+    assert last["plan"]["start"] == start
+    assert {float(s["step"]) for s in last["optimizer"]["state"].values()} == {5.0}
+    bound = sum(lr * adam_step_bound(t) for t, lr in enumerate(lrs, start=1))
+    moved = 0.0
+    for name, w in shipped.state_dict().items():
+        if w.is_floating_point() and name in dict(shipped.named_parameters()):
+            d = float((last["state_dict"][name].float() - w).abs().max())
+            assert d <= bound * 1.001 + 1e-6, (name, d, bound)
+            moved = max(moved, d)
+    assert moved > 0.1 * lrs[0]
 
 
 def test_geometric_loss_gradient_is_finite_with_a_degenerate_essential():

@@ -85,9 +85,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--val-threshold", type=float, default=0.0, help="logit threshold of the validation")
     p.add_argument("--fused", action=argparse.BooleanOptionalAction, default=True,
                    help="fused Adam (one kernel for all parameters)")
+    p.add_argument("--model-config", type=json.loads, default=None, metavar="JSON",
+                   help='network size as CorrMambaConfig fields, e.g. \'{"width": 32, "layers": 2, "clusters": 16}\' '
+                        "(default: the paper's); a resume continues with the checkpoint's")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log-every", type=int, default=25)
     p.add_argument("--json", action="store_true")
+
+
+def model_config(fields: dict | None) -> CorrMambaConfig:
+    """--model-config's fields over the paper's defaults; an unknown field is an error, not ignored."""
+    fields = fields or {}
+    if not isinstance(fields, dict):
+        raise ValueError(f"--model-config must be a JSON object, got {fields!r}")
+    known = set(CorrMambaConfig.__dataclass_fields__)
+    if set(fields) - known:
+        raise ValueError(f"--model-config: unknown fields {sorted(set(fields) - known)}; known: {sorted(known)}")
+    return CorrMambaConfig(**fields)
+
+
+def same_config(cfg: CorrMambaConfig, ckpt: dict, path: str | Path, asked: bool) -> CorrMambaConfig:
+    """The checkpoint's config, which a resume continues with; a --model-config that differs is an error."""
+    saved = CorrMambaConfig.from_dict(ckpt["config"])
+    if asked and saved != cfg:
+        raise ValueError(f"--model-config {cfg.to_dict()} differs from {path}'s {saved.to_dict()}")
+    return saved
 
 
 def main(args: argparse.Namespace) -> int:
@@ -115,7 +137,8 @@ def main(args: argparse.Namespace) -> int:
         warm = min(500, int(0.05 * (args.steps - start))) if args.warmup is None else args.warmup
         return Plan(start, args.steps, args.lr, args.final_lr, max(warm, 0))
 
-    model = CorrMamba(CorrMambaConfig())
+    cfg = model_config(args.model_config)
+    model = CorrMamba(cfg)
     opt = adam(model.parameters())
     step, best, wall_before, seen_before = 0, -1.0, 0.0, 0
     plan = fresh_plan(0)
@@ -123,7 +146,9 @@ def main(args: argparse.Namespace) -> int:
     last = out_dir / "last.pt"
     if args.resume and last.exists():
         ckpt = ck.read_checkpoint(last)
+        model = CorrMamba(same_config(cfg, ckpt, last, args.model_config is not None))
         model.load_state_dict(ckpt["state_dict"])
+        opt = adam(model.parameters())
         opt.load_state_dict(ckpt["optimizer"])
         step, best, wall_before = int(ckpt["step"]), float(ckpt.get("best", -1.0)), float(ckpt.get("wall_s", 0))
         seen_before = int(ckpt.get("sets_seen", 0))
@@ -140,6 +165,7 @@ def main(args: argparse.Namespace) -> int:
         print(f"resumed from {last} at step {step}; plan {plan.as_dict()}", file=sys.stderr)
     elif args.resume and Path(args.init).exists():
         model, ckpt = ck.load_model(args.init)
+        same_config(cfg, ckpt, args.init, args.model_config is not None)
         opt = adam(model.parameters())
         step = int(ckpt.get("step", 0))
         wall_before = float(ckpt.get("wall_s", 0.0))

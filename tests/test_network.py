@@ -155,14 +155,38 @@ def test_degenerate_inputs_are_finite(model, case):
         assert torch.isfinite(lg).all() and torch.isfinite(E).all()
 
 
-def test_bf16_autocast_close_to_fp32(model):
-    x, side = make_inputs(1, 300)
+@pytest.mark.parametrize("seed", [0, 1])
+def test_bf16_autocast_close_to_fp32(seed):
+    """The shipped weights on a two-view scene (1000 matches, 60 % outliers) under bf16 autocast against fp32.
+    bf16 keeps 8 significant bits (unit roundoff 2^-8 = 0.4 %); through four layers of GEMMs and norms the
+    logits move by 3-6 % of their norm (measured, seeds 0-5), at most 0.2 % of the inlier decisions flip and the
+    essential matrix barely turns (|cos| >= 1 - 2e-7). Bounds: 10 %, 1 % and 1 - 1e-5."""
+    import numpy as np
+
+    from model.checkpoint import DEFAULT_WEIGHTS, load_model
+
+    from conftest import two_view_set
+
+    if not DEFAULT_WEIGHTS.exists():
+        pytest.skip("no shipped weights")
+    model = load_model(DEFAULT_WEIGHTS)[0].eval()
+    rng = np.random.default_rng(seed)
+    n = 1000
+    x, _, _, inlier = two_view_set(rng, n, outliers=0.6)
+    side = np.stack([np.where(inlier, rng.uniform(0.2, 0.7, n), rng.uniform(0.7, 1.0, n)),
+                     inlier | (rng.random(n) < 0.2), np.ones(n)], -1)
+    x, side = torch.from_numpy(x).float()[None], torch.from_numpy(side).float()[None]
     with torch.no_grad():
-        a = model(x, side)["logits"][-1]
+        a = model(x, side)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            b = model(x, side)["logits"][-1]
-    assert b.dtype == torch.float32 and torch.isfinite(b).all()
-    assert torch.corrcoef(torch.stack([a[0], b[0]]))[0, 1] > 0.95
+            b = model(x, side)
+    la, lb = a["logits"][-1], b["logits"][-1]
+    assert lb.dtype == torch.float32 and torch.isfinite(lb).all()
+    rel = float((la - lb).norm() / la.norm())
+    assert 0.0 < rel < 0.1, rel  # > 0: autocast did run in bf16
+    assert float(((la > 0) != (lb > 0)).float().mean()) <= 0.01
+    Ea, Eb = a["essentials"][-1].double().flatten(), b["essentials"][-1].double().flatten()
+    assert float((Ea @ Eb).abs() / (Ea.norm() * Eb.norm())) > 1 - 1e-5
 
 
 def test_kernel_and_reference_paths_agree(model, monkeypatch):

@@ -5,10 +5,13 @@ image itself is tested by tests/test_image.py."""
 
 from __future__ import annotations
 
+import argparse
 import fnmatch
 import json
 import math
+import os
 import re
+import shlex
 import shutil
 import subprocess
 import sys
@@ -183,6 +186,50 @@ def dockerfile_stages() -> list[list[tuple[str, str]]]:
             stages.append([])
         stages[-1].append(ins)
     return stages
+
+
+def shell_commands(run: str) -> list[list[str]]:
+    """A RUN's shell line as its simple commands (argv, quotes removed), split at && || ; | and without the
+    { } grouping; variables and command substitutions stay as written."""
+    lex = shlex.shlex(run, posix=True, punctuation_chars=True)
+    lex.whitespace_split = True
+    commands: list[list[str]] = [[]]
+    for tok in lex:
+        if tok in ("&&", "||", ";", "|"):
+            commands.append([])
+        elif tok not in ("{", "}"):
+            commands[-1].append(tok)
+    return [c for c in commands if c]
+
+
+def stage_steps(stage: list[tuple[str, str]]) -> list[tuple[str, Any]]:
+    """A stage's COPY steps as ("COPY", (sources, destination)) and RUN steps one command each, ("RUN", argv),
+    in order."""
+    steps: list[tuple[str, Any]] = []
+    for ins, args in stage:
+        if ins == "COPY":
+            *src, dst = args.split()
+            steps.append(("COPY", ([s for s in src if not s.startswith("--")], dst)))
+        elif ins == "RUN":
+            steps += [("RUN", argv) for argv in shell_commands(args)]
+    return steps
+
+
+def pip_install(argv: list[str]) -> argparse.Namespace | None:
+    """``pip install``'s options and requirements, or None for another command."""
+    if argv[:2] != ["pip", "install"]:
+        return None
+    p = argparse.ArgumentParser(add_help=False)
+    p.add_argument("--no-deps", action="store_true")
+    p.add_argument("--index-url")
+    p.add_argument("-r", "--requirement", action="append", default=[])
+    p.add_argument("requirements", nargs="*")
+    return p.parse_args(argv[2:])
+
+
+def test_shell_commands_split_like_a_shell() -> None:
+    line = """a -x 'b && c' && { d "$(e -E '^f==' g)" || h; } | i"""
+    assert shell_commands(line) == [["a", "-x", "b && c"], ["d", "$(e -E '^f==' g)"], ["h"], ["i"]]
 
 
 def image_env() -> dict[str, str]:
@@ -693,41 +740,84 @@ def test_promtool_check_config(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------------------------- image
 
 
+def _python_checks(stage: list[tuple[str, str]]) -> list[str]:
+    """The code of the stage's ``python [-P] -c CODE`` commands."""
+    return [argv[argv.index("-c") + 1] for kind, argv in stage_steps(stage)
+            if kind == "RUN" and argv[0] == "python" and "-c" in argv]
+
+
 def test_dockerfile_is_multi_stage_with_a_compiler_only_in_the_build() -> None:
     glob, build, runtime = dockerfile_stages()
     args = dict(a.split("=", 1) for i, a in glob if i == "ARG" and "=" in a)
     assert args["PYTHON_IMAGE"].startswith("python:3.11-slim")
     assert build[0] == ("FROM", "${PYTHON_IMAGE} AS build") and runtime[0] == ("FROM", "${PYTHON_IMAGE}")
-    build_runs = " ".join(a for i, a in build if i == "RUN")
-    runtime_runs = " ".join(a for i, a in runtime if i == "RUN")
-    assert "g++" in build_runs and "apt-get" not in runtime_runs, "the runtime stage must not install packages"
+    build_cmds = [argv for kind, argv in stage_steps(build) if kind == "RUN"]
+    runtime_cmds = [argv for kind, argv in stage_steps(runtime) if kind == "RUN"]
+    installed = {a for argv in build_cmds if argv[:2] == ["apt-get", "install"] for a in argv[2:]}
+    assert "g++" in installed
+    assert not any(argv[0] in ("apt-get", "apt", "pip") for argv in runtime_cmds), "the runtime stage installs nothing"
     # The runtime stage takes only the environment and the kernel from the build.
     copies = [a for i, a in runtime if i == "COPY"]
     assert copies and all(a.startswith("--from=build ") for a in copies)
-    assert any(image_env()["CORRMAMBA_EXT_DIR"] in a for a in copies)
+    assert any(a.split()[-1] == image_env()["CORRMAMBA_EXT_DIR"] for a in copies)
+    assert ["python", "-P", "-m", "model.scan", "--build"] in build_cmds
     # A failed kernel build fails the image, in the build stage and again without a compiler at run time.
-    for runs in (build_runs, runtime_runs):
-        assert 'scan_implementation() != "cpu_kernel"' in runs
-    assert "model.scan --build" in build_runs
+    assert len(_python_checks(build)) == 1 and len(_python_checks(runtime)) == 1
+
+
+def test_dockerfile_kernel_checks_fail_without_the_kernel_and_beside_a_compiler() -> None:
+    """The image's two guards, run here as written: each passes with the built kernel (and, at run time, no
+    compiler on PATH), and fails with the reference scan forced; the runtime one also fails beside a compiler."""
+    from model.scan import scan_implementation
+
+    if scan_implementation() != "cpu_kernel":
+        pytest.skip("no built kernel on this host")
+    (build_check,), (runtime_check,) = _python_checks(dockerfile_stages()[1]), _python_checks(dockerfile_stages()[2])
+    no_compiler = {**os.environ, "PATH": str(Path(sys.executable).parent)}
+    assert shutil.which("g++", path=no_compiler["PATH"]) is None
+
+    def rc(code: str, **env: str) -> int:
+        return subprocess.run([sys.executable, "-c", code], env={**no_compiler, **env}, cwd=ROOT,
+                              capture_output=True, timeout=120).returncode
+
+    for code in (build_check, runtime_check):
+        assert rc(code) == 0 and rc(code, CORRMAMBA_SCAN="reference") != 0
+    if shutil.which("g++"):
+        assert rc(runtime_check, PATH=os.environ["PATH"]) != 0
+
+
+def _substitute_grep(word: str, files: dict[str, Path]) -> list[str]:
+    """``$(grep -E PATTERN FILE)`` evaluated on the image's copy of FILE (``files``: image path -> repo path)."""
+    m = re.fullmatch(r"\$\((.*)\)", word)
+    assert m, f"expected a command substitution, got {word!r}"
+    argv = shlex.split(m.group(1))
+    assert argv[:2] == ["grep", "-E"] and len(argv) == 4, argv
+    pattern, path = re.compile(argv[2]), files[argv[3]]
+    return [line for line in path.read_text().splitlines() if pattern.search(line)]
 
 
 def test_dockerfile_installs_locked_dependencies_before_the_source() -> None:
     _, build, _ = dockerfile_stages()
     args = dict(a.split("=", 1) for i, a in build if i == "ARG" and "=" in a)
     assert args["TORCH_INDEX_URL"] == "https://download.pytorch.org/whl/cpu"
-    steps = [(i, a) for i, a in build if i in ("COPY", "RUN")]
-
-    def first(pattern: str) -> int:
-        hits = [k for k, (_, a) in enumerate(steps) if re.search(pattern, a)]
-        assert hits, f"no step matches {pattern!r}"
-        return hits[0]
-
-    lock = first(r"requirements\.lock /")
-    torch = first(r'--index-url "\$\{TORCH_INDEX_URL\}".*\^torch==')
-    deps = first(r"pip install -r \S*requirements\.lock")
-    source = first(r"^model ")
-    package = first(r"pip install --no-deps \.")
-    assert lock < torch < deps < source < package, "a .py change must not reinstall the dependencies"
+    steps = stage_steps(build)
+    copied = {s[1]: ROOT / s[0][0] for kind, s in steps if kind == "COPY" and len(s[0]) == 1}  # image -> repo
+    lock_at = next(dst for dst, src in copied.items() if src == LOCK)
+    installs = [(k, pip_install(argv)) for k, (kind, argv) in enumerate(steps) if kind == "RUN" and pip_install(argv)]
+    # torch alone, from the CPU index, without its dependencies, at the lock's pin.
+    (torch_step, torch), = [(k, o) for k, o in installs if o.index_url]
+    assert torch.index_url == "${TORCH_INDEX_URL}" and torch.no_deps and not torch.requirement
+    (word,) = torch.requirements
+    (pin,) = _substitute_grep(word, copied)
+    assert pin.startswith("torch==") and pin in LOCK.read_text().splitlines()
+    # Then every locked dependency, checked, and the package itself last, without dependencies.
+    (deps_step, _), = [(k, o) for k, o in installs if o.requirement == [lock_at]]
+    assert ("RUN", ["pip", "check"]) in steps[deps_step:]
+    (package_step, package), = [(k, o) for k, o in installs if o.requirements == ["."]]
+    assert package.no_deps
+    lock_copy = next(k for k, (kind, s) in enumerate(steps) if kind == "COPY" and s[1] == lock_at)
+    source = next(k for k, (kind, s) in enumerate(steps) if kind == "COPY" and "model" in s[0])
+    assert lock_copy < torch_step < deps_step < source < package_step, "a .py change must not reinstall dependencies"
 
 
 def test_lock_pins_every_dependency_of_the_package() -> None:

@@ -1,7 +1,8 @@
 """The FastAPI application: /filter, /pose, /metrics, /healthz, /readyz, /v1/model (docs/service.md).
 
 ``create_app`` wires the pieces: the typed state (``service.state``), the routers (``service.routers``),
-request metrics middleware, the 422 handler and an OpenAPI document that also lists both body forms.
+the front door (``service.admission``: request metrics and every refusal), the 422 handler, the event
+loop's lag monitor and an OpenAPI document that also lists both body forms.
 """
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from pydantic.json_schema import models_json_schema
 
-from service.metrics import ENDPOINTS, ServiceMetrics
+from service.admission import FrontDoor
+from service.metrics import ServiceMetrics
 from service.routers import inference, ops
 from service.routers.inference import error_response
 from service.schemas import FilterRequest, PoseRequest
@@ -26,35 +28,15 @@ from service.state import AppState, configure_threads
 log = logging.getLogger("corrmamba.service")
 
 
-class _MetricsMiddleware:
-    """Pure ASGI (no per-request task): request duration by endpoint/status and in-flight requests."""
+LAG_PERIOD_S = 0.01
 
-    def __init__(self, app, metrics: ServiceMetrics) -> None:
-        self.app, self.m = app, metrics
 
-    async def __call__(self, scope, receive, send):
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        endpoint = scope["path"] if scope["path"] in ENDPOINTS else "other"
-        status = 500
-        tracked = endpoint in ("/filter", "/pose")
-
-        async def send_status(message):
-            nonlocal status
-            if message["type"] == "http.response.start":
-                status = message["status"]
-            await send(message)
-
-        if tracked:
-            self.m.in_flight.inc()
-        t0 = time.perf_counter()
-        try:
-            await self.app(scope, receive, send_status)
-        finally:
-            elapsed = time.perf_counter() - t0
-            self.m.request_duration.labels(endpoint=endpoint, status=str(status)).observe(elapsed)
-            if tracked:
-                self.m.in_flight.dec()
+async def _watch_lag(metrics: ServiceMetrics) -> None:
+    """How late the loop runs a timer, all the time: what any callback, a refusal's included, waits."""
+    while True:  # perf_counter: uvloop's own clock counts whole milliseconds
+        t = time.perf_counter()
+        await asyncio.sleep(LAG_PERIOD_S)
+        metrics.loop_lag.observe(max(0.0, time.perf_counter() - t - LAG_PERIOD_S))
 
 
 def create_app(settings: Settings | None = None, predictor=None,
@@ -68,10 +50,12 @@ def create_app(settings: Settings | None = None, predictor=None,
         log.info("torch threads: %d", configure_threads(state.settings.threads))
         state.open_pools()
         load = asyncio.get_running_loop().create_task(state.load_model())
+        lag = asyncio.get_running_loop().create_task(_watch_lag(state.metrics))
         try:
             yield
         finally:
             state.begin_drain()
+            lag.cancel()
             if not load.done():
                 load.cancel()
             await state.close()
@@ -84,7 +68,7 @@ def create_app(settings: Settings | None = None, predictor=None,
         lifespan=lifespan,
     )
     app.state.service = state
-    app.add_middleware(_MetricsMiddleware, metrics=state.metrics)
+    app.add_middleware(FrontDoor, state=state)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):

@@ -70,6 +70,8 @@ class _Job:
     bucket: int
     state: str = "queued"  # queued -> running -> done, or queued -> expired
     started: float = field(default=0.0)
+    model_s: float = 0.0  # its batch's model time
+    slots: int = 0  # its batch's padded correspondences
 
 
 class DynamicBatcher:
@@ -115,11 +117,13 @@ class DynamicBatcher:
     def depth(self) -> tuple[int, int]:
         return len(self._queue), self._queued_corr
 
-    async def submit(self, item, n: int, deadline: float):
+    async def submit(self, item, n: int, deadline: float, timing: dict | None = None):
         """Queues one set and waits for its output. ``deadline`` is on the event loop's clock; the caller
-        bounds the wait (cancelling this removes a queued set); a set still queued at its deadline is
-        skipped, never computed. Raises QueueFull (the bounds, or a deadline the queue cannot meet) or
-        ShuttingDown at once, DeadlineExceeded, or the model's error for this set."""
+        bounds the wait (cancelling this removes a queued set); a set that reaches the model at its
+        deadline, or too close to it to finish even at the fastest recent rate, is skipped, never computed.
+        Raises QueueFull (the bounds, or a deadline the queue cannot meet) or ShuttingDown at once,
+        DeadlineExceeded, or the model's error for this set. ``timing``, when given, gets the set's
+        ``queue_s`` (admission to its batch's start), its batch's ``model_s`` and padded ``slots``."""
         if self._closing:
             raise ShuttingDown("server is shutting down")
         if self._task is None or self._task.done():
@@ -146,12 +150,20 @@ class DynamicBatcher:
         self._arrival.set()
         try:
             # shield: a cancelled caller must not cancel the future the model thread will complete.
-            return await asyncio.shield(job.future)
+            out = await asyncio.shield(job.future)
+            if timing is not None:
+                timing.update(queue_s=job.started - job.enqueued, model_s=job.model_s, slots=job.slots)
+            return out
         finally:
             if job.state == "queued":  # the caller gave up (deadline, client gone, forced shutdown)
                 self._remove(job)
                 job.state = "expired"
                 self.m.skipped.labels(reason="cancelled").inc()
+
+    @property
+    def cost_per_correspondence(self) -> float | None:
+        """The lowest seconds per padded correspondence of the recent batches (None before the first)."""
+        return min(self._costs) if self._costs else None
 
     @property
     def running_for(self) -> float | None:
@@ -243,10 +255,13 @@ class DynamicBatcher:
                     batch, _ = self._candidates()
             now = loop.time()
             live = []
+            # The fastest recent rate: a set that cannot finish by its deadline even alone at that rate
+            # would only delay the sets behind it, for a 504 its caller gets at the deadline anyway.
+            cost = self.cost_per_correspondence or 0.0
             self._running += 1  # before the removals, so the queue never looks idle in between
             for job in batch:
                 self._remove(job)
-                if now >= job.deadline:  # never compute for a caller that is about to give up
+                if now + job.n * cost >= job.deadline:  # never compute for a caller that is about to give up
                     job.state = "expired"
                     self.m.skipped.labels(reason="deadline").inc()
                     if not job.future.done():
@@ -274,15 +289,20 @@ class DynamicBatcher:
             log.warning("batch of %d failed (%s): rerunning its sets one by one", len(jobs), exc)
             self.m.batch_failures.inc()
             for j in jobs:
+                t1 = time.perf_counter()
                 try:
                     (out,) = await self._call(loop, [j.item])
                 except Exception as e:
                     self._fail(j, e)
                 else:
+                    j.model_s, j.slots = time.perf_counter() - t1, j.n
                     self._deliver(j, out)
             return
-        self._observe(jobs, time.perf_counter() - t0)
+        seconds = time.perf_counter() - t0
+        self._observe(jobs, seconds)
+        slots = len(jobs) * max(j.n for j in jobs)
         for j, out in zip(jobs, outputs, strict=True):
+            j.model_s, j.slots = seconds, slots
             self._deliver(j, out)
 
     async def _call(self, loop: asyncio.AbstractEventLoop, items: list) -> Sequence:

@@ -21,13 +21,16 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 # 1 ms .. 10 s, roughly 1-2.5-5 per decade.
 DURATION_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+# 0.1 ms .. 10 s: refusals and the event loop's lag are sub-millisecond when all is well.
+FINE_BUCKETS = (0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5,
+                5.0, 10.0)
 COUNT_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128)
 CORR_BUCKETS = (8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768, 65536)
 RATIO_BUCKETS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
 
 # client_closed: the client went away before its answer (nginx's 499); not a server error.
 REJECTION_REASONS = ("queue_full", "deadline", "invalid", "too_large", "shutting_down", "not_ready",
-                     "client_closed")
+                     "client_closed", "connections")
 SKIP_REASONS = ("cancelled", "deadline")
 ENDPOINTS = ("/filter", "/pose", "/metrics", "/healthz", "/readyz", "/v1/model", "other")
 
@@ -78,6 +81,17 @@ class ServiceMetrics:
             "its deadline", ["reason"], registry=r)
         self.batch_failures = Counter(
             "corrmamba_batch_failures", "model batches that failed and were rerun set by set", registry=r)
+        self.refusal = Histogram(
+            "corrmamba_refusal_seconds", "503 answers: from the request's arrival at the app (its headers "
+            "parsed) to the refusal written; stage arrival: decided from the headers, body: after reading and "
+            "parsing the body (the queue's exact check)", ["stage"], buckets=FINE_BUCKETS, registry=r)
+        self.deadline_lateness = Histogram(
+            "corrmamba_deadline_lateness_seconds", "answers written after the request's deadline: how long "
+            "after it (a 504 at its deadline lands in the first bucket)", buckets=FINE_BUCKETS, registry=r)
+        self.loop_lag = Histogram(
+            "corrmamba_event_loop_lag_seconds", "how late the event loop ran a 10 ms timer (sampled "
+            "continuously): the wait every callback, a refusal's included, may see", buckets=FINE_BUCKETS,
+            registry=r)
         self.errors = Counter(
             "corrmamba_errors", "requests answered 500, by cause (model: the model failed on that set alone)",
             ["cause"], registry=r)
@@ -86,6 +100,8 @@ class ServiceMetrics:
             self.rejections.labels(reason=reason)
         for reason in SKIP_REASONS:
             self.skipped.labels(reason=reason)
+        for stage in ("arrival", "body"):
+            self.refusal.labels(stage=stage)
         for cause in ("model", "internal"):
             self.errors.labels(cause=cause)
 

@@ -13,19 +13,45 @@ import argparse
 import logging
 import signal
 import sys
+import time
 
 from model.runtime import passive_omp
 from service.settings import Settings, settings_from_args
 
-# Connections and tasks beyond the admission bound that uvicorn still accepts, so /healthz, /readyz and
-# /metrics keep answering while /filter and /pose are refused with the app's own 503.
-PROBE_HEADROOM = 64
+# Open connections beyond which a request other than /filter, /pose (the admission bound covers those) or a
+# probe gets the app's JSON 503 and its connection closed: this many times the admission bound (idle
+# keep-alive connections count; a burst of N requests from one client holds up to N). uvicorn's own
+# limit_concurrency, a plain-text 503 without Retry-After, is off.
+CONNECTIONS_PER_ADMITTED = 4
 _UVICORN_PAUSE_S = 0.1  # uvicorn sleeps this long between closing connections and waiting for them
 # Idle keep-alive connections close after this long. It must outlast the clients' own idle expiry (httpx
 # 5 s, load balancers typically 60 s): a server that closes first races a client that reuses the connection
 # at that moment, and the request fails with a disconnect (uvicorn's default is 5 s; once in a 90 s soak,
 # 1 request of 2916).
 KEEP_ALIVE_S = 75
+
+
+def _stamping_protocol():
+    """uvicorn's httptools protocol, stamping each request's scope with ``corrmamba.received`` (perf_counter):
+    the connection's accept for its first request, the first parsed byte for later ones. The front door
+    counts deadlines and refusal times from there, not from the later moment the app is called. None
+    (uvicorn's choice) without httptools."""
+    try:
+        from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+    except ImportError:
+        return None
+
+    class StampingProtocol(HttpToolsProtocol):
+        def connection_made(self, transport) -> None:
+            self._accepted: float | None = time.perf_counter()
+            super().connection_made(transport)
+
+        def on_message_begin(self) -> None:
+            super().on_message_begin()
+            self.scope["corrmamba.received"] = self._accepted or time.perf_counter()
+            self._accepted = None
+
+    return StampingProtocol
 
 
 def build_server(app, settings: Settings, **config):
@@ -46,10 +72,13 @@ def build_server(app, settings: Settings, **config):
 
     cfg = uvicorn.Config(
         app, lifespan="on", access_log=False, backlog=4096, timeout_keep_alive=KEEP_ALIVE_S,
-        limit_concurrency=settings.queue_max_requests + PROBE_HEADROOM,
+        limit_concurrency=None, **({"http": http} if (http := _stamping_protocol()) else {}),
         timeout_graceful_shutdown=max(1, int(round(settings.drain_timeout_s))),  # reset at shutdown
         **{"log_level": settings.log_level, **config})
-    return DrainingServer(cfg)
+    server = DrainingServer(cfg)
+    state.connections = server.server_state.connections
+    state.connection_limit = CONNECTIONS_PER_ADMITTED * settings.queue_max_requests
+    return server
 
 
 def main(args: argparse.Namespace) -> int:

@@ -56,6 +56,10 @@ class Settings:
         "never beyond 80 % of drain_timeout_s)")
     retry_after_s: int = _opt(1, "Retry-After seconds sent with 503")
     pose_workers: int = _opt(2, "threads for robust pose estimation (never the model thread)")
+    thread_nice: int = _opt(
+        10, "nice steps of the model and pose threads below the event loop (Linux per-thread nice, inherited "
+        "by the model's OpenMP and kernel team), so the loop, which refuses and times out requests, gets a "
+        "core first; 0 = the same priority")
     pose_method: str = _opt("poselib", "default /pose estimator: magsac, ransac or poselib")
     drain_timeout_s: float = _opt(
         30.0, "on SIGTERM: the whole drain (open connections, then the batcher) ends within this")
@@ -73,6 +77,8 @@ class Settings:
                 raise ValueError(f"{name} must be >= 1")
         if self.max_body_bytes < 0 or self.stuck_batch_s <= 0:
             raise ValueError("max_body_bytes must be >= 0 and stuck_batch_s > 0")
+        if not 0 <= self.thread_nice <= 19:
+            raise ValueError("thread_nice must be in [0, 19]")
         if self.max_correspondences < MIN_CORRESPONDENCES:
             raise ValueError(f"max_correspondences must be >= {MIN_CORRESPONDENCES}")
         if self.max_delay_ms < 0 or self.deadline_ms <= 0 or self.drain_timeout_s < 0:

@@ -270,6 +270,26 @@ def test_overload_is_refused_before_the_body_is_read(predictor):
             holder.join(60)
 
 
+def test_too_many_connections_get_the_apps_json_503_and_probes_still_answer(predictor):
+    """Beyond the connection limit (4x the admission bound) a request gets the app's JSON 503 with Retry-After
+    and its connection closed, never uvicorn's plain-text one; probes still answer."""
+    s = Settings(queue_max_requests=2, retry_after_s=3)
+    with Server(s, Gated(predictor)) as srv:
+        idle = [socket.create_connection(("127.0.0.1", srv.port), timeout=30) for _ in range(4 * 2 + 1)]
+        try:
+            srv.wait_for("connections open", lambda: len(srv.state.connections) >= len(idle))
+            r = httpx.get(srv.url + "/v1/model", timeout=30)
+            assert r.status_code == 503 and r.headers["retry-after"] == "3", r.text
+            assert r.headers["connection"] == "close" and "open connections" in r.json()["detail"]
+            assert httpx.get(srv.url + "/healthz", timeout=30).status_code == 200
+            assert metric(srv.metrics(), "corrmamba_rejections_total", reason="connections") == 1
+        finally:
+            for c in idle:
+                c.close()
+        srv.wait_for("connections closed", lambda: len(srv.state.connections) <= 1)
+        assert httpx.get(srv.url + "/v1/model", timeout=30).status_code == 200
+
+
 def test_a_deadline_the_queue_cannot_meet_is_refused_at_once(gated):
     """A request whose deadline the queued work cannot meet, even at the lowest cost per correspondence of
     the recent batches, gets 503 + Retry-After at once (a 504 would come only at its deadline); the queue is

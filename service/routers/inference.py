@@ -20,6 +20,7 @@ from model import geometry
 from model.pipeline import pose_after_filter, pose_document, pose_method_for
 from model.predictor import MatchInput
 from service import binary
+from service.admission import Ticket
 from service.batcher import BatcherStopped, DeadlineExceeded, ModelError, QueueFull, ShuttingDown
 from service.deps import State
 from service.schemas import (
@@ -160,6 +161,13 @@ def render(doc: dict[str, Any], binary_answer: bool) -> Response:
     return Response(json.dumps(doc, allow_nan=False, separators=(",", ":")), media_type="application/json")
 
 
+def server_timing(timing: dict) -> str:
+    """The Server-Timing header of an answer: ``queue`` (admission to its batch's start) and ``model`` (its
+    batch's model time, ms), with the batch's padded correspondences as the model entry's description."""
+    return (f'queue;dur={timing["queue_s"] * 1000:.3f}, '
+            f'model;dur={timing["model_s"] * 1000:.3f};desc="{timing["slots"]}"')
+
+
 def _answer(state: AppState, ms: MatchSet, out, pose: bool, opts, binary_answer: bool) -> Response:
     doc = filter_doc(out, state.predictor.info.version)
     if pose:
@@ -167,14 +175,14 @@ def _answer(state: AppState, ms: MatchSet, out, pose: bool, opts, binary_answer:
     return render(doc, binary_answer)
 
 
-async def _serve(state: AppState, request: Request, pose: bool, deadline: float) -> Response:
+async def _serve(state: AppState, request: Request, ticket: Ticket, pose: bool) -> Response:
     """Read → parse (prep pool) → batcher → answer (pose pool for /pose, else prep pool)."""
     s, loop = state.settings, asyncio.get_running_loop()
     try:
         body = await _read(request, s.body_limit)
     except ClientDisconnect:
         raise ClientClosed from None
-    ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+    ctype = ticket.content_type
     if ctype not in ("application/json", binary.MEDIA_TYPE):
         raise RequestError("content-type", f"{ctype!r} is not application/json or {binary.MEDIA_TYPE}", 415)
     binary_answer = binary.MEDIA_TYPE in request.headers.get("accept", "")
@@ -182,10 +190,16 @@ async def _serve(state: AppState, request: Request, pose: bool, deadline: float)
     async def work() -> Response:
         ms, opts = await loop.run_in_executor(state.prep_pool, parse_body, body, ctype, pose,
                                               s.max_correspondences)
-        state.metrics.request_correspondences.observe(len(ms.x))
-        out = await state.batcher.submit(MatchInput(ms.x, ms.ratios, ms.mutual), len(ms.x), deadline)
+        n = len(ms.x)
+        state.metrics.request_correspondences.observe(n)
+        state.learn_size(ctype, len(body), n)
+        state.queued(ticket)
+        timing: dict = {}
+        out = await state.batcher.submit(MatchInput(ms.x, ms.ratios, ms.mutual), n, ticket.deadline, timing)
         pool = state.pose_pool if pose else state.prep_pool
-        return await loop.run_in_executor(pool, _answer, state, ms, out, pose, opts, binary_answer)
+        response = await loop.run_in_executor(pool, _answer, state, ms, out, pose, opts, binary_answer)
+        response.headers["server-timing"] = server_timing(timing)
+        return response
 
     task = asyncio.ensure_future(work())
     gone = asyncio.ensure_future(_client_gone(request))
@@ -202,28 +216,15 @@ async def _serve(state: AppState, request: Request, pose: bool, deadline: float)
             await asyncio.gather(task, gone, return_exceptions=True)
 
 
-async def handle(state: AppState, request: Request, pose: bool, deadline_ms: float | None) -> Response:
-    """Admission first (no byte read for a request that cannot be served), then one deadline over the
-    whole request; every outcome is a JSON error with a ``detail`` or the answer."""
+async def handle(state: AppState, request: Request, pose: bool) -> Response:
+    """An admitted request (``service.admission.FrontDoor`` refused the others from their headers) under one
+    deadline, counted from its arrival; every outcome is a JSON error with a ``detail`` or the answer."""
     s, metrics = state.settings, state.metrics
+    ticket: Ticket = request.scope["corrmamba.ticket"]
     retry = {"Retry-After": str(s.retry_after_s)}
-    if state.stopping:
-        metrics.reject("shutting_down")
-        return error_response(503, None, "server is shutting down", retry)
-    if not state.ready:
-        metrics.reject("not_ready")
-        return error_response(503, None, "model not ready", retry)
-    if state.batcher is not None and state.batcher.depth[1] >= s.queue_max_correspondences:
-        metrics.reject("queue_full")  # the queue is already full: refuse before reading the body
-        return error_response(503, None, f"queue full ({state.batcher.depth[1]} correspondences)", retry)
-    if not state.admit():
-        metrics.reject("queue_full")
-        return error_response(503, None, f"overloaded: {s.queue_max_requests} requests in progress", retry)
-    budget_s = min((deadline_ms or s.deadline_ms) / 1000.0, s.deadline_cap_s)
-    deadline = asyncio.get_running_loop().time() + budget_s
     try:
-        async with asyncio.timeout_at(deadline):
-            return await _serve(state, request, pose, deadline)
+        async with asyncio.timeout_at(ticket.deadline):
+            return await _serve(state, request, ticket, pose)
     except RequestError as exc:
         metrics.reject(exc.reason)
         return error_response(exc.status, exc.field, str(exc))
@@ -235,7 +236,7 @@ async def handle(state: AppState, request: Request, pose: bool, deadline_ms: flo
         return error_response(503, None, str(exc), retry)
     except (TimeoutError, DeadlineExceeded):
         metrics.reject("deadline")
-        return error_response(504, None, f"deadline of {budget_s * 1000:.0f} ms passed")
+        return error_response(504, None, f"deadline of {ticket.budget_s * 1000:.0f} ms passed")
     except ClientClosed:
         metrics.reject("client_closed")
         return Response(status_code=CLIENT_CLOSED)  # never delivered; the status is for the metrics
@@ -249,23 +250,23 @@ async def handle(state: AppState, request: Request, pose: bool, deadline_ms: flo
         log.exception("request failed")
         metrics.errors.labels(cause="internal").inc()
         return error_response(500, None, f"internal error: {type(exc).__name__}")
-    finally:
-        state.release()
 
 
+# Validated here (422 when out of range); the front door read it already, to count the deadline from arrival.
 _deadline_header = Header(None, alias="X-Deadline-Ms", ge=1, le=3_600_000,
-                          description="queueing deadline in ms (default: the server's deadline_ms)")
+                          description="deadline of the whole request in ms from its arrival (default: the "
+                                      "server's deadline_ms)")
 
 
 @router.post("/filter", response_model=FilterResponse, responses=_ERRORS,
              openapi_extra=_request_body("FilterRequest"),
              summary="inlier probabilities, inlier mask and weighted eight-point E")
 async def filter_(request: Request, state: State, x_deadline_ms: float | None = _deadline_header):
-    return await handle(state, request, False, x_deadline_ms)
+    return await handle(state, request, False)
 
 
 @router.post("/pose", response_model=PoseResponse, responses=_ERRORS,
              openapi_extra=_request_body("PoseRequest"),
              summary="/filter plus a robust relative pose on the predicted inliers")
 async def pose_(request: Request, state: State, x_deadline_ms: float | None = _deadline_header):
-    return await handle(state, request, True, x_deadline_ms)
+    return await handle(state, request, True)

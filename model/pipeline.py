@@ -13,16 +13,14 @@ benchmark, so all of them measure the same pipeline:
 the client sent Lowe ratios and mutual flags and K is known, the better of two such poses per pair
 ("pick", ``pose_by_agreement``).
 
-``match_pair`` runs the whole chain on two images (SIFT + NN → normalization → filter → pose), as
-`corrmamba match` does. Precision and recall have one definition here too (``precision_recall``), and the
-estimators one list (``POSE_METHODS``).
+Precision and recall have one definition here too (``precision_recall``), and the estimators one list
+(``POSE_METHODS``). The module works on numpy arrays and returns dataclasses; it imports neither the network
+nor the service.
 """
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,12 +28,9 @@ from model import geometry
 from model.geometry import NORMALIZED_POSE_THRESHOLD, POSE_METHODS, UNKNOWN_FOCAL_METHODS, estimate_relative_pose
 from model.matching import ratio_mutual_mask
 
-if TYPE_CHECKING:  # torch is imported only when a predictor is used
-    from model.predictor import Predictor
-
-__all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "POSE_RULES", "MatchResult", "PoseResult",
-           "agreeing_selection", "check_pose_rule", "filter_then_pose", "match_pair", "pose_after_filter",
-           "pose_by_agreement", "pose_document", "pose_method_for", "precision_recall", "select_for_pose"]
+__all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "POSE_RULES", "PoseResult", "agreeing_selection",
+           "check_pose_rule", "filter_then_pose", "pose_after_filter", "pose_by_agreement", "pose_method_for",
+           "precision_recall", "select_for_pose"]
 
 # The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
 # Also the smallest set a client may send (service request validation).
@@ -207,16 +202,6 @@ def pose_method_for(method: str, focal_known: bool) -> str:
     return "poselib_shared_focal" if method == "poselib" and not focal_known else method
 
 
-def pose_document(result: PoseResult) -> dict:
-    """The ``pose`` / ``pose_error`` fields of a /pose response (also printed by ``corrmamba match``)."""
-    if not result.ok:
-        return {"pose": None, "pose_error": result.reason}
-    return {"pose": {"R": result.R.tolist(), "t": result.t.tolist(), "inliers": result.inliers.tolist(),
-                     "num_inliers": int(result.inliers.sum()), "method": result.method,
-                     "input": "agreeing" if result.agreeing else "filtered" if result.filtered else "all"},
-            "pose_error": None}
-
-
 def precision_recall(selected: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
     """Precision and recall of one pair's selected set against its labels, as fractions in [0, 1].
 
@@ -229,61 +214,3 @@ def precision_recall(selected: np.ndarray, labels: np.ndarray) -> tuple[float, f
     labels = np.asarray(labels, dtype=bool)
     tp = float(np.sum(selected & labels))
     return tp / max(int(selected.sum()), 1), tp / max(int(labels.sum()), 1)
-
-
-@dataclass
-class MatchResult:
-    """``match_pair``'s output for one image pair of N putative matches."""
-
-    pix: np.ndarray  # (N, 4) pixel correspondences
-    x: np.ndarray  # (N, 4) normalized
-    ratios: np.ndarray
-    mutual: np.ndarray
-    K1: np.ndarray
-    K2: np.ndarray
-    logits: np.ndarray
-    probabilities: np.ndarray
-    inliers: np.ndarray  # filter's decision, logit > threshold
-    essential: np.ndarray  # the network's weighted 8-point E
-    pose: PoseResult
-    timing_ms: dict[str, float]
-
-
-def match_pair(
-    image1: np.ndarray,
-    image2: np.ndarray,
-    predictor: Predictor,
-    K1: np.ndarray | None = None,
-    K2: np.ndarray | None = None,
-    method: str = "magsac",
-    px_threshold: float = 1.0,
-    max_keypoints: int = 2000,
-    side_info: bool = True,
-) -> MatchResult:
-    """SIFT + NN, normalization (K or pseudo-intrinsics from the image size), the filter, then
-    ``pose_after_filter`` under the model card's rule at ``px_threshold`` / mean focal."""
-    from model.matching import match_images
-    from model.predictor import MatchInput
-
-    focal_known = K1 is not None and K2 is not None
-    K1 = geometry.pseudo_intrinsics(image1.shape[1], image1.shape[0]) if K1 is None else K1
-    K2 = geometry.pseudo_intrinsics(image2.shape[1], image2.shape[0]) if K2 is None else K2
-    t0 = time.perf_counter()
-    m = match_images(image1, image2, max_keypoints)
-    t1 = time.perf_counter()
-    n = len(m)
-    x = geometry.normalize_correspondences(m.matches, K1, K2) if n else np.zeros((0, 4))
-    side = (m.ratios, m.mutual) if side_info else (None, None)  # for the filter and the pose rule alike
-    if n == 0:
-        logits, probs = np.zeros(0, np.float32), np.zeros(0, np.float32)
-        inliers, essential = np.zeros(0, bool), np.zeros((3, 3))
-    else:
-        out = predictor.predict([MatchInput(x, *side)])[0]
-        logits, probs, inliers, essential = out.logits, out.probabilities, out.inliers, out.essential
-    t2 = time.perf_counter()
-    pose = pose_after_filter(x, inliers, *side, rule=predictor.info.pose_rule, method=method,
-                             threshold=px_threshold / geometry.mean_focal(K1, K2), focal_known=focal_known)
-    t3 = time.perf_counter()
-    timing = {"sift_ms": 1e3 * (t1 - t0), "filter_ms": 1e3 * (t2 - t1), "pose_ms": 1e3 * (t3 - t2)}
-    return MatchResult(m.matches, x, m.ratios, m.mutual, K1, K2, logits, probs, inliers, essential, pose,
-                       timing)

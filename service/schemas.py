@@ -1,19 +1,26 @@
-"""HTTP request/response models (docs/service.md) and the validation shared by the JSON and binary bodies.
+"""HTTP request/response models (docs/service.md), the validation shared by the JSON and binary bodies, and
+the wire format of the answers.
 
 Pydantic checks structure (types, row lengths, K shape) and names the failing field; ``to_match_set``
 checks values (finite, ranges, lengths against N) on numpy arrays, so the binary body gets the same rules.
+``filter_document`` and ``pose_document`` turn the library's outputs (``MatchOutput``, ``PoseResult``) into
+the documents the response models describe; the models forbid fields they do not name, so a test that
+validates every answer against its ``response_model`` catches any drift between the two.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from model import geometry
-from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS, POSE_RULES
+from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS, POSE_RULES, PoseResult
+
+if TYPE_CHECKING:  # torch is imported only where a predictor runs
+    from model.predictor import MatchOutput
 
 MAX_PIXEL = 1e6  # |pixel coordinate| and |K entry| bound: keeps fp32 features finite
 MAX_NORMALIZED = 1e3  # |K⁻¹·pixel| bound (tan of a 179.9° field of view)
@@ -88,7 +95,11 @@ class PoseRequest(FilterRequest):
     ransac: RansacOptions | None = None
 
 
-class FilterResponse(BaseModel):
+class _Answer(BaseModel):
+    model_config = ConfigDict(extra="forbid")  # an answer holds exactly the fields its model names
+
+
+class FilterResponse(_Answer):
     probabilities: list[float] = Field(description="sigmoid(logit) per correspondence, input order")
     inliers: list[bool] = Field(description="logit > the model's threshold")
     num_inliers: int
@@ -96,7 +107,7 @@ class FilterResponse(BaseModel):
     model_version: str
 
 
-class Pose(BaseModel):
+class Pose(_Answer):
     R: list[list[float]] = Field(description="3x3 rotation, camera 1 -> camera 2")
     t: list[float] = Field(description="unit translation (3,)")
     inliers: list[bool] = Field(description="RANSAC inliers over all N correspondences")
@@ -105,6 +116,8 @@ class Pose(BaseModel):
     input: Literal["filtered", "agreeing", "all"] = Field(
         description="which correspondences the estimator saw: the filter's inliers, their part that ratio + "
         "mutual also pass (rule 'pick'), or all (fewer than 8 kept)")
+    focal_px: float | None = Field(None, description="poselib_shared_focal only (image sizes without K): the "
+                                   "focal length in pixels estimated with the pose")
 
 
 class PoseResponse(FilterResponse):
@@ -112,12 +125,12 @@ class PoseResponse(FilterResponse):
     pose_error: str | None = None
 
 
-class ErrorResponse(BaseModel):
+class ErrorResponse(_Answer):
     detail: str = Field(description="'<field>: <what is wrong>'")
     field: str | None = None
 
 
-class ModelResponse(BaseModel):
+class ModelResponse(_Answer):
     name: str
     version: str
     params: int
@@ -136,6 +149,37 @@ class ModelResponse(BaseModel):
     pose_method: str
     pose_rule: Literal[POSE_RULES] = Field(
         description="what /pose runs after the filter by default (the model card's)")
+
+
+# --------------------------------------------------------------------------- the answers' documents
+# Plain dicts in the models' field order, rendered by json.dumps (service.routers.inference.render): the
+# answer's bytes stay those of the rendering, and a large answer costs no model validation per request.
+
+
+def filter_document(out: MatchOutput, model_version: str) -> dict[str, Any]:
+    """A ``FilterResponse`` document of one set's model output."""
+    inl = np.asarray(out.inliers, dtype=bool)
+    return {
+        "probabilities": np.asarray(out.probabilities, dtype=np.float32).tolist(),
+        "inliers": inl.tolist(),
+        "num_inliers": int(inl.sum()),
+        "essential_matrix": np.asarray(out.essential, dtype=np.float64).tolist(),
+        "model_version": model_version,
+    }
+
+
+def pose_document(result: PoseResult, focal: float | None) -> dict[str, Any]:
+    """The ``pose`` and ``pose_error`` fields of a ``PoseResponse``; ``focal`` is the normalization's mean
+    focal length in pixels (None for normalized input), which scales an estimated focal length to
+    ``focal_px``."""
+    if not result.ok:
+        return {"pose": None, "pose_error": result.reason}
+    pose = {"R": result.R.tolist(), "t": result.t.tolist(), "inliers": result.inliers.tolist(),
+            "num_inliers": int(result.inliers.sum()), "method": result.method,
+            "input": "agreeing" if result.agreeing else "filtered" if result.filtered else "all"}
+    if result.focal is not None and focal is not None:
+        pose["focal_px"] = float(result.focal * focal)
+    return {"pose": pose, "pose_error": None}
 
 
 # --------------------------------------------------------------------------- value validation

@@ -15,6 +15,7 @@ from model.commands.match import parse_intrinsics
 from model.pairs import find_pair
 from model.pipeline import MIN_CORRESPONDENCES
 from model.viz import GREEN, RED, draw_matches, draw_order, rank_colors
+from service.schemas import PoseResponse
 
 POSE_KEYS = {"probabilities", "inliers", "num_inliers", "essential_matrix", "model_version", "pose", "pose_error"}
 
@@ -53,6 +54,7 @@ def test_match_writes_pictures_and_pose_json(image_pair, tmp_path, capsys):
     assert rc == 0
     doc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert POSE_KEYS <= set(doc)
+    PoseResponse.model_validate({k: doc[k] for k in POSE_KEYS}, strict=True)  # the /pose fields, as /pose has them
     n = doc["num_matches"]
     assert n > 50
     assert len(doc["probabilities"]) == n == len(doc["inliers"]) == len(doc["correspondences"])

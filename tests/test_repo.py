@@ -92,3 +92,68 @@ def test_the_library_imports_nothing_from_the_service():
                 offenders.append(f"{rel}: {name}")
     assert not offenders, offenders
     assert "service.client" in _imported_modules("def f():\n    from service.client import Client\n")
+
+
+def _library_modules() -> dict[str, tuple[str, bool]]:
+    """Dotted name -> (source, is a package) of every module under model/ (a package as its __init__)."""
+    out = {}
+    for path in sorted((ROOT / "model").rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        package = parts[-1] == "__init__"
+        out[".".join(parts[:-1] if package else parts)] = (path.read_text(), package)
+    return out
+
+
+def _import_edges(name: str, source: str, modules: set[str], package: bool = False) -> set[str]:
+    """The library modules ``name`` imports, at the top, inside a function or for type checking only (each
+    is a dependency a reader follows); ``from package import module`` counts as the module."""
+    package_name = name if package else name.rpartition(".")[0]
+    out: set[str] = set()
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package_name.split(".")[: len(package_name.split(".")) - node.level + 1]
+                base = ".".join(anchor + ([node.module] if node.module else []))
+            out.add(base)
+            out.update(f"{base}.{a.name}" for a in node.names)
+    return {m for m in out if m in modules and m != name}
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import cycle of ``graph`` as the modules along it, or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(v: str) -> list[str] | None:
+        state[v] = 1
+        path.append(v)
+        for w in sorted(graph[v]):
+            if state.get(w) == 1:
+                return path[path.index(w):] + [w]
+            if w not in state and (found := visit(w)):
+                return found
+        state[v] = 2
+        path.pop()
+        return None
+
+    for v in sorted(graph):
+        if v not in state and (found := visit(v)):
+            return found
+    return None
+
+
+def test_the_library_has_no_import_cycle():
+    """Each module of model/ depends one way: no chain of imports, lazy or type-only ones included, leads back."""
+    modules = _library_modules()
+    graph = {n: _import_edges(n, src, set(modules), package) for n, (src, package) in modules.items()}
+    assert _cycle(graph) is None, " -> ".join(_cycle(graph))
+    # What the scan relies on: lazy, type-only and relative imports are edges, and a cycle is found.
+    src = ("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from model.b import B\n"
+           "def f():\n    from . import c\n")
+    names = {"model.a", "model.b", "model.c", "model.p.d"}
+    assert _import_edges("model.a", src, names) == {"model.b", "model.c"}
+    assert _import_edges("model.p", "from . import d\n", names, package=True) == {"model.p.d"}
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]

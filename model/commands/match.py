@@ -1,8 +1,9 @@
-"""`corrmamba match IMG1 IMG2`: one image pair end to end (``model.pipeline.match_pair``: SIFT + NN →
-CorrMamba → the filter → pose rule), with the paper's qualitative figure (inlier lines green, outliers red)
-and optionally its sequencing figure (the learned CSLB order of the first layer). ``--json`` prints the
+"""`corrmamba match IMG1 IMG2`: one image pair end to end (``match_pair``: SIFT + NN → CorrMamba → the
+filter → pose rule of ``model.pipeline``), with the paper's qualitative figure (inlier lines green, outliers
+red) and optionally its sequencing figure (the learned CSLB order of the first layer). ``--json`` prints the
 /pose response fields (``probabilities``, ``inliers``, ``num_inliers``, ``essential_matrix``,
-``model_version``, ``pose``, ``pose_error``) plus the pixel correspondences, intrinsics and timings.
+``model_version``, and ``pose``, ``pose_error`` as the service writes them: ``service.schemas``) plus the
+pixel correspondences, intrinsics and timings.
 """
 
 from __future__ import annotations
@@ -10,13 +11,78 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from model import geometry
-from model.pipeline import POSE_METHODS, MatchResult, pose_document, precision_recall
+from model.pipeline import POSE_METHODS, PoseResult, pose_after_filter, precision_recall
 from model.runtime import DTYPES
+
+if TYPE_CHECKING:  # torch is imported only when the command runs
+    from model.predictor import Predictor
+
+
+@dataclass
+class MatchResult:
+    """``match_pair``'s output for one image pair of N putative matches."""
+
+    pix: np.ndarray  # (N, 4) pixel correspondences
+    x: np.ndarray  # (N, 4) normalized
+    ratios: np.ndarray
+    mutual: np.ndarray
+    K1: np.ndarray
+    K2: np.ndarray
+    logits: np.ndarray
+    probabilities: np.ndarray
+    inliers: np.ndarray  # filter's decision, logit > threshold
+    essential: np.ndarray  # the network's weighted 8-point E
+    pose: PoseResult
+    timing_ms: dict[str, float]
+
+
+def match_pair(
+    image1: np.ndarray,
+    image2: np.ndarray,
+    predictor: Predictor,
+    K1: np.ndarray | None = None,
+    K2: np.ndarray | None = None,
+    method: str = "magsac",
+    px_threshold: float = 1.0,
+    max_keypoints: int = 2000,
+    side_info: bool = True,
+) -> MatchResult:
+    """One image pair end to end: SIFT + NN, normalization (K or pseudo-intrinsics from the image size), the
+    filter, then ``model.pipeline.pose_after_filter`` under the model card's rule at ``px_threshold`` / mean
+    focal."""
+    from model.matching import match_images
+    from model.predictor import MatchInput
+
+    focal_known = K1 is not None and K2 is not None
+    K1 = geometry.pseudo_intrinsics(image1.shape[1], image1.shape[0]) if K1 is None else K1
+    K2 = geometry.pseudo_intrinsics(image2.shape[1], image2.shape[0]) if K2 is None else K2
+    t0 = time.perf_counter()
+    m = match_images(image1, image2, max_keypoints)
+    t1 = time.perf_counter()
+    n = len(m)
+    x = geometry.normalize_correspondences(m.matches, K1, K2) if n else np.zeros((0, 4))
+    side = (m.ratios, m.mutual) if side_info else (None, None)  # for the filter and the pose rule alike
+    if n == 0:
+        logits, probs = np.zeros(0, np.float32), np.zeros(0, np.float32)
+        inliers, essential = np.zeros(0, bool), np.zeros((3, 3))
+    else:
+        out = predictor.predict([MatchInput(x, *side)])[0]
+        logits, probs, inliers, essential = out.logits, out.probabilities, out.inliers, out.essential
+    t2 = time.perf_counter()
+    pose = pose_after_filter(x, inliers, *side, rule=predictor.info.pose_rule, method=method,
+                             threshold=px_threshold / geometry.mean_focal(K1, K2), focal_known=focal_known)
+    t3 = time.perf_counter()
+    timing = {"sift_ms": 1e3 * (t1 - t0), "filter_ms": 1e3 * (t2 - t1), "pose_ms": 1e3 * (t3 - t2)}
+    return MatchResult(m.matches, x, m.ratios, m.mutual, K1, K2, logits, probs, inliers, essential, pose,
+                       timing)
 
 
 def parse_intrinsics(text: str) -> np.ndarray:
@@ -36,13 +102,15 @@ def parse_intrinsics(text: str) -> np.ndarray:
 
 def response(res: MatchResult, model_version: str) -> dict:
     """The /pose response fields plus the matches in pixels, the intrinsics and timings."""
+    from service.schemas import pose_document
+
     return {
         "probabilities": [round(float(p), 6) for p in res.probabilities],
         "inliers": [bool(v) for v in res.inliers],
         "num_inliers": int(res.inliers.sum()),
         "essential_matrix": np.asarray(res.essential, dtype=np.float64).tolist(),
         "model_version": model_version,
-        **pose_document(res.pose),
+        **pose_document(res.pose, geometry.mean_focal(res.K1, res.K2)),
         "num_matches": len(res.pix),
         "correspondences": np.round(res.pix, 3).tolist(),
         "K1": res.K1.tolist(),
@@ -102,7 +170,6 @@ def main(args: argparse.Namespace) -> int:
 
     from model.matching import read_image
     from model.pairs import find_pair
-    from model.pipeline import match_pair
     from model.predictor import MatchInput, Predictor
     from model.viz import draw_matches, draw_order, write_image
 

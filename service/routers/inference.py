@@ -17,7 +17,7 @@ from pydantic import ValidationError
 from starlette.requests import ClientDisconnect
 
 from model import geometry
-from model.pipeline import pose_after_filter, pose_document, pose_method_for
+from model.pipeline import pose_after_filter, pose_method_for
 from model.predictor import MatchInput
 from service import binary
 from service.admission import Ticket
@@ -32,6 +32,8 @@ from service.schemas import (
     PoseResponse,
     RansacOptions,
     RequestError,
+    filter_document,
+    pose_document,
     pydantic_error,
     to_match_set,
 )
@@ -95,17 +97,6 @@ def parse_body(body: bytes, content_type: str, pose: bool,
     return ms, (getattr(req, "ransac", None) or RansacOptions()) if pose else None
 
 
-def filter_doc(out, version: str) -> dict[str, Any]:
-    inl = np.asarray(out.inliers, dtype=bool)
-    return {
-        "probabilities": np.asarray(out.probabilities, dtype=np.float32).tolist(),
-        "inliers": inl.tolist(),
-        "num_inliers": int(inl.sum()),
-        "essential_matrix": np.asarray(out.essential, dtype=np.float64).tolist(),
-        "model_version": version,
-    }
-
-
 def estimate_pose(state: AppState, ms: MatchSet, inliers: np.ndarray, opts: RansacOptions) -> dict[str, Any]:
     """The /pose fields: ``model.pipeline.pose_after_filter`` on the predicted inliers under the request's
     rule (default: the model card's), timed per method."""
@@ -121,10 +112,7 @@ def estimate_pose(state: AppState, ms: MatchSet, inliers: np.ndarray, opts: Rans
                                method=method, threshold=thr, confidence=opts.confidence,
                                focal_known=ms.focal_known)
     state.metrics.pose_duration.labels(method=method).observe(time.perf_counter() - t0)
-    doc = pose_document(result)
-    if doc["pose"] is not None and result.focal is not None:
-        doc["pose"]["focal_px"] = float(result.focal * ms.focal)
-    return doc
+    return pose_document(result, ms.focal)
 
 
 async def _read(request: Request, limit: int) -> bytes:
@@ -169,7 +157,7 @@ def server_timing(timing: dict) -> str:
 
 
 def _answer(state: AppState, ms: MatchSet, out, pose: bool, opts, binary_answer: bool) -> Response:
-    doc = filter_doc(out, state.predictor.info.version)
+    doc = filter_document(out, state.predictor.info.version)
     if pose:
         doc.update(estimate_pose(state, ms, out.inliers, opts))
     return render(doc, binary_answer)

@@ -157,3 +157,35 @@ def poll_until(what: str, check, timeout: float, died=None):
             last = exc
         time.sleep(0.5)
     pytest.fail(f"{what}: not reached in {timeout:.0f} s (last: {last!r})")
+
+
+class LiveServer:
+    """The app on an ephemeral port of 127.0.0.1, served by uvicorn in a thread, with the test's predictor (a real
+    HTTP server, for clients that open their own connections). ``with LiveServer(predictor) as srv: srv.url``."""
+
+    def __init__(self, predictor, **settings) -> None:
+        import socket
+        import threading
+
+        import uvicorn
+
+        from service.app import create_app
+        from service.settings import Settings
+
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
+        app = create_app(Settings(**{"max_delay_ms": 5.0, "threads": 1, **settings}), predictor=predictor)
+        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
+
+    def __enter__(self) -> LiveServer:
+        import httpx
+
+        self.thread.start()
+        poll_until("service ready", lambda: httpx.get(self.url + "/readyz", timeout=5).status_code == 200, 240)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(60)

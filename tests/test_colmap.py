@@ -6,12 +6,8 @@ with SIFT capped at 1000 features; the unit tests need only pycolmap.
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
 
@@ -21,6 +17,8 @@ from model import colmap, geometry  # noqa: E402
 from model.commands.colmap import filter_over_http  # noqa: E402
 from model.matching import nn_match  # noqa: E402
 from model.pairs import GTPair  # noqa: E402
+
+from conftest import LiveServer  # noqa: E402
 
 KITTI = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "realpairs" / "kitti_seq1"
 FRAMES = 10
@@ -260,39 +258,6 @@ def test_short_pairs_and_images_without_keypoints_do_not_break_other_pairs(base_
     assert calibrated == s.verified >= s.pairs // 2
 
 
-class _LiveServer:
-    """The service on an ephemeral port in a thread, with the test's predictor."""
-
-    def __init__(self, predictor) -> None:
-        import uvicorn
-
-        from service.app import create_app
-        from service.settings import Settings
-
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        app = create_app(Settings(max_delay_ms=5.0, threads=1), predictor=predictor)
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-
-    def __enter__(self):
-        self.thread.start()
-        end = time.monotonic() + 240
-        while time.monotonic() < end:
-            try:
-                if httpx.get(self.url + "/readyz", timeout=5).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise TimeoutError("service not ready")
-
-    def __exit__(self, *exc) -> None:
-        self.server.should_exit = True
-        self.thread.join(60)
-
-
 @need_data
 def test_verify_through_the_service_agrees_with_in_process(base_db, predictor, verified, tmp_path):
     db = tmp_path / "db.db"
@@ -301,7 +266,7 @@ def test_verify_through_the_service_agrees_with_in_process(base_db, predictor, v
         reader = colmap.DatabaseReader(d)
         ids, matches = d.read_all_matches()
         pairs = [reader.pair(pid, m) for pid, m in zip(ids, matches, strict=True)]
-    with _LiveServer(predictor) as srv:
+    with LiveServer(predictor) as srv:
         remote = filter_over_http(srv.url, concurrency=8)(pairs)
         s = colmap.verify_database(db, filter_fn=filter_over_http(srv.url, concurrency=8),
                                    progress=False, backend="http")

@@ -765,6 +765,26 @@ def test_dockerfile_is_multi_stage_with_a_compiler_only_in_the_build() -> None:
     assert len(_python_checks(build)) == 1 and len(_python_checks(runtime)) == 1
 
 
+# Runs each (code, environment changes) as a RUN line's ``python -c`` would, in one interpreter (one torch
+# import): the guards read CORRMAMBA_SCAN and PATH when they run. Prints each one's exit status.
+_GUARD_DRIVER = """
+import json, os, sys
+status = []
+for code, env in json.loads(sys.argv[1]):
+    saved = dict(os.environ)
+    os.environ.update(env)
+    try:
+        exec(compile(code, "<RUN>", "exec"), {})
+        status.append(0)
+    except SystemExit as e:
+        status.append(0 if e.code in (None, 0, False) else 1)
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+print(json.dumps(status))
+"""
+
+
 def test_dockerfile_kernel_checks_fail_without_the_kernel_and_beside_a_compiler() -> None:
     """The image's two guards, run here as written: each passes with the built kernel (and, at run time, no
     compiler on PATH), and fails with the reference scan forced; the runtime one also fails beside a compiler."""
@@ -775,15 +795,16 @@ def test_dockerfile_kernel_checks_fail_without_the_kernel_and_beside_a_compiler(
     (build_check,), (runtime_check,) = _python_checks(dockerfile_stages()[1]), _python_checks(dockerfile_stages()[2])
     no_compiler = {**os.environ, "PATH": str(Path(sys.executable).parent)}
     assert shutil.which("g++", path=no_compiler["PATH"]) is None
-
-    def rc(code: str, **env: str) -> int:
-        return subprocess.run([sys.executable, "-c", code], env={**no_compiler, **env}, cwd=ROOT,
-                              capture_output=True, timeout=120).returncode
-
-    for code in (build_check, runtime_check):
-        assert rc(code) == 0 and rc(code, CORRMAMBA_SCAN="reference") != 0
+    reference = {"CORRMAMBA_SCAN": "reference"}
+    cases = [(build_check, {}), (build_check, reference), (runtime_check, {}), (runtime_check, reference)]
+    expect = [0, 1, 0, 1]
     if shutil.which("g++"):
-        assert rc(runtime_check, PATH=os.environ["PATH"]) != 0
+        cases.append((runtime_check, {"PATH": os.environ["PATH"]}))
+        expect.append(1)
+    r = subprocess.run([sys.executable, "-c", _GUARD_DRIVER, json.dumps(cases)], env=no_compiler, cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == expect
 
 
 def _substitute_grep(word: str, files: dict[str, Path]) -> list[str]:

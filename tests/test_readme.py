@@ -6,56 +6,18 @@ from __future__ import annotations
 import os
 import re
 import shutil
-import socket
 import subprocess
-import threading
-import time
 
-import httpx
 import numpy as np
 import pytest
 
-from conftest import K1, K2, ROOT, pixel_scene
+from conftest import K1, K2, ROOT, LiveServer, pixel_scene
 
 README_URL = "http://localhost:8000"
 
 
 def _python_blocks() -> list[str]:
     return re.findall(r"^```python\n(.*?)^```", (ROOT / "README.md").read_text(), re.MULTILINE | re.DOTALL)
-
-
-class _Served:
-    """The app on an ephemeral port in a thread, with the session's predictor (a real HTTP server, as the
-    README's client expects)."""
-
-    def __init__(self, predictor) -> None:
-        import uvicorn
-
-        from service.app import create_app
-        from service.settings import Settings
-
-        self.sock = socket.socket()
-        self.sock.bind(("127.0.0.1", 0))
-        self.url = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
-        app = create_app(Settings(max_delay_ms=2.0, threads=1), predictor=predictor)
-        self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", lifespan="on"))
-        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
-
-    def __enter__(self) -> _Served:
-        self.thread.start()
-        end = time.monotonic() + 120
-        while time.monotonic() < end:
-            try:
-                if httpx.get(self.url + "/readyz", timeout=5).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.05)
-        raise TimeoutError("service not ready")
-
-    def __exit__(self, *exc) -> None:
-        self.server.should_exit = True
-        self.thread.join(60)
 
 
 def test_readme_python_example_runs_against_the_service(predictor):
@@ -68,7 +30,7 @@ def test_readme_python_example_runs_against_the_service(predictor):
     ratios = rng.uniform(0.3, 1.0, len(matches_px)).astype(np.float32)
     mutual = rng.random(len(matches_px)) < 0.6
     ns = {"matches_px": matches_px, "K1": K1, "K2": K2, "ratios": ratios, "mutual": mutual}
-    with _Served(predictor) as srv:
+    with LiveServer(predictor, max_delay_ms=2.0) as srv:
         exec(compile(blocks[0].replace(README_URL, srv.url), "README.md", "exec"), ns)
     result, pose = ns["result"], ns["pose"]
     # The service's answer is the in-process predictor's on the same normalized input, up to the padding of

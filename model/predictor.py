@@ -62,7 +62,7 @@ class ModelInfo:
 
 def _gemm_path(dtype: str) -> str:
     """Where ``dtype``'s GEMMs run in this process (the class's own dtype: its ``gemms``)."""
-    from model.network import bf16_gemm_ext, bf16_gemms_native
+    from model.fast import bf16_gemm_ext, bf16_gemms_native
     from model.runtime import cpu_class
 
     cls = cpu_class()
@@ -70,7 +70,7 @@ def _gemm_path(dtype: str) -> str:
         return cls.gemms
     if dtype == "bf16":
         return "the extension's bf16 GEMMs" if bf16_gemm_ext() is not None else (
-            "oneDNN's bf16 GEMMs" if bf16_gemms_native() else "PyTorch's plain bf16 GEMMs")
+            "PyTorch's bf16 GEMMs (oneDNN)" if bf16_gemms_native() else "PyTorch's plain bf16 GEMMs")
     return "the extension's linear_f32"
 
 
@@ -108,7 +108,8 @@ def pad_batch(sets: list[MatchInput]) -> tuple[torch.Tensor, torch.Tensor, torch
 
 
 class Predictor:
-    """One CorrMamba network in eval mode, fp32 or bf16 (weights converted once; AMX GEMMs)."""
+    """One CorrMamba network in eval mode, fp32 or bf16 (weights converted once), run by the fast paths
+    (``model.fast``) where this CPU has them, else plainly."""
 
     def __init__(self, model, info: ModelInfo, threshold: float = 0.0):
         self.model = model.eval()
@@ -118,16 +119,18 @@ class Predictor:
         self.threshold = float(threshold)
         self.dtype = info.dtype
         self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
-        from model.network import freeze, native_forward, set_compute_dtype
+        from model.fast import FastCorrMamba, freeze, native_forward
+        from model.network import set_compute_dtype
         from model.scan import load_kernel
 
         self._ext = load_kernel()  # its kernels' thread team (``model.runtime.team_threads``)
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
         freeze(self.model)  # the predictor's weights never change
-        # The whole forward as one extension call where it applies (bf16 on AMX, fp32 on CPUs without AVX-512;
-        # ``native_forward``); CORRMAMBA_NATIVE=0: the Python fast path.
+        self.fast = FastCorrMamba(self.model)
+        # The whole forward as one extension call where it applies (``native_forward``); CORRMAMBA_NATIVE=0:
+        # the Python fast forward.
         if os.environ.get("CORRMAMBA_NATIVE", "1") != "0":
-            native_forward(self.model)
+            native_forward(self.fast)
 
     @classmethod
     def load(cls, weights: str | Path | None = None, dtype: str = "fp32",
@@ -135,7 +138,8 @@ class Predictor:
         """``weights`` None = the shipped checkpoint; when none is shipped, an untrained (random, seed 0)
         network with ``info.trained`` False — said loudly, never silently."""
         from model import checkpoint as ck
-        from model.network import CorrMamba, bf16_gemms_native, count_parameters
+        from model.fast import bf16_gemms_native
+        from model.network import CorrMamba, count_parameters
         from model.runtime import cpu_class, resolve_dtype
         from model.scan import cpu_isa_level, load_kernel, scan_implementation
 
@@ -181,18 +185,22 @@ class Predictor:
         with self._team(hold=n == 1):
             # The native forward straight, not through the module call and inference mode (it builds no
             # graph): right after a forward the caches are cold, and each Python step costs tens of µs.
-            if trace is None and self.forward_path == "native":
-                out = self.model.native_outputs(x, side, mask)
+            if trace is None and self.fast.native is not None:
+                out = self.fast.native_outputs(x, side, mask)
                 if out is not None:
                     return out
             with torch.inference_mode():
-                return self.model(x, side, mask, trace=trace)
+                return self.fast(x, side, mask, trace=trace)
 
     @property
     def forward_path(self) -> str:
-        """"native" where the whole forward is one extension call (``model.network.native_forward``), else
-        "python"."""
-        return "native" if "_native" in self.model.__dict__ else "python"
+        """"native" where the whole forward is one extension call (``model.fast.native``), "python" where the
+        Python fast forward runs it (``model.fast.forward``), else "plain" (``model.network``)."""
+        from model.fast import fast_kind
+
+        if self.fast.native is not None:
+            return "native"
+        return "python" if fast_kind(self.model) is not None else "plain"
 
     @contextlib.contextmanager
     def _team(self, hold: bool):

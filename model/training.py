@@ -68,8 +68,10 @@ def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: 
     """One optimizer step: forward (bf16 autocast if asked), loss, backward, gradient clipping, Adam.
     A non-finite loss or a non-finite gradient norm skips the update (``parts["skipped"]`` = 1), so one
     degenerate set cannot poison the weights or Adam's moments. Returns the loss and its parts."""
+    from model.fast import prepare_training
     from model.loss import corrmamba_loss
 
+    prepare_training(model)  # the training kernels (once: a prepared model is kept as it is)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
         out = model(batch["x"], side, batch["mask"])
     loss, parts = corrmamba_loss(out, batch["labels"], batch["E"], batch["mask"], beta,
@@ -81,8 +83,8 @@ def train_step(model: CorrMamba, opt: torch.optim.Optimizer, batch: dict, side: 
         norm = torch.nn.utils.clip_grad_norm_(model.parameters(), clip, foreach=True)
         if torch.isfinite(norm):
             opt.step()
-            # Fused Adam writes the parameters without bumping their version counters, on which the network's
-            # packed-weight caches key: an eval forward in this process (validation) would read stale weights.
+            # Fused Adam writes the parameters without bumping their version counters, on which the fast
+            # paths' caches key (model.fast.cache): a fast eval forward (validation) would read stale weights.
             torch.autograd.graph.increment_version([p for g in opt.param_groups for p in g["params"]])
             parts["skipped"] = 0.0
     return loss, parts
@@ -144,7 +146,9 @@ def validate(model: CorrMamba, pairs: list, bf16: bool, threshold: float = 0.0, 
     threshold: what `corrmamba eval`'s ``corrmamba_poselib`` reports) on the fixed ``pairs``, with side
     information, plus the mean per-pair precision/recall of the filter's selection (fractions)."""
     from model.data.dataset import collate_padded
+    from model.fast import FastCorrMamba
 
+    forward = FastCorrMamba(model)  # the plain network where no fast path applies (bf16 autocast)
     model.eval()
     errors, precisions, recalls = [], [], []
     order = sorted(range(len(pairs)), key=lambda i: len(pairs[i].x))  # similar N per batch: little padding
@@ -159,7 +163,7 @@ def validate(model: CorrMamba, pairs: list, bf16: bool, threshold: float = 0.0, 
                           "labels": torch.zeros(len(p.x)), "ys": torch.zeros(len(p.x))})
         data = collate_padded(items)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = model(data["x"], data["side"], data["mask"])
+            out = forward(data["x"], data["side"], data["mask"])
         logits = out["logits"][-1].float()
         for i, p in enumerate(chunk):
             scores = logits[i, :len(p.x)].numpy()

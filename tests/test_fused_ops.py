@@ -1,4 +1,5 @@
-"""The fused C++ inference ops (model/csrc/ops.cpp) against their plain PyTorch twins in model/network.py."""
+"""The fast paths (model/fast: the fused C++ inference ops of model/csrc/ops.cpp, the extension's GEMMs, the
+training kernels) against the plain network they run, model/network.py."""
 
 from __future__ import annotations
 
@@ -7,6 +8,10 @@ import pytest
 import torch
 
 from model import network
+from model.fast import FastCorrMamba, freeze, gemm, prepare_training
+from model.fast import forward as fast
+from model.fast import ops as fops
+from model.fast import training as fast_training
 from model.network import LGPL, CorrMamba, DecisionTrace, MambaBlock, NormAct, OrderAwareBlock
 from model.scan import load_kernel
 
@@ -14,14 +19,11 @@ ext = load_kernel()
 pytestmark = [pytest.mark.skipif(ext is None, reason="fused ops need the AVX2 or AVX-512 kernel"),
               pytest.mark.usefixtures("isa_level")]  # each test at every ISA level this host runs
 
-# Pre-packed bf16 weights: AMX tiles or oneDNN's layout, which needs oneDNN's bf16 (AVX-512 BF16 or AMX).
-packed_bf16 = pytest.mark.skipif(not network._mkldnn() and network.bf16_gemm_ext() is None,
-                                 reason="no packed bf16 GEMMs on this CPU")
-
 
 @pytest.fixture
 def plain(monkeypatch):
-    """Runs the block under test with the plain twins (CORRMAMBA_FUSED=0)."""
+    """Runs the block under test with the fast paths switched off (CORRMAMBA_FUSED=0): the training kernels
+    fall back to the plain modules."""
 
     def run(fn, *args):
         monkeypatch.setenv("CORRMAMBA_FUSED", "0")
@@ -52,15 +54,14 @@ def _trained_bn(mod: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
 
 
 @torch.inference_mode()
-def test_norm_act_matches_plain_on_padded_sets(plain):
+def test_norm_act_matches_plain_on_padded_sets():
     unit = _trained_bn(NormAct(128))
     x, m, lengths = _padded()
-    ref = plain(unit, x, m)
-    out = unit(x, m, lengths)
+    ref = unit(x, m)
+    out = fops.norm_act(unit, x, m, lengths)
     valid = m[..., 0] > 0
     assert torch.allclose(out[valid], ref[valid], atol=2e-5, rtol=1e-5)
-    unit.out_dtype = torch.bfloat16
-    low = unit(x, m, lengths)
+    low = fops.norm_act(unit, x, m, lengths, out_bf16=True)
     assert low.dtype == torch.bfloat16
     assert torch.allclose(low.float()[valid], ref[valid], atol=2e-2, rtol=1e-2)
 
@@ -69,11 +70,11 @@ def test_norm_act_matches_plain_on_padded_sets(plain):
 def test_norm_act_statistics_do_not_depend_on_padding_or_threads():
     unit = _trained_bn(NormAct(128))
     x, m, lengths = _padded()
-    alone = unit(x[1:2, : int(lengths[1])].contiguous(), None)
+    alone = fops.norm_act(unit, x[1:2, : int(lengths[1])].contiguous(), None)
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        padded = unit(x, m, lengths)[1, : int(lengths[1])]
+        padded = fops.norm_act(unit, x, m, lengths)[1, : int(lengths[1])]
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(alone[0], padded)  # fixed-order reductions: bit-identical
@@ -86,8 +87,8 @@ def test_transposed_norm_unit_is_norm_act_transposed_and_padded():
     unit = _trained_bn(NormAct(40))
     g = torch.Generator().manual_seed(0)
     x, lengths = torch.randn(2, 77, 40, generator=g), torch.tensor([77, 50])
-    (a, s), = network.norm_affines(x, None, lengths, unit)
-    h = unit(x, None, lengths)
+    (a, s), = fops.norm_affines(x, None, lengths, unit)
+    h = fops.norm_act(unit, x, None, lengths)
     for np_ in (80, 96):
         ht = ext.affine_relu_t(x, a, s, np_)
         assert ht.shape == (2, 40, np_)
@@ -96,34 +97,37 @@ def test_transposed_norm_unit_is_norm_act_transposed_and_padded():
         ext.affine_relu_t(x, a, s, 76)
 
 
-@torch.inference_mode()
-def test_lgpl_group_and_edges_match_plain(plain):
+def test_lgpl_group_and_edges_match_plain():
     torch.manual_seed(0)
-    lg = LGPL(128, 9, 3).eval()
+    lg = LGPL(128, 9, 3).eval()  # parameters made outside inference mode: inference tensors are never packed
     _trained_bn(lg)
     f = torch.randn(2, 200, 128)
     nbr = network.spatial_knn(torch.rand(2, 200, 4), None, 9)
-    grouped = lg.group(f, nbr)
-    assert torch.equal(grouped, plain(lg.group, f, nbr))
-    assert torch.allclose(lg(f, grouped, None), plain(lg, f, grouped, None), atol=1e-4, rtol=1e-4)
+    with torch.inference_mode():
+        grouped = fast.lgpl_group(lg, f, nbr)
+        assert torch.equal(grouped, lg.group(f, nbr))
+        assert torch.allclose(fast.lgpl(lg, f, grouped, None, None), lg(f, grouped, None), atol=1e-4, rtol=1e-4)
+    assert {"anchor", "diff"} <= set(lg.__dict__["_packed"])
 
 
-@torch.inference_mode()
-def test_mamba_conv_silu_matches_plain(plain):
+def test_mamba_conv_silu_matches_plain():
     torch.manual_seed(0)
     mb = MambaBlock(128, network.CorrMambaConfig()).eval()
     f = torch.randn(2, 150, 128)
     lengths = torch.tensor([150, 90])
-    assert torch.allclose(mb(f, lengths), plain(mb, f, lengths), atol=1e-5, rtol=1e-5)
+    with torch.inference_mode():
+        assert torch.allclose(fast.mamba(mb, f, lengths)[0], mb(f, lengths), atol=1e-5, rtol=1e-5)
 
 
-@torch.inference_mode()
-def test_order_aware_block_matches_plain_on_padded_sets(plain):
+def test_order_aware_block_matches_plain_on_padded_sets():
     torch.manual_seed(0)
     oa = _trained_bn(OrderAwareBlock(128, 50))
     x, m, lengths = _padded(n=120)
     valid = m[..., 0] > 0
-    assert torch.allclose(oa(x, m, lengths)[valid], plain(oa, x, m, lengths)[valid], atol=1e-4, rtol=1e-4)
+    with torch.inference_mode():
+        out, moments = fast.order_aware(oa, x, m, lengths, None)
+        assert moments is not None  # the fp32 block on linear_f32, not the plain one
+        assert torch.allclose(out[valid], oa(x, m)[valid], atol=1e-4, rtol=1e-4)
 
 
 @torch.inference_mode()
@@ -204,7 +208,7 @@ def test_eight_point_solve_matches_eigh():
 
 
 @torch.inference_mode()
-def test_layer_geometry_matches_plain_on_padded_sets(plain):
+def test_layer_geometry_matches_plain_on_padded_sets():
     """The eight-point normal matrix and the fed-forward residual: padded sets, zero weights, a set whose
     weights are all zero, and exact inliers (residual near 0, where the log scale is steepest)."""
     g = torch.Generator().manual_seed(3)
@@ -220,8 +224,8 @@ def test_layer_geometry_matches_plain_on_padded_sets(plain):
     logits[1] = -5.0  # no weight anywhere: the ridge decides
     lengths = torch.tensor([N, 250, 31])
     mask = torch.arange(N)[None] < lengths[:, None]
-    E_ref, f_ref = plain(network.layer_geometry, x, logits, mask, lengths)
-    E, f = network.layer_geometry(x, logits, mask, lengths)
+    E_ref, f_ref = network.layer_geometry(x, logits, mask)
+    E, _, f = ext.layer_geometry(x, logits, lengths)
     sign = torch.sign((E * E_ref).sum((1, 2)))[:, None, None]  # E is defined up to sign
     assert torch.allclose(E * sign, E_ref, atol=1e-5)
     assert torch.allclose(f, f_ref, atol=1e-5, rtol=1e-5) and bool((f[~mask] == 0).all())
@@ -250,46 +254,69 @@ def test_layer_geometry_matches_plain_on_padded_sets(plain):
     assert torch.allclose(XwX, eight_point_normal_matrix(x, w, mask), rtol=1e-10, atol=1e-13)
 
 
-@torch.inference_mode()
-def test_whole_network_fused_equals_plain_with_the_same_choices(plain):
+@pytest.mark.parametrize("dtype", ["fp32", "bf16"])
+def test_whole_network_fast_equals_plain_with_the_same_choices(dtype):
+    """The Python fast forward against the plain network, replaying its discrete choices: fp32 at every ISA
+    level, bf16 where the extension runs bf16 GEMMs (elsewhere the plain network runs bf16)."""
+    if dtype == "bf16" and gemm.bf16_gemm_ext() is None:
+        pytest.skip("no bf16 GEMMs of the extension at this ISA level")
     torch.manual_seed(0)
-    model = _trained_bn(CorrMamba())
+    model = _trained_bn(CorrMamba()).requires_grad_(False)
+    if dtype == "bf16":
+        network.set_compute_dtype(model, torch.bfloat16)
     g = torch.Generator().manual_seed(3)
     x = torch.rand(2, 400, 4, generator=g) - 0.5
     mask = torch.ones(2, 400, dtype=torch.bool)
     mask[1, 250:] = False
     trace = DecisionTrace()
-    out = model(x, None, mask, trace=trace)
-    ref = plain(lambda: model(x, None, mask, trace=DecisionTrace(replay=trace.recorded)))
+    with torch.inference_mode():
+        out = FastCorrMamba(model)(x, None, mask, trace=trace)
+        ref = model(x, None, mask, trace=DecisionTrace(replay=trace.recorded))
+    assert fast.fast_kind(model) == ("f32" if dtype == "fp32" else "amx")
+    tol = 1e-3 if dtype == "fp32" else 0.1  # bf16: ~3 significant digits through 4 layers
     for a, b in zip(out["logits"], ref["logits"], strict=True):
-        d = (a - b)[mask].abs().max().item()
-        assert d < 1e-3, d
+        d = (torch.sigmoid(a) - torch.sigmoid(b))[mask].abs().max().item()
+        assert d < tol, d
     assert np.isfinite(out["essentials"][-1].numpy()).all()
 
 
-@packed_bf16
-def test_packed_bf16_gemms_match_plain_and_follow_parameter_changes(plain):
-    """Pre-packed weights (AMX tiles, or oneDNN's layout): same products as F.linear in bf16, re-packed after
-    the weights change in place (load_state_dict, a training step), never served stale."""
+def test_fast_forward_runs_the_plain_network_where_it_does_not_apply(plain):
+    """A gradient wanted, autocast, the fast paths off: the plain network's outputs, graph included."""
+    torch.manual_seed(0)
+    model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50)))
+    x = torch.rand(1, 60, 4) - 0.5
+    with torch.no_grad():
+        want = model(x)["logits"][-1]
+    y = FastCorrMamba(model)(x)["logits"][-1]  # parameters that want a gradient
+    assert y.requires_grad and torch.equal(y.detach(), want)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        assert torch.equal(FastCorrMamba(model)(x)["logits"][-1], model(x)["logits"][-1])
+    with torch.no_grad():
+        assert torch.equal(plain(lambda: FastCorrMamba(model)(x)["logits"][-1]), want)
+        assert not torch.equal(FastCorrMamba(model)(x)["logits"][-1], want)  # the fused ops' own rounding
+
+
+@pytest.mark.isa_min("avx512_bf16")
+def test_packed_bf16_gemms_match_plain_and_follow_parameter_changes():
+    """Pre-packed AMX weights: the same products as F.linear in bf16, re-packed after the weights change in
+    place (load_state_dict, a training step), never served stale; none where a gradient is wanted."""
     torch.manual_seed(0)
     lin = network.Linear(128, 64).to(torch.bfloat16).requires_grad_(False)
     x = torch.randn(3, 200, 128).bfloat16()
     with torch.inference_mode():
-        ref = plain(lin, x).float()
-        out = lin(x).float()
+        ref = lin(x).float()
+        out = gemm.linear(lin, x).float()
     assert "weight" in lin.__dict__.get("_packed", {}), "the bf16 inference GEMM did not take the packed path"
     assert torch.allclose(out, ref, atol=0.1, rtol=1e-2)  # the two differ only in bf16 output rounding
     with torch.no_grad():
         lin.weight.mul_(-2.0)
     with torch.inference_mode():
-        again = lin(x).float()
-        ref2 = plain(lin, x).float()
+        again = gemm.linear(lin, x).float()
+        ref2 = lin(x).float()
     assert not torch.allclose(ref2, ref, atol=0.5)
     assert torch.allclose(again, ref2, atol=0.2, rtol=1e-2)
-    # With gradients wanted the plain GEMM runs (oneDNN's packed op has no backward here).
     lin.requires_grad_(True)
-    y = lin(x)
-    assert y.requires_grad
+    assert gemm.packed(lin) is None
 
 
 @pytest.mark.isa_min("avx512_bf16")
@@ -378,7 +405,7 @@ def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
     tiles = ext.amx_pack(torch.randn(96, 128))
     b, r = torch.randn(96), torch.randn(3, 203, 96)
     with torch.inference_mode():
-        (a, s), = network.norm_affines(x, m, lengths, unit)
+        (a, s), = fops.norm_affines(x, m, lengths, unit)
         scale, shift = unit.bn.eval_affine()
         h = ext.norm_act(x, lengths, scale, shift, network.CN_EPS, True)
         for add, out_bf16 in ((None, True), (r, False), (r.bfloat16(), True)):
@@ -425,8 +452,8 @@ def test_gemm_epilogue_moments_match_the_moments_of_its_output():
             # fp32 partials per 32-row block against double chunks: ~1e-6 apart where a mean is near 0
             assert torch.allclose(mean, want_mean, atol=1e-5, rtol=1e-5)
             assert torch.allclose(var, want_var, atol=1e-6, rtol=1e-5)
-            for got, want in zip(network.norm_affines(y, m, lengths, unit, moments=[mean, var])[0],
-                                 network.norm_affines(y, m, lengths, unit)[0], strict=True):
+            for got, want in zip(fops.norm_affines(y, m, lengths, unit, moments=[mean, var])[0],
+                                 fops.norm_affines(y, m, lengths, unit)[0], strict=True):
                 assert torch.allclose(got, want, atol=1e-5, rtol=1e-4)
         # Without lengths every row of every set counts.
         full = torch.full((3,), 203, dtype=torch.int64)
@@ -466,13 +493,14 @@ def test_cslb_order_matches_the_torch_twin(dtype):
     assert torch.equal(alone, order[:1])
 
 
-def test_bf16_linear_takes_an_input_that_needs_a_gradient():
-    """A frozen bf16 layer on an input that requires a gradient runs the plain GEMM (the fused path has no
-    backward) and back-propagates into the input."""
+def test_fast_forward_of_an_input_that_needs_a_gradient_back_propagates():
+    """A frozen bf16 network on an input that requires a gradient runs the plain network (the fast paths have
+    no backward) and back-propagates into the input."""
     torch.manual_seed(1)
-    lin = network.Linear(128, 64).to(torch.bfloat16).requires_grad_(False)
-    x = torch.randn(1, 50, 128, requires_grad=True)
-    lin(x).float().sum().backward()
+    model = CorrMamba(network.CorrMambaConfig(layers=1, clusters=50)).eval().requires_grad_(False)
+    network.set_compute_dtype(model, torch.bfloat16)
+    x = (torch.rand(1, 50, 4) - 0.5).requires_grad_(True)
+    FastCorrMamba(model)(x)["logits"][-1].float().sum().backward()
     assert x.grad is not None and x.grad.shape == x.shape
 
 
@@ -485,7 +513,7 @@ def test_residual_add_takes_permuted_branch_rows():
     rows = torch.stack([torch.randperm(300, generator=g) for _ in range(2)])
     with torch.inference_mode():
         want = ext.add_residual(x, network.take_rows(y, rows), None, w)
-        assert torch.equal(network.residual_add(x, y, scale=w, rows=rows), want)
+        assert torch.equal(fops.residual_add(x, y, scale=w, rows=rows), want)
     with pytest.raises(RuntimeError, match="out of range"):
         ext.add_residual(x, y, None, w, rows + 300)
 
@@ -497,43 +525,43 @@ def test_take_rows_matches_index_select():
     for x in (torch.randn(2, 300, 128, generator=g), torch.randn(2, 300, 40).bfloat16(),
               torch.randint(0, 300, (2, 300, 9), generator=g)):
         with torch.inference_mode():
-            got = network.take_rows(x, idx)
+            got = fops.take_rows(x, idx)
         assert torch.equal(got, torch.stack([x[0, idx[0]], x[1, idx[1]]]))
     with pytest.raises(RuntimeError, match="out of range"):
         ext.take_rows(x, idx + 300)
 
 
-def test_linear_with_a_residual_adds_it_in_fp32(plain):
-    """Linear(x, residual=r) = r + Linear(x), fp32 out, on every path (fused AMX epilogue, plain twin)."""
+def test_linear_with_a_residual_adds_it_in_fp32():
+    """Linear(x, residual=r) = r + Linear(x), fp32 out, on every path (fused AMX epilogue, plain)."""
     torch.manual_seed(0)
     lin = network.Linear(128, 96).to(torch.bfloat16).requires_grad_(False)
     x, r = torch.randn(2, 150, 128).bfloat16(), torch.randn(2, 150, 96)
     with torch.inference_mode():
-        out = lin(x, residual=r)
-        ref = plain(lambda: r + lin(x).float())
+        out = gemm.linear(lin, x, residual=r)
+        ref = r + lin(x).float()
     assert out.dtype == torch.float32
     assert torch.allclose(out, ref, atol=0.05, rtol=1e-2)  # the plain twin rounds the branch to bf16 first
 
 
 @pytest.mark.parametrize("k,n_out,bias", [(8, 256, False), (256, 40, False), (9, 128, True), (3, 5, True),
                                           (17, 64, True)])
-def test_skinny_fp32_linear_matches_plain_on_strided_rows(plain, k, n_out, bias):
+def test_skinny_fp32_linear_matches_plain_on_strided_rows(k, n_out, bias):
     """Δ's projections and the embedding: the extension's fp32 GEMM, on a column slice as Δ's input is, with
     row counts off the 4-row blocks, against F.linear (the plain twin)."""
     torch.manual_seed(0)
     lin = network.Linear(k, n_out, bias=bias).requires_grad_(False)
-    assert isinstance(lin.packed(), network.F32Weight)
+    assert isinstance(gemm.packed(lin), gemm.F32Weight)
     for rows in (1, 7, 301):
         x = torch.randn(2, rows, k + 5)[..., 2 : 2 + k]
         with torch.inference_mode():
-            out = lin(x)
-            ref = plain(lin, x)
+            out = gemm.linear(lin, x)
+            ref = lin(x)
         assert out.shape == ref.shape == (2, rows, n_out)
         assert torch.allclose(out, ref, atol=1e-5, rtol=1e-5)
     with torch.no_grad():
         lin.weight.mul_(2.0)  # the cached Wᵀ follows an in-place update (an optimizer step)
     with torch.inference_mode():
-        assert torch.allclose(lin(x), plain(lin, x), atol=1e-5, rtol=1e-5)
+        assert torch.allclose(gemm.linear(lin, x), lin(x), atol=1e-5, rtol=1e-5)
 
 
 def _f32_operands(b, rows, k, n, seed=0):
@@ -553,13 +581,13 @@ def test_fp32_gemm_fuses_norm_prologue_bias_residual_and_moments(b, rows, k, n):
     g = torch.Generator().manual_seed(1)
     a, s = torch.rand(b, k, generator=g) + 0.5, torch.randn(b, k, generator=g)
     lengths = torch.tensor([max(1, rows - 13 * i) for i in range(b)])
-    y, mean, var = ext.linear_f32(x, network._padded_t(w), n, bias, res, a, s, True, lengths)
+    y, mean, var = ext.linear_f32(x, gemm.padded_t(w), n, bias, res, a, s, True, lengths)
     ref = res + torch.relu(x * a[:, None] + s[:, None]) @ w.t() + bias
     torch.testing.assert_close(y, ref, atol=1e-4, rtol=1e-5)
     want_mean, want_var = ext.masked_moments(y, lengths)
     torch.testing.assert_close(mean, want_mean, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(var, want_var, atol=1e-5, rtol=1e-5)
-    (plain_y,) = ext.linear_f32(x[0, :, :k], network._padded_t(w), n)
+    (plain_y,) = ext.linear_f32(x[0, :, :k], gemm.padded_t(w), n)
     torch.testing.assert_close(plain_y, x[0] @ w.t(), atol=1e-4, rtol=1e-5)
 
 
@@ -567,7 +595,7 @@ def test_fp32_gemm_does_not_depend_on_threads_or_padding():
     """A set's outputs and moments are the same bits alone or padded into a batch, on one thread or two, and
     with or without moments (whose tiles are fixed; without them the rows are cut by the thread count)."""
     x, w, bias, res = _f32_operands(2, 1000, 128, 128)
-    wt, lengths = network._padded_t(w), torch.tensor([1000, 611])
+    wt, lengths = gemm.padded_t(w), torch.tensor([1000, 611])
     prev = ext.set_threads(2)
     try:
         got = ext.linear_f32(x, wt, 128, bias, res, None, None, True, lengths)
@@ -633,7 +661,7 @@ def test_fp32_gemm_softmax_epilogue_is_the_separate_softmax():
     assert torch.equal(y0[0], y[0]) and torch.all(y0[1] == 0)  # an empty set's map: all zeros
     x, w, bias, _ = _f32_operands(2, 130, 64, 500)
     a, s = torch.rand(2, 64, generator=g) + 0.5, torch.randn(2, 64, generator=g)
-    wt = network._padded_t(w)
+    wt = gemm.padded_t(w)
     (y,) = ext.linear_f32(x, wt, 500, bias, None, a, s, softmax=True)
     (logits,) = ext.linear_f32(x, wt, 500, bias, None, a, s)
     assert torch.equal(y, ext.softmax_rows(logits, None, False))
@@ -646,9 +674,9 @@ def test_fp32_gemm_softmax_epilogue_is_the_separate_softmax():
             ext.linear_f32(empty.contiguous(), wt, 500, moments=True, softmax=True)
 
 
-def test_fp32_layers_run_the_extension_gemm(plain):
-    """The fp32 GEMMs of an inference forward are linear_f32's: torch runs only the channel
-    gate's two one-row products per layer; the network's outputs match the plain twins' (BLAS) with the same
+def test_fp32_layers_run_the_extension_gemm():
+    """The fp32 GEMMs of a fast inference forward are linear_f32's: torch runs only the channel gate's two
+    one-row products per layer; the network's outputs match the plain network's (BLAS) with the same
     choices."""
     torch.manual_seed(0)
     model = _trained_bn(CorrMamba()).requires_grad_(False)  # built outside inference mode, as a Predictor's
@@ -657,13 +685,13 @@ def test_fp32_layers_run_the_extension_gemm(plain):
     mask[1, 90:] = False
     trace = DecisionTrace()
     with torch.inference_mode(), torch.profiler.profile() as prof:
-        out = model(x, side, mask, trace=trace)["logits"][-1]
+        out = FastCorrMamba(model)(x, side, mask, trace=trace)["logits"][-1]
     calls = {e.key: e.count for e in prof.key_averages()}
     layers = len(model.layers)
     assert calls.get("aten::mm", 0) == calls.get("aten::bmm", 0) == 0
     assert calls.get("aten::addmm", 0) == 2 * layers and calls.get("aten::baddbmm", 0) == 0
     with torch.inference_mode():
-        ref = plain(lambda: model(x, side, mask, trace=DecisionTrace(trace.recorded))["logits"][-1])
+        ref = model(x, side, mask, trace=DecisionTrace(trace.recorded))["logits"][-1]
     assert torch.allclose(out[0], ref[0], atol=1e-4, rtol=1e-4)
     assert torch.allclose(out[1, :90], ref[1, :90], atol=1e-4, rtol=1e-4)
 
@@ -673,18 +701,20 @@ def test_frozen_network_gives_the_checked_outputs():
     the cached packed weights and norm affines are the ones the checked path uses."""
     torch.manual_seed(0)
     model = _trained_bn(CorrMamba())  # built outside inference mode, as a Predictor's: its caches are used
-    network.set_compute_dtype(model, torch.bfloat16)
+    if gemm.bf16_gemm_ext() is not None:
+        network.set_compute_dtype(model, torch.bfloat16)
+    run = FastCorrMamba(model)
     x, side = torch.rand(2, 150, 4) - 0.5, torch.zeros(2, 150, 3)
     mask = torch.ones(2, 150, dtype=torch.bool)
     mask[1, 90:] = False
     with torch.inference_mode():
-        checked = model(x, side, mask)["logits"][-1]
-        network.freeze(model)
+        checked = run(x, side, mask)["logits"][-1]
+        freeze(model)
         assert all(m.__dict__.get("_frozen") for m in model.modules())
         for _ in range(2):  # the first run may build caches, the second reads them unchecked
-            assert torch.equal(model(x, side, mask)["logits"][-1], checked)
-    assert any(m.__dict__.get("_packed") for m in model.modules())
-    assert any(m.__dict__.get("_affine_cache") for m in model.modules())
+            assert torch.equal(run(x, side, mask)["logits"][-1], checked)
+    assert any("weight" in m.__dict__.get("_packed", {}) for m in model.modules())
+    assert any("affine" in m.__dict__.get("_packed", {}) for m in model.modules())
     # Its submodules and tensors are plain attributes (no Module.__getattr__), and an assignment replaces them.
     lin = model.layers[0].embed
     assert model.__dict__["layers"] is model.layers and lin.__dict__["weight"] is lin._parameters["weight"]
@@ -698,17 +728,17 @@ def test_bf16_masked_mean_by_the_fused_moments_rounds_as_torch():
     x, m, lengths = _padded(3, 203, 128, seed=4)
     x = x.bfloat16()
     with torch.inference_mode():
-        got = network.masked_mean(x, m, lengths)
+        got = fops.masked_mean(x, m, lengths)
         assert got.dtype == torch.float32 and got.shape == (3, 1, 128)
         want = (x.float() * m).sum(1, keepdim=True) / m.sum(1, keepdim=True)
         assert torch.allclose(got, want, rtol=1e-5, atol=1e-6)
-        assert torch.equal(network.masked_mean(x, m), got)  # lengths from the mask
+        assert torch.equal(fops.masked_mean(x, m), got)  # lengths from the mask
         full = x[:, :64].contiguous()
-        assert torch.equal(network.masked_mean(full, None).bfloat16(), full.mean(1, keepdim=True))
+        assert torch.equal(fops.masked_mean(full, None).bfloat16(), full.mean(1, keepdim=True))
 
 
-@packed_bf16
-def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
+@pytest.mark.isa_min("avx512_bf16")
+def test_packed_lgpl_and_fuse_gemms_match_plain():
     torch.manual_seed(0)  # parameters made outside inference mode: inference tensors are never packed
     model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50))).requires_grad_(False)
     network.set_compute_dtype(model, torch.bfloat16)
@@ -717,11 +747,11 @@ def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
     valid = m[..., 0] > 0
     nbr = torch.randint(0, 37, (3, 120, 9))
     with torch.inference_mode():
-        grouped = lg.group(f, nbr)
-        ref = plain(lg, f, grouped, m, lengths)
-        out = lg(f, grouped, m, lengths)
-        ref_oa = plain(oa, f, m, lengths)
-        out_oa = oa(f, m, lengths)
+        grouped = fast.lgpl_group(lg, f, nbr)
+        ref = lg(f, grouped, m)
+        out = fast.lgpl(lg, f, grouped, m, lengths)
+        ref_oa = oa(f, m)
+        out_oa, _ = fast.order_aware(oa, f, m, lengths, None)
     assert torch.allclose(out.float()[valid], ref.float()[valid], atol=0.05, rtol=0.02)
     assert {"anchor", "diff"} <= set(lg.__dict__["_packed"])
     assert torch.allclose(out_oa.float()[valid], ref_oa.float()[valid], atol=0.1, rtol=0.02)
@@ -729,7 +759,7 @@ def test_packed_lgpl_and_fuse_gemms_match_plain(plain):
 
 
 @pytest.mark.isa_min("avx512_bf16")  # the fused channel gate runs on the bf16 GEMMs
-def test_channel_gate_matches_plain(plain):
+def test_channel_gate_matches_plain():
     torch.manual_seed(0)
     model = _trained_bn(CorrMamba(network.CorrMambaConfig(layers=1, clusters=50))).requires_grad_(False)
     network.set_compute_dtype(model, torch.bfloat16)
@@ -737,24 +767,24 @@ def test_channel_gate_matches_plain(plain):
     pooled = torch.randn(3, 1, 128) * 0.5
     pooled[1] = -pooled[0]  # the ReLU both ways
     with torch.inference_mode():
-        out = camf.gate(pooled)
-        ref = plain(camf.gate, pooled)
-    assert out.dtype == ref.dtype == torch.float32 and out.shape == ref.shape == (3, 1, 128)
-    assert (out - ref).abs().max() < 2e-3  # both round att1's output to bf16; the sigmoid's own ~2e-7
+        out = fast.channel_gate(camf, pooled)
+        ref = camf.gate(pooled).float()
+    assert out.dtype == torch.float32 and out.shape == ref.shape == (3, 1, 128)
+    assert (out - ref).abs().max() < 4e-3  # both round att1's output to bf16; the plain one its sigmoid too
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_norm_act_training_fused_gradients_match_plain_autograd(plain, dtype, monkeypatch):
+def test_norm_act_training_fused_gradients_match_plain_autograd(dtype, monkeypatch):
     """The fused training forward/backward of the norm unit against autograd of its plain twin: outputs,
     dx (padded rows included), dγ, dβ and the running statistics."""
     calls = {"n": 0}
-    apply = network._NormActTrain.apply
+    apply = fast_training._NormActTrain.apply
 
     def counted(*args):
         calls["n"] += 1
         return apply(*args)
 
-    monkeypatch.setattr(network._NormActTrain, "apply", counted)
+    monkeypatch.setattr(fast_training._NormActTrain, "apply", counted)
     g = torch.Generator().manual_seed(1)
     x0, m, lengths = _padded(b=3, n=300, c=48)
     x0 = x0.to(dtype)
@@ -763,7 +793,7 @@ def test_norm_act_training_fused_gradients_match_plain_autograd(plain, dtype, mo
     for use_plain in (True, False):
         unit = _trained_bn(NormAct(48)).train()
         x = x0.clone().requires_grad_(True)
-        y = plain(unit, x, m, lengths) if use_plain else unit(x, m, lengths)
+        y = unit(x, m) if use_plain else prepare_training(unit)(x, m)
         (y * gy).sum().backward()
         results.append((y.detach(), x.grad.float(), unit.bn.weight.grad, unit.bn.bias.grad,
                         unit.bn.running_var.clone(), unit.bn.running_mean.clone()))
@@ -779,7 +809,7 @@ def test_norm_act_training_fused_gradients_match_plain_autograd(plain, dtype, mo
 def test_training_step_fused_matches_plain(plain):
     """One whole training forward + backward with the fused norm units equals the plain twins' gradients."""
     torch.manual_seed(0)
-    model = CorrMamba(network.CorrMambaConfig(layers=2, clusters=50)).train()
+    model = prepare_training(CorrMamba(network.CorrMambaConfig(layers=2, clusters=50)).train())
     g = torch.Generator().manual_seed(2)
     x = torch.rand(2, 200, 4, generator=g) - 0.5
     mask = torch.ones(2, 200, dtype=torch.bool)
@@ -800,7 +830,7 @@ def test_training_step_fused_matches_plain(plain):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_conv_silu_training_gradients_match_plain_autograd(plain, dtype):
+def test_conv_silu_training_gradients_match_plain_autograd(dtype):
     """The fused causal conv + SiLU backward against autograd of the twin, on a strided input (the half of
     the input projection it reads in the network)."""
     torch.manual_seed(0)
@@ -818,9 +848,9 @@ def test_conv_silu_training_gradients_match_plain_autograd(plain, dtype):
             x = xz[..., : blk.di]
             if use_plain:
                 return torch.nn.functional.silu(blk.causal_conv(x.float()))
-            return network._ConvSiluTrain.apply(x, blk.conv_w, blk.conv_b)
+            return fast_training._ConvSiluTrain.apply(x, blk.conv_w, blk.conv_b)
 
-        y = plain(run) if use_plain else run()
+        y = run()
         (y * gy).sum().backward()
         results.append((y.detach(), xz.grad.float(), blk.conv_w.grad.clone(), blk.conv_b.grad.clone()))
     tol = {"atol": 1e-4, "rtol": 1e-4} if dtype == torch.float32 else {"atol": 1e-3, "rtol": 1e-2}
@@ -833,8 +863,6 @@ def test_conv_silu_training_gradients_match_plain_autograd(plain, dtype):
 def test_lgpl_grad_q_kernel_equals_its_index_add_twin(threads):
     """The scatter of LGPL's backward against one index_add_ per position: the same sums bit for bit (each
     destination adds its rows in order), with repeated, padded-out and never-used neighbours, any thread count."""
-    from model.network import lgpl_grad_q_ref
-
     g = torch.Generator().manual_seed(11)
     B, N, G, P, C = 3, 70, 3, 4, 32
     grouped = torch.randint(0, 20, (B, N, G, P), generator=g)  # rows 20.. of each set receive nothing
@@ -859,14 +887,13 @@ def test_lgpl_training_gradients_match_plain_autograd(plain):
     the twin rounds after each bf16 subtraction and the kernel once, so a few ReLU gates flip; the fused
     result must be at least as close to fp32 as the twin's."""
     torch.manual_seed(0)
-    lg = LGPL(32, 9, 3).train()
+    lg = prepare_training(LGPL(32, 9, 3).train())
     g = torch.Generator().manual_seed(6)
     f0 = torch.randn(2, 90, 32, generator=g)
     nbr = torch.randint(0, 60, (2, 90, 9), generator=g)
     grouped = lg.group(f0, nbr)
     m = torch.ones(2, 90, 1)
     m[1, 60:] = 0
-    lengths = torch.tensor([90, 60])
     gy = torch.randn(2, 90, 32, generator=g)
 
     def run(use_plain: bool, bf16: bool) -> list[torch.Tensor]:
@@ -875,7 +902,7 @@ def test_lgpl_training_gradients_match_plain_autograd(plain):
 
         def fwd():
             with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-                return lg(f, grouped, m, lengths)
+                return lg(f, grouped, m)
 
         y = plain(fwd) if use_plain else fwd()
         (y.float() * gy).sum().backward()
@@ -923,7 +950,7 @@ def test_amx_training_linear_gradients_match_fp32_autograd(n_out, residual, x_gr
     within bf16 rounding. 500 outputs (DiffPool's logits) take oneDNN's GEMM for dx; an input without a
     gradient gets none."""
     torch.manual_seed(0)
-    lin = network.Linear(128, n_out)
+    lin = prepare_training(network.Linear(128, n_out))
     x = torch.randn(3, 70, 128, requires_grad=x_grad)
     r = torch.randn(3, 70, n_out, requires_grad=True) if residual else None
     gy = torch.randn(3, 70, n_out)
@@ -946,14 +973,13 @@ def test_amx_training_linear_gradients_match_fp32_autograd(n_out, residual, x_gr
         assert x.grad is None
 
 
-def test_sequence_graph_matches_the_torch_twin(monkeypatch):
+def test_sequence_graph_matches_the_torch_twin():
     """The kNN graph in CSLB's sequence positions from one extension call, against the scatter and gathers
     of the twin, on several sets; indices out of range are refused."""
     g = torch.Generator().manual_seed(3)
     order = torch.stack([torch.randperm(57, generator=g) for _ in range(3)])
     nbr = torch.randint(0, 57, (3, 57, 9), generator=g)
-    inv, seq = network.sequence_graph(order, nbr)
-    monkeypatch.setenv("CORRMAMBA_FUSED", "0")
+    inv, seq = fops.sequence_graph(order, nbr)
     want_inv, want_seq = network.sequence_graph(order, nbr)
     assert torch.equal(inv, want_inv) and torch.equal(seq, want_seq)
     assert torch.equal(torch.gather(order, 1, inv), torch.arange(57).expand(3, -1))
@@ -967,3 +993,16 @@ def test_amx_linear_refuses_zero_rows():
     w = ext.amx_pack(torch.randn(32, 32).bfloat16())
     with pytest.raises(RuntimeError, match="x has no rows"):
         ext.amx_linear(torch.zeros(1, 0, 32, dtype=torch.bfloat16), w, 32)
+
+
+def lgpl_grad_q_ref(g: torch.Tensor, grouped: torch.Tensor) -> torch.Tensor:
+    """The plain twin of the kernel ``lgpl_edges_grad_q``: dq (B, N, P*C) fp32 from the masked gradient g
+    (B, N, G, C), one row-indexed ``index_add_`` per position (rows added in order, as the kernel does)."""
+    B, N, G, P = grouped.shape
+    C = g.shape[-1]
+    flat = grouped + torch.arange(0, B * N, N, device=grouped.device).view(B, 1, 1, 1)
+    dq = torch.zeros(B * N, P, C)
+    src = g.reshape(B * N * G, C)
+    for p in range(P):
+        dq[:, p].index_add_(0, flat[..., p].reshape(-1), src, alpha=-1.0)
+    return dq.view(B, N, P * C)

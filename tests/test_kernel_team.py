@@ -26,7 +26,7 @@ def _sets(seed: int = 0) -> list[MatchInput]:
 def _run(p: Predictor, team: int, sets: list[MatchInput]) -> list[np.ndarray]:
     prev = ext.set_threads(team)
     try:
-        out = p.model(*pad_batch(sets))  # the network alone: predict() would set its own team
+        out = p.fast(*pad_batch(sets))  # the forward alone: predict() would set its own team
     finally:
         ext.set_threads(prev)
     return [out["logits"][-1].float().numpy(), out["essentials"][-1].double().numpy()]
@@ -60,7 +60,7 @@ def test_team_serves_two_calling_threads_at_once():
 
     def work(i: int) -> None:
         with torch.inference_mode():
-            got[i] = [ps[i].model(*pad_batch(inputs[i]))["logits"][-1].numpy() for _ in range(3)]
+            got[i] = [ps[i].fast(*pad_batch(inputs[i]))["logits"][-1].numpy() for _ in range(3)]
 
     prev = ext.set_threads(2)  # process-wide: set once, not by each thread
     try:
@@ -129,15 +129,15 @@ def test_predictor_uses_the_team_for_its_forward_only(monkeypatch):
     p.max_threads = 2
     seen = []
 
-    def spying(call):  # the module call (Python path) and the native forward's entry alike
+    def spying(call):  # the Python fast forward and the native forward's entry alike
         def spy(*args, **kwargs):
             seen.append(ext.get_threads())
             return call(*args, **kwargs)
 
         return spy
 
-    monkeypatch.setattr(p.model, "forward", spying(p.model.forward))
-    monkeypatch.setattr(p.model, "native_outputs", spying(p.model.native_outputs))
+    monkeypatch.setattr(p.fast, "_forward", spying(p.fast._forward))
+    monkeypatch.setattr(p.fast, "native_outputs", spying(p.fast.native_outputs))
     before = torch.get_num_threads()
     try:
         p.predict(_sets()[1:2])

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from model.network import spatial_knn, spatial_knn_ref
+from model.knn import spatial_knn, spatial_knn_ref
 from model.scan import load_kernel
 
 FIXTURE = Path(__file__).parent / "fixtures" / "network_fp32.npz"

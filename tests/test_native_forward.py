@@ -1,7 +1,8 @@
-"""The native forward (model/csrc/forward.cpp) against the Python fast path it replaces: the same kernels on
-the same operands, so every output must be equal bit for bit, alone and padded into a batch. It runs fp32 with
-every GEMM on linear_f32 at every ISA level, and bf16 on the bf16 GEMMs (AVX512_BF16 or AMX); each test runs
-at every ISA level this host runs, in each dtype that level has it for."""
+"""The native forward (model/csrc/forward.cpp, built by model/fast/native.py) against the Python fast forward
+it replaces (model/fast/forward.py): the same kernels on the same operands, so every output must be equal bit
+for bit, alone and padded into a batch; and against the plain network. It runs fp32 with every GEMM on
+linear_f32 at every ISA level, and bf16 on the bf16 GEMMs (AVX512_BF16 or AMX); each test runs at every ISA
+level this host runs, in each dtype that level has it for."""
 
 from __future__ import annotations
 
@@ -9,9 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from model import network, scan
+from model import profiling, scan
+from model.fast import forward as fast
+from model.fast import native as fast_native
 from model.network import DecisionTrace
-from model.predictor import MatchInput, Predictor
+from model.predictor import MatchInput, Predictor, pad_batch
 
 from conftest import _RANK, HOST_ISA_LEVELS
 
@@ -37,14 +40,14 @@ def _set(rng: np.random.Generator, n: int, side: bool = True) -> MatchInput:
 
 
 def _both(pred: Predictor, sets: list[MatchInput]) -> tuple[dict, dict]:
-    """(native outputs, Python fast path outputs) of one batch."""
-    native = pred.model.__dict__["_native"]
+    """(native outputs, Python fast forward outputs) of one batch."""
+    native = pred.fast.native
     out = pred._forward(sets)
-    del pred.model.__dict__["_native"]
+    pred.fast.native = None
     try:
         ref = pred._forward(sets)
     finally:
-        pred.model.__dict__["_native"] = native
+        pred.fast.native = native
     return out, ref
 
 
@@ -61,21 +64,25 @@ def _assert_equal(out: dict, ref: dict) -> None:
 def test_attached_only_where_it_applies(monkeypatch, level):
     with scan.isa_override(level):
         for dtype in ("bf16", "fp32"):
-            assert ("_native" in Predictor.load(dtype=dtype).model.__dict__) == (dtype in _native_dtypes(level))
+            p = Predictor.load(dtype=dtype)
+            assert (p.fast.native is not None) == (dtype in _native_dtypes(level))
+            assert p.forward_path == ("native" if dtype in _native_dtypes(level) else "plain")
         monkeypatch.setenv("CORRMAMBA_NATIVE", "0")
         for dtype in _native_dtypes(level):
-            assert "_native" not in Predictor.load(dtype=dtype).model.__dict__
+            p = Predictor.load(dtype=dtype)
+            assert p.fast.native is None and p.forward_path == "python"
         monkeypatch.delenv("CORRMAMBA_NATIVE")
-        monkeypatch.setenv("CORRMAMBA_FUSED", "0")  # the plain twins (BLAS GEMMs): nothing to run natively
+        monkeypatch.setenv("CORRMAMBA_FUSED", "0")  # the plain network (BLAS GEMMs): nothing to run natively
         for dtype in _native_dtypes(level):
-            assert "_native" not in Predictor.load(dtype=dtype).model.__dict__
+            p = Predictor.load(dtype=dtype)
+            assert p.fast.native is None and p.forward_path == "plain"
 
 
 def test_nothing_native_without_the_extension():
     with scan.isa_override("none"):
         for dtype in ("bf16", "fp32"):
             p = Predictor.load(dtype=dtype)
-            assert "_native" not in p.model.__dict__ and p.info.scan_impl == "reference"
+            assert p.fast.native is None and p.forward_path == "plain" and p.info.scan_impl == "reference"
 
 
 @pytest.mark.parametrize("sizes", [[64], [0], [1], [5], [9], [700], [2000]])
@@ -100,15 +107,15 @@ def test_model_inputs_built_as_the_python_path_builds_them(pred):
     side = torch.from_numpy(rng.uniform(0.0, 1.0, (2, 150, 3)).astype(np.float32))
     mask = torch.zeros(2, 150, dtype=torch.bool)
     mask[0, :150], mask[1, :90] = True, True  # set 1's padded rows keep their (nonzero) values
-    native = pred.model.__dict__["_native"]
+    native = pred.fast.native
     for args in [(x, side, mask), (x, side, torch.ones(2, 150, dtype=torch.bool)), (x, None, mask)]:
         with torch.inference_mode():
-            out = pred.model(*args)
-            del pred.model.__dict__["_native"]
+            out = pred.fast(*args)
+            pred.fast.native = None
             try:
-                ref = pred.model(*args)
+                ref = pred.fast(*args)
             finally:
-                pred.model.__dict__["_native"] = native
+                pred.fast.native = native
         _assert_equal(out, ref)
 
 
@@ -119,43 +126,43 @@ def test_without_side_information_equals_python_path(pred):
 def test_observed_forwards_take_the_python_path(pred, monkeypatch):
     """Traces, the stage clock and forced twins need the Python path: the native call must not run then."""
     calls = []
-    native = pred.model.__dict__["_native"]
-    monkeypatch.setitem(pred.model.__dict__, "_native", lambda *a: calls.append(1) or native(*a))
+    native = pred.fast.native
+    monkeypatch.setattr(pred.fast, "native", lambda *a: calls.append(1) or native(*a))
     s = [_set(np.random.default_rng(5), 128)]
     pred.predict(s)
     assert calls == [1]
     trace = DecisionTrace()
     pred.predict(s, trace=trace)
     assert len(trace.recorded["order"]) == len(pred.model.layers)
-    monkeypatch.setattr(network, "stage_clock", {})
+    monkeypatch.setattr(profiling, "stage_clock", {})
     pred.predict(s)
-    assert network.stage_clock  # the Python path's stages ran
-    monkeypatch.setattr(network, "stage_clock", None)
+    assert profiling.stage_clock  # the Python path's stages ran
+    monkeypatch.setattr(profiling, "stage_clock", None)
     monkeypatch.setenv("CORRMAMBA_FUSED", "0")
     pred.predict(s)
     assert calls == [1]
 
 
 def test_training_mode_takes_the_python_path(monkeypatch):
-    """The native forward is the eval-mode network: a model put back into training mode runs its Python path
+    """The native forward is the eval-mode network: a model put back into training mode runs the plain one
     (on a predictor of its own: a training-mode forward updates the batch-norm statistics)."""
     pred = Predictor.load(dtype="fp32")
-    native = pred.model.__dict__["_native"]
+    native = pred.fast.native
     calls = []
-    monkeypatch.setitem(pred.model.__dict__, "_native", lambda *a: calls.append(1) or native(*a))
+    monkeypatch.setattr(pred.fast, "native", lambda *a: calls.append(1) or native(*a))
     pred.model.train()
     with torch.no_grad():
-        pred.model(torch.zeros(1, 16, 4))
+        pred.fast(torch.zeros(1, 16, 4))
     assert calls == []
 
 
 def _isa() -> int:
     """The vector ISA the predictor passes at the level in use."""
-    return network._native_isa(torch.zeros(1, 1, 4))
+    return fast.native_isa(torch.zeros(1, 1, 4))
 
 
 def test_bad_input_is_refused(pred):
-    native = pred.model.__dict__["_native"]
+    native = pred.fast.native
     ISA = _isa()
     x = torch.zeros(1, 8, 4, dtype=torch.float64)
     with pytest.raises(RuntimeError, match="x must be contiguous fp32"):
@@ -170,7 +177,7 @@ def test_runs_without_the_gil(pred):
     """The service's event loop keeps running while a forward runs in its executor thread."""
     import threading
 
-    native = pred.model.__dict__["_native"]
+    native = pred.fast.native
     ISA = _isa()
     x = torch.from_numpy(np.random.default_rng(6).uniform(-0.6, 0.6, (1, 4000, 4)).astype(np.float32))
     started = threading.Event()
@@ -199,3 +206,42 @@ def test_empty_sets_get_empty_outputs(dtype):
         out = pred.predict(sets)
         assert [len(o.logits) for o in out] == [len(s) for s in sets]
         assert out[0].probabilities.shape == out[0].inliers.shape == (0,)
+
+
+def test_close_to_the_plain_network(pred):
+    """The native forward against the plain network it runs (``model.network``), each making its own
+    discrete choices: the same inlier decisions on all but a few points, and a small mean change (bf16: ~3
+    significant digits through 4 layers; tests/test_network_fixture.py's bounds)."""
+    rng = np.random.default_rng(9)
+    sets = [_set(rng, 700), _set(rng, 300, side=False)]
+    out = pred._forward(sets)
+    with torch.inference_mode():
+        ref = pred.model(*pad_batch(sets))
+    flips, mean_bound = {"fp32": (0.005, 1e-2), "bf16": (0.06, 2.5e-2)}[pred.info.dtype]
+    for i, s in enumerate(sets):
+        p, q = (torch.sigmoid(o["logits"][-1][i, : len(s)]) for o in (out, ref))
+        assert int(((p > 0.5) != (q > 0.5)).sum()) <= max(3, int(flips * len(s)))
+        assert float((p - q).abs().mean()) <= mean_bound
+
+
+def test_operand_names_are_checked_on_both_sides(pred):
+    """The builder's dict and forward.cpp's reads are one schema: a name either side spells differently fails
+    at construction, an unread one as firmly as a missing one."""
+    kind = fast_native.AmxWeight if pred.info.dtype == "bf16" else fast_native.F32Weight
+    layers = [fast_native._layer_operands(layer, kind) for layer in pred.model.layers]
+    tensors, ints = [dict(t) for t, _ in layers], [dict(i) for _, i in layers]
+    settings = {"knn": pred.model.config.knn, "scan_chunk": scan.CHUNK, "side_channels": 3}
+    ext = scan.load_kernel()
+    ext.NativeForward(tensors, ints, settings, 1e-3)  # as built
+    extra = [dict(t) for t in tensors]
+    extra[1]["oa.pool.b"] = extra[1]["oa.pool"]
+    with pytest.raises(RuntimeError, match="unknown weight oa.pool.b"):
+        ext.NativeForward(extra, ints, settings, 1e-3)
+    missing = [dict(t) for t in tensors]
+    del missing[0]["camf.norm.shift"]
+    with pytest.raises(RuntimeError, match="no weight camf.norm.shift"):
+        ext.NativeForward(missing, ints, settings, 1e-3)
+    odd = [dict(i) for i in ints]
+    odd[0]["lgpl.group"] = 3
+    with pytest.raises(RuntimeError, match="unknown setting lgpl.group"):
+        ext.NativeForward(tensors, odd, settings, 1e-3)

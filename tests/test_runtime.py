@@ -67,8 +67,8 @@ def test_every_isa_level_has_one_class():
 @pytest.mark.parametrize("level", scan.ISA_LEVELS)
 def test_isa_cap_picks_the_class_and_the_auto_dtype_of_each_level_the_host_runs(level):
     """The cap reaches the extension (every kernel reads its level) and the class table; a level above the
-    CPU's is clamped to the CPU's."""
-    cpu = scan.cpu_isa_level()
+    CPU's is clamped to the CPU's; the level before (the CPU's, or CORRMAMBA_ISA's cap) comes back after."""
+    cpu, before = scan.cpu_isa_level(), scan.isa_level()
     expect = level if scan.ISA_LEVELS.index(level) <= scan.ISA_LEVELS.index(cpu) else cpu
     with scan.isa_override(level):
         assert scan.isa_level() == expect
@@ -77,7 +77,7 @@ def test_isa_cap_picks_the_class_and_the_auto_dtype_of_each_level_the_host_runs(
         assert p.info.dtype == runtime.CPU_CLASSES[expect].dtype
         assert p.info.cpu_class == expect
         assert (scan.load_kernel() is None) == (expect == "none")
-    assert scan.isa_level() == cpu
+    assert scan.isa_level() == before
 
 
 def test_bad_isa_level_is_refused(monkeypatch):
@@ -91,9 +91,9 @@ def test_bad_isa_level_is_refused(monkeypatch):
 @pytest.mark.parametrize("native", [True, False])
 def test_bf16_without_bf16_gemms_is_said_at_load(monkeypatch, caplog, native):
     """An explicit bf16 where no bf16 hardware runs the GEMMs loads (it works) but says it is the slow choice."""
-    from model import network
+    from model import fast
 
-    monkeypatch.setattr(network, "bf16_gemms_native", lambda: native)
+    monkeypatch.setattr(fast, "bf16_gemms_native", lambda: native)
     with caplog.at_level(logging.WARNING, logger="corrmamba"):
         assert Predictor.load(dtype="bf16").info.dtype == "bf16"
     slow = [r for r in caplog.records if "without bf16 GEMMs" in r.getMessage()]

@@ -3,10 +3,11 @@
 Medians over repeated forwards of random inputs after warm-up; a benchmark, not a test (this machine is
 shared and noisy). Comma lists (``--n 1000,2000 --batch 1,8 --dtype fp32,bf16``) print a list of objects.
 ``--profile`` adds per-stage medians (kNN, CSLB, LGPL, CAMF, PointCN, order-aware, eight-point) and the top
-ops; they come from the Python forward (the native one has no stages), while ``median_ms`` is what
-``forward`` names: "native" (bf16 on AMX, ``model.network.native_forward``; ``CORRMAMBA_NATIVE=0`` turns it
-off) or "python". The OpenMP wait policy is fixed at process start: compare ``OMP_WAIT_POLICY=PASSIVE`` (what
-``corrmamba serve`` sets) with the default by running the command under each; the JSON records it, and
+ops; they come from the Python fast forward (the native one has no stages), while ``median_ms`` is what
+``forward`` names: "native" (``model.fast.native``; ``CORRMAMBA_NATIVE=0`` turns it off), "python"
+(``model.fast.forward``) or "plain" (``model.network``, where this CPU has no fast path for the dtype).
+The OpenMP wait policy is fixed at process start: compare ``OMP_WAIT_POLICY=PASSIVE`` (what ``corrmamba
+serve`` sets) with the default by running the command under each; the JSON records it, and
 ``threads_used`` (torch's threads: under the passive policy one below ``model.runtime.PARALLEL_MIN_POINTS``
 points, as in the service, ``model.runtime.forward_threads``) and ``team_threads`` (the extension kernels'
 own team, all threads under the passive policy, else 0 = OpenMP: ``model.runtime.team_threads``).

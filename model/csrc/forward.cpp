@@ -1,16 +1,15 @@
-// The network's inference forward as one call (model.network.native_forward builds it): bf16 on AMX tiles, or
-// fp32 with every GEMM on linear_f32 (CPUs without AVX-512).
+// The network's inference forward as one call (model/fast/native.py builds it): bf16 on the extension's bf16
+// GEMMs, or fp32 with every GEMM on linear_f32.
 //
-// Why: on a small set the kernels are a few µs each, and the Python around them (module calls, the fused
-// path's checks, argument conversion for ~230 kernel calls a forward) cost about as much as they do. This
-// runs the same kernels, in the same order, on the same arguments as the Python fast path of a frozen model
-// (CorrMamba._forward → CorrMambaLayer.forward, each step below names its Python counterpart), so its
-// outputs are that path's bit for bit; tests/test_native_forward.py checks them equal. The Python path stays
-// the reference, and serves everything this does not: training, traces, the stage clock, fp32 on AVX-512.
+// Why: on a small set the kernels are a few µs each, and the Python around them (~230 kernel calls a
+// forward) costs about as much as they do. This runs the same kernels, in the same order, on the same
+// arguments as the Python fast forward (model/fast/forward.py; each step below names its Python
+// counterpart), so its outputs are that path's bit for bit; tests/test_native_forward.py checks them equal.
 #include <torch/extension.h>
 
 #include <cstring>
 #include <map>
+#include <set>
 #include <string>
 #include <vector>
 
@@ -27,16 +26,39 @@ using Tensors = std::map<std::string, at::Tensor>;
 using Ints = std::map<std::string, int64_t>;
 const OptTensor none;
 
-const at::Tensor& need(const Tensors& t, const std::string& k) {
-  const auto it = t.find(k);
-  TORCH_CHECK(it != t.end(), "native forward: no weight ", k);
-  return it->second;
-}
+// One layer's operands as model/fast/native.py hands them over, by name. Every name this file reads goes
+// through here, and ``check_all_read`` refuses any name left unread, so a name spelled differently on the two
+// sides fails at construction, whichever side has it.
+class Operands {
+ public:
+  Operands(const Tensors& t, const Ints& i) : t_(t), i_(i) {}
+  const at::Tensor& need(const std::string& k) {
+    read_.insert(k);
+    const auto it = t_.find(k);
+    TORCH_CHECK(it != t_.end(), "native forward: no weight ", k);
+    return it->second;
+  }
+  OptTensor maybe(const std::string& k) {
+    read_.insert(k);
+    const auto it = t_.find(k);
+    return it == t_.end() ? none : OptTensor(it->second);
+  }
+  int64_t need_int(const std::string& k) {
+    read_.insert(k);
+    const auto it = i_.find(k);
+    TORCH_CHECK(it != i_.end(), "native forward: no setting ", k);
+    return it->second;
+  }
+  void check_all_read() const {
+    for (const auto& kv : t_) TORCH_CHECK(read_.count(kv.first), "native forward: unknown weight ", kv.first);
+    for (const auto& kv : i_) TORCH_CHECK(read_.count(kv.first), "native forward: unknown setting ", kv.first);
+  }
 
-OptTensor maybe(const Tensors& t, const std::string& k) {
-  const auto it = t.find(k);
-  return it == t.end() ? none : OptTensor(it->second);
-}
+ private:
+  const Tensors& t_;
+  const Ints& i_;
+  std::set<std::string> read_;
+};
 
 int64_t need_int(const Ints& i, const std::string& k) {
   const auto it = i.find(k);
@@ -48,18 +70,18 @@ int64_t need_int(const Ints& i, const std::string& k) {
 struct Norm {
   at::Tensor scale, shift;
   Norm() = default;
-  Norm(const Tensors& t, const std::string& k) : scale(need(t, k + ".scale")), shift(need(t, k + ".shift")) {}
+  Norm(Operands& r, const std::string& k) : scale(r.need(k + ".scale")), shift(r.need(k + ".shift")) {}
 };
 
 // A GEMM weight: AMX tiles (bf16), or linear_f32's padded Wᵀ (fp32), its bias if any, its output width; called
-// as model.network.norm_linear calls the GEMMs: ``add`` is the residual the epilogue adds. out_bf16 is the
+// as model.fast.forward.norm_linear calls the GEMMs: ``add`` is the residual the epilogue adds. out_bf16 is the
 // AMX GEMMs' output dtype; linear_f32's is fp32.
 struct Lin {
   at::Tensor w;
   OptTensor b;
   int64_t n = 0;
   Lin() = default;
-  Lin(const Tensors& t, const Ints& i, const std::string& k) : w(need(t, k)), b(maybe(t, k + ".b")), n(need_int(i, k + ".n")) {}
+  Lin(Operands& r, const std::string& k) : w(r.need(k)), b(r.maybe(k + ".b")), n(r.need_int(k + ".n")) {}
   bool f32() const { return w.scalar_type() == at::kFloat; }
   at::Tensor operator()(const at::Tensor& x, bool out_bf16 = true, const OptTensor& add = none) const {
     if (f32()) return linear_f32_fused(x, w, n, b, add, none, none, false, none)[0];
@@ -96,61 +118,63 @@ struct LayerW {
   std::vector<PointCNW> pre, post;
   // Order-aware block: pool_w (clusters, C), w2 (clusters, clusters; padded to the tiles on AMX), b2 (clusters,
   // 1 on AMX; clusters in fp32); fp32: fuse_b, the fuse GEMM's bias, and the channel gate's plain weights
-  // (gate1, gate2: CAMF.gate runs torch's GEMM for them in fp32).
+  // (gate1, gate2: channel_gate runs torch's GEMM for them in fp32).
   Norm pool_norm, unpool_norm, f_n1, f_n3;
   at::Tensor pool_w, bn2_scale, bn2_shift, w2, b2;
   OptTensor fuse_b, gate1_w, gate1_b, gate2_w, gate2_b;
   Lin f_l1, f_l3, unpool, fuse_up, fuse_f;
 
   LayerW(const Tensors& t, const Ints& i) {
-    embed = Lin(t, i, "embed");
-    cslb_l1 = Lin(t, i, "cslb.l1");
-    cslb_l2 = Lin(t, i, "cslb.l2");
-    cslb_norm = Norm(t, "cslb.norm");
-    anchor = Lin(t, i, "lgpl.anchor");
-    diff = Lin(t, i, "lgpl.diff");
-    conv2 = Lin(t, i, "lgpl.conv2");
-    lgpl_norm = Norm(t, "lgpl.norm");
-    groups = need_int(i, "lgpl.groups");
-    in_proj = Lin(t, i, "mamba.in_proj");
-    x_proj = Lin(t, i, "mamba.x_proj");
-    out_proj = Lin(t, i, "mamba.out_proj");
-    conv_w = need(t, "mamba.conv_w");
-    conv_b = need(t, "mamba.conv_b");
-    A = need(t, "mamba.A");
-    D = need(t, "mamba.D");
-    dt_bias = need(t, "mamba.dt_bias");
-    dt_proj = need(t, "mamba.dt_proj");
-    camf_norm = Norm(t, "camf.norm");
-    att1 = Lin(t, i, "camf.att1");
-    att2 = Lin(t, i, "camf.att2");
+    Operands r(t, i);
+    embed = Lin(r, "embed");
+    cslb_l1 = Lin(r, "cslb.l1");
+    cslb_l2 = Lin(r, "cslb.l2");
+    cslb_norm = Norm(r, "cslb.norm");
+    anchor = Lin(r, "lgpl.anchor");
+    diff = Lin(r, "lgpl.diff");
+    conv2 = Lin(r, "lgpl.conv2");
+    lgpl_norm = Norm(r, "lgpl.norm");
+    groups = r.need_int("lgpl.groups");
+    in_proj = Lin(r, "mamba.in_proj");
+    x_proj = Lin(r, "mamba.x_proj");
+    out_proj = Lin(r, "mamba.out_proj");
+    conv_w = r.need("mamba.conv_w");
+    conv_b = r.need("mamba.conv_b");
+    A = r.need("mamba.A");
+    D = r.need("mamba.D");
+    dt_bias = r.need("mamba.dt_bias");
+    dt_proj = r.need("mamba.dt_proj");
+    camf_norm = Norm(r, "camf.norm");
+    att1 = Lin(r, "camf.att1");
+    att2 = Lin(r, "camf.att2");
     for (const char* part : {"pre", "post"}) {
       auto& blocks = std::string(part) == "pre" ? pre : post;
-      for (int64_t b = 0; b < need_int(i, std::string(part) + ".blocks"); ++b) {
+      for (int64_t b = 0; b < r.need_int(std::string(part) + ".blocks"); ++b) {
         const std::string k = std::string(part) + "." + std::to_string(b);
-        blocks.push_back({Norm(t, k + ".n1"), Norm(t, k + ".n2"), Lin(t, i, k + ".l1"), Lin(t, i, k + ".l2")});
+        blocks.push_back({Norm(r, k + ".n1"), Norm(r, k + ".n2"), Lin(r, k + ".l1"), Lin(r, k + ".l2")});
       }
     }
-    pool_norm = Norm(t, "oa.pool_norm");
-    unpool_norm = Norm(t, "oa.unpool_norm");
-    pool_w = need(t, "oa.pool");
-    f_n1 = Norm(t, "oa.filter.n1");
-    f_l1 = Lin(t, i, "oa.filter.l1");
-    bn2_scale = need(t, "oa.filter.bn2.scale");
-    bn2_shift = need(t, "oa.filter.bn2.shift");
-    w2 = need(t, "oa.filter.w2");
-    b2 = need(t, "oa.filter.b2");
-    f_n3 = Norm(t, "oa.filter.n3");
-    f_l3 = Lin(t, i, "oa.filter.l3");
-    unpool = Lin(t, i, "oa.unpool");
-    fuse_up = Lin(t, i, "oa.fuse_up");
-    fuse_f = Lin(t, i, "oa.fuse_f");
-    predictor = Lin(t, i, "predictor");
-    fuse_b = maybe(t, "oa.fuse.b");
-    gate1_w = maybe(t, "camf.att1.torch");
-    gate1_b = maybe(t, "camf.att1.torch.b");
-    gate2_w = maybe(t, "camf.att2.torch");
-    gate2_b = maybe(t, "camf.att2.torch.b");
+    pool_norm = Norm(r, "oa.pool_norm");
+    unpool_norm = Norm(r, "oa.unpool_norm");
+    pool_w = r.need("oa.pool");
+    f_n1 = Norm(r, "oa.filter.n1");
+    f_l1 = Lin(r, "oa.filter.l1");
+    bn2_scale = r.need("oa.filter.bn2.scale");
+    bn2_shift = r.need("oa.filter.bn2.shift");
+    w2 = r.need("oa.filter.w2");
+    b2 = r.need("oa.filter.b2");
+    f_n3 = Norm(r, "oa.filter.n3");
+    f_l3 = Lin(r, "oa.filter.l3");
+    unpool = Lin(r, "oa.unpool");
+    fuse_up = Lin(r, "oa.fuse_up");
+    fuse_f = Lin(r, "oa.fuse_f");
+    predictor = Lin(r, "predictor");
+    fuse_b = r.maybe("oa.fuse.b");
+    gate1_w = r.maybe("camf.att1.torch");
+    gate1_b = r.maybe("camf.att1.torch.b");
+    gate2_w = r.maybe("camf.att2.torch");
+    gate2_b = r.maybe("camf.att2.torch.b");
+    r.check_all_read();
   }
 };
 
@@ -166,11 +190,11 @@ class NativeForward {
   }
 
   // x (B, N, 4) fp32 contiguous; side (B, N, side channels) fp32 contiguous, or None (not available: zeros);
-  // mask (B, N) bool, or None (nothing padded). What CorrMamba._forward does before its layers is done here
+  // mask (B, N) bool, or None (nothing padded). What CorrMamba.inputs does before the layers is done here
   // (an all-true mask counts as none; padded points' inputs are zeroed; lengths are the mask's counts), and
   // the next layer's inputs are written into one buffer instead of a concatenation per layer. Returns
   // [logits of each layer (B, N), E of each layer (B, 3, 3), the first layer's order, its scores]:
-  // CorrMamba._forward's dict, in that order.
+  // FastCorrMamba's dict, in that order.
   // isa: the kNN's and the scan's vector ISA (2 = AVX-512, 1 = AVX2), as model.scan.kernel_isa picks it.
   std::vector<at::Tensor> run(const at::Tensor& x, const OptTensor& side, const OptTensor& mask_in,
                               int64_t isa) const {
@@ -233,7 +257,7 @@ class NativeForward {
     for (size_t l = 0; l < layers_.size(); ++l) {
       at::Tensor logits;
       f = layer(layers_[l], f, l == 0 ? inputs0 : inputs, nbr, m, lengths, valid, isa, order0, scores0, logits);
-      // layer_geometry, then the padded logits set to -1e4 (CorrMamba._forward).
+      // layer_geometry, then the padded logits set to -1e4 (CorrMamba.collect).
       const bool more = l + 1 < layers_.size();
       const auto geo = layer_geometry(x, logits.contiguous(), lengths, more);  // [E, w(, extra)]
       logits_all.push_back(mask.has_value() ? logits.masked_fill(invalid, -1e4) : logits);
@@ -255,14 +279,14 @@ class NativeForward {
   }
 
  private:
-  // CorrMambaLayer.forward: returns f; the layer's logits in ``logits``; the first layer's order and scores.
+  // corrmamba_layer: returns f; the layer's logits in ``logits``; the first layer's order and scores.
   // m: the padding mask (B, N, 1) fp32 where fp32 runs with one (else undefined).
   at::Tensor layer(const LayerW& L, const at::Tensor& f_prev, const at::Tensor& inputs, const at::Tensor& nbr_orig,
                    const at::Tensor& m, const OptTensor& lengths, const at::Tensor& valid, int64_t scan_isa,
                    at::Tensor& order0, at::Tensor& scores0, at::Tensor& logits) const {
     // embed (Linear, fp32 skinny) with the residual stream added in its epilogue.
     at::Tensor f = L.embed(inputs, false, f_prev.defined() ? OptTensor(f_prev) : none);
-    // CSLB.scores and the order.
+    // cslb: the scores and the order.
     const auto hm = L.cslb_l1.with_moments(f, lengths);
     const at::Tensor s_raw = L.cslb_l2.normed(hm[0], L.cslb_norm, eps_, lengths, {hm[1], hm[2]}, false)[0];
     const auto os = cslb_order(s_raw, lengths);  // [order, scores]
@@ -273,7 +297,7 @@ class NativeForward {
       scores0 = s;
     }
     const auto graph = sequence_graph(order, nbr_orig);  // [inv, nbr in sequence positions]
-    // LGPL.group and LGPL.forward.
+    // lgpl_group and lgpl.
     const at::Tensor grouped = lgpl_group(f_sorted, graph[1], L.groups);
     const at::Tensor fw = f32_ ? f_sorted : cast(f_sorted, true);
     const at::Tensor edges = lgpl_edges(L.anchor(fw), L.diff(fw), grouped);
@@ -289,7 +313,7 @@ class NativeForward {
     return f;
   }
 
-  // CAMF.forward with MambaBlock.run: residual + F_CA taken back to input order by ``inv``.
+  // camf with mamba: residual + F_CA taken back to input order by ``inv``.
   at::Tensor camf(const LayerW& L, const at::Tensor& h, const at::Tensor& residual, const at::Tensor& inv,
                   const at::Tensor& m_sorted, const OptTensor& lengths, int64_t scan_isa) const {
     const int64_t di = L.conv_w.size(1), r = L.dt_proj.size(0), n = L.A.size(1);
@@ -306,7 +330,7 @@ class NativeForward {
       const at::Tensor w = channel_gate(pooled, L.att1.w, L.att1.n, L.att1.b, L.att2.w, L.att2.n, L.att2.b);
       return add_residual(residual, fcn, none, w, inv);
     }
-    // masked_mean (torch's summation order in fp32) and CAMF.gate: one-row GEMMs, torch's own.
+    // masked_mean (torch's summation order in fp32) and channel_gate: one-row GEMMs, torch's own.
     const at::Tensor pooled = m_sorted.defined()
                                   ? (fcn * m_sorted).sum({1}, true) / m_sorted.sum({1}, true).clamp_min(1.0)
                                   : fcn.mean({1}, true);
@@ -315,7 +339,7 @@ class NativeForward {
     return add_residual(residual, fcn, none, w.contiguous(), inv);
   }
 
-  // PointCN.run: the block, and the moments of its output into ``moments``.
+  // pointcn: the block, and the moments of its output into ``moments``.
   at::Tensor pointcn(const PointCNW& P, const at::Tensor& x, const OptTensor& lengths,
                      std::vector<at::Tensor>& moments) const {
     const auto h = P.l1.normed(x, P.n1, eps_, lengths, moments, true);
@@ -324,7 +348,7 @@ class NativeForward {
     return y[0];
   }
 
-  // OrderAwareBlock._forward_amx, OAFilter.forward and fuse_with_input.
+  // order_aware_amx with oa_filter.
   at::Tensor order_aware(const LayerW& L, const at::Tensor& f, const OptTensor& lengths, const at::Tensor& valid,
                          std::vector<at::Tensor>& moments) const {
     const int64_t B = f.size(0), N = f.size(1), C = f.size(2), n_pad = round32(N);
@@ -349,7 +373,7 @@ class NativeForward {
     return y[0];
   }
 
-  // OrderAwareBlock._forward_f32 with OAFilter.forward: every product on linear_f32.
+  // order_aware_f32 with oa_filter: every product on linear_f32.
   at::Tensor order_aware_f32(const LayerW& L, const at::Tensor& f, const OptTensor& lengths,
                              std::vector<at::Tensor>& moments) const {
     const int64_t N = f.size(1), C = f.size(2);
@@ -390,7 +414,7 @@ class NativeForward {
 void register_forward(pybind11::module& m) {
   pybind11::class_<NativeForward>(m, "NativeForward",
                                   "the frozen network's inference forward (bf16 on AMX tiles, or fp32 on "
-                                  "linear_f32), built by model.network.native_forward")
+                                  "linear_f32), built by model.fast.native.native_forward")
       .def(pybind11::init([](const std::vector<Tensors>& layers, const std::vector<Ints>& ints, const Ints& settings,
                              double eps) {
              TORCH_CHECK(!layers.empty() && layers[0].count("cslb.l1"), "native forward: no layers");

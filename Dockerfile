@@ -47,7 +47,7 @@ COPY service ./service
 # Only the .so is kept; the runtime imports it directly (build name = hash of sources, flags and torch).
 # -P: import the installed package, not ./model.
 RUN pip install --no-deps . \
-    && python -P -m model.scan --build \
+    && python -P -m model.native --build \
     && python -P -c 'import sys, model.scan as s; sys.exit(s.scan_implementation() != "cpu_kernel")' \
     && find "${CORRMAMBA_EXT_DIR}" -type f ! -name '*.so' -delete
 

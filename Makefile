@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	# The CPU build of torch first: any other spec pulls a multi-GB CUDA build.
 	$(PY) -m pip install $(if $(TORCH_INDEX_URL),--index-url $(TORCH_INDEX_URL) )torch==2.13.0
 	$(PY) -m pip install -e '.[dev,colmap]'
-	$(PY) -m model.scan --build
+	$(PY) -m model.native --build
 	touch $(STAMP)
 
 install: $(STAMP)

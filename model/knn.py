@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import torch
 
-from model.scan import kernel_isa, load_kernel
+from model.native import load
+from model.scan import kernel_isa
 
 
 def spatial_knn_ref(x: torch.Tensor, mask: torch.Tensor | None, k: int, chunk: int = 256) -> torch.Tensor:
@@ -46,7 +47,7 @@ def spatial_knn(x: torch.Tensor, mask: torch.Tensor | None, k: int) -> torch.Ten
         lengths = mask.sum(1, dtype=torch.int64)
         if not torch.equal(mask.bool(), torch.arange(N, device=mask.device)[None, :] < lengths[:, None]):
             raise ValueError("spatial_knn: mask must mark each set's valid points first (a prefix mask)")
-    ext = load_kernel() if x.device.type == "cpu" else None
+    ext = load() if x.device.type == "cpu" else None
     if ext is None:
         return spatial_knn_ref(x, mask, k)
     isa = {"avx512": 2, "avx2": 1}.get(kernel_isa() or "", -1)

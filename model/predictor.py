@@ -120,10 +120,10 @@ class Predictor:
         self.dtype = info.dtype
         self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
         from model.fast import FastCorrMamba, freeze, native_forward
+        from model.native import load
         from model.network import set_compute_dtype
-        from model.scan import load_kernel
 
-        self._ext = load_kernel()  # its kernels' thread team (``model.runtime.team_threads``)
+        self._ext = load()  # its kernels' thread team (``model.runtime.team_threads``)
         set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
         freeze(self.model)  # the predictor's weights never change
         self.fast = FastCorrMamba(self.model)
@@ -139,12 +139,13 @@ class Predictor:
         network with ``info.trained`` False — said loudly, never silently."""
         from model import checkpoint as ck
         from model.fast import bf16_gemms_native
+        from model.native import cpu_isa_level, load
         from model.network import CorrMamba, count_parameters
         from model.runtime import cpu_class, resolve_dtype
-        from model.scan import cpu_isa_level, load_kernel, scan_implementation
+        from model.scan import scan_implementation
 
         dtype = resolve_dtype(dtype)
-        load_kernel()
+        load()
         if dtype == "bf16" and not bf16_gemms_native():
             log.warning("bf16 on a CPU without bf16 GEMMs (no AMX, no AVX-512 BF16): PyTorch's plain bf16 GEMMs "
                         "run 6-10x slower than fp32 here; --dtype auto picks fp32")

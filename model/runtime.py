@@ -87,7 +87,7 @@ class CpuClass:
     examples: str
 
 
-# One row per ISA level (``model.scan.ISA_LEVELS``); the speed behind each choice: docs/model.md, Speed.
+# One row per ISA level (``model.native.ISA_LEVELS``); the speed behind each choice: docs/model.md, Speed.
 CPU_CLASSES = {
     "amx": CpuClass("amx", "bf16", "the extension's AMX tiles", "Intel Sapphire Rapids and later"),
     "avx512_bf16": CpuClass("avx512_bf16", "bf16", "the extension's VDPBF16PS GEMMs on the tile layout",
@@ -101,7 +101,7 @@ CPU_CLASSES = {
 
 def cpu_class() -> CpuClass:
     """This process's class: the ISA level its kernels run at (the CPU's, or the cap of CORRMAMBA_ISA)."""
-    from model.scan import isa_level
+    from model.native import isa_level
 
     return CPU_CLASSES[isa_level()]
 

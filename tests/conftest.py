@@ -11,25 +11,25 @@ import h5py
 import numpy as np
 import pytest
 
-from model import geometry, scan
+from model import geometry, native
 
 ROOT = Path(__file__).resolve().parents[1]
 # Real image pairs with GT live beside the repository, not in it; tests that need them skip without them.
 REALPAIRS = ROOT.parent / "shared" / "data" / "realpairs"
 
-# The ISA levels this host runs (model.scan.ISA_LEVELS from avx2 up to the CPU's): the kernel tests run once
+# The ISA levels this host runs (model.native.ISA_LEVELS from avx2 up to the CPU's): the kernel tests run once
 # at each, so that one host also exercises the copies written for lesser CPUs.
-_RANK = {level: i for i, level in enumerate(scan.ISA_LEVELS)}
-HOST_ISA_LEVELS = [lv for lv in scan.ISA_LEVELS[1:] if _RANK[lv] <= _RANK[scan.cpu_isa_level()]]
+_RANK = {level: i for i, level in enumerate(native.ISA_LEVELS)}
+HOST_ISA_LEVELS = [lv for lv in native.ISA_LEVELS[1:] if _RANK[lv] <= _RANK[native.cpu_isa_level()]]
 
 
 def pytest_report_header(config) -> list[str]:
     from model.runtime import cpu_class
 
     cls = cpu_class()
-    missing = [lv for lv in scan.ISA_LEVELS[1:] if lv not in HOST_ISA_LEVELS]
+    missing = [lv for lv in native.ISA_LEVELS[1:] if lv not in HOST_ISA_LEVELS]
     return [f"CPU class: {cls.name} (auto: {cls.dtype} on {cls.gemms}; ISA cap from CORRMAMBA_ISA: "
-            f"{scan.isa_level() if scan.isa_level() != scan.cpu_isa_level() else 'none'})",
+            f"{native.isa_level() if native.isa_level() != native.cpu_isa_level() else 'none'})",
             f"kernel copies tested at ISA levels: {', '.join(HOST_ISA_LEVELS) or 'none (the plain twins only)'}; "
             f"not on this host: {', '.join(missing) or 'none'}"]
 
@@ -41,7 +41,7 @@ def isa_level(request) -> str:
     need = request.node.get_closest_marker("isa_min")
     if need is not None and _RANK[request.param] < _RANK[need.args[0]]:
         pytest.skip(f"needs ISA level {need.args[0]}")
-    with scan.isa_override(request.param):
+    with native.isa_override(request.param):
         yield request.param
 
 

@@ -760,7 +760,7 @@ def test_dockerfile_is_multi_stage_with_a_compiler_only_in_the_build() -> None:
     copies = [a for i, a in runtime if i == "COPY"]
     assert copies and all(a.startswith("--from=build ") for a in copies)
     assert any(a.split()[-1] == image_env()["CORRMAMBA_EXT_DIR"] for a in copies)
-    assert ["python", "-P", "-m", "model.scan", "--build"] in build_cmds
+    assert ["python", "-P", "-m", "model.native", "--build"] in build_cmds
     # A failed kernel build fails the image, in the build stage and again without a compiler at run time.
     assert len(_python_checks(build)) == 1 and len(_python_checks(runtime)) == 1
 
@@ -956,7 +956,7 @@ def _stop(proc: subprocess.Popen) -> None:
 def service_url(tmp_path_factory: pytest.TempPathFactory):
     # Build (or find cached) the scan kernel first, as `make` does, so that a kernel compile after a source
     # change is not counted against the service's start-up time below.
-    build = [sys.executable, "-m", "model.scan", "--build"]
+    build = [sys.executable, "-m", "model.native", "--build"]
     subprocess.run(build, cwd=ROOT, capture_output=True, timeout=600)
     port = _free_port()
     log = tmp_path_factory.mktemp("service") / "serve.log"

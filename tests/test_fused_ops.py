@@ -12,10 +12,10 @@ from model.fast import FastCorrMamba, freeze, gemm, prepare_training
 from model.fast import forward as fast
 from model.fast import ops as fops
 from model.fast import training as fast_training
+from model.native import load
 from model.network import LGPL, CorrMamba, DecisionTrace, MambaBlock, NormAct, OrderAwareBlock
-from model.scan import load_kernel
 
-ext = load_kernel()
+ext = load()
 pytestmark = [pytest.mark.skipif(ext is None, reason="fused ops need the AVX2 or AVX-512 kernel"),
               pytest.mark.usefixtures("isa_level")]  # each test at every ISA level this host runs
 
@@ -131,13 +131,8 @@ def test_order_aware_block_matches_plain_on_padded_sets():
 
 
 @torch.inference_mode()
-def test_softmax_rows_and_residual_add_match_torch():
+def test_residual_add_and_cast_match_torch():
     g = torch.Generator().manual_seed(0)
-    x = torch.randn(2, 7, 1000, generator=g) * 4
-    lengths = torch.tensor([1000, 333])
-    ref = torch.softmax(x.masked_fill(torch.arange(1000)[None, None] >= lengths[:, None, None], -torch.inf), -1)
-    assert torch.allclose(ext.softmax_rows(x, lengths, False), ref, atol=1e-6)
-    assert torch.allclose(ext.softmax_rows(x, lengths, True).float(), ref, atol=4e-3)
     a, b = torch.randn(2, 50, 48, generator=g), torch.randn(2, 50, 48, generator=g)
     s, bias = torch.rand(2, 1, 48, generator=g), torch.randn(48, generator=g)
     assert torch.allclose(ext.add_residual(a, b.bfloat16(), bias, s), a + b.bfloat16().float() * s + bias, atol=1e-6)
@@ -157,7 +152,6 @@ def test_kernels_handle_channel_tails_in_fp32_and_bf16(c):
     lengths = torch.tensor([40, 23])
     valid = torch.arange(40)[None, :, None] < lengths[:, None, None]
     cnt = lengths.view(2, 1, 1).float()
-    cols = torch.tensor([c, max(1, c // 2)])
     for src in (xc, xc.bfloat16()):
         xf = src.float()
         mean, var = ext.masked_moments(src, lengths)
@@ -174,9 +168,6 @@ def test_kernels_handle_channel_tails_in_fp32_and_bf16(c):
                                    rtol=1e-5)
         torch.testing.assert_close(ext.norm_act(src, lengths, scale, shift, 1e-5, True, []).float(),
                                    ref.bfloat16().float(), atol=2e-5, rtol=8e-3)
-        ref_soft = torch.softmax(xf.masked_fill(torch.arange(c) >= cols.view(2, 1, 1), -torch.inf), -1)
-        torch.testing.assert_close(ext.softmax_rows(src, cols, False), ref_soft, atol=1e-6, rtol=1e-5)
-        torch.testing.assert_close(ext.softmax_rows(src, cols, True).float(), ref_soft, atol=4e-3, rtol=8e-3)
         b = torch.randn(2, 40, c, generator=g)
         torch.testing.assert_close(ext.add_residual(b, src, None, None, None), b + xf, atol=1e-6, rtol=1e-6)
     assert torch.equal(ext.cast(x, True), x.bfloat16())
@@ -644,16 +635,14 @@ def test_fp32_gemm_takes_per_set_weights_and_a_shared_input():
 
 
 def test_fp32_gemm_softmax_epilogue_is_the_separate_softmax():
-    """The order-aware block's maps with their softmax made in the GEMM: the same bits as softmax_rows after
-    it, over each set's first softmax_lengths[b] columns (DiffPool, per-set weights) or all of them
-    (DiffUnpool, with the norm prologue), across several row tiles and a partial last strip."""
+    """The order-aware block's maps with their softmax made in the GEMM: torch's softmax of the logits, over
+    each set's first softmax_lengths[b] columns (DiffPool, per-set weights) or all of them (DiffUnpool, with
+    the norm prologue), across several row tiles and a partial last strip."""
     g = torch.Generator().manual_seed(3)
     wp, ht = torch.randn(130, 32, generator=g), torch.randn(2, 32, 80, generator=g)
     ht[:, :, 77:] = 0
     cols = torch.tensor([77, 40])
     (y,) = ext.linear_f32(wp, ht, 77, softmax=True, softmax_lengths=cols)
-    (logits,) = ext.linear_f32(wp, ht, 77)
-    assert torch.equal(y, ext.softmax_rows(logits, cols, False))
     ref = torch.softmax((wp @ ht[:, :, :77]).masked_fill(torch.arange(77) >= cols[:, None, None], float("-inf")), -1)
     torch.testing.assert_close(y, ref, atol=1e-6, rtol=1e-5)
     assert torch.all(y[1, :, 40:] == 0)
@@ -664,7 +653,7 @@ def test_fp32_gemm_softmax_epilogue_is_the_separate_softmax():
     wt = gemm.padded_t(w)
     (y,) = ext.linear_f32(x, wt, 500, bias, None, a, s, softmax=True)
     (logits,) = ext.linear_f32(x, wt, 500, bias, None, a, s)
-    assert torch.equal(y, ext.softmax_rows(logits, None, False))
+    torch.testing.assert_close(y, torch.softmax(logits, -1), atol=1e-6, rtol=1e-5)
     with pytest.raises(RuntimeError, match="softmax and moments"):
         ext.linear_f32(x, wt, 500, moments=True, softmax=True)
     with pytest.raises(RuntimeError, match="softmax_lengths needs softmax"):

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
+from model.native import load
 from model.predictor import MatchInput, Predictor, pad_batch
-from model.scan import load_kernel
 
-ext = load_kernel()
+ext = load()
 pytestmark = pytest.mark.skipif(ext is None, reason="needs the extension")
 
 
@@ -131,7 +131,9 @@ def test_predictor_uses_the_team_for_its_forward_only(monkeypatch):
 
     def spying(call):  # the Python fast forward and the native forward's entry alike
         def spy(*args, **kwargs):
-            seen.append(ext.get_threads())
+            team = ext.set_threads(0)  # the setting, read and put back
+            ext.set_threads(team)
+            seen.append(team or torch.get_num_threads())
             return call(*args, **kwargs)
 
         return spy

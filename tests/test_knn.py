@@ -10,14 +10,14 @@ import pytest
 import torch
 
 from model.knn import spatial_knn, spatial_knn_ref
-from model.scan import load_kernel
+from model.native import load
 
 FIXTURE = Path(__file__).parent / "fixtures" / "network_fp32.npz"
 
 
 @pytest.fixture(scope="module")
 def ext():
-    e = load_kernel()
+    e = load()
     if e is None:
         pytest.skip("C++ kernel unavailable: spatial_knn runs the reference")
     return e

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from model import profiling, scan
+from model import native, profiling, scan
 from model.fast import forward as fast
 from model.fast import native as fast_native
 from model.network import DecisionTrace
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.skipif(not CASES, reason="the native forward needs the 
 @pytest.fixture(scope="module", params=CASES, ids=[f"{lv}-{dt}" for lv, dt in CASES])
 def pred(request) -> Predictor:
     level, dtype = request.param
-    with scan.isa_override(level):
+    with native.isa_override(level):
         yield Predictor.load(dtype=dtype)
 
 
@@ -62,7 +62,7 @@ def _assert_equal(out: dict, ref: dict) -> None:
 
 @pytest.mark.parametrize("level", HOST_ISA_LEVELS)
 def test_attached_only_where_it_applies(monkeypatch, level):
-    with scan.isa_override(level):
+    with native.isa_override(level):
         for dtype in ("bf16", "fp32"):
             p = Predictor.load(dtype=dtype)
             assert (p.fast.native is not None) == (dtype in _native_dtypes(level))
@@ -79,7 +79,7 @@ def test_attached_only_where_it_applies(monkeypatch, level):
 
 
 def test_nothing_native_without_the_extension():
-    with scan.isa_override("none"):
+    with native.isa_override("none"):
         for dtype in ("bf16", "fp32"):
             p = Predictor.load(dtype=dtype)
             assert p.fast.native is None and p.forward_path == "plain" and p.info.scan_impl == "reference"
@@ -231,7 +231,7 @@ def test_operand_names_are_checked_on_both_sides(pred):
     layers = [fast_native._layer_operands(layer, kind) for layer in pred.model.layers]
     tensors, ints = [dict(t) for t, _ in layers], [dict(i) for _, i in layers]
     settings = {"knn": pred.model.config.knn, "scan_chunk": scan.CHUNK, "side_channels": 3}
-    ext = scan.load_kernel()
+    ext = native.load()
     ext.NativeForward(tensors, ints, settings, 1e-3)  # as built
     extra = [dict(t) for t in tensors]
     extra[1]["oa.pool.b"] = extra[1]["oa.pool"]

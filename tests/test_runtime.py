@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from model import runtime, scan
+from model import native, runtime
 from model.predictor import MatchInput, Predictor
 
 
@@ -51,7 +51,7 @@ def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
                                           ("avx2", "fp32"), ("none", "fp32")])
 def test_cpu_class_table_by_isa_level(monkeypatch, level, dtype):
     """The class and ``auto``'s dtype follow the ISA level (the CPU's capabilities, mocked here)."""
-    monkeypatch.setattr(scan, "isa_level", lambda: level)
+    monkeypatch.setattr(native, "isa_level", lambda: level)
     assert runtime.cpu_class().name == level
     assert runtime.resolve_dtype("auto") == dtype
     assert runtime.resolve_dtype("fp32") == "fp32" and runtime.resolve_dtype("bf16") == "bf16"
@@ -60,32 +60,32 @@ def test_cpu_class_table_by_isa_level(monkeypatch, level, dtype):
 
 
 def test_every_isa_level_has_one_class():
-    assert tuple(runtime.CPU_CLASSES) == tuple(reversed(scan.ISA_LEVELS))
+    assert tuple(runtime.CPU_CLASSES) == tuple(reversed(native.ISA_LEVELS))
     assert all(c.name == k for k, c in runtime.CPU_CLASSES.items())
 
 
-@pytest.mark.parametrize("level", scan.ISA_LEVELS)
+@pytest.mark.parametrize("level", native.ISA_LEVELS)
 def test_isa_cap_picks_the_class_and_the_auto_dtype_of_each_level_the_host_runs(level):
     """The cap reaches the extension (every kernel reads its level) and the class table; a level above the
     CPU's is clamped to the CPU's; the level before (the CPU's, or CORRMAMBA_ISA's cap) comes back after."""
-    cpu, before = scan.cpu_isa_level(), scan.isa_level()
-    expect = level if scan.ISA_LEVELS.index(level) <= scan.ISA_LEVELS.index(cpu) else cpu
-    with scan.isa_override(level):
-        assert scan.isa_level() == expect
+    cpu, before = native.cpu_isa_level(), native.isa_level()
+    expect = level if native.ISA_LEVELS.index(level) <= native.ISA_LEVELS.index(cpu) else cpu
+    with native.isa_override(level):
+        assert native.isa_level() == expect
         assert runtime.cpu_class().name == expect
         p = Predictor.load(dtype="auto")
         assert p.info.dtype == runtime.CPU_CLASSES[expect].dtype
         assert p.info.cpu_class == expect
-        assert (scan.load_kernel() is None) == (expect == "none")
-    assert scan.isa_level() == before
+        assert (native.load() is None) == (expect == "none")
+    assert native.isa_level() == before
 
 
 def test_bad_isa_level_is_refused(monkeypatch):
     with pytest.raises(ValueError, match="ISA level must be one of"):
-        scan.set_isa("sse2")
+        native.set_isa("sse2")
     monkeypatch.setenv("CORRMAMBA_ISA", "neon")
     with pytest.raises(ValueError, match="CORRMAMBA_ISA must be one of"):
-        scan._env_isa()
+        native._env_isa()
 
 
 @pytest.mark.parametrize("native", [True, False])

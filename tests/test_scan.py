@@ -14,7 +14,7 @@ import warnings
 import pytest
 import torch
 
-from model import scan
+from model import native, scan
 from model.scan import selective_scan, selective_scan_channels_last, selective_scan_ref
 
 NAMES = ["u", "delta", "A", "B", "C", "D", "z", "delta_bias"]
@@ -25,8 +25,8 @@ def kernel():
     """Build (or load the cached) extension once for the module; it must build where a compiler exists."""
     if os.environ.get("CORRMAMBA_SCAN", "").lower() == "reference":
         pytest.skip("CORRMAMBA_SCAN=reference: kernel tests do not apply")
-    ext = scan.load_kernel()
-    assert ext is not None, f"scan kernel failed to build: {scan._load_error}"
+    ext = native.load()
+    assert ext is not None, f"the native library failed to build: {native._load_error}"
     return ext
 
 
@@ -34,11 +34,11 @@ def kernel():
 def _full_isa():
     """Each test ends at the CPU's own ISA level, whatever it capped."""
     yield
-    scan.set_isa(None)
+    native.set_isa(None)
 
 
 def isas() -> list[str]:
-    ext = scan.load_kernel()
+    ext = native.load()
     best = int(ext.best_isa()) if ext is not None else 0
     return ["avx512", "avx2"] if best == 2 else ["avx2"]
 
@@ -99,7 +99,7 @@ def assert_close(got: torch.Tensor, want: torch.Tensor, rel: float, what: str) -
 
 def check_against_reference(x64: dict, softplus: bool, isa: str, monkeypatch, rel=2e-5) -> None:
     """fp32 kernel vs float64 reference: forward and every gradient."""
-    scan.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
+    native.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
     x32 = {k: None if v is None else v.float() for k, v in x64.items()}
     gy = torch.randn(x64["u"].shape, generator=torch.Generator().manual_seed(7), dtype=torch.float64)
     y_ref, g_ref = grads(lambda v: ref_cl(v, softplus), x64, gy, single_thread=True)
@@ -179,7 +179,7 @@ def test_inference_reads_sliced_b_c_and_bf16_z_in_place(isa, monkeypatch):
     copies, with lengths and d off the vector width."""
     if isa not in isas():
         pytest.skip(f"CPU lacks {isa}")
-    scan.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
+    native.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
     b, d, n, l = 3, 37, 16, 90
     x = make(b, d, n, l, seed=12, dtype=torch.float32)
     g = torch.Generator().manual_seed(3)
@@ -204,7 +204,7 @@ def test_delta_projection_inside_the_kernel_matches_the_explicit_product(isa, mo
     of the explicit product; with gradients the product is formed first and W gets its gradient."""
     if isa not in isas():
         pytest.skip(f"CPU lacks {isa}")
-    scan.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
+    native.set_isa("avx2" if isa == "avx2" else None)  # reset by _full_isa
     b, d, n, l, r = 2, 37, 16, 90, 8
     x = make(b, d, n, l, seed=13, dtype=torch.float32)
     g = torch.Generator().manual_seed(5)
@@ -341,14 +341,13 @@ def test_forced_reference_fallback(monkeypatch):
         assert_close(g_k[k], g_ref[k], 1e-5, f"d{k}")
 
 
-def test_build_command_reports_implementation(monkeypatch, capsys):
+def test_build_command_reports_the_library(capsys):
     env = dict(os.environ, PYTHONPATH=os.getcwd())
-    out = subprocess.run([sys.executable, "-m", "model.scan", "--build"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "model.native", "--build"], capture_output=True, text=True,
                          env=env, timeout=300, check=True)  # fmt: skip
-    assert "implementation: cpu_kernel" in out.stdout
-    monkeypatch.setenv("CORRMAMBA_SCAN", "reference")
-    assert scan._main(["--build"]) == 0
-    assert "implementation: reference" in capsys.readouterr().out
+    assert "native library: corrmamba_native_" in out.stdout
+    assert native._main(["--build"]) == 0
+    assert f"at ISA level {native.isa_level()}" in capsys.readouterr().out
 
 
 def test_bench_scan_cli_json(capsys):
@@ -416,17 +415,17 @@ def test_prebuilt_kernel_loads_without_the_build_machinery(monkeypatch):
     """A built .so is imported directly (no compiler, no lock file: read-only root filesystems)."""
     import torch.utils.cpp_extension as cpp
 
-    assert scan.load_kernel() is not None  # built (module fixture) and cached
+    assert native.load() is not None  # built (module fixture) and cached
 
     def no_load(*args, **kwargs):
         raise AssertionError("cpp_extension.load must not run when the kernel is prebuilt")
 
     monkeypatch.setattr(cpp, "load", no_load)
-    monkeypatch.setattr(scan, "_tried", False)
-    monkeypatch.setattr(scan, "_ext", None)
+    monkeypatch.setattr(native, "_tried", False)
+    monkeypatch.setattr(native, "_ext", None)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert scan.load_kernel() is not None
+        assert native.load() is not None
     assert scan.scan_implementation() == "cpu_kernel"
 
 
@@ -438,22 +437,22 @@ def test_build_failure_falls_back_to_reference_with_warning(monkeypatch, tmp_pat
 
     monkeypatch.setattr(cpp, "load", broken_load)
     monkeypatch.setenv("CORRMAMBA_EXT_DIR", str(tmp_path))  # no prebuilt kernel there
-    monkeypatch.setattr(scan, "_tried", False)
-    monkeypatch.setattr(scan, "_ext", None)
-    monkeypatch.setattr(scan, "_load_error", None)
+    monkeypatch.setattr(native, "_tried", False)
+    monkeypatch.setattr(native, "_ext", None)
+    monkeypatch.setattr(native, "_load_error", None)
     with pytest.warns(RuntimeWarning, match="falling back to the pure-PyTorch reference"):
-        assert scan.load_kernel() is None
-    assert scan.scan_implementation() == "reference" and "no C++ compiler" in scan._load_error
+        assert native.load() is None
+    assert scan.scan_implementation() == "reference" and "no C++ compiler" in native._load_error
     x = make(1, 8, 4, 20, seed=13, dtype=torch.float32)
     with torch.no_grad():
         torch.testing.assert_close(selective_scan_channels_last(**x, delta_softplus=True), ref_cl(x, True))
 
 
 def test_build_command_fails_when_the_kernel_cannot_be_built(monkeypatch, capsys):
-    monkeypatch.setattr(scan, "load_kernel", lambda: None)
-    monkeypatch.setattr(scan, "_load_error", "RuntimeError: no compiler")
-    assert scan._main(["--build"]) == 1
-    assert "kernel unavailable: RuntimeError: no compiler" in capsys.readouterr().out
+    monkeypatch.setattr(native, "load", lambda: None)
+    monkeypatch.setattr(native, "_load_error", "RuntimeError: no compiler")
+    assert native._main(["--build"]) == 1
+    assert "unavailable (RuntimeError: no compiler)" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("level", ["none", "avx2", "avx512", "avx512_bf16", "amx"])
@@ -461,23 +460,22 @@ def test_isa_specific_ops_refuse_a_level_without_their_isa(kernel, level):
     """The SIMD (AVX2 or AVX-512) and bf16 GEMM entry points check the ISA level first: called above it they
     raise, where running them would kill the whole process with SIGILL (or run a copy the cap excludes);
     at or below it they run."""
-    if scan.ISA_LEVELS.index(level) > scan.ISA_LEVELS.index(scan.cpu_isa_level()):
+    if native.ISA_LEVELS.index(level) > native.ISA_LEVELS.index(native.cpu_isa_level()):
         pytest.skip(f"this CPU lacks {level}")
-    scan.set_isa(level)
-    rank = scan.ISA_LEVELS.index(level)
+    native.set_isa(level)
+    rank = native.ISA_LEVELS.index(level)
     x, idx = torch.arange(24.0).view(2, 3, 4), torch.tensor([[2, 0], [1, 1]])
     assert int(kernel.isa_level()) == rank and int(kernel.best_isa()) == min(rank, 2)
     w = torch.zeros(32, 32, dtype=torch.bfloat16)
     if rank >= 1:
-        torch.testing.assert_close(kernel.softmax_rows(x, None, False), torch.softmax(x, -1))
+        torch.testing.assert_close(kernel.masked_moments(x, None)[0], x.mean(1, keepdim=True))
         assert torch.equal(kernel.take_rows(x, idx), x[torch.arange(2)[:, None], idx])
         (y,) = kernel.linear_f32(x[0], torch.ones(4, 16), 3)
         assert torch.equal(y, x[0].sum(1, keepdim=True).expand(3, 3))
     else:
         with pytest.raises(RuntimeError, match="AVX2 and FMA"):
-            kernel.softmax_rows(x, None, False)
-    assert bool(kernel.amx_available()) == (level == "amx")
-    if rank >= scan.ISA_LEVELS.index("avx512_bf16"):
+            kernel.masked_moments(x, None)
+    if rank >= native.ISA_LEVELS.index("avx512_bf16"):
         assert kernel.amx_pack(w).numel() > 0
     else:
         with pytest.raises(RuntimeError, match="AMX tiles or AVX512_BF16"):

@@ -139,9 +139,9 @@ def bench_case(b: int, d: int, n: int, l: int, repeats: int, ref_repeats: int, s
 
 def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
-    from model.scan import load_kernel
+    from model.native import load
 
-    load_kernel()
+    load()
     results = []
     for spec in args.dims:
         b, d, n, l = (int(v) for v in spec.split(","))

@@ -23,6 +23,7 @@
 #include <vector>
 
 #include "amx.h"
+#include "bindings.h"
 #include "isa_guard.h"
 #include "ops.h"
 #include "pool.h"
@@ -30,7 +31,6 @@
 
 namespace corrmamba {
 
-bool amx_available() { return use_amx(); }
 bool bf16_gemm_available() { return use_bf16_dot(); }
 
 }  // namespace corrmamba
@@ -848,7 +848,6 @@ at::Tensor channel_gate(const at::Tensor& pooled, const at::Tensor& w1, int64_t 
 namespace corrmamba {
 
 void register_amx(pybind11::module& m) {
-  m.def("amx_available", &amx_available, "AMX-BF16 tiles in use (the ISA level is AMX)");
   m.def("bf16_gemm_available", &bf16_gemm_available,
         "the amx_* bf16 GEMMs run here: on AMX tiles, or on AVX512_BF16 dot products without AMX");
   m.def("amx_pack", amx_only<&amx_pack>, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0); "

@@ -1,5 +1,5 @@
-// bf16 GEMMs on AMX tiles with a fused epilogue (amx.cpp), registered into the one extension module; the GEMMs
-// are declared here for the native forward (forward.cpp). Arguments as their bindings document them.
+// bf16 GEMMs on AMX tiles with a fused epilogue (amx.cpp), declared here for the native forward (forward.cpp).
+// Arguments as their bindings document them.
 #pragma once
 #include <torch/extension.h>
 
@@ -8,11 +8,9 @@
 #include "isa.h"
 
 namespace corrmamba {
-void register_amx(pybind11::module& m);
 using OptTensor = c10::optional<at::Tensor>;
-// n rounded up to the tiles' 32: a padded K or output extent (model.network.tile_multiple).
+// n rounded up to the tiles' 32: a padded K or output extent (model.fast.gemm.tile_multiple).
 constexpr int64_t round32(int64_t n) { return (n + 31) / 32 * 32; }
-bool amx_available();        // the tiles themselves (ISA level AMX)
 bool bf16_gemm_available();  // the amx_* GEMMs: AMX tiles or AVX512_BF16 dot products
 at::Tensor amx_pack(const at::Tensor& w, const OptTensor& pre_a, const OptTensor& pre_s);
 at::Tensor amx_pack_t(const at::Tensor& src, int64_t K);

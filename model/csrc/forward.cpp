@@ -14,6 +14,7 @@
 #include <vector>
 
 #include "amx.h"
+#include "bindings.h"
 #include "isa_guard.h"
 #include "knn.h"
 #include "ops.h"

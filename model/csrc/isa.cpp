@@ -7,6 +7,8 @@
 #include <algorithm>
 #include <atomic>
 
+#include "bindings.h"
+
 namespace corrmamba {
 
 namespace {
@@ -49,6 +51,14 @@ int init_level() {
 void set_isa_cap(int level) {
   cap.store(std::clamp(level, static_cast<int>(kIsaNone), static_cast<int>(kIsaAmx)));
   detail::init_level();
+}
+
+void register_isa(pybind11::module& m) {
+  m.def("best_isa", [] { return use_avx512() ? 2 : (use_avx2() ? 1 : 0); },
+        "the vector width the kernels run at the ISA level: 2 = AVX-512, 1 = AVX2, 0 = none (the plain twins)");
+  m.def("isa_level", &isa_level, "0 none, 1 AVX2, 2 AVX-512, 3 AVX512_BF16, 4 AMX: the level in use");
+  m.def("cpu_isa_level", &cpu_isa_level, "the highest ISA level this CPU and process run");
+  m.def("set_isa_cap", &set_isa_cap, "cap the ISA level (4: no cap)", pybind11::arg("level"));
 }
 
 }  // namespace corrmamba

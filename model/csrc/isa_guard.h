@@ -1,5 +1,5 @@
 // The Python entry points of the SIMD and bf16 GEMM code refuse to run above the ISA level (isa.h): called
-// there, they would kill the whole process with SIGILL, or run a copy the cap was set to exclude. model.network calls them only where the CPU
+// there, they would kill the whole process with SIGILL, or run a copy the cap was set to exclude. model.fast calls them only where the CPU
 // has the ISA; the guard is for every other caller. The wrappers are compiled here, outside the files' target
 // pragmas, so the check itself runs on any x86-64 CPU. Scalar entry points (no vector code) have no guard.
 #pragma once

@@ -22,6 +22,7 @@
 #include <limits>
 #include <vector>
 
+#include "bindings.h"
 #include "isa_guard.h"
 #include "pool.h"
 #include "radix.h"
@@ -381,6 +382,11 @@ at::Tensor knn(const at::Tensor& x, const c10::optional<at::Tensor>& lengths, in
     }
   });
   return out;
+}
+
+void register_knn(pybind11::module& m) {
+  m.def("knn", &knn, "exact kNN graph of correspondence sets (fp32, no N x N matrix)", pybind11::arg("x"),
+        pybind11::arg("lengths"), pybind11::arg("k"), pybind11::arg("isa") = -1);
 }
 
 }  // namespace corrmamba

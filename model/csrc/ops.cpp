@@ -1,5 +1,6 @@
 // Fused ops of the network, channel-last (B, N, C): one memory pass where PyTorch needs several.
-// Each has a plain PyTorch twin at its call site in model/network.py; the tests compare the two.
+// Each computes what a step of the plain network (model/network.py) computes; model/fast calls them and
+// tests/test_fused_ops.py compares each with its plain twin.
 //
 // Each kernel has an AVX-512 and an AVX2 copy (ops_kernels.h, below). The Python side calls these where
 // best_isa() >= 1 and uses the twins otherwise.
@@ -17,6 +18,7 @@
 #include <vector>
 
 #include "ops.h"
+#include "bindings.h"
 #include "isa_guard.h"
 #include "pool.h"
 #include "radix.h"
@@ -561,22 +563,6 @@ std::vector<at::Tensor> conv_silu_grad(const at::Tensor& gy, const at::Tensor& x
   return {dx, sums.narrow(0, 0, K).contiguous(), sums[K].contiguous()};
 }
 
-// Row softmax of x (B, R, L) over L; with lengths, columns >= lengths[b] get probability 0.
-at::Tensor softmax_rows(const at::Tensor& x, const OptT& lengths, bool out_bf16) {
-  check_bnc(x, "x");
-  const int64_t B = x.size(0), R = x.size(1), L = x.size(2);
-  auto len = valid_lengths(lengths, B, L);
-  auto y = at::empty_like(x, x.options().dtype(out_bf16 ? at::kBFloat16 : at::kFloat));
-  if (is_bf16(x)) {
-    if (out_bf16) SIMD(softmax_impl, cptr<uint16_t>(x), len.data(), B, R, L, mptr<uint16_t>(y));
-    else SIMD(softmax_impl, cptr<uint16_t>(x), len.data(), B, R, L, mptr<float>(y));
-  } else {
-    if (out_bf16) SIMD(softmax_impl, cptr<float>(x), len.data(), B, R, L, mptr<uint16_t>(y));
-    else SIMD(softmax_impl, cptr<float>(x), len.data(), B, R, L, mptr<float>(y));
-  }
-  return y;
-}
-
 // a (fp32) + b (fp32 or bf16, same shape) [* scale (B, 1, C) per set] [+ bias (C,)], as a new fp32 tensor.
 // y = a + b·scale (+ bias); with b_rows (B, N) int64, row r of set s takes b's row b_rows[s, r] of that set
 // (a permutation taken back while adding: no gathered copy of b).
@@ -610,7 +596,7 @@ at::Tensor add_residual(const at::Tensor& a, const at::Tensor& b, const OptT& bi
 // masked_moments' layout: [y, mean, var]. row_bias (M,): a value added to each output row, the same in every
 // set (the order-aware filter's cluster mix: W₂ shared, per-set operands). softmax (not with moments): each
 // output row becomes its softmax over the set's first softmax_lengths[b] columns (all n when absent), the
-// others 0, as softmax_rows computes it (the order-aware block's maps). BLAS would take a pass for each of the
+// others 0 (softmax_row, ops_kernels.h: the order-aware block's maps). BLAS would take a pass for each of the
 // bias, the add, the affine, the moments and the softmax, and an OpenMP wake-up for each.
 std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& wt, int64_t n, const OptT& bias,
                                          const OptT& add, const OptT& pre_a, const OptT& pre_s, bool moments,
@@ -806,7 +792,7 @@ std::vector<at::Tensor> cslb_order(const at::Tensor& s, const OptT& lengths) {
   return {sort_desc(key), scores};
 }
 
-// layer_geometry's fused path (model/network.py): the inlier weights w = relu(tanh(logits)), the weighted
+// layer_geometry (model/network.py), the fast forward's: the inlier weights w = relu(tanh(logits)), the weighted
 // eight-point E from them and, with ``features``, what the next layer reads (epipolar_features):
 // [E (B, 3, 3), w (B, N)] or [E, w, extra (B, N, 2)]. w in one vector pass, tanh x = (1 - e^-2x) / (1 + e^-2x)
 // for x > 0 (~1e-7 from torch.tanh; NaN stays NaN): as torch ops (tanh, relu, a copy) they cost ~30 µs a layer,
@@ -833,7 +819,6 @@ void register_ops(pybind11::module& m) {
         pybind11::arg("lengths") = pybind11::none(), pybind11::arg("row_bias") = pybind11::none(),
         pybind11::arg("softmax") = false, pybind11::arg("softmax_lengths") = pybind11::none());
   m.def("cast", simd_only<&cast>, "fp32 <-> bf16 of (B, L, D) with strided rows, contiguous out");
-  m.def("softmax_rows", simd_only<&softmax_rows>, "row softmax with a per-set column count, fp32 statistics");
   m.def("add_residual", simd_only<&add_residual>, "fp32 residual + (fp32|bf16) branch (+ bias), branch rows optionally permuted",
         pybind11::arg("a"), pybind11::arg("b"), pybind11::arg("bias") = pybind11::none(),
         pybind11::arg("scale") = pybind11::none(), pybind11::arg("b_rows") = pybind11::none());
@@ -869,7 +854,6 @@ void register_ops(pybind11::module& m) {
   m.def("layer_geometry", simd_only<&layer_geometry>, "a layer's inlier weights, its weighted eight-point E and, with "
         "features, the next layer's [epipolar residual, w]: [E, w(, extra)]", pybind11::arg("x"),
         pybind11::arg("logits"), pybind11::arg("lengths"), pybind11::arg("features") = true);
-  m.def("epipolar_features", &epipolar_features, "per point [log-scaled symmetric epipolar distance, w]");
 }
 
 }  // namespace corrmamba

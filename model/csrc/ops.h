@@ -1,12 +1,11 @@
-// Fused inference ops of the network (ops.cpp), registered into the one extension module (scan.cpp); declared
-// here for the native forward (forward.cpp), which calls them as the Python fast path does.
+// Fused inference ops of the network (ops.cpp), declared here for the native forward (forward.cpp), which calls
+// them as the Python fast forward does.
 #pragma once
 #include <torch/extension.h>
 
 #include <vector>
 
 namespace corrmamba {
-void register_ops(pybind11::module& m);
 using OptTensor = c10::optional<at::Tensor>;
 // Eval-mode norm units as per-set affines [a0, s0, ...] (B, C), from x's moments or the given [mean, var].
 std::vector<at::Tensor> norm_coeffs(const at::Tensor& x, const OptTensor& lengths, const std::vector<at::Tensor>& bn_scales,
@@ -32,10 +31,8 @@ std::vector<at::Tensor> linear_f32_fused(const at::Tensor& x, const at::Tensor& 
                                          bool moments, const OptTensor& lengths,
                                          const OptTensor& row_bias = c10::nullopt, bool softmax = false,
                                          const OptTensor& softmax_lengths = c10::nullopt);
-at::Tensor softmax_rows(const at::Tensor& x, const OptTensor& lengths, bool out_bf16);
 at::Tensor cast(const at::Tensor& x, bool to_bf16);
 at::Tensor eight_point_normal(const at::Tensor& x, const at::Tensor& w, const OptTensor& lengths);
 std::vector<at::Tensor> layer_geometry(const at::Tensor& x, const at::Tensor& logits, const OptTensor& lengths,
                                        bool features);
-at::Tensor epipolar_features(const at::Tensor& x, const at::Tensor& E, const at::Tensor& w, const OptTensor& lengths);
 }  // namespace corrmamba

@@ -347,14 +347,6 @@ void conv_silu_grad_impl(const float* gy, const T* x, int64_t sb, int64_t sl, co
   });
 }
 
-// Softmax over the last axis of each row (fp32 statistics); columns >= len[b] are masked out (0).
-template <typename T, typename U>
-void softmax_impl(const T* x, const int64_t* len, int64_t B, int64_t R, int64_t L, U* y) {
-  corrmamba::parallel_for(0, B * R, 16, [&](int64_t lo, int64_t hi) {
-    for (int64_t r = lo; r < hi; ++r) softmax_row(x + r * L, len[r / R], L, y + r * L);
-  });
-}
-
 // a + b (+ bias over the last axis) into fp32, b in fp32 or bf16: the residual stream stays fp32 while
 // the GEMMs that feed it run in bf16 (PyTorch's mixed-dtype add is a slow generic loop).
 template <typename T>

@@ -12,6 +12,8 @@
 // while a counted worker runs, the caller cannot close its region's wait and publish the next one.
 #include "pool.h"
 
+#include "bindings.h"
+
 #include <ATen/Parallel.h>
 #include <immintrin.h>
 #include <pthread.h>
@@ -207,7 +209,6 @@ void register_pool(pybind11::module& m) {
   m.def("set_threads", &set_pool_threads,
         "threads (caller included) of the extension's own team for its kernels, 0 = OpenMP with torch's threads; "
         "returns the previous setting");
-  m.def("get_threads", &pool_threads, "threads the extension's kernels use now");
   m.def("hold", &pool_hold, "hold(True) wakes the team's workers and keeps them spinning between regions "
         "(yielding now and then) until the matching hold(False): for the length of one forward");
 }

@@ -47,6 +47,5 @@ void parallel_for(int64_t begin, int64_t end, int64_t grain, const F& f) {
   pool_run(begin, end, grain, std::function<void(int64_t, int64_t)>(std::cref(f)));
 }
 
-void register_pool(pybind11::module& m);
 
 }  // namespace corrmamba

@@ -1,16 +1,14 @@
-// Torch binding of the CPU selective scan: checks, allocation, ISA dispatch, corrmamba::parallel_for over
-// (batch, channel-block groups), and the final reductions of per-item gradient partials.
+// Torch entry points of the CPU selective scan (registered by bindings.cpp as fwd, bwd): checks, allocation,
+// ISA dispatch, corrmamba::parallel_for over (batch, channel-block groups), and the final reductions of
+// per-item gradient partials.
 #include <torch/extension.h>
 
 #include <atomic>
 #include <cstring>
 #include <vector>
 
-#include "amx.h"
-#include "forward.h"
+#include "bindings.h"
 #include "isa_guard.h"
-#include "knn.h"
-#include "ops.h"
 #include "pool.h"
 #include "scan.h"
 #include "scan_params.h"
@@ -277,13 +275,11 @@ std::vector<at::Tensor> scan_bwd(const at::Tensor& u, const at::Tensor& delta, c
   return {du, ddelta, dA, dB, dC, dD, dz, dbias};
 }
 
-// Best vector width the kernels run at the ISA level: 2 = AVX-512, 1 = AVX2, 0 = none (the caller falls back
-// to the reference).
-int64_t best_isa() { return use_avx512() ? 2 : (use_avx2() ? 1 : 0); }
-
 }  // namespace
 
-PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+namespace corrmamba {
+
+void register_scan(pybind11::module& m) {
   m.def("fwd", &corrmamba::scan_fwd, "selective scan forward (channel-last, fp32); with delta_proj (r, d), delta is (b, l, r) "
         "and the kernel computes delta · delta_proj (inference)",
         pybind11::arg("u"), pybind11::arg("delta"), pybind11::arg("A"), pybind11::arg("B"), pybind11::arg("C"),
@@ -291,14 +287,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         pybind11::arg("lengths"), pybind11::arg("save"), pybind11::arg("isa"), pybind11::arg("chunk"),
         pybind11::arg("delta_proj") = pybind11::none());
   m.def("bwd", &scan_bwd, "selective scan backward (channel-last, fp32)");
-  m.def("knn", &corrmamba::knn, "exact kNN graph of correspondence sets (fp32, no N x N matrix)",
-        pybind11::arg("x"), pybind11::arg("lengths"), pybind11::arg("k"), pybind11::arg("isa") = -1);
-  m.def("best_isa", &best_isa, "2 = AVX-512, 1 = AVX2, 0 = no supported vector ISA (at the ISA level)");
-  m.def("isa_level", &corrmamba::isa_level, "0 none, 1 AVX2, 2 AVX-512, 3 AVX512_BF16, 4 AMX: the level in use");
-  m.def("cpu_isa_level", &corrmamba::cpu_isa_level, "the highest ISA level this CPU and process run");
-  m.def("set_isa_cap", &corrmamba::set_isa_cap, "cap the ISA level (4: no cap)", pybind11::arg("level"));
-  corrmamba::register_ops(m);
-  corrmamba::register_amx(m);
-  corrmamba::register_pool(m);
-  corrmamba::register_forward(m);
 }
+
+}  // namespace corrmamba

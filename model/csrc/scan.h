@@ -1,4 +1,4 @@
-// The selective scan's forward (scan.cpp), declared for the native forward (forward.cpp); bound as ``fwd``.
+// The selective scan's forward (scan.cpp), declared for the native forward (forward.cpp).
 #pragma once
 #include <torch/extension.h>
 

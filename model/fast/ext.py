@@ -1,5 +1,5 @@
 """The extension's kernels as this process runs them: the switch that turns every fast path off, and the
-lookups of what runs at the current ISA level (``model.scan.set_isa`` clears them)."""
+lookups of what runs at the current ISA level (``model.native.set_isa`` clears them)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from types import ModuleType
 
 import torch
 
-from model.scan import load_kernel, on_isa_change
+from model.native import load, on_isa_change
 
 _pinned = threading.local()  # .fused: the switch as read at the start of this thread's current forward
 
@@ -41,8 +41,8 @@ def fused_switch_pinned():
 @functools.cache
 def fused_ext() -> ModuleType | None:
     """The extension if this CPU runs its fused ops (AVX-512 or AVX2 + FMA: each kernel has both copies),
-    looked up once: ``load_kernel`` takes a lock on every call."""
-    ext = load_kernel()
+    looked up once: ``load`` takes a lock on every call."""
+    ext = load()
     return ext if ext is not None and ext.best_isa() >= 1 else None
 
 

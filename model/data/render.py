@@ -14,7 +14,7 @@ SIFT runs once per view and serves all pairs of that view, which is what makes â
 A profile (``PROFILES``, `--profile`) chooses how scenes, cameras and camera effects are drawn; geometry,
 labels, matching and the file layout are the same for all. ``default`` is the original sampling (its output
 for a seed is unchanged); ``indoor``, ``object``, ``facade``, ``wide`` and ``kitchen`` aim at the real cases
-where the filter loses (docs/model.md, "Render profiles"); ``mixed`` draws one of the first five per scene.
+where the filter loses (docs/model.md, "Data"); ``mixed`` draws one of the first five per scene.
 """
 
 from __future__ import annotations

@@ -17,10 +17,11 @@ ROOT = Path(__file__).resolve().parents[1]
 # Real image pairs with GT live beside the repository, not in it; tests that need them skip without them.
 REALPAIRS = ROOT.parent / "shared" / "data" / "realpairs"
 
-# The ISA levels this host runs (model.native.ISA_LEVELS from avx2 up to the CPU's): the kernel tests run once
-# at each, so that one host also exercises the copies written for lesser CPUs.
+# The ISA levels this run exercises (model.native.ISA_LEVELS from avx2 up to the CPU's, or up to the cap of
+# CORRMAMBA_ISA): the kernel tests run once at each, so that one host also exercises the copies written for
+# lesser CPUs; under CORRMAMBA_ISA=none there are none and only the plain twins run.
 _RANK = {level: i for i, level in enumerate(native.ISA_LEVELS)}
-HOST_ISA_LEVELS = [lv for lv in native.ISA_LEVELS[1:] if _RANK[lv] <= _RANK[native.cpu_isa_level()]]
+HOST_ISA_LEVELS = [lv for lv in native.ISA_LEVELS[1:] if _RANK[lv] <= _RANK[native.isa_level()]]
 
 
 def pytest_report_header(config) -> list[str]:
@@ -31,7 +32,7 @@ def pytest_report_header(config) -> list[str]:
     return [f"CPU class: {cls.name} (auto: {cls.dtype} on {cls.gemms}; ISA cap from CORRMAMBA_ISA: "
             f"{native.isa_level() if native.isa_level() != native.cpu_isa_level() else 'none'})",
             f"kernel copies tested at ISA levels: {', '.join(HOST_ISA_LEVELS) or 'none (the plain twins only)'}; "
-            f"not on this host: {', '.join(missing) or 'none'}"]
+            f"not run: {', '.join(missing) or 'none'}"]
 
 
 @pytest.fixture(params=HOST_ISA_LEVELS)

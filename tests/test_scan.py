@@ -25,6 +25,8 @@ def kernel():
     """Build (or load the cached) extension once for the module; it must build where a compiler exists."""
     if os.environ.get("CORRMAMBA_SCAN", "").lower() == "reference":
         pytest.skip("CORRMAMBA_SCAN=reference: kernel tests do not apply")
+    if native.isa_level() == "none":
+        pytest.skip("CORRMAMBA_ISA=none: the native library is off, only the reference scan runs")
     ext = native.load()
     assert ext is not None, f"the native library failed to build: {native._load_error}"
     return ext

@@ -12,9 +12,13 @@ import sys
 
 import pytest
 
+from model import native
 from service import loadtest
 
-BURST, BURST_S, N = 200, 3.0, 2000
+BURST, BURST_S = 200, 3.0
+# The deadlines below assume the native forward (~40 ms at N = 2000 here); the plain network (ISA level none)
+# takes ~0.7 s there, so it gets sets whose forward costs about the same.
+N = 2000 if native.isa_level() != "none" else 256
 DEADLINE_MS, DEFAULT_DEADLINE_MS = 1000.0, 2000.0
 HOGS = 2
 

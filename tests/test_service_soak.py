@@ -31,6 +31,11 @@ def test_soak_at_70_percent_of_max_load():
                                                      seconds=10.0, warmup_s=3.0, rate=None, seed=0))
         assert peak["errors"] == 0 and peak["throughput_rps"] > 0, peak
         rate = LOAD_FRACTION * peak["throughput_rps"]
+        # The allocator keeps its peak heap: a queue as deep as the soak's 64 clients (and the largest batches)
+        # must have formed once before the RSS baseline, or the soak's first such burst reads as growth.
+        deep = asyncio.run(loadtest.run_service_load(url, bodies, {**headers, "_path": "/filter"}, 64,
+                                                     seconds=5.0, warmup_s=0.0, rate=None, seed=2))
+        assert deep["errors"] == 0, deep
         soak = asyncio.run(loadtest.run_service_load(url, bodies, {**headers, "_path": "/filter"}, 64,
                                                      seconds=SOAK_S, warmup_s=0.0, rate=rate, seed=1))
         assert proc.poll() is None, "server died"

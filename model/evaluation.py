@@ -35,6 +35,7 @@ from model.geometry import INLIER_THRESHOLD as LABEL_THRESHOLD
 from model.matching import ratio_mutual_mask
 from model.pairs import read_pairs
 from model.pipeline import (
+    DEFAULT_POSE_METHOD,
     MIN_CORRESPONDENCES,
     PoseResult,
     filter_then_pose,
@@ -43,8 +44,6 @@ from model.pipeline import (
     precision_recall,
 )
 
-# /pose's estimator: the service's default ``pose_method``.
-SERVED_ESTIMATOR = "poselib"
 # The paired bootstrap: resamples and seed are fixed, so a rerun gives the same interval.
 RESAMPLES = 2000
 SEED = 0
@@ -263,7 +262,7 @@ def _shipped(run: _Run, keep: np.ndarray) -> PoseResult:
     """What /pose answers: the model card's rule (``pose_rule``), the served estimator for the way K is known,
     on the float32 coordinates of a validated request (``service.schemas.MatchSet``)."""
     p = run.pair
-    method = pose_method_for(SERVED_ESTIMATOR, p.focal_known)
+    method = pose_method_for(DEFAULT_POSE_METHOD, p.focal_known)
     return pose_after_filter(p.x.astype(np.float32), keep, p.ratios, p.mutual, rule=run.pose_rule, method=method,
                              threshold=p.threshold, focal_known=p.focal_known)
 

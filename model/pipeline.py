@@ -28,9 +28,9 @@ from model import geometry
 from model.geometry import NORMALIZED_POSE_THRESHOLD, POSE_METHODS, UNKNOWN_FOCAL_METHODS, estimate_relative_pose
 from model.matching import ratio_mutual_mask
 
-__all__ = ["MIN_CORRESPONDENCES", "POSE_METHODS", "POSE_RULES", "PoseResult", "agreeing_selection",
-           "check_pose_rule", "filter_then_pose", "pose_after_filter", "pose_by_agreement", "pose_method_for",
-           "precision_recall", "select_for_pose"]
+__all__ = ["DEFAULT_POSE_METHOD", "MIN_CORRESPONDENCES", "POSE_METHODS", "POSE_RULES", "PoseResult",
+           "agreeing_selection", "check_pose_rule", "filter_then_pose", "pose_after_filter", "pose_by_agreement",
+           "pose_method_for", "precision_recall", "select_for_pose"]
 
 # The eight-point minimum: fewer kept correspondences than this and the estimator sees all candidates.
 # Also the smallest set a client may send (service request validation).
@@ -38,6 +38,8 @@ MIN_CORRESPONDENCES = geometry.EIGHT_POINT_MIN
 # What runs after the filter (the model card's ``pose_rule``, chosen on the validation sets): "filter" = the
 # estimator on the kept set; "pick" = ``pose_by_agreement`` with Lowe ratio + mutual NN as the second signal.
 POSE_RULES = ("filter", "pick")
+# /pose's estimator unless the request or the service settings name another.
+DEFAULT_POSE_METHOD = "poselib"
 
 
 def check_pose_rule(rule: str, what: str = "pose rule") -> str:

@@ -12,7 +12,7 @@ import os
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 
-from model.pipeline import MIN_CORRESPONDENCES, POSE_METHODS
+from model.pipeline import DEFAULT_POSE_METHOD, MIN_CORRESPONDENCES, POSE_METHODS
 from model.runtime import DTYPES
 
 # Requests admitted before SIGTERM get at most this share of the drain budget as their deadline.
@@ -60,7 +60,7 @@ class Settings:
         10, "nice steps of the model and pose threads below the event loop (Linux per-thread nice, inherited "
         "by the model's OpenMP and kernel team), so the loop, which refuses and times out requests, gets a "
         "core first; 0 = the same priority")
-    pose_method: str = _opt("poselib", "default /pose estimator: magsac, ransac or poselib")
+    pose_method: str = _opt(DEFAULT_POSE_METHOD, "default /pose estimator: magsac, ransac or poselib")
     drain_timeout_s: float = _opt(
         30.0, "on SIGTERM: the whole drain (open connections, then the batcher) ends within this")
     stuck_batch_s: float = _opt(60.0, "a batch on the model thread longer than this fails /healthz")

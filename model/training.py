@@ -117,15 +117,17 @@ def lengths(ds: ConcatDataset, max_n: int) -> list[int]:
     return [min(n, max_n) for d in ds.datasets for n in d.lengths]
 
 
-def validation_pairs(paths: str, max_pairs: int | None = None, max_n: int = 2000) -> list:
+def validation_pairs(paths: str, max_pairs: int | None = None, max_n: int = 2000, inlier_px: float = INLIER_PX,
+                     outlier_px: float = OUTLIER_PX) -> list:
     """The fixed validation set: every pair of the listed dumps (or the first ``max_pairs``, taken evenly
     over the sorted list), larger sets cut to ``max_n`` by a fixed subsample, each with the estimator
-    threshold of the reports (1 px / mean focal when the dump has focal lengths)."""
+    threshold of the reports (1 px / mean focal when the dump has focal lengths); dumps with pixel distances
+    are labelled by training's ``inlier_px`` / ``outlier_px``."""
     from model.evaluation import load_h5
 
     pairs = []
     for path in [s for s in paths.split(",") if s]:
-        pairs += load_h5(path)
+        pairs += load_h5(path, inlier_px=inlier_px, outlier_px=outlier_px)
     if max_pairs is not None and max_pairs < len(pairs):
         pairs = [pairs[i] for i in np.linspace(0, len(pairs) - 1, max_pairs).round().astype(int)]
     out = []

@@ -126,7 +126,7 @@ def main(args: argparse.Namespace) -> int:
 
     train_ds = datasets(args.data, args.max_n, args.seed, label_threshold=args.label_threshold,
                         inlier_px=args.inlier_px, outlier_px=args.outlier_px)
-    val_pairs = validation_pairs(args.val, args.val_pairs, args.max_n)
+    val_pairs = validation_pairs(args.val, args.val_pairs, args.max_n, args.inlier_px, args.outlier_px)
     sampler = BucketBatchSampler(lengths(train_ds, args.max_n), args.batch, shuffle=True, seed=args.seed)
     loader = DataLoader(train_ds, batch_sampler=sampler, collate_fn=collate_padded, num_workers=0)
 

@@ -21,7 +21,7 @@ from service.metrics import ENDPOINTS
 
 INFERENCE = ("/filter", "/pose")
 PROBES = ("/healthz", "/readyz", "/metrics")
-MAX_DEADLINE_MS = 3_600_000.0
+MAX_DEADLINE_MS = 3_600_000  # also the router's validation bound (an int there, as in the OpenAPI document)
 
 
 @dataclass(eq=False)

@@ -20,7 +20,7 @@ from model import geometry
 from model.pipeline import pose_after_filter, pose_method_for
 from model.predictor import MatchInput
 from service import binary
-from service.admission import Ticket
+from service.admission import MAX_DEADLINE_MS, Ticket
 from service.batcher import BatcherStopped, DeadlineExceeded, ModelError, QueueFull, ShuttingDown
 from service.deps import State
 from service.schemas import (
@@ -241,7 +241,7 @@ async def handle(state: AppState, request: Request, pose: bool) -> Response:
 
 
 # Validated here (422 when out of range); the front door read it already, to count the deadline from arrival.
-_deadline_header = Header(None, alias="X-Deadline-Ms", ge=1, le=3_600_000,
+_deadline_header = Header(None, alias="X-Deadline-Ms", ge=1, le=MAX_DEADLINE_MS,
                           description="deadline of the whole request in ms from its arrival (default: the "
                                       "server's deadline_ms)")
 

@@ -1,20 +1,18 @@
 // Blocked brute-force kNN: each set is transposed once to SoA, candidates are scanned 16 (AVX-512) or 8
 // (AVX2) at a time against a few anchors at once (each candidate load is shared), and each anchor keeps a
 // sorted k-list whose k-th distance is the vector threshold, so a block with no closer candidate costs one
-// compare and insertions are rare. Memory is O(B N + threads * k), never N^2.
+// compare and insertions are rare. Memory is O(B N + threads * k), never N^2. The vector kernels are
+// knn_kernel.h, written once for both ISAs; rows_scalar is the plain copy.
 //
 // Ties: every k-list is ordered by (distance, index), so equal distances keep the lower index first, exactly
 // like a stable sort of the row, in whatever order candidates come.
 //
-// Sets of kSweepMin points or more (AVX-512) are swept instead: the points sorted by their first coordinate,
-// each group of anchors scans its sorted neighbourhood outward in both directions and stops on a side once the
-// first coordinate's rounded square alone exceeds every anchor's k-th distance. Every distance is a sum of
-// non-negative rounded terms, so no point past that bound can enter: the result is the brute force's. On two
-// threads at N = 2000: 1.21 ms against the brute force's 1.68 on uniform sets, 0.9-1.7 ms on real SIFT sets
-// (most of whose points are outliers, spread like the uniform ones).
+// Sets of kSweepMin points or more are swept instead (on either vector ISA): the points sorted by their first
+// coordinate, each group of anchors scans its sorted neighbourhood outward in both directions and stops on a
+// side once the first coordinate's rounded square alone exceeds every anchor's k-th distance. Every distance
+// is a sum of non-negative rounded terms, so no point past that bound can enter: the result is the brute
+// force's, from a fraction of its distances.
 #include "knn.h"
-
-#include <immintrin.h>
 
 #include <algorithm>
 #include <atomic>
@@ -26,6 +24,8 @@
 #include "isa_guard.h"
 #include "pool.h"
 #include "radix.h"
+#include "simd.h"
+#include "simd_avx2.h"
 
 // The distance must be the plain sum of rounded squares (the Python reference's arithmetic): never let the
 // compiler fuse a multiply into the following add.
@@ -94,169 +94,22 @@ void rows_scalar(const Set& s, int64_t a, int64_t count, float* kd, int32_t* ki,
   }
 }
 
+// The vector kernels (knn_kernel.h), compiled twice: for AVX-512 and for AVX2 + FMA, each copy in its own
+// namespace under its own target pragma.
 #pragma GCC push_options
-#pragma GCC target("avx2,fma")
-
-template <int A>
-void group_avx2(const Set& s, int64_t a, float* kd, int32_t* ki, int64_t k) {
-  __m256 ax[A][4], thr[A];
-#pragma GCC unroll 4
-  for (int r = 0; r < A; ++r) {
-#pragma GCC unroll 4
-    for (int c = 0; c < 4; ++c) ax[r][c] = _mm256_set1_ps(s.c[c][a + r]);
-    thr[r] = _mm256_set1_ps(kd[r * k + k - 1]);
-  }
-  alignas(32) float dist[8];
-  for (int64_t j0 = 0; j0 < s.n; j0 += 8) {
-    const uint32_t valid = s.n - j0 >= 8 ? 0xFFu : (1u << (s.n - j0)) - 1u;
-    __m256 cv[4];
-#pragma GCC unroll 4
-    for (int c = 0; c < 4; ++c) cv[c] = _mm256_loadu_ps(s.c[c] + j0);
-#pragma GCC unroll 4
-    for (int r = 0; r < A; ++r) {
-      __m256 e = _mm256_sub_ps(cv[0], ax[r][0]);
-      __m256 d = _mm256_mul_ps(e, e);
-#pragma GCC unroll 4
-      for (int c = 1; c < 4; ++c) {
-        e = _mm256_sub_ps(cv[c], ax[r][c]);
-        d = _mm256_add_ps(d, _mm256_mul_ps(e, e));
-      }
-      const uint32_t m = valid & static_cast<uint32_t>(_mm256_movemask_ps(_mm256_cmp_ps(d, thr[r], _CMP_LT_OQ)));
-      if (m) {
-        _mm256_store_ps(dist, d);
-        offer(dist, m, s, j0, kd + r * k, ki + r * k, k);
-        thr[r] = _mm256_set1_ps(kd[r * k + k - 1]);
-      }
-    }
-  }
-}
-
-void rows_avx2(const Set& s, int64_t a, int64_t count, float* kd, int32_t* ki, int64_t k) {
-  int64_t r = 0;
-  for (; r + 2 <= count; r += 2) group_avx2<2>(s, a + r, kd + r * k, ki + r * k, k);
-  for (; r < count; ++r) group_avx2<1>(s, a + r, kd + r * k, ki + r * k, k);
-}
-
+#pragma GCC target("avx512f,avx512bw,avx512dq,avx512vl,avx512bf16,fma,avx2")
+namespace k512 {
+using namespace corrmamba::simd;
+#include "knn_kernel.h"
+}  // namespace k512
 #pragma GCC pop_options
 
 #pragma GCC push_options
-#pragma GCC target("avx512f,avx2,fma")
-
-// Anchors a .. a + A - 1 broadcast, and their lists' k-th distances as thresholds.
-template <int A>
-inline void load_anchors(const Set& s, int64_t a, const float* kd, int64_t k, __m512 (&ax)[A][4], __m512 (&thr)[A]) {
-#pragma GCC unroll 4
-  for (int r = 0; r < A; ++r) {
-#pragma GCC unroll 4
-    for (int c = 0; c < 4; ++c) ax[r][c] = _mm512_set1_ps(s.c[c][a + r]);
-    thr[r] = _mm512_set1_ps(kd[r * k + k - 1]);
-  }
-}
-
-// 16 candidates' squared distances to one anchor: ((e0² + e1²) + e2²) + e3², each term rounded (no fma).
-inline __m512 dist16(const __m512 (&cv)[4], const __m512 (&a)[4]) {
-  __m512 e = _mm512_sub_ps(cv[0], a[0]);
-  __m512 d = _mm512_mul_ps(e, e);
-#pragma GCC unroll 4
-  for (int c = 1; c < 4; ++c) {
-    e = _mm512_sub_ps(cv[c], a[c]);
-    d = _mm512_add_ps(d, _mm512_mul_ps(e, e));
-  }
-  return d;
-}
-
-template <int A>
-void group_avx512(const Set& s, int64_t a, float* kd, int32_t* ki, int64_t k) {
-  __m512 ax[A][4], thr[A];
-  load_anchors<A>(s, a, kd, k, ax, thr);
-  alignas(64) float dist[16];
-  for (int64_t j0 = 0; j0 < s.n; j0 += 16) {
-    const __mmask16 valid = s.n - j0 >= 16 ? (__mmask16)0xFFFF : (__mmask16)((1u << (s.n - j0)) - 1u);
-    __m512 cv[4];
-#pragma GCC unroll 4
-    for (int c = 0; c < 4; ++c) cv[c] = _mm512_loadu_ps(s.c[c] + j0);
-#pragma GCC unroll 4
-    for (int r = 0; r < A; ++r) {
-      const __m512 d = dist16(cv, ax[r]);
-      const __mmask16 m = _mm512_mask_cmp_ps_mask(valid, d, thr[r], _CMP_LT_OQ);
-      if (m) {
-        _mm512_store_ps(dist, d);
-        offer(dist, m, s, j0, kd + r * k, ki + r * k, k);
-        thr[r] = _mm512_set1_ps(kd[r * k + k - 1]);
-      }
-    }
-  }
-}
-
-void rows_avx512(const Set& s, int64_t a, int64_t count, float* kd, int32_t* ki, int64_t k) {
-  int64_t r = 0;
-  for (; r + 4 <= count; r += 4) group_avx512<4>(s, a + r, kd + r * k, ki + r * k, k);
-  for (; r < count; ++r) group_avx512<1>(s, a + r, kd + r * k, ki + r * k, k);
-}
-
-// One block of sorted candidates [j0, j0 + 16) (lanes in `valid`) offered to A anchors.
-template <int A>
-inline void sweep_block(const Set& s, int64_t j0, __mmask16 valid, const __m512 (&ax)[A][4], __m512 (&thr)[A],
-                        float* kd, int32_t* ki, int64_t k) {
-  alignas(64) float dist[16];
-  __m512 cv[4];
-#pragma GCC unroll 4
-  for (int c = 0; c < 4; ++c) cv[c] = _mm512_maskz_loadu_ps(valid, s.c[c] + j0);
-#pragma GCC unroll 4
-  for (int r = 0; r < A; ++r) {
-    const __m512 d = dist16(cv, ax[r]);
-    __mmask16 m = _mm512_mask_cmp_ps_mask(valid, d, thr[r], _CMP_LE_OQ);  // ties decided by index below
-    if (!m) continue;
-    _mm512_store_ps(dist, d);
-    offer(dist, m, s, j0, kd + r * k, ki + r * k, k);
-    thr[r] = _mm512_set1_ps(kd[r * k + k - 1]);
-  }
-}
-
-// Whether no sorted candidate at or beyond position j (on the side where |c0 - a0| grows) can enter any of
-// the A anchors' lists: the first coordinate's rounded square, a lower bound of every such distance, exceeds
-// each k-th distance.
-template <int A>
-inline bool side_done(const Set& s, int64_t j, const float (&a0)[A], const float* kd, int64_t k) {
-  for (int r = 0; r < A; ++r) {
-    const float e = s.c[0][j] - a0[r];
-    if (!(e * e > kd[r * k + k - 1])) return false;
-  }
-  return true;
-}
-
-// Anchors at sorted positions p0 .. p0 + A - 1: candidates from p0 rightwards and from p0 - 1 leftwards, a
-// block of 16 at a time on each side in turn, each side until side_done.
-template <int A>
-void sweep_avx512(const Set& s, int64_t p0, float* kd, int32_t* ki, int64_t k) {
-  __m512 ax[A][4], thr[A];
-  load_anchors<A>(s, p0, kd, k, ax, thr);
-  float a0[A];
-  for (int r = 0; r < A; ++r) a0[r] = s.c[0][p0 + r];
-  int64_t right = p0, left = p0;  // next right block starts at `right`; next left block ends before `left`
-  bool go_right = right < s.n, go_left = left > 0;
-  while (go_right || go_left) {
-    if (go_right) {
-      const int64_t w = std::min<int64_t>(16, s.n - right);
-      sweep_block<A>(s, right, (__mmask16)((1u << w) - 1u), ax, thr, kd, ki, k);
-      right += w;
-      go_right = right < s.n && !side_done<A>(s, right, a0, kd, k);
-    }
-    if (go_left) {
-      const int64_t lo = std::max<int64_t>(0, left - 16);
-      sweep_block<A>(s, lo, (__mmask16)((1u << (left - lo)) - 1u), ax, thr, kd, ki, k);
-      left = lo;
-      go_left = left > 0 && !side_done<A>(s, left - 1, a0, kd, k);
-    }
-  }
-}
-
-void sweep_rows_avx512(const Set& s, int64_t p, int64_t count, float* kd, int32_t* ki, int64_t k) {
-  int64_t r = 0;
-  for (; r + 4 <= count; r += 4) sweep_avx512<4>(s, p + r, kd + r * k, ki + r * k, k);
-  for (; r < count; ++r) sweep_avx512<1>(s, p + r, kd + r * k, ki + r * k, k);
-}
-
+#pragma GCC target("avx2,fma")
+namespace k2 {
+using namespace corrmamba::simd8;
+#include "knn_kernel.h"
+}  // namespace k2
 #pragma GCC pop_options
 
 int64_t resolve_isa(int64_t isa) {
@@ -312,7 +165,7 @@ at::Tensor knn(const at::Tensor& x, const c10::optional<at::Tensor>& lengths, in
   at::Tensor sorted_soa, sorted_idx;
   float* ss = nullptr;
   int32_t* si = nullptr;
-  for (int64_t b = 0; b < B; ++b) sweep[b] = use == 2 && len[b] >= kSweepMin;
+  for (int64_t b = 0; b < B; ++b) sweep[b] = use >= 1 && len[b] >= kSweepMin;
   if (std::find(sweep.begin(), sweep.end(), 1) != sweep.end()) {
     sorted_soa = at::zeros({B, 4, Np}, x.options());
     sorted_idx = at::empty({B, Np}, x.options().dtype(at::kInt));
@@ -363,12 +216,10 @@ at::Tensor knn(const at::Tensor& x, const c10::optional<at::Tensor>& lengths, in
       if (count > 0) {
         std::fill(kd.begin(), kd.begin() + count * k, kInf);
         std::fill(ki.begin(), ki.begin() + count * k, -1);
-        if (swept)
-          sweep_rows_avx512(s, a0, count, kd.data(), ki.data(), k);
-        else if (use == 2)
-          rows_avx512(s, a0, count, kd.data(), ki.data(), k);
+        if (use == 2)
+          (swept ? k512::sweep_rows : k512::rows)(s, a0, count, kd.data(), ki.data(), k);
         else if (use == 1)
-          rows_avx2(s, a0, count, kd.data(), ki.data(), k);
+          (swept ? k2::sweep_rows : k2::rows)(s, a0, count, kd.data(), ki.data(), k);
         else
           rows_scalar(s, a0, count, kd.data(), ki.data(), k);
       }

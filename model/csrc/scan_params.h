@@ -1,5 +1,5 @@
 // Plain-data description of one selective-scan call, shared by the torch binding (scan.cpp) and the
-// ISA-specific kernels (scan_avx512.cpp, scan_avx2.cpp). No torch headers here: the kernel translation units
+// ISA-specific kernels (scan_kernels.cpp). No torch headers here: the kernel translation units
 // are compiled under `#pragma GCC target`, and any inline torch/std code they instantiated could be picked by
 // the linker for the generic build (illegal instruction on a CPU without that ISA).
 #pragma once

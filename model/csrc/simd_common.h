@@ -1,25 +1,38 @@
-// Vector helpers written once in the vocabulary of simd.h (AVX-512) and simd_avx2.h (AVX2): each of those
-// includes this file inside its own namespace, under its own target pragma. No include guard and no includes
-// of its own, on purpose: it is text for those two headers only.
+// Vector helpers written once in the vocabulary of simd.h (AVX-512) and simd_avx2.h (AVX2, 8 and 16 lanes):
+// each of those includes this file inside its own namespace, under its own target pragma. No include guard
+// and no includes of its own, on purpose: it is text for those headers only.
 
 // relu(v a + s): a norm unit's per-channel affine and ReLU (the same fma everywhere, so fused and separate
 // ops store the same values).
 inline vf affine_relu(vf v, vf a, vf s) { return vmax(vfma(v, a, s), vzero()); }
 
-// e^x, |error| ~2e-7 relative: range reduction to 2^n e^r, degree-6 polynomial.
+// 2^f for f in [-1/2, 1/2]: degree-5 relative-error minimax fit, 1.8e-7 max in fp32.
+inline vf exp2_frac(vf f) {
+  vf p = vset(1.326472731307149e-3f);
+  p = vfma(p, f, vset(9.671512991189957e-3f));
+  p = vfma(p, f, vset(5.550733581185341e-2f));
+  p = vfma(p, f, vset(0.24022242426872253f));
+  p = vfma(p, f, vset(0.6931470036506653f));
+  return vfma(p, f, vset(1.f));
+}
+
+// 2^x = 2^k 2^f, k = round(x), f = x - k (exact).
+inline vf exp2_ps(vf x) {
+  x = vscale2_domain(x);
+  const vf k = vround(x);
+  return vscale2(exp2_frac(vsub(x, k)), k);
+}
+
+// e^x, |error| < 2e-7 relative, by the same polynomial: e^x = 2^n e^r, r = x - n ln 2 with ln 2 in two parts
+// (r good to a few of its ulp; exp2_ps(x log2 e) would carry that product's rounding, up to 2^-24 |x log2 e|,
+// into the result), e^r = 2^(r log2 e).
 inline vf exp_ps(vf x) {
+  const vf log2e = vset(1.44269504088896341f);
   x = vmin(vmax(x, vset(-87.f)), vset(87.f));
-  const vf n = vround(vmul(x, vset(1.44269504088896341f)));
+  const vf n = vround(vmul(x, log2e));
   vf r = vfnma(n, vset(0.693145751953125f), x);
   r = vfnma(n, vset(1.428606765330187e-06f), r);
-  vf p = vset(1.f / 720.f);
-  p = vfma(p, r, vset(1.f / 120.f));
-  p = vfma(p, r, vset(1.f / 24.f));
-  p = vfma(p, r, vset(1.f / 6.f));
-  p = vfma(p, r, vset(0.5f));
-  p = vfma(p, r, vset(1.f));
-  p = vfma(p, r, vset(1.f));
-  return vscale2(p, n);  // p * 2^n, exact
+  return vscale2(exp2_frac(vmul(r, log2e)), n);  // exact scaling
 }
 
 // 1 / (1 + e^-v)

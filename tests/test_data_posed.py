@@ -283,3 +283,39 @@ def test_real_posed_scenes_read_split_and_have_pairs():
     for s in scenes:
         assert s.images and s.license
         assert candidate_pairs(s, 0), s.name
+
+
+def test_ship_records_the_real_scenes_and_the_rule_and_data_card_replans_them(posed, tmp_path):
+    """A card shipped from a run on `data posed` files lists each scene with its pairs and license (read from
+    the files), the rule /pose runs and the replaced card; `data card` plans one posed command for both files."""
+    from model import checkpoint as ck
+    from model.commands.data_card import planned
+    from model.commands.ship import ship
+    from model.network import CorrMamba, CorrMambaConfig
+    from model.predictor import Predictor
+
+    train, val = str(posed["train"]), str(posed["val"])
+    torch.manual_seed(0)
+    meta = {"command": "corrmamba train", "data": f"{train},{train}", "val": val}
+    src = ck.save_checkpoint(tmp_path / "best.pt", CorrMamba(CorrMambaConfig(width=32, layers=2, clusters=16)),
+                             version="0.0.1+step3", step=3, meta=meta)
+    synth = {"file": "data/s.h5", "command": "corrmamba data synth --out data/s.h5 --pairs 3 --seed 1"}
+    previous = {"version": "0.0.1+step1", "sha256": "ab" * 32, "pose_rule": "pick",
+                "data": [synth, {"file": val, "command": f"corrmamba data synth --out {val} --pairs 1"}]}
+    out = tmp_path / "w" / "corrmamba.pt"
+    out.parent.mkdir()
+    card = ship(src, out, pose_rule="filter", previous=previous)
+    assert card["pose_rule"] == "filter" and Predictor.load(out).info.pose_rule == "filter"
+    assert card["previous_model"] == {"version": "0.0.1+step1", "sha256": "ab" * 32, "pose_rule": "pick"}
+    files = [d["file"] for d in card["data"]]
+    assert files == ["data/s.h5", train, val]  # the lineage kept, a file the run replaced not twice
+    real = {d["split"]: d for d in card["data"][1:]}
+    assert real["train"]["scenes"] == {"box_a": {"pairs": real["train"]["pairs"], "license": "CC0",
+                                                 "kind": "object", "source": "test render"}}
+    assert real["val"]["scenes"]["box_b"]["license"] == "CC BY 4.0" and real["val"]["pairs"] > 0
+    assert real["train"]["command"] == real["val"]["command"]
+    plan = planned(card)
+    assert [(f, argv[:2], exists) for f, argv, exists in plan] == [
+        ("data/s.h5", ["data", "synth"], False), (train, ["data", "posed"], True), (val, ["data", "posed"], True)]
+    with pytest.raises(ValueError, match="pose_rule 'vote'"):
+        ship(src, out, pose_rule="vote")

@@ -3,10 +3,11 @@
     corrmamba data card [--card model/weights/corrmamba.json] [--only data/val_render.h5,...] [--dry-run]
 
 A fresh machine has the shipped weights and their card, but not ``data/``: this runs each ``data`` entry's
-recorded command (``corrmamba data synth|render ...``, paths relative to the repository root, as
-``corrmamba train --resume`` expects them) for every file that does not exist yet. Existing files are
-never overwritten. A card entry's note says where today's code renders other scenes than the card's run
-saw (a profile changed since); the command is still the one that made the file.
+recorded command (``corrmamba data synth|render|posed ...``, paths relative to the repository root, as
+``corrmamba train --resume`` expects them) for every file that does not exist yet (one `data posed` run
+writes its train and validation files both). Existing files are never overwritten. A card entry's note says
+where today's code renders other scenes than the card's run saw (a profile changed since); the command is
+still the one that made the file.
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ from pathlib import Path
 
 from model import checkpoint as ck
 
-DATA_COMMANDS = (("data", "synth"), ("data", "render"))
+DATA_COMMANDS = (("data", "synth"), ("data", "render"), ("data", "posed"))
+# The flags that name a command's output files.
+OUT_FLAGS = ("--out", "--out-train", "--out-val")
 
 
 def planned(card: dict, only: set[str] | None = None) -> list[tuple[str, list[str], bool]]:
@@ -29,11 +32,11 @@ def planned(card: dict, only: set[str] | None = None) -> list[tuple[str, list[st
     for entry in card.get("data", []):
         argv = shlex.split(entry["command"])
         if argv[0] != "corrmamba" or tuple(argv[1:3]) not in DATA_COMMANDS:
-            raise ValueError(f"the card's data command for {entry['file']} is not `corrmamba data synth|render`: "
-                             f"{entry['command']!r}")
-        out_file = argv[argv.index("--out") + 1]
-        if out_file != entry["file"]:
-            raise ValueError(f"the card's data entry {entry['file']} writes {out_file}")
+            raise ValueError(f"the card's data command for {entry['file']} is not `corrmamba data "
+                             f"synth|render|posed`: {entry['command']!r}")
+        writes = [argv[i + 1] for i, a in enumerate(argv[:-1]) if a in OUT_FLAGS]
+        if entry["file"] not in writes:
+            raise ValueError(f"the card's data entry {entry['file']} writes {', '.join(writes) or 'nothing'}")
         if only is None or entry["file"] in only:
             out.append((entry["file"], argv[1:], Path(entry["file"]).exists()))
     return out
@@ -58,7 +61,7 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"not data files of {args.card}: {', '.join(missing)}")
     report = []
     for file, argv, exists in plan:
-        if exists:
+        if exists or Path(file).exists():  # or made by an earlier entry's command
             print(f"{file}: exists, kept", file=sys.stderr)
             report.append({"file": file, "status": "kept"})
             continue

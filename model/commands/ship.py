@@ -1,9 +1,13 @@
 """`corrmamba ship`: a training checkpoint → compact fp16 weights in ``model/weights/`` plus the model card.
 
-    corrmamba ship --ckpt RUN/best.pt [--eval-json realpairs_eval.json] [--threshold 0]
+    corrmamba ship --ckpt RUN/best.pt --pose-rule filter [--eval-json reports.json]
+                   [--selection-json selection.json] [--previous model/weights/corrmamba.json]
 
 The card records the exact training command, data, steps, wall time, machine, validation metrics, the
-evaluation JSON and the SHA-256 of the weights file (a test checks card and file agree).
+evaluation JSON and the SHA-256 of the weights file (a test checks card and file agree), the rule /pose runs
+after the filter, and the figures that chose it and the weights (``selection``: validation sets only). Real
+training files (``corrmamba data posed``) enter ``data`` with their scenes and licenses, read from the files;
+``--previous`` (the card being replaced) carries its data lineage over and is recorded as ``previous_model``.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from pathlib import Path
 
 from model import checkpoint as ck
 from model.network import count_parameters
+from model.pipeline import POSE_RULES
 
 
 def check_evaluation(evaluation: dict, sha256: str) -> None:
@@ -29,8 +34,37 @@ def check_evaluation(evaluation: dict, sha256: str) -> None:
                              "rerun its `corrmamba eval` with --weights set to the shipped file")
 
 
+def posed_data_entries(files: list[str]) -> list[dict]:
+    """Card ``data`` entries for the files among ``files`` that `corrmamba data posed` wrote: its command, the
+    pairs and, per scene, the license, kind and source its attributes record. Other files give none."""
+    import h5py
+
+    from model.data.posed import file_stats
+
+    entries = []
+    for file in files:
+        if not file.endswith(".h5") or not Path(file).exists():
+            continue
+        with h5py.File(file, "r") as f:
+            attrs = dict(f.attrs)
+        if attrs.get("source") != "corrmamba data posed":
+            continue
+        scenes = json.loads(attrs["scenes"])
+        per_scene = file_stats(file, float(attrs["inlier_px"]), float(attrs["outlier_px"]))["pairs_per_scene"]
+        licenses, kinds, sources = (json.loads(attrs[k]) for k in ("licenses", "kinds", "sources"))
+        entries.append({"file": file, "command": str(attrs["command"]), "split": str(attrs["split"]),
+                        "pairs": sum(per_scene.values()),
+                        "scenes": {name: {"pairs": per_scene.get(name, 0), "license": licenses[name],
+                                          "kind": kinds[name], "source": sources[name]} for name in scenes}})
+    return entries
+
+
 def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json: dict | None = None,
-         threshold: float = 0.0, notes: str = "") -> dict:
+         threshold: float = 0.0, notes: str = "", pose_rule: str = "filter", selection: dict | None = None,
+         previous: dict | None = None) -> dict:
+    """Exports the checkpoint and writes its card; ``previous`` is the card being replaced (or None)."""
+    if pose_rule not in POSE_RULES:
+        raise ValueError(f"pose_rule {pose_rule!r} is not one of {', '.join(POSE_RULES)}")
     model, ckpt = ck.load_model(ckpt_path)
     meta = ckpt.get("meta", {})
     out = Path(out)
@@ -39,6 +73,10 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
                        metrics=ckpt.get("metrics", {}))
     sha = ck.file_sha256(out)
     check_evaluation(eval_json or {}, sha)
+    check_evaluation(selection or {}, sha)
+    files = [f for key in ("data", "val") for f in str(meta.get(key) or "").split(",") if f]
+    posed = posed_data_entries(list(dict.fromkeys(files)))
+    lineage = [d for d in (previous or {}).get("data", []) if d["file"] not in {e["file"] for e in posed}]
     card = {
         "name": "CorrMamba",
         "version": ckpt["version"],
@@ -48,6 +86,7 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
         "params": count_parameters(model),
         "config": model.config.to_dict(),
         "threshold": threshold,
+        "pose_rule": pose_rule,
         "training": {
             "command": meta.get("command", ""),
             "data": meta.get("data", ""),
@@ -61,9 +100,14 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
             "machine": meta.get("machine", ""),
         },
         "validation": ckpt.get("metrics", {}),
+        "selection": selection or {},
         "evaluation": eval_json or {},
+        "data": lineage + posed,
         "notes": notes,
     }
+    if previous:
+        card["previous_model"] = {"version": previous["version"], "sha256": previous["sha256"],
+                                  "pose_rule": previous.get("pose_rule", "filter")}
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")
     return card
 
@@ -75,10 +119,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "object mapping a dataset name to its eval document")
     p.add_argument("--threshold", type=float, default=0.0)
     p.add_argument("--notes", default="")
+    p.add_argument("--pose-rule", default="filter", choices=POSE_RULES,
+                   help="what /pose runs after the filter (model.pipeline.pose_after_filter), chosen on validation")
+    p.add_argument("--selection-json", default=None, help="like --eval-json: the validation evaluations that "
+                   "chose the weights and the rule (measured on the shipped file)")
+    p.add_argument("--previous", default=None, help="the card these weights replace: its data lineage is "
+                   "carried over and it is recorded as previous_model")
 
 
 def main(args: argparse.Namespace) -> int:
-    ev = json.loads(Path(args.eval_json).read_text()) if args.eval_json else None
-    card = ship(args.ckpt, args.out, ev, args.threshold, args.notes)
+    def read(path: str | None) -> dict | None:
+        return json.loads(Path(path).read_text()) if path else None
+
+    card = ship(args.ckpt, args.out, read(args.eval_json), args.threshold, args.notes, args.pose_rule,
+                read(args.selection_json), read(args.previous))
     print(json.dumps({"weights": args.out, "sha256": card["sha256"], "steps": card["training"]["steps"]}))
     return 0

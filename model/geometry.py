@@ -153,7 +153,9 @@ def weighted_eight_point(
     projects onto rank-2 matrices with equal singular values (not differentiated in training).
     """
     out_dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
-    w = weights if mask is None else weights * mask.to(weights.dtype)  # masked once, for both steps
+    # Masked once, for both steps; a select, not a product, so that padded points of a set with nothing to
+    # normalize over (no points: NaN under bf16 autocast) weigh exactly 0.
+    w = weights if mask is None else torch.where(mask, weights, torch.zeros((), dtype=weights.dtype))
     return solve_eight_point(eight_point_normal_matrix(x, w), w, rank2, out_dtype)
 
 

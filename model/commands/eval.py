@@ -45,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "the focal length with the pose, as does ratio_mutual_poselib_focal)")
     parser.add_argument("--weights", default=None, help="checkpoint (default: shipped weights)")
     parser.add_argument("--dtype", default="fp32", choices=DTYPES,
-                        help="compute dtype (auto: bf16 on CPUs with AMX, else fp32)")
+                        help="compute dtype (auto: the CPU class's, model.runtime.CPU_CLASSES)")
     parser.add_argument("--threads", type=int, default=2,
                         help="torch threads for the network (use 1 while another job holds a core: a "
                         "2-thread forward then stalls at every parallel region)")

@@ -300,13 +300,14 @@ def test_ship_records_the_real_scenes_and_the_rule_and_data_card_replans_them(po
     src = ck.save_checkpoint(tmp_path / "best.pt", CorrMamba(CorrMambaConfig(width=32, layers=2, clusters=16)),
                              version="0.0.1+step3", step=3, meta=meta)
     synth = {"file": "data/s.h5", "command": "corrmamba data synth --out data/s.h5 --pairs 3 --seed 1"}
-    previous = {"version": "0.0.1+step1", "sha256": "ab" * 32, "pose_rule": "pick",
+    previous = {"version": "0.0.1+step1", "weights_file": "corrmamba.pt", "sha256": "ab" * 32, "pose_rule": "pick",
                 "data": [synth, {"file": val, "command": f"corrmamba data synth --out {val} --pairs 1"}]}
     out = tmp_path / "w" / "corrmamba.pt"
     out.parent.mkdir()
     card = ship(src, out, pose_rule="filter", previous=previous)
     assert card["pose_rule"] == "filter" and Predictor.load(out).info.pose_rule == "filter"
     assert card["previous_model"] == {"version": "0.0.1+step1", "sha256": "ab" * 32, "pose_rule": "pick"}
+    assert card["training"]["init"] == "corrmamba.pt 0.0.1+step1" and "step 3" in card["training"]["checkpoint"]
     files = [d["file"] for d in card["data"]]
     assert files == ["data/s.h5", train, val]  # the lineage kept, a file the run replaced not twice
     real = {d["split"]: d for d in card["data"][1:]}

@@ -139,4 +139,4 @@ def test_the_shipped_cards_data_commands_are_data_card_plans():
     card = json.loads(ck.DEFAULT_WEIGHTS.with_suffix(".json").read_text())
     plan = planned(card)
     assert [f for f, _, _ in plan] == [d["file"] for d in card["data"]]
-    assert all(argv[:2] in (["data", "synth"], ["data", "render"]) for _, argv, _ in plan)
+    assert all(argv[:2] in (["data", "synth"], ["data", "render"], ["data", "posed"]) for _, argv, _ in plan)

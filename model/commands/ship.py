@@ -98,6 +98,7 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
             "steps": int(ckpt.get("step", 0)),
             "wall_s": round(float(ckpt.get("wall_s", 0.0)), 1),
             "machine": meta.get("machine", ""),
+            "checkpoint": f"{Path(ckpt_path).as_posix()}: step {int(ckpt.get('step', 0))}",
         },
         "validation": ckpt.get("metrics", {}),
         "selection": selection or {},
@@ -106,6 +107,7 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
         "notes": notes,
     }
     if previous:
+        card["training"]["init"] = f"{previous['weights_file']} {previous['version']}"
         card["previous_model"] = {"version": previous["version"], "sha256": previous["sha256"],
                                   "pose_rule": previous.get("pose_rule", "filter")}
     out.with_suffix(".json").write_text(json.dumps(card, indent=2) + "\n")

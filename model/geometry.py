@@ -155,7 +155,7 @@ def weighted_eight_point(
     out_dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
     # Masked once, for both steps; a select, not a product, so that padded points of a set with nothing to
     # normalize over (no points: NaN under bf16 autocast) weigh exactly 0.
-    w = weights if mask is None else torch.where(mask, weights, torch.zeros((), dtype=weights.dtype))
+    w = weights if mask is None else torch.where(mask, weights, 0.0)
     return solve_eight_point(eight_point_normal_matrix(x, w), w, rank2, out_dtype)
 
 

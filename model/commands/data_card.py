@@ -60,8 +60,8 @@ def main(args: argparse.Namespace) -> int:
         missing = sorted(only - {f for f, _, _ in plan})
         raise ValueError(f"not data files of {args.card}: {', '.join(missing)}")
     report = []
-    for file, argv, exists in plan:
-        if exists or Path(file).exists():  # or made by an earlier entry's command
+    for file, argv, _ in plan:
+        if Path(file).exists():  # also when an earlier entry's command made it
             print(f"{file}: exists, kept", file=sys.stderr)
             report.append({"file": file, "status": "kept"})
             continue

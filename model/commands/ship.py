@@ -18,7 +18,7 @@ from pathlib import Path
 
 from model import checkpoint as ck
 from model.network import count_parameters
-from model.pipeline import POSE_RULES
+from model.pipeline import POSE_RULES, check_pose_rule
 
 
 def check_evaluation(evaluation: dict, sha256: str) -> None:
@@ -63,8 +63,7 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
          threshold: float = 0.0, notes: str = "", pose_rule: str = "filter", selection: dict | None = None,
          previous: dict | None = None) -> dict:
     """Exports the checkpoint and writes its card; ``previous`` is the card being replaced (or None)."""
-    if pose_rule not in POSE_RULES:
-        raise ValueError(f"pose_rule {pose_rule!r} is not one of {', '.join(POSE_RULES)}")
+    check_pose_rule(pose_rule, "pose_rule")
     model, ckpt = ck.load_model(ckpt_path)
     meta = ckpt.get("meta", {})
     out = Path(out)

@@ -10,6 +10,7 @@ import functools
 import io
 import json
 import math
+import signal
 
 import cv2
 import h5py
@@ -21,6 +22,7 @@ from model.cli import main as cli_main
 from model.commands import build_parser
 from model.data.cameras import Camera, look_at
 from model.data.dataset import CorrespondenceDataset, collate_padded
+from model.data.hdf5 import _Call
 from model.data.posed import (
     ROTATION_BINS,
     PosedImage,
@@ -264,6 +266,21 @@ def test_colmap_model_input_gives_the_folder_labels(posed, tmp_path):
         q = ref[p["names"]]  # the same pairs: the scene's name keys its pair order
         np.testing.assert_allclose(p["ys_px"], q["ys_px"], atol=1e-6)
         np.testing.assert_allclose(p["x"], q["x"], atol=1e-9)
+
+
+def _job_with_a_sigterm_handler(seed: int, j: int) -> list:
+    signal.signal(signal.SIGTERM, lambda *_: None)  # as pycolmap's glog does on import
+    return [seed, j]
+
+
+def test_pool_jobs_leave_sigterm_to_the_pool():
+    # The pool stops its workers with SIGTERM: a handler a job's library installed would print a trace.
+    before = signal.getsignal(signal.SIGTERM)
+    try:
+        assert _Call(_job_with_a_sigterm_handler, 7)(3) == [7, 3]
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def test_train_has_the_pixel_label_flags():

@@ -14,6 +14,7 @@ import json
 import multiprocessing as mp
 import os
 import resource
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -161,7 +162,11 @@ class _Call:
         self.job, self.seed = job, seed
 
     def __call__(self, j: int) -> list[PairRecord]:
-        return self.job(self.seed, j)
+        records = self.job(self.seed, j)
+        # A library the job imports may install its own SIGTERM handler (pycolmap's glog prints a stack
+        # trace); the pool stops its workers with SIGTERM, which is no failure.
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        return records
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:

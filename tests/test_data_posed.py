@@ -10,6 +10,7 @@ import functools
 import io
 import json
 import math
+import shutil
 import signal
 
 import cv2
@@ -257,10 +258,18 @@ def test_colmap_model_input_gives_the_folder_labels(posed, tmp_path):
     model = tmp_path / "sparse" / "0"
     model.mkdir(parents=True)
     rec.write(str(model))
+    # An unposed collection's layout: images/ and source.json (license, kind, source) side by side.
+    collection = tmp_path / "box_a"
+    shutil.copytree(folder / "images", collection / "images")
+    (collection / "source.json").write_text(json.dumps({"source": "lab/box", "license": "CC0", "kind": "object"}))
     out = tmp_path / "colmap.h5"
-    s = _run(["data", "posed", "--colmap", str(model), "--images", str(folder / "images"), "--out-train", str(out),
-              "--pairs-per-scene", "2", "--workers", "1", "--json"])
+    s = _run(["data", "posed", "--colmap", str(model), "--images", str(collection / "images"), "--out-train",
+              str(out), "--pairs-per-scene", "2", "--workers", "1", "--json"])
     assert s["train_scenes"] == ["box_a"] and s["val_scenes"] == [] and s["train"]["pairs"] == 2
+    with h5py.File(out, "r") as f:
+        assert json.loads(f.attrs["licenses"]) == {"box_a": "CC0"}
+        assert json.loads(f.attrs["kinds"]) == {"box_a": "object"}
+        assert json.loads(f.attrs["sources"]) == {"box_a": f"lab/box, reconstructed as {model}"}
     ref = {p["names"]: p for p in _pairs(posed["train"])}
     for p in _pairs(out):
         q = ref[p["names"]]  # the same pairs: the scene's name keys its pair order

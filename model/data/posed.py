@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
 import sys
 import zlib
 from collections.abc import Sequence
@@ -27,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from model.colmap.dependency import require_pycolmap
 from model.data.hdf5 import PairRecord
 from model.geometry import (
     INLIER_PX,
@@ -119,20 +119,11 @@ def find_scenes(root: str | Path) -> list[PosedScene]:
     return scenes
 
 
-def _pycolmap():
-    """pycolmap, without the crash handler its glog installs for SIGTERM: a pool worker that is stopped at
-    the end of a run would print a stack trace otherwise."""
-    from model.colmap import require_pycolmap
-
-    pycolmap = require_pycolmap()
-    if signal.getsignal(signal.SIGTERM) is None:  # a handler installed outside Python (glog's)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    return pycolmap
-
-
 def read_colmap_model(model: str | Path, images: str | Path, name: str | None = None) -> PosedScene:
-    """The registered images of a COLMAP model (pycolmap, the optional `colmap` extra) as a posed scene."""
-    pycolmap = _pycolmap()
+    """The registered images of a COLMAP model (pycolmap, the optional `colmap` extra) as a posed scene. Its
+    license, kind and source come from a ``source.json`` beside the images folder (the realtrain layout of
+    unposed collections) when there is one."""
+    pycolmap = require_pycolmap()
     rec = pycolmap.Reconstruction(str(model))
     images = Path(images)
     out = []
@@ -150,7 +141,11 @@ def read_colmap_model(model: str | Path, images: str | Path, name: str | None = 
             model_name, int(cam.width), int(cam.height), [float(v) for v in cam.params])
         out.append(PosedImage(im.name, path, _corner_to_center(cam.calibration_matrix()), T[:, :3], T[:, 3],
                               distorted))
-    return PosedScene(name or images.resolve().parent.name, out, "not stated", "colmap", str(model))
+    meta_file = images.parent / "source.json"
+    meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
+    source = f"{meta['source']}, reconstructed as {model}" if "source" in meta else str(model)
+    return PosedScene(name or images.resolve().parent.name, out, str(meta.get("license", "not stated")),
+                      str(meta.get("kind", "colmap")), source)
 
 
 # --------------------------------------------------------------------------- pairs and splits
@@ -242,7 +237,7 @@ def _normalized(image: PosedImage, pts: np.ndarray) -> np.ndarray:
     if image.colmap_camera is None or len(pts) == 0:
         return normalize_points(pts, image.K)
     model, w, h, params = image.colmap_camera
-    cam = _pycolmap().Camera(model=model, width=w, height=h, params=params)
+    cam = require_pycolmap().Camera(model=model, width=w, height=h, params=params)
     return np.asarray(cam.cam_from_img(np.asarray(pts, np.float64) + 0.5), np.float64)
 
 

@@ -322,7 +322,10 @@ def test_ship_records_the_real_scenes_and_the_rule_and_data_card_replans_them(po
 
     train, val = str(posed["train"]), str(posed["val"])
     torch.manual_seed(0)
-    meta = {"command": "corrmamba train", "data": f"{train},{train}", "val": val}
+    render = tmp_path / "r.h5"  # a render file the run added: listed from the command it records
+    assert cli_main(["data", "render", "--out", str(render), "--pairs", "1", "--seed", "2", "--views", "2",
+                     "--workers", "1"]) == 0
+    meta = {"command": "corrmamba train", "data": f"{train},{train},{render}", "val": val}
     src = ck.save_checkpoint(tmp_path / "best.pt", CorrMamba(CorrMambaConfig(width=32, layers=2, clusters=16)),
                              version="0.0.1+step3", step=3, meta=meta)
     synth = {"file": "data/s.h5", "command": "corrmamba data synth --out data/s.h5 --pairs 3 --seed 1"}
@@ -335,14 +338,17 @@ def test_ship_records_the_real_scenes_and_the_rule_and_data_card_replans_them(po
     assert card["previous_model"] == {"version": "0.0.1+step1", "sha256": "ab" * 32, "pose_rule": "pick"}
     assert card["training"]["init"] == "corrmamba.pt 0.0.1+step1" and "step 3" in card["training"]["checkpoint"]
     files = [d["file"] for d in card["data"]]
-    assert files == ["data/s.h5", train, val]  # the lineage kept, a file the run replaced not twice
-    real = {d["split"]: d for d in card["data"][1:]}
+    assert files == ["data/s.h5", train, str(render), val]  # the lineage kept, a file the run replaced not twice
+    assert card["data"][2]["command"].startswith(f"corrmamba data render --out {render} --pairs 1 --seed 2")
+    assert card["data"][2]["pairs"] == 1 and "scenes" not in card["data"][2]
+    real = {d["split"]: d for d in card["data"][1:] if "scenes" in d}
     assert real["train"]["scenes"] == {"box_a": {"pairs": real["train"]["pairs"], "license": "CC0",
                                                  "kind": "object", "source": "test render"}}
     assert real["val"]["scenes"]["box_b"]["license"] == "CC BY 4.0" and real["val"]["pairs"] > 0
     assert real["train"]["command"] == real["val"]["command"]
     plan = planned(card)
     assert [(f, argv[:2], exists) for f, argv, exists in plan] == [
-        ("data/s.h5", ["data", "synth"], False), (train, ["data", "posed"], True), (val, ["data", "posed"], True)]
+        ("data/s.h5", ["data", "synth"], False), (train, ["data", "posed"], True),
+        (str(render), ["data", "render"], True), (val, ["data", "posed"], True)]
     with pytest.raises(ValueError, match="pose_rule 'vote'"):
         ship(src, out, pose_rule="vote")

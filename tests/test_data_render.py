@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import shlex
 from pathlib import Path
 
 import cv2
@@ -206,6 +207,16 @@ def test_cli_render_writes_oanet_file(tmp_path, capsys):
     assert summary["profile"] == "default"
     _check_oanet_file(out, 3)
     _assert_like(_h5_summary(out), RENDER_SUMMARIES["render --pairs 3 --seed 5 --views 3 --split test"])
+    # The file records the command that remakes it, every option spelled out (what `ship` writes to the card).
+    with h5py.File(out, "r") as f:
+        assert f.attrs["source"] == "corrmamba data render" and f.attrs["split"] == "test"
+        argv = shlex.split(f.attrs["command"])
+    assert argv[0] == "corrmamba"
+    recorded = vars(build_parser(argv[1:]).parse_args(argv[1:]))
+    called = vars(build_parser(["data", "render"]).parse_args(
+        ["data", "render", "--out", str(out), "--pairs", "3", "--seed", "5", "--views", "3", "--split", "test"]))
+    assert {k: v for k, v in recorded.items() if k not in ("workers", "json")} == \
+        {k: v for k, v in called.items() if k not in ("workers", "json")}
 
 
 def test_cli_mixed_profile_writes_the_same_layout(tmp_path, capsys):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import shlex
 
 from model.data.hdf5 import add_common_arguments, generate_file, print_summary
 from model.data.render import PROFILE_NAMES, RenderJob
@@ -37,8 +38,13 @@ def main(args: argparse.Namespace) -> int:
     # Split offsets the seed space so val/test scenes differ from train scenes for equal seeds.
     seed = args.seed * 10 + {"train": 0, "val": 1, "test": 2}[args.split]
     job = RenderJob(args.split, args.views, args.min_true, offset=args.part * 1_000_000, profile=args.profile)
+    # Provenance in the file: `corrmamba ship` lists it in the card's data with the command that remakes it.
+    command = shlex.join(["corrmamba", "data", "render", "--out", args.out, "--pairs", str(args.pairs), "--seed",
+                          str(args.seed), "--split", args.split, "--views", str(args.views), "--min-true",
+                          str(args.min_true), "--profile", args.profile, "--part", str(args.part)])
     summary = generate_file(args.out, args.pairs, seed, args.workers, job, jobs,
-                            f"render[{args.split}, {args.profile}]")
+                            f"render[{args.split}, {args.profile}]",
+                            attrs={"source": "corrmamba data render", "split": args.split, "command": command})
     summary.update(split=args.split, part=args.part, profile=args.profile)
     print_summary(summary, args.json)
     return 0

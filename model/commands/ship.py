@@ -34,9 +34,10 @@ def check_evaluation(evaluation: dict, sha256: str) -> None:
                              "rerun its `corrmamba eval` with --weights set to the shipped file")
 
 
-def posed_data_entries(files: list[str]) -> list[dict]:
-    """Card ``data`` entries for the files among ``files`` that `corrmamba data posed` wrote: its command, the
-    pairs and, per scene, the license, kind and source its attributes record. Other files give none."""
+def data_entries(files: list[str]) -> list[dict]:
+    """Card ``data`` entries for the files among ``files`` that record the command that wrote them (`corrmamba
+    data posed`, `data render`): the command, the pairs and, for posed photographs, per scene the license, kind
+    and source. Other files give none."""
     import h5py
 
     from model.data.posed import file_stats
@@ -47,15 +48,18 @@ def posed_data_entries(files: list[str]) -> list[dict]:
             continue
         with h5py.File(file, "r") as f:
             attrs = dict(f.attrs)
-        if attrs.get("source") != "corrmamba data posed":
+            pairs = len(f["xs"]) if "xs" in f else 0
+        if "command" not in attrs:
             continue
-        scenes = json.loads(attrs["scenes"])
-        per_scene = file_stats(file, float(attrs["inlier_px"]), float(attrs["outlier_px"]))["pairs_per_scene"]
-        licenses, kinds, sources = (json.loads(attrs[k]) for k in ("licenses", "kinds", "sources"))
-        entries.append({"file": file, "command": str(attrs["command"]), "split": str(attrs["split"]),
-                        "pairs": sum(per_scene.values()),
-                        "scenes": {name: {"pairs": per_scene.get(name, 0), "license": licenses[name],
-                                          "kind": kinds[name], "source": sources[name]} for name in scenes}})
+        entry = {"file": file, "command": str(attrs["command"]), "split": str(attrs["split"]), "pairs": pairs}
+        if attrs.get("source") == "corrmamba data posed":
+            scenes = json.loads(attrs["scenes"])
+            per_scene = file_stats(file, float(attrs["inlier_px"]), float(attrs["outlier_px"]))["pairs_per_scene"]
+            licenses, kinds, sources = (json.loads(attrs[k]) for k in ("licenses", "kinds", "sources"))
+            entry["pairs"] = sum(per_scene.values())
+            entry["scenes"] = {name: {"pairs": per_scene.get(name, 0), "license": licenses[name],
+                                      "kind": kinds[name], "source": sources[name]} for name in scenes}
+        entries.append(entry)
     return entries
 
 
@@ -74,8 +78,8 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
     check_evaluation(eval_json or {}, sha)
     check_evaluation(selection or {}, sha)
     files = [f for key in ("data", "val") for f in str(meta.get(key) or "").split(",") if f]
-    posed = posed_data_entries(list(dict.fromkeys(files)))
-    lineage = [d for d in (previous or {}).get("data", []) if d["file"] not in {e["file"] for e in posed}]
+    recorded = data_entries(list(dict.fromkeys(files)))
+    lineage = [d for d in (previous or {}).get("data", []) if d["file"] not in {e["file"] for e in recorded}]
     card = {
         "name": "CorrMamba",
         "version": ckpt["version"],
@@ -102,7 +106,7 @@ def ship(ckpt_path: str | Path, out: str | Path = ck.DEFAULT_WEIGHTS, eval_json:
         "validation": ckpt.get("metrics", {}),
         "selection": selection or {},
         "evaluation": eval_json or {},
-        "data": lineage + posed,
+        "data": lineage + recorded,
         "notes": notes,
     }
     if previous:

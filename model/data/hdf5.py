@@ -131,6 +131,9 @@ def generate_file(
             if written >= pairs:
                 pool.terminate()
                 break
+        else:  # every job ran: let the workers exit on their own (terminate signals them)
+            pool.close()
+            pool.join()
         bar.close()
     if written == 0 or (written < pairs and not allow_fewer):
         raise RuntimeError(f"only {written} of {pairs} pairs were generated")

@@ -21,7 +21,9 @@ DEFAULT_WEIGHTS = WEIGHTS_DIR / "corrmamba.pt"
 
 def save_checkpoint(path: str | Path, model: CorrMamba, version: str, trained: bool = True,
                     compact: bool = False, **extra: Any) -> Path:
-    """Write atomically (tmp + rename) so an interrupted save never leaves a broken file."""
+    """Write atomically (tmp + rename) so an interrupted save never leaves a broken file. The bytes do not
+    depend on the file name (torch names the archive after a path it is given, not after a file object), so a
+    candidate keeps its SHA-256, and the evaluations that name it, when it is copied into place."""
     state = model.state_dict()
     if compact:  # fp16 storage for float weights: half the size, well inside fp32 inference tolerance
         state = {k: (v.half() if v.is_floating_point() else v) for k, v in state.items()}
@@ -30,7 +32,8 @@ def save_checkpoint(path: str | Path, model: CorrMamba, version: str, trained: b
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(ckpt, tmp)
+    with open(tmp, "wb") as fh:
+        torch.save(ckpt, fh)
     tmp.replace(path)
     return path
 

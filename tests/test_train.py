@@ -226,6 +226,8 @@ def test_ship_accepts_only_figures_measured_on_the_shipped_file(tmp_path):
     other = {"model": {"weights": str(src), "sha256": ck.file_sha256(src)}, "methods": {}}
     with pytest.raises(ValueError, match="'fp32'.*not on the shipped file"):
         ship(src, out, {"real": doc, "fp32": other})
+    # The bytes do not depend on the file's name: a candidate exported elsewhere is promoted by a copy.
+    assert ship(src, tmp_path / "candidate_step3.pt")["sha256"] == sha
     card["pose_rule"] = "vote"  # a card the service cannot serve fails at load, not at the first /pose
     out.with_suffix(".json").write_text(json.dumps(card))
     with pytest.raises(ValueError, match="pose_rule 'vote'"):

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import shlex
 import sys
 import time
 
-from model.data.hdf5 import generate_file, print_summary
+from model.data.hdf5 import command_line, generate_file, print_summary
 from model.data.posed import (
     PosedJob,
     PosedScene,
@@ -50,17 +49,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print a one-line JSON summary last on stdout")
 
 
-def command_line(args: argparse.Namespace) -> str:
+def posed_command_line(args: argparse.Namespace) -> str:
     """The command that makes these files again (every option spelled out, defaults included)."""
-    argv = ["corrmamba", "data", "posed"] + ([args.root] if args.root else [])
+    words = ["data", "posed"] + ([args.root] if args.root else [])
     for model, images in zip(args.colmap, args.images, strict=True):
-        argv += ["--colmap", model, "--images", images]
-    for key in ("scenes", "out_train", "out_val", "val_scenes", "val_fraction", "pairs_per_scene", "bins",
-                "min_covisible", "inlier_px", "outlier_px", "seed"):
-        value = getattr(args, key)
-        if value is not None:
-            argv += ["--" + key.replace("_", "-"), str(value)]
-    return shlex.join(argv)
+        words += ["--colmap", model, "--images", images]
+    return command_line(words, args, ("scenes", "out_train", "out_val", "val_scenes", "val_fraction",
+                                      "pairs_per_scene", "bins", "min_covisible", "inlier_px", "outlier_px",
+                                      "seed"))
 
 
 def _scenes(args: argparse.Namespace) -> list[PosedScene]:
@@ -90,7 +86,7 @@ def main(args: argparse.Namespace) -> int:
         raise ValueError(f"scenes are held out ({', '.join(split.val)}): give --out-val")
     if not split.train:
         raise ValueError("no scene is left for training")
-    command = command_line(args)
+    command = posed_command_line(args)
     start = time.perf_counter()
     summary: dict = {"command": command, "train_scenes": split.train, "val_scenes": split.val}
     by_name = {s.name: s for s in scenes}

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import math
-import shlex
 
-from model.data.hdf5 import add_common_arguments, generate_file, print_summary
+from model.data.hdf5 import add_common_arguments, command_line, generate_file, print_summary
 from model.data.render import PROFILE_NAMES, RenderJob
 from model.data.textures import textures_for
 
@@ -39,9 +38,8 @@ def main(args: argparse.Namespace) -> int:
     seed = args.seed * 10 + {"train": 0, "val": 1, "test": 2}[args.split]
     job = RenderJob(args.split, args.views, args.min_true, offset=args.part * 1_000_000, profile=args.profile)
     # Provenance in the file: `corrmamba ship` lists it in the card's data with the command that remakes it.
-    command = shlex.join(["corrmamba", "data", "render", "--out", args.out, "--pairs", str(args.pairs), "--seed",
-                          str(args.seed), "--split", args.split, "--views", str(args.views), "--min-true",
-                          str(args.min_true), "--profile", args.profile, "--part", str(args.part)])
+    command = command_line(["data", "render"], args, ("out", "pairs", "seed", "split", "views", "min_true",
+                                                       "profile", "part"))
     summary = generate_file(args.out, args.pairs, seed, args.workers, job, jobs,
                             f"render[{args.split}, {args.profile}]",
                             attrs={"source": "corrmamba data render", "split": args.split, "command": command})

@@ -56,7 +56,6 @@ def data_entries(files: list[str]) -> list[dict]:
             scenes = json.loads(attrs["scenes"])
             per_scene = file_stats(file, float(attrs["inlier_px"]), float(attrs["outlier_px"]))["pairs_per_scene"]
             licenses, kinds, sources = (json.loads(attrs[k]) for k in ("licenses", "kinds", "sources"))
-            entry["pairs"] = sum(per_scene.values())
             entry["scenes"] = {name: {"pairs": per_scene.get(name, 0), "license": licenses[name],
                                       "kind": kinds[name], "source": sources[name]} for name in scenes}
         entries.append(entry)

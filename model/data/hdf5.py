@@ -14,6 +14,7 @@ import json
 import multiprocessing as mp
 import os
 import resource
+import shlex
 import signal
 import sys
 import time
@@ -131,9 +132,6 @@ def generate_file(
             if written >= pairs:
                 pool.terminate()
                 break
-        else:  # every job ran: let the workers exit on their own (terminate signals them)
-            pool.close()
-            pool.join()
         bar.close()
     if written == 0 or (written < pairs and not allow_fewer):
         raise RuntimeError(f"only {written} of {pairs} pairs were generated")
@@ -170,6 +168,17 @@ class _Call:
         # trace); the pool stops its workers with SIGTERM, which is no failure.
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
         return records
+
+
+def command_line(words: list[str], args: argparse.Namespace, keys: tuple[str, ...]) -> str:
+    """``corrmamba WORDS --key value ...`` for the options ``keys`` of ``args`` that are set: the command that
+    makes a file again (defaults spelled out), which the file records and the model card quotes."""
+    argv = ["corrmamba", *words]
+    for key in keys:
+        value = getattr(args, key)
+        if value is not None:
+            argv += ["--" + key.replace("_", "-"), str(value)]
+    return shlex.join(argv)
 
 
 def add_common_arguments(parser: argparse.ArgumentParser) -> None:

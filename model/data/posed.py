@@ -141,10 +141,11 @@ def read_colmap_model(model: str | Path, images: str | Path, name: str | None = 
             model_name, int(cam.width), int(cam.height), [float(v) for v in cam.params])
         out.append(PosedImage(im.name, path, _corner_to_center(cam.calibration_matrix()), T[:, :3], T[:, 3],
                               distorted))
-    meta_file = images.parent / "source.json"
+    collection = images.resolve().parent
+    meta_file = collection / "source.json"
     meta = json.loads(meta_file.read_text()) if meta_file.is_file() else {}
     source = f"{meta['source']}, reconstructed as {model}" if "source" in meta else str(model)
-    return PosedScene(name or images.resolve().parent.name, out, str(meta.get("license", "not stated")),
+    return PosedScene(name or collection.name, out, str(meta.get("license", "not stated")),
                       str(meta.get("kind", "colmap")), source)
 
 

@@ -49,7 +49,7 @@ class ModelInfo:
     version: str
     params: int
     scan_impl: str  # "cpu_kernel" or "reference"
-    dtype: str  # "fp32" | "bf16"
+    dtype: str  # "fp32" | "bf16" | "int8" (model.runtime.DTYPES)
     trained: bool
     weights: str  # path of the checkpoint, or "untrained (random init)"
     threshold: float
@@ -68,6 +68,10 @@ def _gemm_path(dtype: str) -> str:
     cls = cpu_class()
     if dtype == cls.dtype:
         return cls.gemms
+    if dtype == "bf16" and cls.dtype == "int8":  # the class's int8 on a CPU without AVX512_VNNI
+        return "the extension's VDPBF16PS GEMMs on the tile layout"
+    if dtype == "int8":
+        return "the extension's VPDPBUSD GEMMs: int8 weights per column, int8 rows per call"
     if dtype == "bf16":
         return "the extension's bf16 GEMMs" if bf16_gemm_ext() is not None else (
             "PyTorch's bf16 GEMMs (oneDNN)" if bf16_gemms_native() else "PyTorch's plain bf16 GEMMs")
@@ -119,12 +123,14 @@ class Predictor:
         self.threshold = float(threshold)
         self.dtype = info.dtype
         self.max_threads = torch.get_num_threads()  # the budget; ``forward_threads`` picks per forward
-        from model.fast import FastCorrMamba, freeze, native_forward
+        from model.fast import FastCorrMamba, freeze, native_forward, use_int8_gemms
         from model.native import load
         from model.network import set_compute_dtype
 
         self._ext = load()  # its kernels' thread team (``model.runtime.team_threads``)
-        set_compute_dtype(self.model, torch.bfloat16 if info.dtype == "bf16" else torch.float32)
+        set_compute_dtype(self.model, torch.float32 if info.dtype == "fp32" else torch.bfloat16)
+        if info.dtype == "int8":
+            use_int8_gemms(self.model)
         freeze(self.model)  # the predictor's weights never change
         self.fast = FastCorrMamba(self.model)
         # The whole forward as one extension call where it applies (``native_forward``); CORRMAMBA_NATIVE=0:
@@ -138,7 +144,7 @@ class Predictor:
         """``weights`` None = the shipped checkpoint; when none is shipped, an untrained (random, seed 0)
         network with ``info.trained`` False — said loudly, never silently."""
         from model import checkpoint as ck
-        from model.fast import bf16_gemms_native
+        from model.fast import bf16_gemms_native, int8_gemm_ext
         from model.native import cpu_isa_level, load
         from model.network import CorrMamba, count_parameters
         from model.runtime import cpu_class, resolve_dtype
@@ -146,6 +152,9 @@ class Predictor:
 
         dtype = resolve_dtype(dtype)
         load()
+        if dtype == "int8" and int8_gemm_ext() is None:
+            raise ValueError("dtype int8 needs the extension's int8 GEMMs (AVX512_VNNI beside AVX512_BF16), which "
+                             "this CPU or the ISA cap lacks; --dtype auto picks what it has")
         if dtype == "bf16" and not bf16_gemms_native():
             log.warning("bf16 on a CPU without bf16 GEMMs (no AMX, no AVX-512 BF16): PyTorch's plain bf16 GEMMs "
                         "run 6-10x slower than fp32 here; --dtype auto picks fp32")

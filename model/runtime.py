@@ -28,7 +28,7 @@ _HEAP_BLOCKS = 1 << 30  # blocks up to 1 GiB come from the heap; the heap keeps 
 # of an inference forward runs on the extension's team (bf16 on its bf16 GEMMs, fp32 on linear_f32); what torch
 # still runs is small, and a second OpenMP thread beside the team pays only from a few thousand points in fp32
 # and never in bf16 (docs/model.md, Speed).
-PARALLEL_MIN_POINTS = {"fp32": 3000, "bf16": None}
+PARALLEL_MIN_POINTS = {"fp32": 3000, "bf16": None, "int8": None}
 
 
 @functools.cache
@@ -74,7 +74,8 @@ def team_threads(limit: int) -> int:
     return limit if limit > 1 and omp_passive() else 0
 
 
-DTYPES = ("auto", "fp32", "bf16")
+# int8: bf16 whose layers' GEMMs run on int8 weights and rows (model/fast/gemm.py, use_int8_gemms).
+DTYPES = ("auto", "fp32", "bf16", "int8")
 
 
 @dataclass(frozen=True)
@@ -90,7 +91,8 @@ class CpuClass:
 # One row per ISA level (``model.native.ISA_LEVELS``); the speed behind each choice: docs/model.md, Speed.
 CPU_CLASSES = {
     "amx": CpuClass("amx", "bf16", "the extension's AMX tiles", "Intel Sapphire Rapids and later"),
-    "avx512_bf16": CpuClass("avx512_bf16", "bf16", "the extension's VDPBF16PS GEMMs on the tile layout",
+    "avx512_bf16": CpuClass("avx512_bf16", "int8", "the extension's VPDPBUSD GEMMs: int8 weights per column, "
+                            "int8 rows per call (bf16 where the CPU lacks AVX512_VNNI)",
                             "AMD Zen 4/5 (Genoa, Turin), Intel Cooper Lake"),
     "avx512": CpuClass("avx512", "fp32", "the extension's linear_f32 (AVX-512)",
                        "Intel Skylake-SP, Cascade Lake, Ice Lake"),
@@ -107,7 +109,13 @@ def cpu_class() -> CpuClass:
 
 
 def resolve_dtype(dtype: str) -> str:
-    """The compute dtype a predictor runs: ``auto`` is the CPU class's (``CPU_CLASSES``)."""
+    """The compute dtype a predictor runs: ``auto`` is the CPU class's (``CPU_CLASSES``), whose int8 is bf16
+    where the extension's int8 GEMMs do not run (``model.fast.int8_gemm_ext``: no AVX512_VNNI)."""
     if dtype not in DTYPES:
         raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
-    return cpu_class().dtype if dtype == "auto" else dtype
+    if dtype != "auto":
+        return dtype
+    from model.fast.ext import int8_gemm_ext
+
+    auto = cpu_class().dtype
+    return "bf16" if auto == "int8" and int8_gemm_ext() is None else auto

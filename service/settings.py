@@ -33,7 +33,7 @@ class Settings:
     host: str = _opt("0.0.0.0", "interface to bind (0.0.0.0 inside a container)")
     port: int = _opt(8000, "TCP port")
     weights: str | None = _opt(None, "checkpoint path; empty = the shipped default weights")
-    dtype: str = _opt("auto", "model compute dtype: auto (bf16 on CPUs with AMX, else fp32), fp32 or bf16")
+    dtype: str = _opt("auto", "compute dtype: auto (the CPU class's), fp32, bf16 or int8")
     threshold: float | None = _opt(None, "inlier logit threshold; empty = the checkpoint's")
     threads: int = _opt(0, "torch intra-op threads; 0 = the CPU limit (cgroup quota / affinity)")
     max_batch_requests: int = _opt(

@@ -22,6 +22,8 @@ REALPAIRS = ROOT.parent / "shared" / "data" / "realpairs"
 # lesser CPUs; under CORRMAMBA_ISA=none there are none and only the plain twins run.
 _RANK = {level: i for i, level in enumerate(native.ISA_LEVELS)}
 HOST_ISA_LEVELS = [lv for lv in native.ISA_LEVELS[1:] if _RANK[lv] <= _RANK[native.isa_level()]]
+# Whether the int8 GEMMs (dtype int8) run here: the bf16 GEMMs' levels and AVX512_VNNI.
+INT8_GEMMS = native.load() is not None and native.load().int8_gemm_available()
 
 
 def pytest_report_header(config) -> list[str]:
@@ -32,7 +34,8 @@ def pytest_report_header(config) -> list[str]:
     return [f"CPU class: {cls.name} (auto: {cls.dtype} on {cls.gemms}; ISA cap from CORRMAMBA_ISA: "
             f"{native.isa_level() if native.isa_level() != native.cpu_isa_level() else 'none'})",
             f"kernel copies tested at ISA levels: {', '.join(HOST_ISA_LEVELS) or 'none (the plain twins only)'}; "
-            f"not run: {', '.join(missing) or 'none'}"]
+            f"not run: {', '.join(missing) or 'none'}",
+            f"int8 GEMMs: {'tested' if INT8_GEMMS else 'not run (no AVX512_VNNI with AVX512_BF16 here)'}"]
 
 
 @pytest.fixture(params=HOST_ISA_LEVELS)

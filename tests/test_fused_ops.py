@@ -12,6 +12,7 @@ from model.fast import FastCorrMamba, freeze, gemm, prepare_training
 from model.fast import forward as fast
 from model.fast import ops as fops
 from model.fast import training as fast_training
+from model.fast.ext import int8_gemm_ext
 from model.native import load
 from model.network import LGPL, CorrMamba, DecisionTrace, MambaBlock, NormAct, OrderAwareBlock
 
@@ -451,6 +452,128 @@ def test_gemm_epilogue_moments_match_the_moments_of_its_output():
         for got, want in zip(ext.amx_linear_moments(x, tiles, 96, b, None, True, None, None),
                              ext.amx_linear_moments(x, tiles, 96, b, None, True, None, None, full), strict=True):
             assert torch.equal(got, want)
+
+
+def needs_int8(test):
+    """Runs ``test`` at the bf16 GEMMs' ISA levels, where this CPU has the int8 ones too (AVX512_VNNI)."""
+    test = pytest.mark.isa_min("avx512_bf16")(test)
+    return pytest.mark.skipif(int8_gemm_ext() is None, reason="the int8 GEMMs need AVX512_VNNI and AVX512_BF16")(test)
+
+
+def _quantized(t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The int8 twin's quantization (model/csrc/amx.cpp) in torch: each row's integers round(v · 127/m), m its
+    largest |v| (0 for a zero row), and its scale m / 127, all in fp32."""
+    m = t.abs().amax(-1, keepdim=True)
+    inv = torch.where(m > 0, torch.full_like(m, 127) / m, torch.zeros_like(m))  # (127 / m is 127 · (1 / m))
+    return torch.round(t * inv), (m / 127)[..., 0]
+
+
+def _int8_products(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """x Wᵀ as the int8 GEMM makes it from the bf16 values x holds and the weight w: exact integer sums,
+    times the row and column scales (their product first), in fp32."""
+    qx, sx = _quantized(x.float())
+    qw, sw = _quantized(w.float())
+    sums = (qx.double() @ qw.double().T).float()  # integers below 2^24: exact
+    return sums * (sw * sx[..., None])
+
+
+@needs_int8
+@pytest.mark.parametrize("rows,k,n_out", [(1, 32, 32), (37, 128, 1), (64, 128, 128), (203, 384, 128),
+                                          (2000, 128, 500), (45, 256, 40)])
+def test_int8_linear_is_its_quantized_twin_with_tails_bias_and_every_epilogue(rows, k, n_out):
+    """The int8 GEMM (i8_pack'ed weights, rows quantized as they are staged): the bits of the quantized
+    products in fp32, for row counts and widths off the 32 x 32 grid; the bf16 GEMM's epilogues on them."""
+    g = torch.Generator().manual_seed(rows + k + n_out)
+    x = torch.randn(1, rows, k, generator=g).bfloat16()
+    x[0, 0] = 0  # a zero row: scale 0, the bias alone
+    w, b = torch.randn(n_out, k, generator=g), torch.randn(n_out, generator=g)
+    q = ext.i8_pack(w)
+    ref = _int8_products(x, w)
+    assert torch.equal(ext.amx_linear(x, q, n_out, None, None, False), ref)
+    assert torch.equal(ext.amx_linear(x, q, n_out, b, None, False), ref + b)
+    assert torch.equal(ext.amx_linear(x, q, n_out, b, None, True), (ref + b).bfloat16())
+    # Close to the float products: ~1 % of their scale at these sizes.
+    exact = x.float() @ w.T
+    assert (ref - exact).norm() <= 0.02 * exact.norm()
+    # fp32 rows are staged as their bf16 values, as the bf16 GEMM stages them.
+    xf = torch.randn(1, rows, k, generator=g)
+    assert torch.equal(ext.amx_linear(xf, q, n_out, b, None, False), ext.amx_linear(ext.cast(xf, True), q, n_out, b,
+                                                                                   None, False))
+    for add in (torch.randn(1, rows, n_out, generator=g), torch.randn(1, rows, n_out, generator=g).bfloat16()):
+        assert torch.equal(ext.amx_linear(x, q, n_out, b, add, False), ref + b + add.float())
+    scale = torch.rand(1, rows, generator=g)
+    assert torch.equal(ext.amx_linear(x, q, n_out, b, None, False, scale), ref * scale[..., None] + b)
+    n = max(1, n_out - 7)
+    e, inv = ext.amx_linear_softmax(x, q, n_out, b, torch.tensor([n]))
+    want = torch.zeros_like(ref)
+    want[..., :n] = torch.softmax(ref[..., :n] + b[:n], dim=-1)
+    assert torch.allclose(e.float() * inv[..., None], want, atol=1e-6, rtol=8e-3)
+    y, mean, var = ext.amx_linear_moments(x, q, n_out, b, None, False, None, None)
+    assert torch.equal(y, ref + b)
+    assert torch.allclose(mean[0, 0], y[0].mean(0), atol=1e-5, rtol=1e-5)
+    assert torch.allclose(var[0, 0], y[0].var(0, unbiased=False), atol=1e-5, rtol=1e-4)
+
+
+@needs_int8
+def test_int8_linear_keeps_nan_rows_and_refuses_foreign_operands():
+    x = torch.randn(1, 40, 64).bfloat16()
+    x[0, 3, 5], x[0, 7, 1] = float("nan"), float("inf")
+    w = torch.randn(16, 64)
+    y = ext.amx_linear(x, ext.i8_pack(w), 16, None, None, False)
+    bad = torch.zeros(40, dtype=torch.bool)
+    bad[[3, 7]] = True
+    assert y[0, bad].isnan().all() and torch.isfinite(y[0, ~bad]).all()
+    with pytest.raises(RuntimeError, match="K must be"):
+        ext.i8_pack(torch.randn(8, 33))
+    with pytest.raises(RuntimeError, match="must be finite"):
+        ext.i8_pack(torch.full((8, 32), float("nan")))
+    with pytest.raises(RuntimeError, match="must come from i8_pack"):
+        ext.amx_linear(x, torch.zeros(1, 18, 16, 4, dtype=torch.int8), 16, None, None, False)
+
+
+@needs_int8
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_int8_norm_unit_prologue_gives_the_separate_ops_values(dtype):
+    """With int8 weights too, relu(a x + s) staged inside the GEMM (amx_linear's pre_a, pre_s and
+    amx_norm_linear) gives the bits of norm_act's bf16 output fed to the same GEMM."""
+    x, m, lengths = _padded(3, 203, 128, seed=7)
+    x = x.to(dtype)
+    unit = _trained_bn(NormAct(128)).eval()
+    q = ext.i8_pack(torch.randn(96, 128))
+    b, r = torch.randn(96), torch.randn(3, 203, 96)
+    with torch.inference_mode():
+        (a, s), = fops.norm_affines(x, m, lengths, unit)
+        scale, shift = unit.bn.eval_affine()
+        h = ext.norm_act(x, lengths, scale, shift, network.CN_EPS, True)
+        for add, out_bf16 in ((None, True), (r, False)):
+            want = ext.amx_linear(h, q, 96, b, add, out_bf16)
+            assert torch.equal(ext.amx_linear(x, q, 96, b, add, out_bf16, None, a, s), want)
+            got = ext.amx_norm_linear(x, q, 96, b, add, out_bf16, lengths, scale, shift, network.CN_EPS, [], False)
+            assert torch.equal(got[0], want)
+
+
+@needs_int8
+def test_int8_gemms_pack_every_layer_but_the_scorers_and_predictors():
+    """use_int8_gemms: each layer's weights packed to int8 (their own cache slots), but the CSLB scorer,
+    whose scores are sorted, and the inlier predictor; the packed GEMM is the int8 kernel's."""
+    torch.manual_seed(0)
+    model = CorrMamba()
+    network.set_compute_dtype(model, torch.bfloat16)
+    model.eval().requires_grad_(False)
+    gemm.use_int8_gemms(model)
+    layer = model.layers[0]
+    for lin, int8 in ((layer.camf.mamba.in_proj, True), (layer.pre[0].l1, True), (layer.cslb.l1, False),
+                      (layer.cslb.l2, False), (layer.predictor, False)):
+        w = gemm.packed(lin)
+        assert (w.tiles.dtype == torch.int8) == int8
+        assert set(lin.__dict__["_packed"]) == {"weight:int8" if int8 else "weight"}
+    lin = layer.camf.mamba.in_proj
+    x = torch.randn(1, 70, lin.in_features).bfloat16()
+    with torch.inference_mode():
+        assert torch.equal(gemm.linear(lin, x), ext.amx_linear(x, ext.i8_pack(lin.weight), lin.out_features,
+                                                               lin.bias, None, True))
+    pu, _ = gemm.unpool_weights(layer.oa)
+    assert pu.tiles.dtype == torch.int8
 
 
 @pytest.mark.parametrize("n", [1, 7, 2000, 8192])

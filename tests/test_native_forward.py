@@ -1,8 +1,8 @@
 """The native forward (model/csrc/forward.cpp, built by model/fast/native.py) against the Python fast forward
 it replaces (model/fast/forward.py): the same kernels on the same operands, so every output must be equal bit
 for bit, alone and padded into a batch; and against the plain network. It runs fp32 with every GEMM on
-linear_f32 at every ISA level, and bf16 on the bf16 GEMMs (AVX512_BF16 or AMX); each test runs at every ISA
-level this host runs, in each dtype that level has it for."""
+linear_f32 at every ISA level, bf16 on the bf16 GEMMs (AVX512_BF16 or AMX) and int8 on their int8 weights
+(AVX512_VNNI); each test runs at every ISA level this host runs, in each dtype that level has it for."""
 
 from __future__ import annotations
 
@@ -16,11 +16,12 @@ from model.fast import native as fast_native
 from model.network import DecisionTrace
 from model.predictor import MatchInput, Predictor, pad_batch
 
-from conftest import _RANK, HOST_ISA_LEVELS
+from conftest import _RANK, HOST_ISA_LEVELS, INT8_GEMMS
 
 
 def _native_dtypes(level: str) -> list[str]:
-    return ["fp32"] + (["bf16"] if _RANK[level] >= _RANK["avx512_bf16"] else [])
+    bf16 = _RANK[level] >= _RANK["avx512_bf16"]
+    return ["fp32"] + (["bf16"] if bf16 else []) + (["int8"] if bf16 and INT8_GEMMS else [])
 
 
 CASES = [(lv, dt) for lv in HOST_ISA_LEVELS for dt in _native_dtypes(lv)]
@@ -63,7 +64,7 @@ def _assert_equal(out: dict, ref: dict) -> None:
 @pytest.mark.parametrize("level", HOST_ISA_LEVELS)
 def test_attached_only_where_it_applies(monkeypatch, level):
     with native.isa_override(level):
-        for dtype in ("bf16", "fp32"):
+        for dtype in dict.fromkeys(["bf16", "fp32", *_native_dtypes(level)]):
             p = Predictor.load(dtype=dtype)
             assert (p.fast.native is not None) == (dtype in _native_dtypes(level))
             assert p.forward_path == ("native" if dtype in _native_dtypes(level) else "plain")
@@ -196,7 +197,7 @@ def test_runs_without_the_gil(pred):
     assert spins > 1000
 
 
-@pytest.mark.parametrize("dtype", ["bf16", "fp32"])
+@pytest.mark.parametrize("dtype", ["bf16", "fp32"] + (["int8"] if INT8_GEMMS else []))
 def test_empty_sets_get_empty_outputs(dtype):
     """A set without correspondences, alone or in a batch, gets empty outputs (it used to crash the process:
     a zero-row GEMM divided by zero)."""
@@ -217,7 +218,7 @@ def test_close_to_the_plain_network(pred):
     out = pred._forward(sets)
     with torch.inference_mode():
         ref = pred.model(*pad_batch(sets))
-    flips, mean_bound = {"fp32": (0.005, 1e-2), "bf16": (0.06, 2.5e-2)}[pred.info.dtype]
+    flips, mean_bound = {"fp32": (0.005, 1e-2), "bf16": (0.06, 2.5e-2), "int8": (0.06, 2.5e-2)}[pred.info.dtype]
     for i, s in enumerate(sets):
         p, q = (torch.sigmoid(o["logits"][-1][i, : len(s)]) for o in (out, ref))
         assert int(((p > 0.5) != (q > 0.5)).sum()) <= max(3, int(flips * len(s)))
@@ -227,7 +228,7 @@ def test_close_to_the_plain_network(pred):
 def test_operand_names_are_checked_on_both_sides(pred):
     """The builder's dict and forward.cpp's reads are one schema: a name either side spells differently fails
     at construction, an unread one as firmly as a missing one."""
-    kind = fast_native.AmxWeight if pred.info.dtype == "bf16" else fast_native.F32Weight
+    kind = fast_native.F32Weight if pred.info.dtype == "fp32" else fast_native.AmxWeight
     layers = [fast_native._layer_operands(layer, kind) for layer in pred.model.layers]
     tensors, ints = [dict(t) for t, _ in layers], [dict(i) for _, i in layers]
     settings = {"knn": pred.model.config.knn, "scan_chunk": scan.CHUNK, "side_channels": 3}

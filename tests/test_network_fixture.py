@@ -21,21 +21,26 @@ import torch
 from model.network import DecisionTrace
 from model.predictor import MatchInput, Predictor
 
+from conftest import INT8_GEMMS
+
 FIXTURE = Path(__file__).parent / "fixtures" / "network_fp32.npz"
 # bf16 GEMMs carry ~3 significant digits through 4 layers: replaying the same choices, single probabilities
 # moved by up to 0.076 with the first weights and 0.047 with the shipped ones (0.045 on the AMX path, whose
 # residual adds are fused before rounding). bf16 is judged by pose accuracy instead (docs/model.md, Speed).
-TOL = {"fp32": 1e-4, "bf16": 0.1}
+# int8 (rows and weights quantized to 8 bits in the layers' GEMMs, bf16 elsewhere), the same way: with the
+# shipped weights it moved single probabilities by up to 0.079 replaying (bf16 0.024 there), flipped at most
+# 0.9 % of the decisions with its own choices and moved a set by a mean of at most 1.3e-2.
+TOL = {"fp32": 1e-4, "bf16": 0.1, "int8": 0.1}
 # Fraction of inlier decisions that may flip when the implementation makes its own choices: fp32 flipped
 # at most 0.2 % (near-tie swaps); bf16 flipped 6 of 106 on the smallest set with the first weights.
-FLIPS = {"fp32": 0.005, "bf16": 0.06}
+FLIPS = {"fp32": 0.005, "bf16": 0.06, "int8": 0.06}
 MIN_WELL_POSED = 16  # with ~8 points the eight-point solve is ill-posed and amplifies any rounding
 # Mean |Δp| a set may move by its own choices. One swap of near-tied entries moved single probabilities of
 # the reference itself by up to 0.05 (two threads instead of one), and exactly tied duplicate points
 # (which real SIFT sets hold) had no defined kNN order before: only the mean and the decisions are stable.
 # With the 0.1.0+step5750 weights the reference's own two-thread run moves synth3 by a mean of 2.2e-3, and
 # the fast path's swaps there by 5.2e-3 (6 of 1987 decisions).
-MEAN_BOUND = {"fp32": 1e-2, "bf16": 2.5e-2}
+MEAN_BOUND = {"fp32": 1e-2, "bf16": 2.5e-2, "int8": 2.5e-2}
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +68,7 @@ def _sign_free_diff(a: np.ndarray, b: np.ndarray) -> float:
     return float(min(np.abs(a - b).max(), np.abs(a + b).max()))
 
 
-@pytest.fixture(scope="module", params=["fp32", "bf16"])
+@pytest.fixture(scope="module", params=["fp32", "bf16"] + (["int8"] if INT8_GEMMS else []))
 def predictor(request) -> Predictor:
     p = Predictor.load(dtype=request.param)
     if not p.info.trained:

@@ -47,14 +47,20 @@ def test_predictor_picks_threads_per_forward_by_size(monkeypatch):
         torch.set_num_threads(before)
 
 
-@pytest.mark.parametrize("level, dtype", [("amx", "bf16"), ("avx512_bf16", "bf16"), ("avx512", "fp32"),
-                                          ("avx2", "fp32"), ("none", "fp32")])
-def test_cpu_class_table_by_isa_level(monkeypatch, level, dtype):
-    """The class and ``auto``'s dtype follow the ISA level (the CPU's capabilities, mocked here)."""
+@pytest.mark.parametrize("level, vnni, dtype", [("amx", True, "bf16"), ("avx512_bf16", True, "int8"),
+                                                ("avx512_bf16", False, "bf16"), ("avx512", True, "fp32"),
+                                                ("avx2", False, "fp32"), ("none", False, "fp32")])
+def test_cpu_class_table_by_isa_level(monkeypatch, level, vnni, dtype):
+    """The class and ``auto``'s dtype follow the ISA level and AVX512_VNNI (the CPU's capabilities, mocked
+    here): int8 on the AVX-512 + BF16 class where the int8 GEMMs run, else that class's bf16."""
+    from model.fast import ext
+
     monkeypatch.setattr(native, "isa_level", lambda: level)
+    monkeypatch.setattr(ext, "int8_gemm_ext", lambda: object() if vnni else None)
     assert runtime.cpu_class().name == level
     assert runtime.resolve_dtype("auto") == dtype
     assert runtime.resolve_dtype("fp32") == "fp32" and runtime.resolve_dtype("bf16") == "bf16"
+    assert runtime.resolve_dtype("int8") == "int8"
     with pytest.raises(ValueError, match="dtype must be one of"):
         runtime.resolve_dtype("fp16")
 
@@ -74,7 +80,8 @@ def test_isa_cap_picks_the_class_and_the_auto_dtype_of_each_level_the_host_runs(
         assert native.isa_level() == expect
         assert runtime.cpu_class().name == expect
         p = Predictor.load(dtype="auto")
-        assert p.info.dtype == runtime.CPU_CLASSES[expect].dtype
+        assert p.info.dtype == runtime.resolve_dtype("auto")
+        assert p.info.dtype == runtime.CPU_CLASSES[expect].dtype or (p.info.dtype, expect) == ("bf16", "avx512_bf16")
         assert p.info.cpu_class == expect
         assert (native.load() is None) == (expect == "none")
     assert native.isa_level() == before
@@ -98,3 +105,12 @@ def test_bf16_without_bf16_gemms_is_said_at_load(monkeypatch, caplog, native):
         assert Predictor.load(dtype="bf16").info.dtype == "bf16"
     slow = [r for r in caplog.records if "without bf16 GEMMs" in r.getMessage()]
     assert len(slow) == (0 if native else 1)
+
+
+def test_int8_where_its_gemms_do_not_run_is_refused_at_load(monkeypatch):
+    """An explicit int8 without the int8 GEMMs (no AVX512_VNNI, or the ISA cap) is refused by name, at load."""
+    from model import fast
+
+    monkeypatch.setattr(fast, "int8_gemm_ext", lambda: None)
+    with pytest.raises(ValueError, match="dtype int8 needs the extension's int8 GEMMs"):
+        Predictor.load(dtype="int8")

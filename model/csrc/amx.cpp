@@ -12,10 +12,16 @@
 // in four accumulator tiles. Results are exact fp32 sums of bf16 products, as oneDNN's. Operands that change
 // per call (the order-aware block's point features and clusters) are packed on the fly, W = src (amx_pack) or
 // W = srcᵀ (amx_pack_t), and a row softmax can replace the plain epilogue (the DiffPool/unpool maps).
+//
+// int8 (i8_pack): a layer's weight quantized per output column, x per row as it is staged (symmetric, scale =
+// max |row| / 127), products by VPDPBUSD (u8 x s8, 64 MACs an instruction, twice VDPBF16PS's 32 at the same
+// rate) into exact int32 sums, dequantized into the same fp32 block the bf16 products fill: every epilogue
+// is shared. x is staged offset by 128 (u8); 128 · Σ_k w is subtracted per column. Never on tiles.
 #include <torch/extension.h>
 #include <immintrin.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -33,10 +39,12 @@ namespace corrmamba {
 
 bool bf16_gemm_available() { return use_bf16_dot(); }
 
+bool int8_gemm_available() { return use_bf16_dot() && __builtin_cpu_supports("avx512vnni"); }
+
 }  // namespace corrmamba
 
 #pragma GCC push_options
-#pragma GCC target("amx-tile,amx-bf16,avx512f,avx512bw,avx512dq,avx512vl,avx512bf16,fma,avx2")
+#pragma GCC target("amx-tile,amx-bf16,avx512f,avx512bw,avx512dq,avx512vl,avx512bf16,avx512vnni,fma,avx2")
 
 namespace corrmamba {
 namespace {
@@ -80,6 +88,70 @@ inline void dp_block(const uint16_t* a, int64_t lda, int64_t a_step, const uint1
       _mm512_storeu_ps(c + (r0 + i) * ldc, acc[i][0]);
       _mm512_storeu_ps(c + (r0 + i) * ldc + 16, acc[i][1]);
     }
+  }
+}
+
+// An i8_pack'ed weight: int8 (Np/16, KQ + 2, 16, 4), KQ = K/4: per group of 16 output columns, its K quads
+// (quad q, lane j: W_q[column j][4q .. 4q+3]), then the 16 columns' scales (fp32) and 128 · Σ_k W_q (int32).
+constexpr int64_t kI8Extra = 2;
+
+// The int8 twin of dp_block: C (32 x 32 fp32, row stride ldc) = the dequantized products of 32 staged rows
+// (u8, x_q + 128, row r at a + r lda, scales rs) and the two column groups g0, g1 (each KQ quads, then scales
+// and sums). (Σ_k a w − 128 Σ_k w) is exact in int32 and in fp32 (|Σ| < 2^24 for K <= 1024).
+//
+// acc += u8 a · s8 b by one VPDPBUSD in place: with the intrinsic, GCC 12 copied all 16 accumulators to new
+// registers on every step, which made the int8 products slower than the bf16 ones.
+inline __m512i dpbusd(__m512i acc, __m512i a, __m512i b) {
+  asm("vpdpbusd %2, %1, %0" : "+v"(acc) : "v"(a), "v"(b));
+  return acc;
+}
+
+void dp_block_i8(const uint8_t* a, int64_t lda, const float* rs, const int8_t* g0, const int8_t* g1,
+                        int64_t KQ, float* c, int64_t ldc) {
+  const int8_t* g[2] = {g0, g1};
+  for (int r0 = 0; r0 < 32; r0 += 8) {
+    __m512i acc[8][2];
+    for (int i = 0; i < 8; ++i) acc[i][0] = acc[i][1] = _mm512_setzero_si512();
+    const uint8_t* ar = a + r0 * lda;
+    for (int64_t q = 0; q < KQ; ++q) {
+      const __m512i b0 = _mm512_loadu_si512(g0 + q * 64);
+      const __m512i b1 = _mm512_loadu_si512(g1 + q * 64);
+      for (int i = 0; i < 8; ++i) {
+        int32_t quad;
+        std::memcpy(&quad, ar + i * lda + 4 * q, 4);
+        const __m512i av = _mm512_set1_epi32(quad);
+        acc[i][0] = dpbusd(acc[i][0], av, b0);
+        acc[i][1] = dpbusd(acc[i][1], av, b1);
+      }
+    }
+    for (int h = 0; h < 2; ++h) {  // the scales and sums are read here: live in the loop above, they spill
+      const __m512 cs = _mm512_loadu_ps(g[h] + KQ * 64);
+      const __m512i sums = _mm512_loadu_si512(g[h] + KQ * 64 + 64);
+      for (int i = 0; i < 8; ++i) {
+        const __m512 v = _mm512_cvtepi32_ps(_mm512_sub_epi32(acc[i][h], sums));
+        _mm512_storeu_ps(c + (r0 + i) * ldc + 16 * h, _mm512_mul_ps(v, _mm512_mul_ps(cs, _mm512_set1_ps(rs[r0 + i]))));
+      }
+    }
+  }
+}
+
+// One row of K values as u8 (x_q + 128) with its scale (max |v| / 127; 0 for a zero row, NaN for a row
+// holding NaN or inf, so that they reach the output as the bf16 products would carry them).
+inline void quantize_row(const float* v, int64_t K, uint8_t* out, float& scale) {
+  __m512 mx = _mm512_setzero_ps();
+  __mmask16 bad = 0;
+  for (int64_t k = 0; k < K; k += 16) {
+    const __m512 x = _mm512_loadu_ps(v + k);
+    mx = _mm512_max_ps(mx, _mm512_abs_ps(x));
+    bad |= _mm512_cmp_ps_mask(x, x, _CMP_UNORD_Q) | _mm512_cmp_ps_mask(_mm512_abs_ps(x), _mm512_set1_ps(INFINITY), _CMP_EQ_OQ);
+  }
+  const float m = _mm512_reduce_max_ps(mx);
+  scale = bad ? NAN : m / 127.f;
+  const __m512 inv = _mm512_set1_ps(m > 0.f && !bad ? 127.f / m : 0.f);
+  const __m512i off = _mm512_set1_epi32(128);
+  for (int64_t k = 0; k < K; k += 16) {
+    const __m512i q = _mm512_add_epi32(_mm512_cvtps_epi32(_mm512_mul_ps(_mm512_loadu_ps(v + k), inv)), off);
+    _mm_storeu_si128(reinterpret_cast<__m128i*>(out + k), _mm512_cvtepi32_epi8(q));
   }
 }
 
@@ -263,6 +335,34 @@ struct AOperand {
       stage_rows(static_cast<const uint16_t*>(x), r0, rows, K, stage);
     return stage;
   }
+  // The block of rows r0.. for dp_block_i8: each row, the bf16 values block stages, quantized by quantize_row
+  // into stage (32 x K u8), its scale into rs (32); rows past ``rows`` are x_q = 0 with scale 0. vals: K floats
+  // of scratch. Allocated on first use, freed by the caller.
+  const uint8_t* block_i8(int64_t r0, int64_t rows, int64_t K, uint8_t*& stage, float*& vals, float* rs) const {
+    if (stage == nullptr) {
+      stage = static_cast<uint8_t*>(std::aligned_alloc(64, 32 * K));
+      vals = static_cast<float*>(std::aligned_alloc(64, K * 4));
+    }
+    for (int64_t i = 0; i < rows; ++i) {
+      const int64_t set = (r0 + i) / rows_per_set;
+      const float* ar = a != nullptr ? a + set * K : nullptr;
+      const float* sr = a != nullptr ? s + set * K : nullptr;
+      for (int64_t k = 0; k < K; k += 16) {
+        __m512 v = f32 ? ld(static_cast<const float*>(x) + (r0 + i) * K + k, (__mmask16)0xFFFF)
+                       : ld(static_cast<const uint16_t*>(x) + (r0 + i) * K + k, (__mmask16)0xFFFF);
+        if (ar != nullptr) v = affine_relu(v, _mm512_loadu_ps(ar + k), _mm512_loadu_ps(sr + k));
+        if (f32 || ar != nullptr)  // rounded to bf16 as block stages it: the bf16 operand, then quantized
+          v = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32((__m256i)_mm512_cvtneps_pbh(v)), 16));
+        _mm512_storeu_ps(vals + k, v);
+      }
+      quantize_row(vals, K, stage + i * K, rs[i]);
+    }
+    for (int64_t i = rows; i < 32; ++i) {
+      std::memset(stage + i * K, 128, K);
+      rs[i] = 0.f;
+    }
+    return stage;
+  }
 };
 
 // The addend's 16 lanes at o (masked by m), plus output row r's add_row value where one is given: the fp32
@@ -318,23 +418,37 @@ void bf16_epilogue_pair(const float* acc, Bias bias, const AddT* add, uint16_t* 
   }
 }
 
+// wp: amx_pack'ed bf16 tiles, or with i8 an i8_pack'ed weight (dp_block_i8, never on tiles).
 template <typename AddT, typename OutT>
-void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
+void gemm_blocks(const AOperand& x, const void* wv, bool i8, Bias bias, const AddT* add, OutT* y, int64_t R,
                  int64_t K, int64_t N, int64_t b0, int64_t b1, const Epilogue& ep) {
   const int64_t softmax_n = ep.softmax_n, mom_rows = ep.mom_rows;
   float* mom = ep.mom;
-  const bool tiles = use_amx();
+  const bool tiles = use_amx() && !i8;
   if (tiles) load_tile_config();
-  const int64_t Np = round32(N), NB = Np / 16, KB = K / 32;
+  const int64_t Np = round32(N), NB = Np / 16, KB = K / 32, KQ = K / 4;
+  const auto* wp = static_cast<const uint16_t*>(wv);
+  const auto* w8 = static_cast<const int8_t*>(wv);
   alignas(64) float acc[32 * 32];
+  alignas(64) float rs[32];
   uint16_t* stage = nullptr;  // a last block of fewer than 32 rows, zero-padded
+  uint8_t* stage8 = nullptr;  // int8: every block, quantized
+  float* vals = nullptr;
   float* rowbuf = softmax_n >= 0 ? static_cast<float*>(std::aligned_alloc(64, 32 * Np * 4)) : nullptr;
   for (int64_t blk = b0; blk < b1; ++blk) {
     const int64_t r0 = blk * 32, rows = R - r0 < 32 ? R - r0 : 32;
-    const uint16_t* a = x.block(r0, rows, K, stage);
+    const uint16_t* a = i8 ? nullptr : x.block(r0, rows, K, stage);
+    const uint8_t* a8 = i8 ? x.block_i8(r0, rows, K, stage8, vals, rs) : nullptr;
     for (int64_t n0 = 0; n0 < Np; n0 += 32) {
       const uint16_t* b = wp + (n0 / 16) * 16 * 32;
-      if (!tiles) {
+      if (i8) {
+        const int8_t* g0 = w8 + (n0 / 16) * (KQ + kI8Extra) * 64;
+        if (rowbuf != nullptr) {
+          dp_block_i8(a8, K, rs, g0, g0 + (KQ + kI8Extra) * 64, KQ, rowbuf + n0, Np);
+          continue;
+        }
+        dp_block_i8(a8, K, rs, g0, g0 + (KQ + kI8Extra) * 64, KQ, acc, 32);
+      } else if (!tiles) {
         if (rowbuf != nullptr) {
           dp_block(a, K, 32, b, NB * 16 * 32, KB, rowbuf + n0, Np);
           continue;
@@ -422,12 +536,14 @@ void gemm_blocks(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* a
       }
   }
   std::free(stage);
+  std::free(stage8);
+  std::free(vals);
   std::free(rowbuf);
   if (tiles) _tile_release();
 }
 
 template <typename AddT, typename OutT>
-void amx_gemm(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add, OutT* y, int64_t R,
+void amx_gemm(const AOperand& x, const void* wp, bool i8, Bias bias, const AddT* add, OutT* y, int64_t R,
               int64_t K, int64_t N, const Epilogue& ep = Epilogue()) {
   const int64_t blocks = (R + 31) / 32;
   // ~64 rows x 128 outputs per grain: small GEMMs stay on one thread (no parallel region to wake). A row
@@ -436,7 +552,7 @@ void amx_gemm(const AOperand& x, const uint16_t* wp, Bias bias, const AddT* add,
   const int64_t width = std::max<int64_t>(N, 128);
   const int64_t grain = std::max<int64_t>(1, (2 * 64 * 128 * 128) / std::max<int64_t>(1, 32 * K * width));
   corrmamba::parallel_for(0, blocks, grain, [&](int64_t b0, int64_t b1) {
-    gemm_blocks(x, wp, bias, add, y, R, K, N, b0, b1, ep);
+    gemm_blocks(x, wp, i8, bias, add, y, R, K, N, b0, b1, ep);
   });
 }
 
@@ -492,6 +608,37 @@ at::Tensor amx_pack_t(const at::Tensor& src, int64_t K) {
   return pack_batched(src, D, K, [&](const auto* in, uint16_t* out, int64_t) {
     if constexpr (std::is_same_v<std::decay_t<decltype(*in)>, uint16_t>) pack_cols(in, R, D, K, out);
   });
+}
+
+at::Tensor i8_pack(const at::Tensor& w_in) {
+  TORCH_CHECK(int8_gemm_available(), "i8_pack: the int8 GEMMs need AVX512_VNNI and AVX512_BF16 (CPU or ISA cap)");
+  TORCH_CHECK(w_in.dim() == 2 && w_in.is_floating_point(), "i8_pack: w must be a float matrix (n_out, K)");
+  const at::Tensor w = w_in.to(at::kFloat).contiguous();
+  const int64_t R = w.size(0), K = w.size(1), Np = round32(R), KQ = K / 4;
+  TORCH_CHECK(K % 32 == 0 && K > 0 && R > 0, "i8_pack: K must be a positive multiple of 32, got ", K);
+  TORCH_CHECK(at::isfinite(w).all().item<bool>(), "i8_pack: w must be finite");
+  at::Tensor out = at::zeros({Np / 16, KQ + kI8Extra, 16, 4}, w.options().dtype(at::kChar));
+  auto* o = out.data_ptr<int8_t>();
+  const float* src = w.data_ptr<float>();
+  for (int64_t c = 0; c < R; ++c) {
+    const float* row = src + c * K;
+    float m = 0.f;
+    for (int64_t k = 0; k < K; ++k) m = std::max(m, std::fabs(row[k]));
+    const float inv = m > 0.f ? 127.f / m : 0.f;
+    int8_t* grp = o + (c / 16) * (KQ + kI8Extra) * 64;
+    const int64_t lane = c % 16;
+    int32_t sum = 0;
+    for (int64_t k = 0; k < K; ++k) {
+      const auto q = static_cast<int8_t>(std::max(-127.f, std::min(127.f, std::nearbyint(row[k] * inv))));
+      grp[(k / 4) * 64 + lane * 4 + k % 4] = q;
+      sum += q;
+    }
+    const float scale = m / 127.f;
+    const int32_t sum128 = 128 * sum;
+    std::memcpy(grp + KQ * 64 + lane * 4, &scale, 4);
+    std::memcpy(grp + (KQ + 1) * 64 + lane * 4, &sum128, 4);
+  }
+  return out;
 }
 
 using OptT = c10::optional<at::Tensor>;
@@ -653,7 +800,13 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
   TORCH_CHECK(!(softmax && moments), "amx_linear: softmax and moments are exclusive");
   // A per-set softmax or moments length also splits a shared weight's rows by set.
   const int64_t sets = per_set ? packed.size(0) : ((softmax || moments) && x.dim() == 3 ? x.size(0) : 1);
-  TORCH_CHECK(packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && (packed.dim() == 4 || per_set) &&
+  const bool i8 = packed.scalar_type() == at::kChar;
+  if (i8)
+    TORCH_CHECK(int8_gemm_available() && packed.is_contiguous() && packed.dim() == 4 && packed.size(0) * 16 == Np &&
+                    packed.size(1) == K / 4 + kI8Extra && packed.size(2) == 16 && packed.size(3) == 4,
+                "an int8 packed weight must come from i8_pack of a (", n_out, ", ", K, ") weight, on a CPU with "
+                "AVX512_VNNI");
+  TORCH_CHECK(i8 || packed.scalar_type() == at::kBFloat16 && packed.is_contiguous() && (packed.dim() == 4 || per_set) &&
                   packed.size(-4) * 32 == K && packed.size(-3) * 16 == Np && packed.size(-2) == 16 &&
                   packed.size(-1) == 32 && (!per_set || shared_x || (x.dim() == 3 && x.size(0) == sets)),
               "packed must come from amx_pack of a (", n_out, ", ", K, ") weight (one per set when 5-d)");
@@ -742,14 +895,15 @@ std::vector<at::Tensor> amx_linear_impl(const at::Tensor& x, const at::Tensor& p
       ep.softmax_n = std::max<int64_t>(sm_len[b], 0);
       ep.row_inv = row_inv.data_ptr<float>() + b * rows;
     }
+    const void* wb = i8 ? packed.data_ptr() : static_cast<const void*>(wp + b * wsize);
     auto run = [&](auto* out) {
       if (has_add && add->scalar_type() == at::kFloat)
-        amx_gemm(xa, wp + b * wsize, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out, ep);
+        amx_gemm(xa, wb, i8, bp, add->data_ptr<float>() + yo, out + yo, rows, K, n_out, ep);
       else if (has_add)
-        amx_gemm(xa, wp + b * wsize, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()) + yo, out + yo,
-                 rows, K, n_out, ep);
+        amx_gemm(xa, wb, i8, bp, reinterpret_cast<const uint16_t*>(add->data_ptr()) + yo, out + yo, rows, K,
+                 n_out, ep);
       else
-        amx_gemm(xa, wp + b * wsize, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out, ep);
+        amx_gemm(xa, wb, i8, bp, static_cast<const float*>(nullptr), out + yo, rows, K, n_out, ep);
     };
     if (out_bf16)
       run(reinterpret_cast<uint16_t*>(y.data_ptr()));
@@ -850,6 +1004,10 @@ namespace corrmamba {
 void register_amx(pybind11::module& m) {
   m.def("bf16_gemm_available", &bf16_gemm_available,
         "the amx_* bf16 GEMMs run here: on AMX tiles, or on AVX512_BF16 dot products without AMX");
+  m.def("int8_gemm_available", &int8_gemm_available,
+        "the amx_* GEMMs take i8_pack'ed weights here: VPDPBUSD (AVX512_VNNI) beside the bf16 GEMMs");
+  m.def("i8_pack", amx_only<&i8_pack>, "quantize W (n_out, K) per output column to int8 for the amx_* GEMMs "
+        "(K % 32 == 0); x is then quantized per row as it is staged", pybind11::arg("w"));
   m.def("amx_pack", amx_only<&amx_pack>, "pack W (n_out, K), or one per set (B, n_out, K), into AMX B tiles (K % 32 == 0); "
         "pre_a, pre_s (one K-vector per matrix): relu(W pre_a + pre_s) in place of W",
         pybind11::arg("w"), pybind11::arg("pre_a") = pybind11::none(), pybind11::arg("pre_s") = pybind11::none());

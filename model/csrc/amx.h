@@ -12,6 +12,8 @@ using OptTensor = c10::optional<at::Tensor>;
 // n rounded up to the tiles' 32: a padded K or output extent (model.fast.gemm.tile_multiple).
 constexpr int64_t round32(int64_t n) { return (n + 31) / 32 * 32; }
 bool bf16_gemm_available();  // the amx_* GEMMs: AMX tiles or AVX512_BF16 dot products
+bool int8_gemm_available();  // and their int8 weights (i8_pack): AVX512_VNNI
+at::Tensor i8_pack(const at::Tensor& w);
 at::Tensor amx_pack(const at::Tensor& w, const OptTensor& pre_a, const OptTensor& pre_s);
 at::Tensor amx_pack_t(const at::Tensor& src, int64_t K);
 at::Tensor amx_linear(const at::Tensor& x, const at::Tensor& packed, int64_t n_out, const OptTensor& bias,

@@ -16,10 +16,11 @@ extension's lookups by ISA level.
 """
 
 from model.fast.cache import freeze
-from model.fast.ext import bf16_gemm_ext, bf16_gemms_native
+from model.fast.ext import bf16_gemm_ext, bf16_gemms_native, int8_gemm_ext
 from model.fast.forward import FastCorrMamba, fast_kind
+from model.fast.gemm import use_int8_gemms
 from model.fast.native import native_forward
 from model.fast.training import prepare_training
 
-__all__ = ["FastCorrMamba", "bf16_gemm_ext", "bf16_gemms_native", "fast_kind", "freeze", "native_forward",
-           "prepare_training"]
+__all__ = ["FastCorrMamba", "bf16_gemm_ext", "bf16_gemms_native", "fast_kind", "freeze", "int8_gemm_ext",
+           "native_forward", "prepare_training", "use_int8_gemms"]

@@ -55,6 +55,15 @@ def bf16_gemm_ext() -> ModuleType | None:
     return ext if ext is not None and ext.best_isa() == 2 and ext.bf16_gemm_available() else None
 
 
+@on_isa_change
+@functools.cache
+def int8_gemm_ext() -> ModuleType | None:
+    """The extension when its bf16 GEMMs also take int8 weights (``i8_pack``: VPDPBUSD, AVX512_VNNI), else
+    None."""
+    ext = bf16_gemm_ext()
+    return ext if ext is not None and ext.int8_gemm_available() else None
+
+
 @functools.cache
 def mkldnn_bf16() -> bool:
     """oneDNN's bf16 GEMMs: its weight reorder needs AVX-512 (BW, VL, DQ) or AVX-NE-CONVERT, which many

@@ -1,7 +1,9 @@
 """The inference GEMMs: the plain model's weights packed for the extension's kernels, cached on their
 modules, and the GEMM calls on them. fp32 runs every GEMM on ``linear_f32`` (bias, residual, norm unit and
 output moments inside the GEMM, on the kernels' own team, where torch's BLAS call would need a pass for
-each); bf16 runs the extension's bf16 GEMMs (AMX tiles, or AVX512_BF16 dot products on the same tiles).
+each); bf16 runs the extension's bf16 GEMMs (AMX tiles, or AVX512_BF16 dot products on the same tiles);
+int8 is bf16 with every layer's weight quantized per output column (``use_int8_gemms``): the same calls,
+whose products then run on VPDPBUSD with each row of x quantized as it is staged (model/csrc/amx.cpp).
 """
 
 from __future__ import annotations
@@ -14,13 +16,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from model.fast.cache import derived, frozen_hit
-from model.fast.ext import bf16_gemm_ext, fused_ext, no_grad_needed
+from model.fast.ext import bf16_gemm_ext, fused_ext, int8_gemm_ext, no_grad_needed
 from model.fast.ops import cast, residual_add
 from model.network import LGPL, OAFilter, OrderAwareBlock
 
 
 class AmxWeight(NamedTuple):
-    """A bf16 weight packed into AMX tiles (``amx_pack``), with its output width."""
+    """A bf16 weight packed into AMX tiles (``amx_pack``), or an int8 one (``i8_pack``), with its output
+    width: the extension's bf16 GEMMs take either."""
 
     tiles: torch.Tensor
     n_out: int
@@ -51,6 +54,29 @@ def padded_t(w: torch.Tensor) -> torch.Tensor:
 
 # --------------------------------------------------------------------------- packed weights
 
+_INT8 = "_int8_gemms"
+
+
+def use_int8_gemms(model: nn.Module) -> nn.Module:
+    """Packs the layers' weights of a bf16 ``model`` (``set_compute_dtype``) to int8 from now on (the dtype
+    "int8"), but for the CSLB scorers and the inlier predictors; where this CPU lacks the int8 GEMMs
+    (``int8_gemm_ext``), a ValueError. Operands made per call (the order-aware block's point features and
+    clusters) stay bf16."""
+    if int8_gemm_ext() is None:
+        raise ValueError("int8 GEMMs need AVX512_VNNI beside AVX512_BF16 (or AMX), which this CPU or the ISA "
+                         "cap lacks")
+    # Kept bf16: each layer's CSLB scorer, whose scores set the scan order by a sort, and its inlier predictor,
+    # the output (with them in int8, fox's AUC@5 moved by 0.34 from fp32's; kept, by 0.15).
+    keep = {id(m) for layer in model.layers for part in (layer.cslb, layer.predictor) for m in part.modules()}
+    for mod in model.modules():
+        mod.__dict__[_INT8] = id(mod) not in keep
+    return model
+
+
+def int8_gemms(owner: nn.Module) -> bool:
+    """Whether ``owner``'s weights are packed to int8 (``use_int8_gemms``)."""
+    return owner.__dict__.get(_INT8, False)
+
 
 def packable(w: torch.Tensor) -> bool:
     """Whether ``w`` may be packed: no gradient wanted, and a version counter to key the cache on."""
@@ -62,6 +88,8 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
     """The pre-packed copy of the GEMM weight ``make()``, built from ``sources`` and cached on ``owner`` until a
     source changes: fp32 for ``linear_f32``, bf16 with K % 32 == 0 in AMX tiles; None where the plain GEMM
     must run."""
+    if int8_gemms(owner):
+        slot += ":int8"
     hit = frozen_hit(owner, slot)
     if hit is not None:
         return hit
@@ -69,18 +97,24 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
         return None
     if sources[0].dtype == torch.float32 and fused_ext() is not None:
         return derived(owner, slot, sources, lambda: _f32_weight(make()))
-    amx = bf16_gemm_ext()
-    if sources[0].dtype != torch.bfloat16 or amx is None or make().shape[1] % 32:
+    if sources[0].dtype != torch.bfloat16 or bf16_gemm_ext() is None or make().shape[1] % 32:
         return None
-    return derived(owner, slot, sources, lambda: _amx_weight(amx, make().contiguous()))
+    return derived(owner, slot, sources, lambda: tile_weight(owner, make().contiguous()))
 
 
 def _f32_weight(w: torch.Tensor) -> F32Weight:
     return F32Weight(padded_t(w), w.shape[0])
 
 
-def _amx_weight(amx, w: torch.Tensor) -> AmxWeight:
-    return AmxWeight(amx.amx_pack(w), w.shape[0])
+def tile_weight(owner: nn.Module, w: torch.Tensor) -> AmxWeight:
+    """``w`` (n_out, K) packed for the extension's bf16 GEMMs: int8 where ``owner`` says so (``int8_gemms``),
+    else bf16 tiles."""
+    if int8_gemms(owner):
+        ext = int8_gemm_ext()
+        if ext is None:  # the ISA cap was lowered after use_int8_gemms
+            raise RuntimeError("int8 GEMMs are above this process's ISA level now")
+        return AmxWeight(ext.i8_pack(w), w.shape[0])
+    return AmxWeight(bf16_gemm_ext().amx_pack(w), w.shape[0])
 
 
 def packed(lin: nn.Linear) -> Packed | None:
@@ -195,11 +229,11 @@ def fuse_weights(oa: OrderAwareBlock) -> tuple[Packed | None, Packed | None]:
 def unpool_weights(oa: OrderAwareBlock) -> tuple[AmxWeight, torch.Tensor]:
     """DiffUnpool's AMX operands: the weight packed with zero rows up to k_pad outputs (the softmax masks
     them), and its bias zero-padded to k_pad in fp32."""
-    amx = bf16_gemm_ext()
     k = oa.pool.out_features
     k_pad = tile_multiple(k)
     w, b = oa.unpool.weight, oa.unpool.bias
-    pu = derived(oa, "unpool_padded", (w,), lambda: AmxWeight(amx.amx_pack(F.pad(w, (0, 0, 0, k_pad - k))), k_pad))
+    slot = "unpool_padded:int8" if int8_gemms(oa) else "unpool_padded"
+    pu = derived(oa, slot, (w,), lambda: tile_weight(oa, F.pad(w, (0, 0, 0, k_pad - k)).contiguous()))
     bu = derived(oa, "unpool_bias_padded", (b,), lambda: F.pad(b.float(), (0, k_pad - k)))
     return pu, bu
 

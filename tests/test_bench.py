@@ -65,6 +65,40 @@ def test_bench_model_reports_the_median_of_the_timed_forwards(monkeypatch):
     assert doc["threads_used"] == forward_threads(150, 2, "fp32") and doc["team_threads"] == team_threads(2)
 
 
+def test_bench_model_interleaved_alternates_forwards_and_gives_ratios(monkeypatch, capsys):
+    """--interleave: one forward of each predictor a round, on the same sets, each median over the timed
+    rounds and its ratio to the first predictor's; the command prints one object a dtype and size."""
+    from model.commands import bench_model as bm
+
+    clock = ScriptedClock()
+    monkeypatch.setattr(bm, "time", types.SimpleNamespace(perf_counter=clock.perf_counter))
+    order = []
+
+    def fake(name: str, scale: float):
+        durations = iter([WARM_UP_S, *(scale * t for t in TIMED_S)])
+
+        def predict(sets):
+            order.append((name, id(sets)))
+            clock.now += next(durations)
+            return []
+
+        info = types.SimpleNamespace(dtype=name, cpu_class="c", cpu_isa="i", gemms="g", params=1, scan_impl="s")
+        return types.SimpleNamespace(predict=predict, info=info, forward_path="native", max_threads=2)
+
+    docs = bm.bench_interleaved([fake("bf16", 1.0), fake("int8", 0.5)], n=20, batch=1, repeats=len(TIMED_S))
+    assert [name for name, _ in order] == ["bf16", "int8"] * (1 + len(TIMED_S))
+    assert len({sets for _, sets in order}) == 1
+    assert [d["dtype"] for d in docs] == ["bf16", "int8"]
+    assert docs[0]["median_ms"] == pytest.approx(3.0) and docs[1]["median_ms"] == pytest.approx(1.5)
+    assert [d["ratio_to_first"] for d in docs] == [1.0, 0.5] and all(d["interleaved"] for d in docs)
+    monkeypatch.undo()
+    rows = _run(bm, ["--n", "32,64", "--repeats", "2", "--dtype", "fp32,fp32", "--interleave", "--json"], capsys)
+    assert [(r["n"], r["dtype"]) for r in rows] == [(32, "fp32"), (32, "fp32"), (64, "fp32"), (64, "fp32")]
+    assert all(r["ratio_to_first"] > 0 for r in rows) and rows[0]["ratio_to_first"] == 1.0
+    with pytest.raises(SystemExit, match="--interleave"):
+        _run(bm, ["--interleave", "--profile"], capsys)
+
+
 def test_bench_train_reports_the_median_of_the_timed_steps(monkeypatch):
     import model.training
     from model.commands import bench_train as bt

@@ -27,6 +27,8 @@ INT8_GEMMS = native.load() is not None and native.load().int8_gemm_available()
 
 
 def pytest_report_header(config) -> list[str]:
+    """The CPU class, the ISA levels whose kernel copies run and those that cannot, and whether int8 ran: in
+    the header, and again in the summary (``pytest_terminal_summary``), which ``-q`` (``make test``) keeps."""
     from model.runtime import cpu_class
 
     cls = cpu_class()
@@ -36,6 +38,12 @@ def pytest_report_header(config) -> list[str]:
             f"kernel copies tested at ISA levels: {', '.join(HOST_ISA_LEVELS) or 'none (the plain twins only)'}; "
             f"not run: {', '.join(missing) or 'none'}",
             f"int8 GEMMs: {'tested' if INT8_GEMMS else 'not run (no AVX512_VNNI with AVX512_BF16 here)'}"]
+
+
+def pytest_terminal_summary(terminalreporter) -> None:
+    terminalreporter.section("kernel paths")
+    for line in pytest_report_header(terminalreporter.config):
+        terminalreporter.write_line(line)
 
 
 @pytest.fixture(params=HOST_ISA_LEVELS)

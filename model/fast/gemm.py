@@ -66,7 +66,7 @@ def use_int8_gemms(model: nn.Module) -> nn.Module:
         raise ValueError("int8 GEMMs need AVX512_VNNI beside AVX512_BF16 (or AMX), which this CPU or the ISA "
                          "cap lacks")
     # Kept bf16: each layer's CSLB scorer, whose scores set the scan order by a sort, and its inlier predictor,
-    # the output (with them in int8, fox's AUC@5 moved by 0.34 from fp32's; kept, by 0.15).
+    # the output (with them in int8 too, fox's AUC@5 moved by 0.36 from fp32's; kept, by 0.23).
     keep = {id(m) for layer in model.layers for part in (layer.cslb, layer.predictor) for m in part.modules()}
     for mod in model.modules():
         mod.__dict__[_INT8] = id(mod) not in keep

@@ -525,6 +525,8 @@ def test_int8_linear_keeps_nan_rows_and_refuses_foreign_operands():
     assert y[0, bad].isnan().all() and torch.isfinite(y[0, ~bad]).all()
     with pytest.raises(RuntimeError, match="K must be"):
         ext.i8_pack(torch.randn(8, 33))
+    with pytest.raises(RuntimeError, match="at most 1024"):
+        ext.i8_pack(torch.randn(8, 1056))
     with pytest.raises(RuntimeError, match="must be finite"):
         ext.i8_pack(torch.full((8, 32), float("nan")))
     with pytest.raises(RuntimeError, match="must come from i8_pack"):

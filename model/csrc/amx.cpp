@@ -106,8 +106,8 @@ inline __m512i dpbusd(__m512i acc, __m512i a, __m512i b) {
   return acc;
 }
 
-void dp_block_i8(const uint8_t* a, int64_t lda, const float* rs, const int8_t* g0, const int8_t* g1,
-                        int64_t KQ, float* c, int64_t ldc) {
+void dp_block_i8(const uint8_t* a, int64_t lda, const float* rs, const int8_t* g0, const int8_t* g1, int64_t KQ,
+                 float* c, int64_t ldc) {
   const int8_t* g[2] = {g0, g1};
   for (int r0 = 0; r0 < 32; r0 += 8) {
     __m512i acc[8][2];
@@ -129,7 +129,8 @@ void dp_block_i8(const uint8_t* a, int64_t lda, const float* rs, const int8_t* g
       const __m512i sums = _mm512_loadu_si512(g[h] + KQ * 64 + 64);
       for (int i = 0; i < 8; ++i) {
         const __m512 v = _mm512_cvtepi32_ps(_mm512_sub_epi32(acc[i][h], sums));
-        _mm512_storeu_ps(c + (r0 + i) * ldc + 16 * h, _mm512_mul_ps(v, _mm512_mul_ps(cs, _mm512_set1_ps(rs[r0 + i]))));
+        const __m512 scale = _mm512_mul_ps(cs, _mm512_set1_ps(rs[r0 + i]));
+        _mm512_storeu_ps(c + (r0 + i) * ldc + 16 * h, _mm512_mul_ps(v, scale));
       }
     }
   }
@@ -142,8 +143,9 @@ inline void quantize_row(const float* v, int64_t K, uint8_t* out, float& scale) 
   __mmask16 bad = 0;
   for (int64_t k = 0; k < K; k += 16) {
     const __m512 x = _mm512_loadu_ps(v + k);
-    mx = _mm512_max_ps(mx, _mm512_abs_ps(x));
-    bad |= _mm512_cmp_ps_mask(x, x, _CMP_UNORD_Q) | _mm512_cmp_ps_mask(_mm512_abs_ps(x), _mm512_set1_ps(INFINITY), _CMP_EQ_OQ);
+    const __m512 ax = _mm512_abs_ps(x);
+    mx = _mm512_max_ps(mx, ax);
+    bad |= _mm512_cmp_ps_mask(x, x, _CMP_UNORD_Q) | _mm512_cmp_ps_mask(ax, _mm512_set1_ps(INFINITY), _CMP_EQ_OQ);
   }
   const float m = _mm512_reduce_max_ps(mx);
   scale = bad ? NAN : m / 127.f;
@@ -616,6 +618,7 @@ at::Tensor i8_pack(const at::Tensor& w_in) {
   const at::Tensor w = w_in.to(at::kFloat).contiguous();
   const int64_t R = w.size(0), K = w.size(1), Np = round32(R), KQ = K / 4;
   TORCH_CHECK(K % 32 == 0 && K > 0 && R > 0, "i8_pack: K must be a positive multiple of 32, got ", K);
+  TORCH_CHECK(K <= 1024, "i8_pack: K must be at most 1024 (the dequantized sums are exact in fp32 there), got ", K);
   TORCH_CHECK(at::isfinite(w).all().item<bool>(), "i8_pack: w must be finite");
   at::Tensor out = at::zeros({Np / 16, KQ + kI8Extra, 16, 4}, w.options().dtype(at::kChar));
   auto* o = out.data_ptr<int8_t>();

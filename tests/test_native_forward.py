@@ -246,3 +246,20 @@ def test_operand_names_are_checked_on_both_sides(pred):
     odd[0]["lgpl.group"] = 3
     with pytest.raises(RuntimeError, match="unknown setting lgpl.group"):
         ext.NativeForward(tensors, odd, settings, 1e-3)
+
+
+def test_each_set_gets_what_it_gets_alone_in_a_padded_batch(pred):
+    """What the service's batching relies on: a set batched beside others (padded to the largest) gets the
+    outputs it gets alone: bit for bit on the bf16 GEMMs (int8 quantizes each row by itself). In fp32 this
+    batch's 3000 padded points run torch's own ops on two threads, whose rounding can swap near-tied sorted
+    entries (tests/test_network_fixture.py): the same decisions but a few, probabilities within 0.05."""
+    rng = np.random.default_rng(11)
+    sets = [_set(rng, 300), _set(rng, 1000), _set(rng, 77, side=False)]
+    batched = pred.predict(sets)
+    for s, b in zip(sets, batched, strict=True):
+        a = pred.predict([s])[0]
+        if pred.info.dtype == "fp32":
+            assert int(((a.logits > 0) != (b.logits > 0)).sum()) <= 3
+            assert float(np.abs(a.probabilities - b.probabilities).max()) <= 0.05
+        else:
+            assert np.array_equal(a.logits, b.logits) and np.array_equal(a.essential, b.essential)

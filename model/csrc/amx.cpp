@@ -143,9 +143,8 @@ inline void quantize_row(const float* v, int64_t K, uint8_t* out, float& scale) 
   __mmask16 bad = 0;
   for (int64_t k = 0; k < K; k += 16) {
     const __m512 x = _mm512_loadu_ps(v + k);
-    const __m512 ax = _mm512_abs_ps(x);
-    mx = _mm512_max_ps(mx, ax);
-    bad |= _mm512_cmp_ps_mask(x, x, _CMP_UNORD_Q) | _mm512_cmp_ps_mask(ax, _mm512_set1_ps(INFINITY), _CMP_EQ_OQ);
+    mx = _mm512_max_ps(mx, _mm512_abs_ps(x));
+    bad |= _mm512_fpclass_ps_mask(x, 0x99);  // QNaN, SNaN, +inf, -inf
   }
   const float m = _mm512_reduce_max_ps(mx);
   scale = bad ? NAN : m / 127.f;
@@ -195,6 +194,13 @@ inline void transpose16(__m512i r[16]) {
 // lo, hi as 32 bf16 (lo first), rounded to nearest even in one instruction, as st rounds on these CPUs (AMX
 // implies AVX512-BF16).
 inline __m512i bf16x32(__m512 lo, __m512 hi) { return (__m512i)_mm512_cvtne2ps_pbh(hi, lo); }
+// The first / last 16 of 32 bf16 as fp32 (exact).
+inline __m512 widen_lo(__m512i v) {
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_castsi512_si256(v)), 16));
+}
+inline __m512 widen_hi(__m512i v) {
+  return _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32(_mm512_extracti64x4_epi64(v, 1)), 16));
+}
 
 // 32 bf16 of row n from column k0 of src (R, K): bf16 as stored, or fp32 rounded, or relu(src a + s) with a
 // norm unit's per-channel affine (a, s of K each), rounded as norm_act stores it.
@@ -349,13 +355,11 @@ struct AOperand {
       const int64_t set = (r0 + i) / rows_per_set;
       const float* ar = a != nullptr ? a + set * K : nullptr;
       const float* sr = a != nullptr ? s + set * K : nullptr;
-      for (int64_t k = 0; k < K; k += 16) {
-        __m512 v = f32 ? ld(static_cast<const float*>(x) + (r0 + i) * K + k, (__mmask16)0xFFFF)
-                       : ld(static_cast<const uint16_t*>(x) + (r0 + i) * K + k, (__mmask16)0xFFFF);
-        if (ar != nullptr) v = affine_relu(v, _mm512_loadu_ps(ar + k), _mm512_loadu_ps(sr + k));
-        if (f32 || ar != nullptr)  // rounded to bf16 as block stages it: the bf16 operand, then quantized
-          v = _mm512_castsi512_ps(_mm512_slli_epi32(_mm512_cvtepu16_epi32((__m256i)_mm512_cvtneps_pbh(v)), 16));
-        _mm512_storeu_ps(vals + k, v);
+      for (int64_t k = 0; k < K; k += 32) {  // load32: the bf16 values block stages, widened to fp32
+        const __m512i v = f32 ? load32(static_cast<const float*>(x), K, r0 + i, k, ar, sr)
+                              : load32(static_cast<const uint16_t*>(x), K, r0 + i, k, ar, sr);
+        _mm512_storeu_ps(vals + k, widen_lo(v));
+        _mm512_storeu_ps(vals + k + 16, widen_hi(v));
       }
       quantize_row(vals, K, stage + i * K, rs[i]);
     }

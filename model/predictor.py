@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from model.pipeline import check_pose_rule
-from model.runtime import forward_threads, team_threads
+from model.runtime import BF16_DOT_GEMMS, INT8_GEMMS, forward_threads, team_threads
 
 log = logging.getLogger("corrmamba")
 
@@ -69,9 +69,9 @@ def _gemm_path(dtype: str) -> str:
     if dtype == cls.dtype:
         return cls.gemms
     if dtype == "bf16" and cls.dtype == "int8":  # the class's int8 on a CPU without AVX512_VNNI
-        return "the extension's VDPBF16PS GEMMs on the tile layout"
+        return BF16_DOT_GEMMS
     if dtype == "int8":
-        return "the extension's VPDPBUSD GEMMs: int8 weights per column, int8 rows per call"
+        return INT8_GEMMS
     if dtype == "bf16":
         return "the extension's bf16 GEMMs" if bf16_gemm_ext() is not None else (
             "PyTorch's bf16 GEMMs (oneDNN)" if bf16_gemms_native() else "PyTorch's plain bf16 GEMMs")
@@ -144,7 +144,7 @@ class Predictor:
         """``weights`` None = the shipped checkpoint; when none is shipped, an untrained (random, seed 0)
         network with ``info.trained`` False — said loudly, never silently."""
         from model import checkpoint as ck
-        from model.fast import bf16_gemms_native, int8_gemm_ext
+        from model.fast import bf16_gemms_native
         from model.native import cpu_isa_level, load
         from model.network import CorrMamba, count_parameters
         from model.runtime import cpu_class, resolve_dtype
@@ -152,9 +152,6 @@ class Predictor:
 
         dtype = resolve_dtype(dtype)
         load()
-        if dtype == "int8" and int8_gemm_ext() is None:
-            raise ValueError("dtype int8 needs the extension's int8 GEMMs (AVX512_VNNI beside AVX512_BF16), which "
-                             "this CPU or the ISA cap lacks; --dtype auto picks what it has")
         if dtype == "bf16" and not bf16_gemms_native():
             log.warning("bf16 on a CPU without bf16 GEMMs (no AMX, no AVX-512 BF16): PyTorch's plain bf16 GEMMs "
                         "run 6-10x slower than fp32 here; --dtype auto picks fp32")

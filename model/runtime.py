@@ -88,11 +88,14 @@ class CpuClass:
     examples: str
 
 
+# Where the extension's bf16 GEMMs run without AMX, and its int8 ones (``--dtype int8``).
+BF16_DOT_GEMMS = "the extension's VDPBF16PS GEMMs on the tile layout"
+INT8_GEMMS = "the extension's VPDPBUSD GEMMs: int8 weights per column, int8 rows per call"
+
 # One row per ISA level (``model.native.ISA_LEVELS``); the speed behind each choice: docs/model.md, Speed.
 CPU_CLASSES = {
     "amx": CpuClass("amx", "bf16", "the extension's AMX tiles", "Intel Sapphire Rapids and later"),
-    "avx512_bf16": CpuClass("avx512_bf16", "int8", "the extension's VPDPBUSD GEMMs: int8 weights per column, "
-                            "int8 rows per call (bf16 where the CPU lacks AVX512_VNNI)",
+    "avx512_bf16": CpuClass("avx512_bf16", "int8", f"{INT8_GEMMS} (bf16 where the CPU lacks AVX512_VNNI)",
                             "AMD Zen 4/5 (Genoa, Turin), Intel Cooper Lake"),
     "avx512": CpuClass("avx512", "fp32", "the extension's linear_f32 (AVX-512)",
                        "Intel Skylake-SP, Cascade Lake, Ice Lake"),

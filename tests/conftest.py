@@ -23,7 +23,7 @@ REALPAIRS = ROOT.parent / "shared" / "data" / "realpairs"
 _RANK = {level: i for i, level in enumerate(native.ISA_LEVELS)}
 HOST_ISA_LEVELS = [lv for lv in native.ISA_LEVELS[1:] if _RANK[lv] <= _RANK[native.isa_level()]]
 # Whether the int8 GEMMs (dtype int8) run here: the bf16 GEMMs' levels and AVX512_VNNI.
-INT8_GEMMS = native.load() is not None and native.load().int8_gemm_available()
+INT8_GEMMS = (ext := native.load()) is not None and ext.int8_gemm_available()
 
 
 def pytest_report_header(config) -> list[str]:

@@ -385,21 +385,30 @@ def test_amx_per_set_operands_packed_on_the_fly():
     assert torch.allclose(out_t, x_k[..., :45].float() @ src.float(), atol=1e-4, rtol=1e-5)
 
 
+def _norm_unit_prologue_case(dtype: torch.dtype):
+    """Three padded sets x (203 rows of 128 in ``dtype``) and a trained norm unit: (x, lengths, a weight
+    (96, 128), its bias, an fp32 residual, the unit's per-set affine (a, s), its eval-mode (scale, shift),
+    and norm_act's bf16 output h), for a GEMM with the unit as its prologue."""
+    x, m, lengths = _padded(3, 203, 128, seed=7)
+    x = x.to(dtype)
+    unit = _trained_bn(NormAct(128)).eval()
+    w, b, r = torch.randn(96, 128), torch.randn(96), torch.randn(3, 203, 96)
+    with torch.inference_mode():
+        (a, s), = fops.norm_affines(x, m, lengths, unit)
+        scale, shift = unit.bn.eval_affine()
+        h = ext.norm_act(x, lengths, scale, shift, network.CN_EPS, True)
+    return x, lengths, w, b, r, (a, s), (scale, shift), h
+
+
 @pytest.mark.isa_min("avx512_bf16")
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_norm_unit_as_gemm_prologue_gives_the_separate_ops_values(dtype):
     """amx_linear with a norm unit's per-set affine (pre_a, pre_s) stages relu(a x + s) in bf16 exactly as
     norm_act stores it, and fp32 rows exactly as cast rounds them: the same bits as the two ops in a row,
     on padded sets (three sets of x, rows off the 32-row blocks); the same for amx_pack of a per-set operand."""
-    x, m, lengths = _padded(3, 203, 128, seed=7)
-    x = x.to(dtype)
-    unit = _trained_bn(NormAct(128)).eval()
-    tiles = ext.amx_pack(torch.randn(96, 128))
-    b, r = torch.randn(96), torch.randn(3, 203, 96)
+    x, lengths, w, b, r, (a, s), (scale, shift), h = _norm_unit_prologue_case(dtype)
+    tiles = ext.amx_pack(w)
     with torch.inference_mode():
-        (a, s), = fops.norm_affines(x, m, lengths, unit)
-        scale, shift = unit.bn.eval_affine()
-        h = ext.norm_act(x, lengths, scale, shift, network.CN_EPS, True)
         for add, out_bf16 in ((None, True), (r, False), (r.bfloat16(), True)):
             want = ext.amx_linear(h, tiles, 96, b, add, out_bf16)
             assert torch.equal(ext.amx_linear(x, tiles, 96, b, add, out_bf16, None, a, s), want)
@@ -538,15 +547,9 @@ def test_int8_linear_keeps_nan_rows_and_refuses_foreign_operands():
 def test_int8_norm_unit_prologue_gives_the_separate_ops_values(dtype):
     """With int8 weights too, relu(a x + s) staged inside the GEMM (amx_linear's pre_a, pre_s and
     amx_norm_linear) gives the bits of norm_act's bf16 output fed to the same GEMM."""
-    x, m, lengths = _padded(3, 203, 128, seed=7)
-    x = x.to(dtype)
-    unit = _trained_bn(NormAct(128)).eval()
-    q = ext.i8_pack(torch.randn(96, 128))
-    b, r = torch.randn(96), torch.randn(3, 203, 96)
+    x, lengths, w, b, r, (a, s), (scale, shift), h = _norm_unit_prologue_case(dtype)
+    q = ext.i8_pack(w)
     with torch.inference_mode():
-        (a, s), = fops.norm_affines(x, m, lengths, unit)
-        scale, shift = unit.bn.eval_affine()
-        h = ext.norm_act(x, lengths, scale, shift, network.CN_EPS, True)
         for add, out_bf16 in ((None, True), (r, False)):
             want = ext.amx_linear(h, q, 96, b, add, out_bf16)
             assert torch.equal(ext.amx_linear(x, q, 96, b, add, out_bf16, None, a, s), want)

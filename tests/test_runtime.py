@@ -109,8 +109,8 @@ def test_bf16_without_bf16_gemms_is_said_at_load(monkeypatch, caplog, native):
 
 def test_int8_where_its_gemms_do_not_run_is_refused_at_load(monkeypatch):
     """An explicit int8 without the int8 GEMMs (no AVX512_VNNI, or the ISA cap) is refused by name, at load."""
-    from model import fast
+    from model.fast import gemm
 
-    monkeypatch.setattr(fast, "int8_gemm_ext", lambda: None)
+    monkeypatch.setattr(gemm, "int8_gemm_ext", lambda: None)
     with pytest.raises(ValueError, match="dtype int8 needs the extension's int8 GEMMs"):
         Predictor.load(dtype="int8")

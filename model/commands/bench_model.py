@@ -116,14 +116,15 @@ def main(args: argparse.Namespace) -> int:
                 print(f"n={n} batch={b} {r['dtype']}: {r['median_ms']:.1f} ms ({r['ratio_to_first']:.2f})",
                       file=sys.stderr)
                 results.append(r)
-    for dtype in [] if args.interleave else args.dtype.split(","):
-        predictor = Predictor.load(args.weights, dtype=dtype)
-        for n, b in sizes:
-            r = bench_model(predictor, n, b, args.repeats, args.profile)
-            print(f"n={n} batch={b} {dtype}: {r['median_ms']:.1f} ms", file=sys.stderr)
-            if args.profile:
-                _print_profile(r)
-            results.append(r)
+    else:
+        for dtype in args.dtype.split(","):
+            predictor = Predictor.load(args.weights, dtype=dtype)
+            for n, b in sizes:
+                r = bench_model(predictor, n, b, args.repeats, args.profile)
+                print(f"n={n} batch={b} {dtype}: {r['median_ms']:.1f} ms", file=sys.stderr)
+                if args.profile:
+                    _print_profile(r)
+                results.append(r)
     doc = results[0] if len(results) == 1 else results
     print(json.dumps(doc) if args.json else json.dumps(doc, indent=1))
     return 0

@@ -63,8 +63,8 @@ def use_int8_gemms(model: nn.Module) -> nn.Module:
     (``int8_gemm_ext``), a ValueError. Operands made per call (the order-aware block's point features and
     clusters) stay bf16."""
     if int8_gemm_ext() is None:
-        raise ValueError("int8 GEMMs need AVX512_VNNI beside AVX512_BF16 (or AMX), which this CPU or the ISA "
-                         "cap lacks")
+        raise ValueError("dtype int8 needs the extension's int8 GEMMs (AVX512_VNNI beside AVX512_BF16), which "
+                         "this CPU or the ISA cap lacks; --dtype auto picks what it has")
     # Kept bf16: each layer's CSLB scorer, whose scores set the scan order by a sort, and its inlier predictor,
     # the output (with them in int8 too, fox's AUC@5 moved by 0.36 from fp32's; kept, by 0.23).
     keep = {id(m) for layer in model.layers for part in (layer.cslb, layer.predictor) for m in part.modules()}
@@ -78,6 +78,11 @@ def int8_gemms(owner: nn.Module) -> bool:
     return owner.__dict__.get(_INT8, False)
 
 
+def _slot(owner: nn.Module, slot: str) -> str:
+    """The cache slot of ``owner``'s packed weight: int8 and bf16 copies are kept apart."""
+    return slot + ":int8" if int8_gemms(owner) else slot
+
+
 def packable(w: torch.Tensor) -> bool:
     """Whether ``w`` may be packed: no gradient wanted, and a version counter to key the cache on."""
     return w.is_cpu and no_grad_needed(w) and not w.is_inference()
@@ -88,8 +93,7 @@ def packed_weight(owner: nn.Module, slot: str, sources: tuple[torch.Tensor, ...]
     """The pre-packed copy of the GEMM weight ``make()``, built from ``sources`` and cached on ``owner`` until a
     source changes: fp32 for ``linear_f32``, bf16 with K % 32 == 0 in AMX tiles; None where the plain GEMM
     must run."""
-    if int8_gemms(owner):
-        slot += ":int8"
+    slot = _slot(owner, slot)
     hit = frozen_hit(owner, slot)
     if hit is not None:
         return hit
@@ -232,8 +236,8 @@ def unpool_weights(oa: OrderAwareBlock) -> tuple[AmxWeight, torch.Tensor]:
     k = oa.pool.out_features
     k_pad = tile_multiple(k)
     w, b = oa.unpool.weight, oa.unpool.bias
-    slot = "unpool_padded:int8" if int8_gemms(oa) else "unpool_padded"
-    pu = derived(oa, slot, (w,), lambda: tile_weight(oa, F.pad(w, (0, 0, 0, k_pad - k)).contiguous()))
+    pu = derived(oa, _slot(oa, "unpool_padded"), (w,),
+                 lambda: tile_weight(oa, F.pad(w, (0, 0, 0, k_pad - k)).contiguous()))
     bu = derived(oa, "unpool_bias_padded", (b,), lambda: F.pad(b.float(), (0, k_pad - k)))
     return pu, bu
 
